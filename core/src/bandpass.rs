@@ -1,0 +1,237 @@
+//! The 3–30 Hz band-pass of paper §3.1: a first-order high-pass followed by a
+//! second-order Butterworth low-pass, both discretised with the bilinear
+//! transform pre-warped at their corner frequency for the running sampling
+//! rate (spec: [D]), so that the corners sit exactly at 3 and 30 Hz whatever
+//! Fe (100 Hz … 2 kHz).
+//!
+//! Coefficients ([`BandpassCoeffs`]) are computed once and validated; the
+//! per-pixel state ([`Bandpass`]) is separate and resettable. The same filter
+//! on both pixels of a pair leaves their time of travel unchanged.
+
+use core::f64::consts::{PI, SQRT_2};
+
+/// Validated coefficients for one sampling rate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BandpassCoeffs {
+    // High-pass: y = hb0·(x − x1) − ha1·y1.
+    hb0: f64,
+    ha1: f64,
+    // Low-pass biquad (direct form I): b0, b1, b2, a1, a2.
+    lb: [f64; 3],
+    la: [f64; 2],
+    fe_hz: f64,
+}
+
+/// Why coefficients cannot be built.
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
+#[error(
+    "band-pass {low_hz}–{high_hz} Hz impossible at Fe = {fe_hz} Hz (need 0 < low < high < 0.5·Fe)"
+)]
+pub struct BandpassError {
+    /// High-pass corner asked.
+    pub low_hz: f64,
+    /// Low-pass corner asked.
+    pub high_hz: f64,
+    /// Sampling rate.
+    pub fe_hz: f64,
+}
+
+impl BandpassCoeffs {
+    /// Coefficients for corners `low_hz` (high-pass) and `high_hz`
+    /// (low-pass) at sampling rate `fe_hz`.
+    pub fn new(low_hz: f64, high_hz: f64, fe_hz: f64) -> Result<Self, BandpassError> {
+        let ok = low_hz.is_finite()
+            && high_hz.is_finite()
+            && fe_hz.is_finite()
+            && low_hz > 0.0
+            && low_hz < high_hz
+            && high_hz < 0.5 * fe_hz;
+        if !ok {
+            return Err(BandpassError {
+                low_hz,
+                high_hz,
+                fe_hz,
+            });
+        }
+        // Pre-warped analog corners: K = tan(π f / Fe).
+        let kh = libm::tan(PI * low_hz / fe_hz);
+        let hb0 = 1.0 / (1.0 + kh);
+        let ha1 = (kh - 1.0) / (kh + 1.0);
+        let kl = libm::tan(PI * high_hz / fe_hz);
+        let k2 = kl * kl;
+        let norm = 1.0 / (1.0 + SQRT_2 * kl + k2);
+        let b0 = k2 * norm;
+        Ok(BandpassCoeffs {
+            hb0,
+            ha1,
+            lb: [b0, 2.0 * b0, b0],
+            la: [2.0 * (k2 - 1.0) * norm, (1.0 - SQRT_2 * kl + k2) * norm],
+            fe_hz,
+        })
+    }
+
+    /// The sampling rate these coefficients are for.
+    pub fn fe_hz(&self) -> f64 {
+        self.fe_hz
+    }
+
+    /// Magnitude of the digital transfer function at `f_hz` (evaluated on the
+    /// unit circle from the coefficients).
+    pub fn gain_at(&self, f_hz: f64) -> f64 {
+        let w = 2.0 * PI * f_hz / self.fe_hz;
+        // z^-1 = e^{-jw}
+        let (c1, s1) = (libm::cos(w), -libm::sin(w));
+        let (c2, s2) = (libm::cos(2.0 * w), -libm::sin(2.0 * w));
+        // High-pass: hb0 (1 − z^-1) / (1 + ha1 z^-1)
+        let hn = cabs(self.hb0 * (1.0 - c1), -self.hb0 * s1);
+        let hd = cabs(1.0 + self.ha1 * c1, self.ha1 * s1);
+        let ln = cabs(
+            self.lb[0] + self.lb[1] * c1 + self.lb[2] * c2,
+            self.lb[1] * s1 + self.lb[2] * s2,
+        );
+        let ld = cabs(
+            1.0 + self.la[0] * c1 + self.la[1] * c2,
+            self.la[0] * s1 + self.la[1] * s2,
+        );
+        hn / hd * ln / ld
+    }
+}
+
+fn cabs(re: f64, im: f64) -> f64 {
+    libm::sqrt(re * re + im * im)
+}
+
+/// Magnitude of the analog prototype (1st-order high-pass at `low_hz` ×
+/// 2nd-order Butterworth low-pass at `high_hz`) at `f_hz`.
+pub fn analog_gain(low_hz: f64, high_hz: f64, f_hz: f64) -> f64 {
+    let r = f_hz / low_hz;
+    let hp = r / libm::sqrt(1.0 + r * r);
+    let q = f_hz / high_hz;
+    let lp = 1.0 / libm::sqrt(1.0 + q * q * q * q);
+    hp * lp
+}
+
+/// The frequency at which the analog prototype has the same gain as the
+/// pre-warped digital filter at `f_hz` (the bilinear frequency warping, exact
+/// at both corners): used to state the analytic response of the digital
+/// filter per section.
+pub fn warped_hz(corner_hz: f64, f_hz: f64, fe_hz: f64) -> f64 {
+    corner_hz * libm::tan(PI * f_hz / fe_hz) / libm::tan(PI * corner_hz / fe_hz)
+}
+
+/// Per-pixel filter state.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Bandpass {
+    x1: f64,
+    hy1: f64,
+    lx: [f64; 2],
+    ly: [f64; 2],
+    primed: bool,
+}
+
+impl Bandpass {
+    /// Forgets the past; the next sample is taken as the new steady level
+    /// (output starts at 0 instead of with a step transient).
+    pub fn reset(&mut self) {
+        *self = Bandpass::default();
+    }
+
+    /// Filters one sample.
+    #[inline]
+    pub fn step(&mut self, c: &BandpassCoeffs, x: f64) -> f64 {
+        if !self.primed {
+            self.x1 = x;
+            self.primed = true;
+        }
+        let h = c.hb0 * (x - self.x1) - c.ha1 * self.hy1;
+        self.x1 = x;
+        self.hy1 = h;
+        let y = c.lb[0] * h + c.lb[1] * self.lx[0] + c.lb[2] * self.lx[1]
+            - c.la[0] * self.ly[0]
+            - c.la[1] * self.ly[1];
+        self.lx = [h, self.lx[0]];
+        self.ly = [y, self.ly[0]];
+        y
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Steady-state amplitude of the filter's response to a unit sine.
+    fn measured_gain(fe: f64, f: f64) -> f64 {
+        let c = BandpassCoeffs::new(3.0, 30.0, fe).unwrap();
+        let mut s = Bandpass::default();
+        // Let the 3 Hz high-pass settle (τ ≈ 53 ms) then measure over whole periods.
+        let settle = (2.0 * fe) as usize;
+        let periods = libm::ceil(2.0 * f) as usize; // ≥ 2 s worth of cycles
+        let n = (periods as f64 * fe / f) as usize;
+        let (mut sc, mut ss) = (0.0, 0.0);
+        for i in 0..settle + n {
+            let ph = 2.0 * PI * f * i as f64 / fe;
+            let y = s.step(&c, libm::sin(ph));
+            if i >= settle {
+                sc += y * libm::cos(ph);
+                ss += y * libm::sin(ph);
+            }
+        }
+        2.0 * libm::sqrt(sc * sc + ss * ss) / n as f64
+    }
+
+    #[test]
+    fn gain_matches_analytic_response() {
+        for fe in [100.0, 500.0, 1000.0] {
+            let c = BandpassCoeffs::new(3.0, 30.0, fe).unwrap();
+            for f in [1.0, 3.0, 10.0, 30.0, 100.0] {
+                if f >= 0.5 * fe {
+                    continue; // 100 Hz at Fe = 100 Hz is not a frequency the filter can see
+                }
+                let m = measured_gain(fe, f);
+                let h = c.gain_at(f);
+                // Measured (time domain) against the transfer function: DFT leakage only.
+                assert!((m - h).abs() < 2e-3, "fe {fe} f {f}: measured {m} vs H {h}");
+                // Transfer function against the analog prototype with bilinear
+                // warping of each section (exact by construction).
+                let hp_r = warped_hz(3.0, f, fe) / 3.0;
+                let lp_r = warped_hz(30.0, f, fe) / 30.0;
+                let analytic = hp_r / (1.0 + hp_r * hp_r).sqrt() / (1.0 + lp_r.powi(4)).sqrt();
+                assert!(
+                    (h - analytic).abs() < 1e-9,
+                    "fe {fe} f {f}: H {h} vs analytic {analytic}"
+                );
+            }
+            // Pre-warping puts both corners exactly at −3 dB of their section.
+            let at3 =
+                c.gain_at(3.0) / (1.0 / (1.0 + (warped_hz(30.0, 3.0, fe) / 30.0).powi(4)).sqrt());
+            assert!(
+                (at3 - core::f64::consts::FRAC_1_SQRT_2).abs() < 1e-9,
+                "fe {fe}: {at3}"
+            );
+        }
+        // At 1 kHz the digital response is close to the analog one everywhere in band.
+        let c = BandpassCoeffs::new(3.0, 30.0, 1000.0).unwrap();
+        for f in [1.0, 3.0, 10.0, 30.0, 100.0] {
+            let rel = c.gain_at(f) / analog_gain(3.0, 30.0, f);
+            assert!((rel - 1.0).abs() < 0.15, "f {f}: {rel}");
+        }
+        assert!((c.gain_at(10.0) - analog_gain(3.0, 30.0, 10.0)).abs() < 0.01);
+    }
+
+    #[test]
+    fn rejects_impossible_corners() {
+        assert!(BandpassCoeffs::new(3.0, 30.0, 50.0).is_err());
+        assert!(BandpassCoeffs::new(30.0, 3.0, 1000.0).is_err());
+        assert!(BandpassCoeffs::new(f64::NAN, 30.0, 1000.0).is_err());
+        assert!(BandpassCoeffs::new(3.0, 30.0, 2000.0).is_ok());
+    }
+
+    #[test]
+    fn constant_input_gives_zero_output() {
+        let c = BandpassCoeffs::new(3.0, 30.0, 1000.0).unwrap();
+        let mut s = Bandpass::default();
+        for _ in 0..100 {
+            assert_eq!(s.step(&c, 0.7), 0.0);
+        }
+    }
+}

@@ -1,0 +1,416 @@
+//! Configuration of the estimator: every tunable, with the paper's value as
+//! default. `[P]` = stated in the paper, `[D]` = our default where the paper
+//! leaves a gap (spec `retina-and-algorithms.md`).
+
+/// Which time-of-travel method(s) run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Method {
+    /// Hysteresis thresholding (paper §3.1) at the full sampling rate.
+    Threshold,
+    /// Cross-correlation (paper §3.2), optionally decimated
+    /// ([`XcorrConfig::decimation`]).
+    Xcorr,
+    /// Both at once: thresholding at the full rate and cross-correlation on a
+    /// decimated stream — the combination the paper suggests in §6
+    /// ("cross-correlation at 250 Hz with thresholding at 1 kHz").
+    Hybrid,
+}
+
+/// Sub-sample interpolation of threshold crossing times.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Interpolation {
+    /// On below 1 kHz, off at 1 kHz and above [D] (paper §6 and Expert 2012:
+    /// interpolation helps at 200 Hz ≤ Fe < 1 kHz).
+    Auto,
+    /// Always interpolate crossing times linearly between two samples.
+    On,
+    /// Δt is a multiple of Te, exactly as the paper's thresholding [P] (§3.1).
+    Off,
+}
+
+/// Thresholding time of travel (paper §3.1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ThresholdConfig {
+    /// Full-scale reference of the band-passed signal that the thresholds are
+    /// a fraction of. [D] The paper's "maximum signal amplitude"; the
+    /// Michaelis–Menten output range does not depend on light, so a fixed
+    /// reference (the normalised pixel range, 1.0) is used.
+    pub full_scale: f64,
+    /// High hysteresis threshold as a fraction of `full_scale`. [P] §3.1: 5 %.
+    pub high_frac: f64,
+    /// Low threshold as a fraction of the high one. [P] §3.1: half of it.
+    pub low_of_high: f64,
+    /// Shortest accepted time of travel, s. [P] §3.1: 4 ms.
+    pub dt_min_s: f64,
+    /// Longest accepted time of travel, s. [P] §3.1: 717 ms.
+    pub dt_max_s: f64,
+    /// Sub-sample crossing interpolation. [D] `Auto`.
+    pub interpolation: Interpolation,
+    /// Median filter over the last `n` outputs of each LMS (Roubieu 2013,
+    /// cited in §6 to remove matching errors). [P] as an option; `None` = off
+    /// [D]. Must be odd, 3..=15.
+    pub median: Option<usize>,
+}
+
+impl Default for ThresholdConfig {
+    fn default() -> Self {
+        ThresholdConfig {
+            full_scale: 1.0,
+            high_frac: 0.05,
+            low_of_high: 0.5,
+            dt_min_s: 0.004,
+            dt_max_s: 0.717,
+            interpolation: Interpolation::Auto,
+            median: None,
+        }
+    }
+}
+
+/// Cross-correlation time of travel (paper §3.2).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct XcorrConfig {
+    /// Correlation window Tw, s. [P] §3.2: 0.14 s (N = Tw·Fe samples).
+    pub window_s: f64,
+    /// Smallest |OF| of the grid, °/s. [D] 10 °/s.
+    pub of_min_dps: f64,
+    /// Largest |OF| of the grid, °/s. [D] 1200 °/s.
+    pub of_max_dps: f64,
+    /// Constant OF step of the grid, °/s. [P] constant OF resolution; [D] 5 °/s.
+    pub of_step_dps: f64,
+    /// Minimum Pearson ρ at the argmax. [P] §3.2: 0.99.
+    pub rho_min: f64,
+    /// Run the cross-correlation on every `decimation`-th filtered sample
+    /// (the band-pass's 30 Hz low-pass is the anti-alias filter). `None` =
+    /// 1 for [`Method::Xcorr`], and for [`Method::Hybrid`] the largest factor
+    /// that keeps the rate ≥ [`XcorrConfig::hybrid_min_rate_hz`]. [D]
+    pub decimation: Option<u32>,
+    /// Lowest cross-correlation rate the automatic hybrid decimation may go
+    /// to, Hz. [P] §6 suggests 250 Hz.
+    pub hybrid_min_rate_hz: f64,
+}
+
+impl Default for XcorrConfig {
+    fn default() -> Self {
+        XcorrConfig {
+            window_s: 0.14,
+            of_min_dps: 10.0,
+            of_max_dps: 1200.0,
+            of_step_dps: 5.0,
+            rho_min: 0.99,
+            decimation: None,
+            hybrid_min_rate_hz: 250.0,
+        }
+    }
+}
+
+/// Everything the [`crate::Estimator`] needs.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct EstimatorConfig {
+    /// Inter-pixel angle Δφ, degrees. [P] §2: 4.3°.
+    pub delta_phi_deg: f64,
+    /// Band-pass high-pass corner, Hz. [P] §3.1: 3 Hz.
+    pub highpass_hz: f64,
+    /// Band-pass low-pass corner (2nd-order Butterworth), Hz. [P] §3.1: 30 Hz.
+    pub lowpass_hz: f64,
+    /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
+    pub method: Method,
+    /// Thresholding parameters.
+    pub threshold: ThresholdConfig,
+    /// Cross-correlation parameters.
+    pub xcorr: XcorrConfig,
+    /// Nominal sampling rate, Hz. `None` [D]: derived from the timestamps
+    /// (locked on the first [`EstimatorConfig::lock_intervals`] intervals and
+    /// refined while running). `Some` fixes it (and sizes buffers for it).
+    pub fe_hz: Option<f64>,
+    /// Lowest sampling rate accepted, Hz. [P] the paper ran 100 Hz…1 kHz; [D] 100.
+    pub min_fe_hz: f64,
+    /// Highest sampling rate accepted, Hz; buffers are sized for it when
+    /// `fe_hz` is `None`. [D] 2 kHz.
+    pub max_fe_hz: f64,
+    /// Sample intervals averaged to lock the rate. [D] 16.
+    pub lock_intervals: u32,
+    /// Timestamp jitter tolerated on each sample, µs. [D] ±100 µs. An interval
+    /// is classified to the nearest whole number of periods; jitter must stay
+    /// below half a period.
+    pub jitter_us: i64,
+    /// Gaps of up to this many missing samples are filled by linear
+    /// interpolation of the raw pixel values (no measurement is emitted on a
+    /// filled sample); longer gaps reset the detectors. [D] 4.
+    pub max_fill_samples: u32,
+    /// Consecutive samples with a timestamp at or before the previous one
+    /// after which the estimator accepts the new time base (a board reset)
+    /// and restarts. [D] 16.
+    pub backwards_restart: u32,
+}
+
+impl Default for EstimatorConfig {
+    fn default() -> Self {
+        EstimatorConfig {
+            delta_phi_deg: 4.3,
+            highpass_hz: 3.0,
+            lowpass_hz: 30.0,
+            method: Method::Xcorr,
+            threshold: ThresholdConfig::default(),
+            xcorr: XcorrConfig::default(),
+            fe_hz: None,
+            min_fe_hz: 100.0,
+            max_fe_hz: 2000.0,
+            lock_intervals: 16,
+            jitter_us: 100,
+            max_fill_samples: 4,
+            backwards_restart: 16,
+        }
+    }
+}
+
+/// A configuration that cannot work, with the field that is wrong.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum ConfigError {
+    /// A field is out of its valid range.
+    #[error("invalid configuration: {field} = {value} ({why})")]
+    Invalid {
+        /// The field's name, as in the config struct.
+        field: &'static str,
+        /// Its value.
+        value: f64,
+        /// What range is expected.
+        why: &'static str,
+    },
+}
+
+fn check(ok: bool, field: &'static str, value: f64, why: &'static str) -> Result<(), ConfigError> {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err(ConfigError::Invalid { field, value, why })
+    }
+}
+
+impl EstimatorConfig {
+    /// Checks every field; the [`crate::Estimator`] only accepts a valid config.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let t = &self.threshold;
+        let x = &self.xcorr;
+        check(
+            self.delta_phi_deg > 0.0 && self.delta_phi_deg < 90.0,
+            "delta_phi_deg",
+            self.delta_phi_deg,
+            "0 < Δφ < 90°",
+        )?;
+        check(
+            self.min_fe_hz >= 10.0,
+            "min_fe_hz",
+            self.min_fe_hz,
+            ">= 10 Hz",
+        )?;
+        check(
+            self.max_fe_hz >= self.min_fe_hz && self.max_fe_hz <= 20_000.0,
+            "max_fe_hz",
+            self.max_fe_hz,
+            "min_fe_hz..=20000 Hz",
+        )?;
+        if let Some(fe) = self.fe_hz {
+            check(
+                fe >= self.min_fe_hz && fe <= self.max_fe_hz,
+                "fe_hz",
+                fe,
+                "within min_fe_hz..=max_fe_hz",
+            )?;
+        }
+        // The low-pass corner must stay below Nyquist at the lowest rate.
+        check(
+            self.highpass_hz > 0.0 && self.highpass_hz < self.lowpass_hz,
+            "highpass_hz",
+            self.highpass_hz,
+            "0 < highpass < lowpass",
+        )?;
+        check(
+            self.lowpass_hz < 0.45 * self.min_fe_hz,
+            "lowpass_hz",
+            self.lowpass_hz,
+            "below 0.45 × min_fe_hz (Nyquist)",
+        )?;
+        check(
+            self.lock_intervals >= 2 && self.lock_intervals <= 10_000,
+            "lock_intervals",
+            self.lock_intervals as f64,
+            "2..=10000",
+        )?;
+        check(
+            self.jitter_us >= 0 && (self.jitter_us as f64) < 0.25e6 / self.max_fe_hz,
+            "jitter_us",
+            self.jitter_us as f64,
+            "0 ≤ jitter < a quarter period at max_fe_hz",
+        )?;
+        check(
+            self.max_fill_samples <= 64,
+            "max_fill_samples",
+            self.max_fill_samples as f64,
+            "0..=64",
+        )?;
+        check(
+            self.backwards_restart >= 1,
+            "backwards_restart",
+            self.backwards_restart as f64,
+            ">= 1",
+        )?;
+        check(
+            t.full_scale > 0.0,
+            "threshold.full_scale",
+            t.full_scale,
+            "> 0",
+        )?;
+        check(
+            t.high_frac > 0.0 && t.high_frac < 1.0,
+            "threshold.high_frac",
+            t.high_frac,
+            "0..1",
+        )?;
+        check(
+            t.low_of_high >= 0.0 && t.low_of_high < 1.0,
+            "threshold.low_of_high",
+            t.low_of_high,
+            "0 ≤ low < 1 (fraction of high)",
+        )?;
+        check(
+            t.dt_min_s >= 0.0 && t.dt_min_s < t.dt_max_s,
+            "threshold.dt_min_s",
+            t.dt_min_s,
+            "0 ≤ dt_min < dt_max",
+        )?;
+        check(
+            t.dt_max_s <= 10.0,
+            "threshold.dt_max_s",
+            t.dt_max_s,
+            "≤ 10 s",
+        )?;
+        if let Some(n) = t.median {
+            check(
+                n % 2 == 1 && (3..=15).contains(&n),
+                "threshold.median",
+                n as f64,
+                "odd, 3..=15",
+            )?;
+        }
+        check(
+            x.window_s > 0.0 && x.window_s <= 2.0,
+            "xcorr.window_s",
+            x.window_s,
+            "0 < Tw ≤ 2 s",
+        )?;
+        check(
+            x.of_min_dps > 0.0 && x.of_min_dps < x.of_max_dps,
+            "xcorr.of_min_dps",
+            x.of_min_dps,
+            "0 < of_min < of_max",
+        )?;
+        check(
+            x.of_step_dps > 0.0 && x.of_step_dps <= x.of_max_dps - x.of_min_dps,
+            "xcorr.of_step_dps",
+            x.of_step_dps,
+            "0 < step ≤ of_max − of_min",
+        )?;
+        let g = (x.of_max_dps - x.of_min_dps) / x.of_step_dps;
+        check(
+            g <= 4096.0,
+            "xcorr.of_step_dps",
+            x.of_step_dps,
+            "at most 4096 grid points per sign",
+        )?;
+        check(
+            self.delta_phi_deg / x.of_min_dps <= 5.0,
+            "xcorr.of_min_dps",
+            x.of_min_dps,
+            "longest delay Δφ/of_min ≤ 5 s",
+        )?;
+        check(
+            x.rho_min > 0.0 && x.rho_min < 1.0,
+            "xcorr.rho_min",
+            x.rho_min,
+            "0 < ρ_min < 1",
+        )?;
+        if let Some(d) = x.decimation {
+            check(
+                (1..=100).contains(&d),
+                "xcorr.decimation",
+                d as f64,
+                "1..=100",
+            )?;
+        }
+        check(
+            x.hybrid_min_rate_hz >= self.min_fe_hz.min(100.0),
+            "xcorr.hybrid_min_rate_hz",
+            x.hybrid_min_rate_hz,
+            ">= 100 Hz (or min_fe_hz)",
+        )?;
+        Ok(())
+    }
+
+    /// The cross-correlation decimation factor at sampling rate `fe_hz`.
+    pub fn xcorr_decimation(&self, fe_hz: f64) -> u32 {
+        if let Some(d) = self.xcorr.decimation {
+            return d;
+        }
+        match self.method {
+            Method::Hybrid => {
+                let d = libm::floor(fe_hz / self.xcorr.hybrid_min_rate_hz) as u32;
+                d.max(1)
+            }
+            _ => 1,
+        }
+    }
+
+    /// Whether thresholding interpolates crossing times at `fe_hz`.
+    pub fn threshold_interpolates(&self, fe_hz: f64) -> bool {
+        match self.threshold.interpolation {
+            Interpolation::On => true,
+            Interpolation::Off => false,
+            Interpolation::Auto => fe_hz < 999.0,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_valid_and_papers() {
+        let c = EstimatorConfig::default();
+        c.validate().unwrap();
+        assert_eq!(c.delta_phi_deg, 4.3);
+        assert_eq!(c.threshold.dt_max_s, 0.717);
+        assert_eq!(c.xcorr.window_s, 0.14);
+        assert_eq!(c.xcorr.rho_min, 0.99);
+    }
+
+    #[test]
+    fn bad_fields_are_named() {
+        let mut c = EstimatorConfig::default();
+        c.xcorr.rho_min = 1.5;
+        match c.validate() {
+            Err(ConfigError::Invalid { field, .. }) => assert_eq!(field, "xcorr.rho_min"),
+            other => panic!("{other:?}"),
+        }
+        let mut c = EstimatorConfig::default();
+        c.threshold.median = Some(4);
+        assert!(c.validate().is_err());
+        let mut c = EstimatorConfig::default();
+        c.delta_phi_deg = f64::NAN;
+        assert!(c.validate().is_err());
+    }
+
+    #[test]
+    fn hybrid_decimation_keeps_250hz() {
+        let c = EstimatorConfig {
+            method: Method::Hybrid,
+            ..Default::default()
+        };
+        assert_eq!(c.xcorr_decimation(1000.0), 4);
+        assert_eq!(c.xcorr_decimation(500.0), 2);
+        assert_eq!(c.xcorr_decimation(250.0), 1);
+        assert_eq!(c.xcorr_decimation(100.0), 1);
+        let c = EstimatorConfig::default();
+        assert_eq!(c.xcorr_decimation(1000.0), 1);
+    }
+}

@@ -1,0 +1,435 @@
+//! The estimator: samples in, per-LMS measurements out.
+//!
+//! ```text
+//! Sample ─▶ validity check ─▶ SampleClock ─▶ fill short gaps ─▶ band-pass ×12
+//!     ─▶ hysteresis ×12 ─▶ ThresholdLms ×10 ─┐
+//!     ─▶ (decimate) quantise ─▶ xcorr ×10 ───┴▶ measurement queue ─▶ poll_measurement()
+//! ```
+//! A sample with a NaN, an infinity or a value outside [0, 1] is counted and
+//! dropped; it never reaches a filter, so it never produces a measurement,
+//! and its absence is a one-sample gap like any other. Gaps of up to
+//! [`EstimatorConfig::max_fill_samples`] are filled by linear interpolation
+//! of the raw pixel values (no measurement is emitted on a filled sample);
+//! longer gaps reset every filter and detector.
+
+use alloc::collections::VecDeque;
+use alloc::vec::Vec;
+
+use crate::bandpass::{Bandpass, BandpassCoeffs};
+use crate::clock::{ClockStats, SampleClock, Tick};
+use crate::config::{ConfigError, EstimatorConfig, Method};
+use crate::retina::{N_LMS, N_PIXELS, lms_pixels};
+use crate::threshold::{Hysteresis, PixelEvents, ThresholdLms};
+use crate::time::TimeUs;
+use crate::xcorr::{DirectXcorr, Grid, Hit, Miss, RunningXcorr, quantise};
+
+/// One retina sample: a timestamp and the 12 pixel outputs normalised to
+/// [0, 1] of full scale (Michaelis–Menten V/Vmax), pixel order of the spec.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sample {
+    /// Sample time.
+    pub t: TimeUs,
+    /// `p0..p11`.
+    pub px: [f32; N_PIXELS],
+}
+
+/// Which method produced a measurement.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum MethodKind {
+    /// Thresholding (paper §3.1).
+    Threshold,
+    /// Cross-correlation (paper §3.2).
+    Xcorr,
+}
+
+impl MethodKind {
+    /// The name used in the measurement log (`files.md`).
+    pub fn as_str(self) -> &'static str {
+        match self {
+            MethodKind::Threshold => "threshold",
+            MethodKind::Xcorr => "xcorr",
+        }
+    }
+}
+
+/// One per-LMS optical-flow measurement.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Measurement {
+    /// Time of the sample the measurement was completed on.
+    pub t: TimeUs,
+    /// LMS index 0..10.
+    pub lms: u8,
+    /// Method.
+    pub method: MethodKind,
+    /// Signed optical flow, °/s (positive: `p0` sees a contrast before `p1`).
+    pub of_dps: f32,
+    /// ρ for cross-correlation; for thresholding the ratio of the two
+    /// crossings' slopes (1 = identical contrasts), or its median-filtered value.
+    pub score: f32,
+}
+
+/// Counters of everything the estimator saw and dropped.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct EstimatorStats {
+    /// Samples handed in.
+    pub samples: u64,
+    /// Samples with NaN, ±inf or values outside [0, 1] (dropped).
+    pub bad_values: u64,
+    /// Samples processed by the detectors.
+    pub processed: u64,
+    /// Missing samples filled by interpolation.
+    pub filled: u64,
+    /// Detector resets (gaps, timing errors, new time bases), the first start excluded.
+    pub resets: u64,
+    /// Sample-clock counters (rejected timestamps, locking, timing errors…).
+    pub clock: ClockStats,
+    /// Thresholding pairs with Δt outside the accepted range.
+    pub threshold_outliers: u64,
+    /// Thresholding measurements emitted.
+    pub threshold_measurements: u64,
+    /// Cross-correlation evaluations whose best ρ was ≤ ρ_min.
+    pub xcorr_low_rho: u64,
+    /// Cross-correlation argmaxes on a grid edge (rejected).
+    pub xcorr_edge: u64,
+    /// Cross-correlation evaluations on a flat window.
+    pub xcorr_flat: u64,
+    /// Cross-correlation measurements emitted.
+    pub xcorr_measurements: u64,
+    /// Measurements dropped because nobody polled the queue.
+    pub dropped: u64,
+}
+
+enum Engine {
+    Running(Vec<RunningXcorr>),
+    Direct(Vec<DirectXcorr>),
+}
+
+/// Capacity of the measurement queue: 64 samples' worth of the most one
+/// sample can give (10 xcorr + 20 thresholding).
+const QUEUE: usize = 64 * 3 * N_LMS;
+
+/// The estimator (see the module docs).
+pub struct Estimator {
+    cfg: EstimatorConfig,
+    clock: SampleClock,
+    coeffs: Option<BandpassCoeffs>,
+    bp: [Bandpass; N_PIXELS],
+    hyst: [Hysteresis; N_PIXELS],
+    thr: [ThresholdLms; N_LMS],
+    grid: Grid,
+    xc: Engine,
+    /// Rate the filters and grid are built for (0 = none yet).
+    built_fe: f64,
+    decimation: u32,
+    dec_phase: u32,
+    interpolate: bool,
+    high: f64,
+    low: f64,
+    idx: f64,
+    active: bool,
+    started: bool,
+    last_px: [f32; N_PIXELS],
+    queue: VecDeque<Measurement>,
+    stats: EstimatorStats,
+}
+
+impl Estimator {
+    /// A production estimator (running-sums cross-correlation).
+    pub fn new(cfg: EstimatorConfig) -> Result<Estimator, ConfigError> {
+        Self::build(cfg, false)
+    }
+
+    /// The same estimator with the paper's direct O(G·N) cross-correlation:
+    /// for tests and benchmarks only.
+    pub fn with_direct_xcorr(cfg: EstimatorConfig) -> Result<Estimator, ConfigError> {
+        Self::build(cfg, true)
+    }
+
+    fn build(cfg: EstimatorConfig, direct: bool) -> Result<Estimator, ConfigError> {
+        cfg.validate()?;
+        let x = &cfg.xcorr;
+        let max_fe = cfg.fe_hz.unwrap_or(cfg.max_fe_hz);
+        let invalid = |field, value, why| ConfigError::Invalid { field, value, why };
+        if x.window_s * max_fe > crate::xcorr::MAX_WINDOW as f64 {
+            return Err(invalid(
+                "xcorr.window_s",
+                x.window_s,
+                "window_s × max rate must stay ≤ 1023 samples",
+            ));
+        }
+        let grid = Grid::new(
+            cfg.delta_phi_deg,
+            x.window_s,
+            x.of_min_dps,
+            x.of_max_dps,
+            x.of_step_dps,
+            max_fe,
+        )
+        .map_err(|_| {
+            invalid(
+                "xcorr.window_s",
+                x.window_s,
+                "window must span 3 samples at the lowest xcorr rate",
+            )
+        })?;
+        let hist = Grid::capacity_for(cfg.delta_phi_deg, x.window_s, x.of_min_dps, max_fe);
+        let uses_xcorr = cfg.method != Method::Threshold;
+        let n_xc = if uses_xcorr { N_LMS } else { 0 };
+        let xc = if direct {
+            Engine::Direct((0..n_xc).map(|_| DirectXcorr::new(hist)).collect())
+        } else {
+            Engine::Running(
+                (0..n_xc)
+                    .map(|_| RunningXcorr::new(hist, grid.len()))
+                    .collect(),
+            )
+        };
+        let t = &cfg.threshold;
+        Ok(Estimator {
+            clock: SampleClock::new(
+                cfg.fe_hz,
+                cfg.min_fe_hz,
+                cfg.max_fe_hz,
+                cfg.lock_intervals,
+                cfg.jitter_us,
+                cfg.max_fill_samples,
+                cfg.backwards_restart,
+            ),
+            coeffs: None,
+            bp: [Bandpass::default(); N_PIXELS],
+            hyst: [Hysteresis::default(); N_PIXELS],
+            thr: [ThresholdLms::new(t.median); N_LMS],
+            grid,
+            xc,
+            built_fe: 0.0,
+            decimation: 1,
+            dec_phase: 0,
+            interpolate: false,
+            high: t.full_scale * t.high_frac,
+            low: t.full_scale * t.high_frac * t.low_of_high,
+            idx: 0.0,
+            active: false,
+            started: false,
+            last_px: [0.0; N_PIXELS],
+            queue: VecDeque::with_capacity(QUEUE),
+            stats: EstimatorStats::default(),
+            cfg,
+        })
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &EstimatorConfig {
+        &self.cfg
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> EstimatorStats {
+        let mut s = self.stats;
+        s.clock = self.clock.stats;
+        s
+    }
+
+    /// The locked sampling rate, Hz, once there is one.
+    pub fn fe_hz(&self) -> Option<f64> {
+        self.clock.is_locked().then(|| self.clock.fe_hz())
+    }
+
+    /// The cross-correlation grid currently in use (built for the
+    /// cross-correlation rate, i.e. after decimation).
+    pub fn grid(&self) -> &Grid {
+        &self.grid
+    }
+
+    /// Hands in one sample. Measurements it completes are queued for
+    /// [`Estimator::poll_measurement`].
+    pub fn handle_sample(&mut self, s: &Sample) {
+        self.stats.samples += 1;
+        if !s
+            .px
+            .iter()
+            .all(|v| v.is_finite() && (0.0..=1.0).contains(v))
+        {
+            self.stats.bad_values += 1;
+            return;
+        }
+        match self.clock.tick(s.t) {
+            Tick::Reject => {}
+            Tick::Locking => self.active = false,
+            Tick::Fresh => {
+                self.start_segment();
+                self.process(s.t, &s.px, true);
+            }
+            Tick::Next { missing } => {
+                if !self.active {
+                    self.start_segment();
+                } else if missing > 0 {
+                    let n = missing + 1;
+                    for j in 1..n {
+                        let w = j as f32 / n as f32;
+                        let mut px = [0.0f32; N_PIXELS];
+                        for (k, p) in px.iter_mut().enumerate() {
+                            *p = self.last_px[k] + (s.px[k] - self.last_px[k]) * w;
+                        }
+                        self.process(s.t, &px, false);
+                        self.stats.filled += 1;
+                    }
+                }
+                self.process(s.t, &s.px, true);
+            }
+        }
+    }
+
+    /// The oldest queued measurement. Each call removes it from the queue;
+    /// the queue holds the measurements of the last 64 samples at least.
+    #[must_use]
+    pub fn poll_measurement(&mut self) -> Option<Measurement> {
+        self.queue.pop_front()
+    }
+
+    /// Starts a contiguous segment: rebuilds filters and grid if the rate
+    /// changed, else resets their state.
+    fn start_segment(&mut self) {
+        if self.started {
+            self.stats.resets += 1;
+        }
+        self.started = true;
+        self.active = true;
+        let fe = self.clock.fe_hz();
+        if libm::fabs(fe / self.built_fe - 1.0) > 1e-3 || self.coeffs.is_none() {
+            self.rebuild(fe);
+        }
+        self.bp.iter_mut().for_each(Bandpass::reset);
+        self.hyst.iter_mut().for_each(Hysteresis::reset);
+        self.thr.iter_mut().for_each(ThresholdLms::reset);
+        match &mut self.xc {
+            Engine::Running(v) => v.iter_mut().for_each(RunningXcorr::reset),
+            Engine::Direct(v) => v.iter_mut().for_each(DirectXcorr::reset),
+        }
+        self.idx = 0.0;
+        self.dec_phase = 0;
+    }
+
+    fn rebuild(&mut self, fe: f64) {
+        let c = &self.cfg;
+        // The config was validated against min_fe_hz and the clock only locks
+        // within [min_fe_hz, max_fe_hz], so these cannot fail; if they ever
+        // did, the detectors stay off rather than run on a wrong design.
+        self.coeffs = BandpassCoeffs::new(c.highpass_hz, c.lowpass_hz, fe).ok();
+        self.interpolate = c.threshold_interpolates(fe);
+        self.decimation = c.xcorr_decimation(fe);
+        let x = &c.xcorr;
+        let fx = fe / self.decimation as f64;
+        let ok = self
+            .grid
+            .rebuild(
+                c.delta_phi_deg,
+                x.window_s,
+                x.of_min_dps,
+                x.of_max_dps,
+                x.of_step_dps,
+                fx,
+            )
+            .is_ok();
+        if !ok {
+            self.coeffs = None;
+        }
+        if let Engine::Running(v) = &mut self.xc {
+            for r in v.iter_mut() {
+                r.configure(&self.grid);
+            }
+        }
+        self.built_fe = fe;
+    }
+
+    fn emit(&mut self, m: Measurement) {
+        if self.queue.len() == QUEUE {
+            self.queue.pop_front();
+            self.stats.dropped += 1;
+        }
+        self.queue.push_back(m);
+    }
+
+    fn process(&mut self, t: TimeUs, px: &[f32; N_PIXELS], emit: bool) {
+        let Some(coeffs) = self.coeffs else { return };
+        self.stats.processed += 1;
+        self.last_px = *px;
+        let mut y = [0.0f64; N_PIXELS];
+        for k in 0..N_PIXELS {
+            y[k] = self.bp[k].step(&coeffs, px[k] as f64);
+        }
+        let te = self.clock.te_s();
+        let dphi = self.cfg.delta_phi_deg;
+        if self.cfg.method != Method::Xcorr {
+            let mut ev = [PixelEvents::default(); N_PIXELS];
+            for k in 0..N_PIXELS {
+                ev[k] = self.hyst[k].step(y[k], self.idx, self.high, self.low, self.interpolate);
+            }
+            let (dmin, dmax) = (self.cfg.threshold.dt_min_s, self.cfg.threshold.dt_max_s);
+            for l in 0..N_LMS {
+                let (a, b) = lms_pixels(l);
+                let out = self.thr[l].handle(&ev[a], &ev[b], te, dmin, dmax);
+                self.stats.threshold_outliers += out.outliers as u64;
+                if !emit {
+                    continue;
+                }
+                for (dt, score) in out.dt.into_iter().flatten() {
+                    self.stats.threshold_measurements += 1;
+                    self.emit(Measurement {
+                        t,
+                        lms: l as u8,
+                        method: MethodKind::Threshold,
+                        of_dps: (dphi / dt) as f32,
+                        score: score as f32,
+                    });
+                }
+            }
+        }
+        self.idx += 1.0;
+        if self.cfg.method == Method::Threshold {
+            return;
+        }
+        self.dec_phase += 1;
+        if self.dec_phase < self.decimation {
+            return;
+        }
+        self.dec_phase = 0;
+        let rho_min = self.cfg.xcorr.rho_min;
+        let tex = te * self.decimation as f64;
+        for l in 0..N_LMS {
+            let (a, b) = lms_pixels(l);
+            let (qa, qb) = (quantise(y[a]), quantise(y[b]));
+            let r: Result<Hit, Miss> = match &mut self.xc {
+                Engine::Running(v) => {
+                    v[l].push(qa, qb);
+                    if !emit {
+                        continue;
+                    }
+                    v[l].evaluate(&self.grid, rho_min)
+                }
+                Engine::Direct(v) => {
+                    v[l].push(qa, qb);
+                    if !emit {
+                        continue;
+                    }
+                    v[l].evaluate(&self.grid, rho_min)
+                }
+            };
+            match r {
+                Ok(hit) => {
+                    self.stats.xcorr_measurements += 1;
+                    self.emit(Measurement {
+                        t,
+                        lms: l as u8,
+                        method: MethodKind::Xcorr,
+                        of_dps: (dphi / (hit.delay_samples * tex)) as f32,
+                        score: hit.rho as f32,
+                    });
+                }
+                Err(Miss::LowRho) => self.stats.xcorr_low_rho += 1,
+                Err(Miss::Edge) => self.stats.xcorr_edge += 1,
+                Err(Miss::Flat) => self.stats.xcorr_flat += 1,
+                Err(Miss::Warmup) => {}
+            }
+        }
+    }
+}

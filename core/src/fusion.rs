@@ -1,0 +1,438 @@
+//! Fusion of the 10 LMSs (and of both methods in hybrid mode) into one
+//! estimate per output period.
+//!
+//! [`Fusion::push`] takes every measurement; [`Fusion::estimate`] at time
+//! `now` looks at those of the last [`FusionConfig::window_s`] and computes:
+//! 1. weights from each method's precision, `w = 1/σ²` (paper Table 1: σ = 16
+//!    °/s for cross-correlation, 43 °/s for thresholding in flight), times the
+//!    thresholding score (slope ratio) for thresholding;
+//! 2. the weighted median `m` and the weighted median absolute deviation;
+//!    robust scale `s = max(1.4826·MAD, min_scale_dps, rel_min_scale·|m|)`;
+//! 3. inliers `|x − m| ≤ k·s` (k = 3); the estimate is their weighted mean
+//!    (one pass: an iterated re-centring on small sets jumps between
+//!    neighbours and breaks the monotonicity of the quality);
+//! 4. **quality** (0–255) = 255 · `c` · `a`, with a count factor
+//!    `c = n_eff / (n_eff + n_half)` (`n_eff` = inlier weight in units of the
+//!    most precise method's weight) and an agreement factor
+//!    `a = inlier weight fraction / (1 + (s / max(|m|, 10 °/s) / cv_ref)²)`
+//!    (`cv_ref` = 0.1, the paper's precision mark). It falls when measurements
+//!    are few, when they disagree (larger relative spread) and when many are
+//!    rejected. A valid estimate never has quality 0 (PX4 ignores 0).
+//!
+//! With no measurement in the window the last estimate is held and ages: its
+//! quality falls linearly from its last value to 0 at `max_age_s` after the
+//! newest measurement it used, and after that the estimate is invalid
+//! (quality 0). Time is passed in; nothing here reads a clock.
+
+use alloc::collections::VecDeque;
+use alloc::vec::Vec;
+
+use crate::config::ConfigError;
+use crate::estimator::{Measurement, MethodKind};
+use crate::time::TimeUs;
+
+/// Fusion parameters.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FusionConfig {
+    /// Measurements older than this (relative to `now`) are not used, s. [D] 0.04 s.
+    pub window_s: f64,
+    /// Age after which a held estimate is invalid, s. [D] 0.25 s (ArduPilot
+    /// zeroes flow after 0.5 s without messages; we give up earlier).
+    pub max_age_s: f64,
+    /// σ of one thresholding measurement, °/s. [P] Table 1: 43 °/s at 1 kHz in flight.
+    pub threshold_sigma_dps: f64,
+    /// σ of one cross-correlation measurement, °/s. [P] Table 1: 16 °/s at 500 Hz.
+    pub xcorr_sigma_dps: f64,
+    /// Rejection threshold in robust σ. [D] 3.
+    pub reject_k: f64,
+    /// Absolute floor of the robust scale, °/s. [D] 1 °/s.
+    pub min_scale_dps: f64,
+    /// Relative floor of the robust scale. [D] 0.02.
+    pub rel_min_scale: f64,
+    /// Effective measurement count at which the count factor is ½. [D] 2.
+    pub n_half: f64,
+    /// Relative spread at which the agreement factor is ½. [P] CV = 0.1 (§4.2).
+    pub cv_ref: f64,
+    /// Most measurements kept. [D] 8192 (0.8 s of 10 LMSs at 1 kHz).
+    pub capacity: usize,
+}
+
+impl Default for FusionConfig {
+    fn default() -> Self {
+        FusionConfig {
+            window_s: 0.04,
+            max_age_s: 0.25,
+            threshold_sigma_dps: 43.0,
+            xcorr_sigma_dps: 16.0,
+            reject_k: 3.0,
+            min_scale_dps: 1.0,
+            rel_min_scale: 0.02,
+            n_half: 2.0,
+            cv_ref: 0.1,
+            capacity: 8192,
+        }
+    }
+}
+
+impl FusionConfig {
+    /// Checks every field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let bad = |field, value: f64, why| Err(ConfigError::Invalid { field, value, why });
+        let pos = |v: f64| v.is_finite() && v > 0.0;
+        if !pos(self.window_s) || self.window_s > 10.0 {
+            return bad("fusion.window_s", self.window_s, "0 < window ≤ 10 s");
+        }
+        if !pos(self.max_age_s) || self.max_age_s > 60.0 {
+            return bad("fusion.max_age_s", self.max_age_s, "0 < max age ≤ 60 s");
+        }
+        if !pos(self.threshold_sigma_dps) {
+            return bad(
+                "fusion.threshold_sigma_dps",
+                self.threshold_sigma_dps,
+                "> 0",
+            );
+        }
+        if !pos(self.xcorr_sigma_dps) {
+            return bad("fusion.xcorr_sigma_dps", self.xcorr_sigma_dps, "> 0");
+        }
+        if !pos(self.reject_k) {
+            return bad("fusion.reject_k", self.reject_k, "> 0");
+        }
+        if !pos(self.min_scale_dps) {
+            return bad("fusion.min_scale_dps", self.min_scale_dps, "> 0");
+        }
+        if !(self.rel_min_scale.is_finite() && self.rel_min_scale >= 0.0) {
+            return bad("fusion.rel_min_scale", self.rel_min_scale, "≥ 0");
+        }
+        if !pos(self.n_half) {
+            return bad("fusion.n_half", self.n_half, "> 0");
+        }
+        if !pos(self.cv_ref) {
+            return bad("fusion.cv_ref", self.cv_ref, "> 0");
+        }
+        if !(1..=1 << 20).contains(&self.capacity) {
+            return bad("fusion.capacity", self.capacity as f64, "1..=1048576");
+        }
+        Ok(())
+    }
+}
+
+/// One fused optical-flow estimate.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Estimate {
+    /// The time it was asked for.
+    pub t: TimeUs,
+    /// Fused signed OF, °/s (held value when aged; 0 before any measurement).
+    pub of_dps: f32,
+    /// 0 (invalid) … 255 (many agreeing measurements).
+    pub quality: u8,
+    /// Measurements used (inliers).
+    pub n_used: u32,
+    /// Measurements in the window (inliers and rejected).
+    pub n_total: u32,
+    /// Robust spread of the window's measurements (1.4826·MAD), °/s.
+    pub spread_dps: f32,
+    /// Time since the newest measurement used, s.
+    pub age_s: f32,
+    /// Whether autopilots may use it (quality > 0).
+    pub valid: bool,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Entry {
+    t: TimeUs,
+    of: f64,
+    w: f64,
+}
+
+/// The fusion (see the module docs).
+pub struct Fusion {
+    cfg: FusionConfig,
+    buf: VecDeque<Entry>,
+    scratch: Vec<(f64, f64)>,
+    dev: Vec<(f64, f64)>,
+    last: Option<(Estimate, TimeUs)>,
+    w_ref: f64,
+    dropped: u64,
+}
+
+/// Weighted (lower) median of `v`, sorting it in place by value.
+fn weighted_median(v: &mut [(f64, f64)]) -> f64 {
+    v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
+    let total: f64 = v.iter().map(|e| e.1).sum();
+    // A relative tolerance makes exact ties (cumulative weight = half) stable
+    // against rounding, e.g. when the same measurements appear twice.
+    let half = 0.5 * total * (1.0 - 1e-9);
+    let mut acc = 0.0;
+    for &(x, w) in v.iter() {
+        acc += w;
+        if acc >= half {
+            return x;
+        }
+    }
+    v.last().map_or(0.0, |e| e.0)
+}
+
+impl Fusion {
+    /// A fusion with a validated configuration.
+    pub fn new(cfg: FusionConfig) -> Result<Fusion, ConfigError> {
+        cfg.validate()?;
+        let w_ref = 1.0 / (cfg.xcorr_sigma_dps.min(cfg.threshold_sigma_dps)).powi(2);
+        Ok(Fusion {
+            buf: VecDeque::with_capacity(cfg.capacity),
+            scratch: Vec::with_capacity(cfg.capacity),
+            dev: Vec::with_capacity(cfg.capacity),
+            last: None,
+            w_ref,
+            dropped: 0,
+            cfg,
+        })
+    }
+
+    /// Measurements dropped because the buffer was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+
+    /// Adds one measurement (non-finite values are ignored).
+    pub fn push(&mut self, m: &Measurement) {
+        let of = m.of_dps as f64;
+        if !of.is_finite() {
+            return;
+        }
+        let w = match m.method {
+            MethodKind::Xcorr => 1.0 / (self.cfg.xcorr_sigma_dps * self.cfg.xcorr_sigma_dps),
+            MethodKind::Threshold => {
+                let s = if m.score.is_finite() {
+                    (m.score as f64).clamp(0.05, 1.0)
+                } else {
+                    0.05
+                };
+                s / (self.cfg.threshold_sigma_dps * self.cfg.threshold_sigma_dps)
+            }
+        };
+        if self.buf.len() == self.cfg.capacity {
+            self.buf.pop_front();
+            self.dropped += 1;
+        }
+        self.buf.push_back(Entry { t: m.t, of, w });
+    }
+
+    /// Forgets every measurement and the held estimate.
+    pub fn reset(&mut self) {
+        self.buf.clear();
+        self.last = None;
+    }
+
+    /// The estimate at `now` (see the module docs).
+    pub fn estimate(&mut self, now: TimeUs) -> Estimate {
+        let win = libm::round(self.cfg.window_s * 1e6) as i64;
+        while self.buf.front().is_some_and(|e| now - e.t >= win) {
+            self.buf.pop_front();
+        }
+        self.scratch.clear();
+        let mut newest: Option<TimeUs> = None;
+        for e in self.buf.iter().filter(|e| e.t <= now) {
+            self.scratch.push((e.of, e.w));
+            newest = Some(newest.map_or(e.t, |n: TimeUs| n.max(e.t)));
+        }
+        let Some(newest) = newest else {
+            return self.aged(now);
+        };
+        let n_total = self.scratch.len() as u32;
+        let w_all: f64 = self.scratch.iter().map(|e| e.1).sum();
+        let (m, s) = self.center_scale();
+        let k = self.cfg.reject_k * s;
+        let (mut sw, mut swx, mut n_used) = (0.0, 0.0, 0u32);
+        for &(x, w) in &self.scratch {
+            if libm::fabs(x - m) <= k {
+                sw += w;
+                swx += w * x;
+                n_used += 1;
+            }
+        }
+        if n_used == 0 {
+            return self.aged(now);
+        }
+        let of = swx / sw;
+        let n_eff = sw / self.w_ref;
+        let c = n_eff / (n_eff + self.cfg.n_half);
+        let cv = s / libm::fmax(libm::fabs(m), 10.0);
+        let r = cv / self.cfg.cv_ref;
+        let a = (sw / w_all) / (1.0 + r * r);
+        let q = libm::round(255.0 * c * a).clamp(1.0, 255.0) as u8;
+        let est = Estimate {
+            t: now,
+            of_dps: of as f32,
+            quality: q,
+            n_used,
+            n_total,
+            spread_dps: s as f32,
+            age_s: ((now - newest) as f64 * 1e-6) as f32,
+            valid: true,
+        };
+        self.last = Some((est, newest));
+        est
+    }
+
+    /// Weighted median and robust scale of `scratch`.
+    fn center_scale(&mut self) -> (f64, f64) {
+        let m = weighted_median(&mut self.scratch);
+        self.dev.clear();
+        self.dev
+            .extend(self.scratch.iter().map(|&(x, w)| (libm::fabs(x - m), w)));
+        let mad = weighted_median(&mut self.dev);
+        let s = (1.4826 * mad)
+            .max(self.cfg.min_scale_dps)
+            .max(self.cfg.rel_min_scale * libm::fabs(m));
+        (m, s)
+    }
+
+    fn aged(&mut self, now: TimeUs) -> Estimate {
+        let Some((last, newest)) = self.last else {
+            return Estimate {
+                t: now,
+                ..Default::default()
+            };
+        };
+        let age = (now - newest) as f64 * 1e-6;
+        let frac = 1.0 - age / self.cfg.max_age_s;
+        let (quality, valid) = if frac > 0.0 {
+            (
+                (libm::round(last.quality as f64 * frac)).max(1.0) as u8,
+                true,
+            )
+        } else {
+            (0, false)
+        };
+        Estimate {
+            t: now,
+            quality,
+            valid,
+            n_used: 0,
+            n_total: 0,
+            age_s: age as f32,
+            ..last
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn meas(t: i64, of: f64, method: MethodKind) -> Measurement {
+        Measurement {
+            t: TimeUs(t),
+            lms: 0,
+            method,
+            of_dps: of as f32,
+            score: 1.0,
+        }
+    }
+
+    fn fuse(vals: &[(f64, MethodKind)]) -> Estimate {
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        for (i, &(v, k)) in vals.iter().enumerate() {
+            f.push(&meas(1_000_000 + i as i64, v, k));
+        }
+        f.estimate(TimeUs(1_010_000))
+    }
+
+    #[test]
+    fn ages_to_zero_quality() {
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        assert!(!f.estimate(TimeUs(0)).valid);
+        for i in 0..20 {
+            f.push(&meas(i * 1000, 100.0 + (i % 3) as f64, MethodKind::Xcorr));
+        }
+        let e = f.estimate(TimeUs(20_000));
+        assert!(e.valid && e.quality > 100, "{e:?}");
+        assert!((e.of_dps - 101.0).abs() < 1.0);
+        let e1 = f.estimate(TimeUs(119_000));
+        let e2 = f.estimate(TimeUs(219_000));
+        assert!(
+            e1.valid && e2.valid && e1.quality > e2.quality && e2.quality >= 1,
+            "{e1:?} {e2:?}"
+        );
+        assert_eq!(e2.of_dps, e.of_dps);
+        let e3 = f.estimate(TimeUs(300_000));
+        assert!(!e3.valid && e3.quality == 0, "{e3:?}");
+    }
+
+    #[test]
+    fn few_or_disagreeing_measurements_lower_quality() {
+        let x = MethodKind::Xcorr;
+        let one = fuse(&[(100.0, x)]);
+        let many = fuse(&[(100.0, x); 20]);
+        assert!(one.quality < many.quality && one.quality >= 1);
+        let spread: Vec<_> = (0..20).map(|i| (70.0 + 3.0 * i as f64, x)).collect();
+        let spread = fuse(&spread);
+        assert!(spread.quality < many.quality / 2, "{spread:?} vs {many:?}");
+        let t = fuse(&[(100.0, MethodKind::Threshold); 20]);
+        assert!(
+            t.quality < many.quality,
+            "thresholding is less precise: {t:?}"
+        );
+    }
+
+    #[test]
+    fn precision_weights_favour_xcorr() {
+        let x = MethodKind::Xcorr;
+        let th = MethodKind::Threshold;
+        let mut v: Vec<_> = (0..10).map(|_| (100.0, x)).collect();
+        v.extend((0..10).map(|_| (104.0, th)));
+        let e = fuse(&v);
+        assert!(e.of_dps > 100.0 && e.of_dps < 101.0, "{e:?}");
+    }
+
+    proptest! {
+        #[test]
+        fn outliers_below_30_percent_do_not_move_the_estimate(
+            truth in prop_oneof![20.0f64..1000.0, -1000.0f64..-20.0],
+            inl in proptest::collection::vec(-0.05f64..0.05, 5..40),
+            out_err in proptest::collection::vec(prop_oneof![0.3f64..5.0, -5.0f64..-0.3, -3.0f64..-1.3], 0..17),
+        ) {
+            // Strictly below 30 %: 7·n_out < 3·n_in.
+            let n_out = out_err.len().min((3 * inl.len() - 1) / 7);
+            let x = MethodKind::Xcorr;
+            let inliers: Vec<_> = inl.iter().map(|e| (truth * (1.0 + e), x)).collect();
+            let mut all = inliers.clone();
+            all.extend(out_err[..n_out].iter().map(|e| (truth * (1.0 + e), x)));
+            let lo = inliers.iter().map(|v| v.0).fold(f64::INFINITY, f64::min);
+            let hi = inliers.iter().map(|v| v.0).fold(f64::NEG_INFINITY, f64::max);
+            let a = fuse(&inliers).of_dps as f64;
+            let b = fuse(&all).of_dps as f64;
+            prop_assert!((a - b).abs() <= (hi - lo) + 1e-3, "clean {a} with outliers {b} spread {}", hi - lo);
+        }
+
+        #[test]
+        fn quality_is_monotonic_in_agreement(
+            center in prop_oneof![15.0f64..1000.0, -1000.0f64..-15.0],
+            d in proptest::collection::vec(-1.0f64..1.0, 1..30),
+            l1 in 0.0f64..100.0,
+            dl in 0.0f64..100.0,
+            thr in proptest::collection::vec(any::<bool>(), 30),
+        ) {
+            // Centre the deviations on their median so scaling keeps the median.
+            let kinds: Vec<_> = (0..d.len()).map(|i| if thr[i] { MethodKind::Threshold } else { MethodKind::Xcorr }).collect();
+            let cfg = FusionConfig::default();
+            let mut wd: Vec<(f64, f64)> = d.iter().zip(&kinds).map(|(&x, &k)| {
+                let s = if k == MethodKind::Xcorr { cfg.xcorr_sigma_dps } else { cfg.threshold_sigma_dps };
+                (x, 1.0 / (s * s))
+            }).collect();
+            let med = weighted_median(&mut wd);
+            let set = |l: f64| -> Vec<(f64, MethodKind)> {
+                d.iter().zip(&kinds).map(|(x, &k)| (center + l * (x - med), k)).collect()
+            };
+            let q1 = fuse(&set(l1)).quality;
+            let q2 = fuse(&set(l1 + dl)).quality;
+            prop_assert!(q1 >= q2, "λ {l1}: q {q1} < λ {}: q {q2}", l1 + dl);
+            // More copies of the same measurements: never less quality.
+            let mut twice = set(l1);
+            twice.extend(set(l1));
+            prop_assert!(fuse(&twice).quality >= q1);
+        }
+    }
+}

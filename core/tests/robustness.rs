@@ -1,0 +1,229 @@
+//! Bad input never panics and never produces a measurement; timing faults
+//! (jitter, gaps, jumps) are tolerated or reset the state cleanly.
+mod common;
+
+use common::{Kind, Retina, median};
+use proptest::prelude::*;
+use totflow_core::{Estimator, EstimatorConfig, Measurement, Method, Sample, TimeUs};
+
+fn drain(est: &mut Estimator, out: &mut Vec<Measurement>) {
+    while let Some(m) = est.poll_measurement() {
+        out.push(m);
+    }
+}
+
+fn hybrid() -> EstimatorConfig {
+    EstimatorConfig {
+        method: Method::Hybrid,
+        ..Default::default()
+    }
+}
+
+#[test]
+fn bad_values_are_counted_and_never_measured() {
+    let mut est = Estimator::new(hybrid()).unwrap();
+    let mut ret = Retina::new(Kind::Bars, 2);
+    let bad = [
+        f32::NAN,
+        f32::INFINITY,
+        f32::NEG_INFINITY,
+        1.5,
+        -0.01,
+        1.0000001,
+    ];
+    let mut out = Vec::new();
+    let mut bad_times = Vec::new();
+    let mut n_bad = 0;
+    for i in 0..8000i64 {
+        let mut s = ret.step(i * 1000, 200.0, 1e-3);
+        // Every 37th sample has one bad pixel value.
+        if i % 37 == 5 {
+            s.px[(i % 12) as usize] = bad[(i / 37) as usize % bad.len()];
+            bad_times.push(s.t);
+            n_bad += 1;
+        }
+        est.handle_sample(&s);
+        drain(&mut est, &mut out);
+    }
+    let st = est.stats();
+    assert_eq!(st.bad_values, n_bad);
+    assert!(
+        out.iter().all(|m| !bad_times.contains(&m.t)),
+        "a measurement on a bad sample"
+    );
+    assert!(
+        out.iter()
+            .all(|m| m.of_dps.is_finite() && m.score.is_finite())
+    );
+    // Single bad samples are one-sample gaps, filled: the estimator keeps measuring.
+    assert_eq!(st.resets, 0, "{st:?}");
+    // (the first one falls in the 16 intervals of the rate lock, before any filter runs)
+    assert_eq!(st.filled, n_bad - 1);
+    let mut xs: Vec<f64> = out
+        .iter()
+        .filter(|m| m.t.0 > 1_000_000)
+        .map(|m| m.of_dps as f64)
+        .collect();
+    assert!(xs.len() > 5000);
+    assert!((median(&mut xs) - 200.0).abs() < 5.0);
+}
+
+#[test]
+fn a_stream_of_garbage_gives_nothing() {
+    let mut est = Estimator::new(hybrid()).unwrap();
+    let mut out = Vec::new();
+    for i in 0..5000i64 {
+        let v = if i % 2 == 0 { f32::NAN } else { 7.0 };
+        est.handle_sample(&Sample {
+            t: TimeUs(i * 1000),
+            px: [v; 12],
+        });
+        drain(&mut est, &mut out);
+    }
+    assert!(out.is_empty());
+    assert_eq!(est.stats().bad_values, 5000);
+    assert_eq!(est.fe_hz(), None);
+}
+
+#[test]
+fn rate_is_derived_from_jittery_timestamps_at_any_rate() {
+    for fe in [100.0, 250.0, 500.0, 1000.0, 2000.0] {
+        let mut est = Estimator::new(EstimatorConfig::default()).unwrap();
+        let mut ret = Retina::new(Kind::Natural, 8);
+        let mut rng = common::Rng::new(fe as u64);
+        let mut out = Vec::new();
+        let te_us = 1e6 / fe;
+        for i in 0..(8.0 * fe) as i64 {
+            // ±100 µs of timestamp jitter at most, and less than a quarter period.
+            let j = ((rng.uniform() - 0.5) * 2.0 * 100f64.min(te_us / 4.0 - 1.0)).round() as i64;
+            let t = (i as f64 * te_us).round() as i64 + j + 5_000_000;
+            est.handle_sample(&ret.step(t, -250.0, 1.0 / fe));
+            drain(&mut est, &mut out);
+        }
+        let locked = est.fe_hz().expect("locked");
+        assert!((locked / fe - 1.0).abs() < 0.03, "fe {fe}: locked {locked}");
+        let st = est.stats();
+        assert_eq!(
+            (st.resets, st.clock.rejected, st.clock.timing_errors),
+            (0, 0, 0),
+            "fe {fe}: {st:?}"
+        );
+        let mut xs: Vec<f64> = out.iter().map(|m| m.of_dps as f64).collect();
+        assert!(xs.len() > 100, "fe {fe}: {}", xs.len());
+        let med = median(&mut xs);
+        assert!(
+            (med + 250.0).abs() <= 2.5 + 0.02 * 250.0,
+            "fe {fe}: median {med}"
+        );
+    }
+}
+
+#[test]
+fn gaps_and_jumps_reset_cleanly() {
+    let cfg = EstimatorConfig {
+        fe_hz: Some(1000.0),
+        ..Default::default()
+    };
+    let mut est = Estimator::new(cfg).unwrap();
+    let mut ret = Retina::new(Kind::Natural, 3);
+    let mut out = Vec::new();
+    let mut t = 0i64;
+    let mut feed =
+        |est: &mut Estimator, t: &mut i64, n: i64, of: f64, out: &mut Vec<Measurement>| {
+            for _ in 0..n {
+                est.handle_sample(&ret.step(*t, of, 1e-3));
+                *t += 1000;
+                drain(est, out);
+            }
+        };
+    feed(&mut est, &mut t, 3000, 300.0, &mut out);
+    // 3 missing samples: filled, no reset.
+    t += 3000;
+    feed(&mut est, &mut t, 1000, 300.0, &mut out);
+    assert_eq!(est.stats().resets, 0);
+    assert_eq!(est.stats().filled, 3);
+    // A 2-second hole while the scene moves on at another speed: reset.
+    t += 2_000_000;
+    let jump_at = t;
+    let before = out.len();
+    feed(&mut est, &mut t, 3000, -500.0, &mut out);
+    assert_eq!(est.stats().resets, 1);
+    let after: Vec<&Measurement> = out[before..].iter().collect();
+    // Nothing until the cross-correlation history has refilled (N + max lag ≈ 0.57 s),
+    // and no stale value from before the gap.
+    assert!(
+        after.iter().all(|m| m.t.0 - jump_at >= 500_000),
+        "{:?}",
+        after.first()
+    );
+    let mut xs: Vec<f64> = after.iter().map(|m| m.of_dps as f64).collect();
+    assert!(xs.len() > 1000);
+    assert!((median(&mut xs) + 500.0).abs() <= 5.0);
+    // Time going backwards: rejected, counted, no effect.
+    let n_before = est.stats().processed;
+    for k in 0..5 {
+        est.handle_sample(&Sample {
+            t: TimeUs(t - 500_000 - k),
+            px: [0.5; 12],
+        });
+    }
+    assert_eq!(est.stats().processed, n_before);
+    assert_eq!(est.stats().clock.rejected, 5);
+    feed(&mut est, &mut t, 10, -500.0, &mut out);
+    assert_eq!(est.stats().resets, 1);
+}
+
+#[test]
+fn a_board_reset_is_a_new_time_base() {
+    let cfg = EstimatorConfig {
+        fe_hz: Some(500.0),
+        ..Default::default()
+    };
+    let mut est = Estimator::new(cfg).unwrap();
+    let mut ret = Retina::new(Kind::Bars, 3);
+    let mut out = Vec::new();
+    for i in 0..2000i64 {
+        est.handle_sample(&ret.step(100_000_000 + i * 2000, 150.0, 2e-3));
+    }
+    drain(&mut est, &mut out);
+    let n1 = out.len();
+    assert!(n1 > 500);
+    // The board restarts its clock at 0.
+    for i in 0..3000i64 {
+        est.handle_sample(&ret.step(i * 2000, 150.0, 2e-3));
+        drain(&mut est, &mut out);
+    }
+    let st = est.stats();
+    assert_eq!(st.clock.time_base_restarts, 1);
+    assert!(out.len() > n1 + 500, "measuring again after the restart");
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig { cases: 64, ..ProptestConfig::default() })]
+    /// Arbitrary values and timestamps: no panic, every measurement finite and
+    /// within the range the methods can produce.
+    #[test]
+    fn arbitrary_input_never_panics(
+        steps in proptest::collection::vec((-3000i64..6000, proptest::collection::vec(any::<f32>(), 12), any::<bool>()), 1..2000),
+        method in prop_oneof![Just(Method::Threshold), Just(Method::Xcorr), Just(Method::Hybrid)],
+    ) {
+        let mut est = Estimator::new(EstimatorConfig { method, ..Default::default() }).unwrap();
+        let mut t = 0i64;
+        let mut out = Vec::new();
+        for (dt, px, sane) in steps {
+            t = t.saturating_add(dt);
+            let mut p = [0f32; 12];
+            for k in 0..12 {
+                // Half of the samples are plausible, so the clock locks and the detectors run.
+                p[k] = if sane { px[k].abs().fract() } else { px[k] };
+            }
+            est.handle_sample(&Sample { t: TimeUs(t), px: p });
+            drain(&mut est, &mut out);
+        }
+        for m in &out {
+            prop_assert!(m.of_dps.is_finite() && m.of_dps.abs() <= 1200.0 * 1.05, "{m:?}");
+            prop_assert!(m.score.is_finite());
+            prop_assert!(m.lms < 10);
+        }
+    }
+}
