@@ -33,7 +33,9 @@ fn main() {
             "--fe" => match v.parse::<f64>() {
                 Ok(x) if (100.0..=2000.0).contains(&x) => fe = x,
                 _ => {
-                    return eprintln!("--fe: expected a rate in Hz between 100 and 2000, got '{v}'");
+                    return eprintln!(
+                        "--fe: expected a rate in Hz between 100 and 2000, got '{v}'"
+                    );
                 }
             },
             "--secs" => match v.parse::<f64>() {

@@ -410,8 +410,12 @@ struct Direction {
     x: Vec<f64>,
     /// Grid indices of this direction: `g0 .. g0 + li.len()`.
     g0: usize,
-    /// Interpolation weights per grid point of this direction: (1−f), f, (1−f)², 2f(1−f), f².
-    w: Vec<[f64; 5]>,
+    /// Runs of consecutive grid points sharing the same lag pair:
+    /// (index in `lags` of m, first j, end j). The grid is monotonic in
+    /// delay, so each lag's points are contiguous.
+    runs: Vec<(usize, usize, usize)>,
+    /// Fractional delay f of each grid point of this direction.
+    f: Vec<f64>,
 }
 
 impl Direction {
@@ -424,7 +428,8 @@ impl Direction {
             var: Vec::with_capacity(cap),
             x: Vec::with_capacity(cap),
             g0: 0,
-            w: Vec::with_capacity(cap),
+            runs: Vec::with_capacity(cap),
+            f: Vec::with_capacity(cap),
         }
     }
 
@@ -439,19 +444,20 @@ impl Direction {
         self.lags.sort_unstable();
         self.lags.dedup();
         self.li.clear();
-        self.w.clear();
+        self.f.clear();
         for g in gs {
             // Both m and m+1 are in `lags`, adjacent since it is sorted and deduplicated.
             let i = self.lags.partition_point(|&l| l < grid.m[g]);
             self.li.push(i);
-            let f = grid.f[g];
-            self.w.push([
-                1.0 - f,
-                f,
-                (1.0 - f) * (1.0 - f),
-                2.0 * f * (1.0 - f),
-                f * f,
-            ]);
+            self.f.push(grid.f[g]);
+        }
+        self.runs.clear();
+        let mut j0 = 0;
+        for j in 1..=self.li.len() {
+            if j == self.li.len() || self.li[j] != self.li[j0] {
+                self.runs.push((self.li[j0], j0, j));
+                j0 = j;
+            }
         }
         let nl = self.lags.len();
         for v in [&mut self.c, &mut self.k, &mut self.var, &mut self.x] {
@@ -591,19 +597,41 @@ impl RunningXcorr {
             prepare_lags(d, u.s1, v, n, nf);
             // Pass 1 (no division): keep only grid points that can beat ρ_min;
             // the argmax is among them whenever there is an output at all.
+            // Grid points are visited by runs sharing one lag pair, so the
+            // inner loop reads contiguous weights only.
             let tv = thr * varu;
-            for (j, (&i, w)) in d.li.iter().zip(&d.w).enumerate() {
-                let cov = w[0] * d.k[i] + w[1] * d.k[i + 1];
-                if cov <= 0.0 {
+            for &(i, j0, j1) in &d.runs {
+                // With v = (1−f)·v[m] + f·v[m+1]:
+                //   cov(f)  = K0 + f·(K1 − K0)
+                //   varv(f) = V0 + f·(2(X0 − V0) + f·(V0 + V1 − 2X0))
+                let (k0, dk) = (d.k[i], d.k[i + 1] - d.k[i]);
+                let (v0, x0, v1) = (d.var[i], d.x[i], d.var[i + 1]);
+                let (b, c) = (2.0 * (x0 - v0), v0 + v1 - 2.0 * x0);
+                // Skip the run when no point of it can pass: cov is linear in f
+                // (its max is at an end) and varv is convex in f (c = N·Σ(Δv)²-like
+                // ≥ 0), so max cov² / min varv bounds every ρ² of the run.
+                let kmax = k0.max(k0 + dk);
+                if kmax <= 0.0 {
                     continue;
                 }
-                let varv = w[2] * d.var[i] + w[3] * d.x[i] + w[4] * d.var[i + 1];
-                if varv < MIN_VAR || cov * cov <= tv * varv {
+                let vmin = if c > 0.0 {
+                    let fs = (-b / (2.0 * c)).clamp(0.0, 1.0);
+                    v0 + fs * (b + fs * c)
+                } else {
+                    v0.min(v1)
+                };
+                if kmax * kmax <= tv * vmin {
                     continue;
                 }
-                let rho = cov / libm::sqrt(varu * varv);
-                if best.is_none_or(|(_, b)| rho > b) {
-                    best = Some((d.g0 + j, rho));
+                for (j, &f) in d.f[j0..j1].iter().enumerate() {
+                    let cov = k0 + f * dk;
+                    let varv = v0 + f * (b + f * c);
+                    if (cov > 0.0) & (cov * cov > tv * varv) & (varv >= MIN_VAR) {
+                        let rho = cov / libm::sqrt(varu * varv);
+                        if best.is_none_or(|(_, b)| rho > b) {
+                            best = Some((d.g0 + j0 + j, rho));
+                        }
+                    }
                 }
             }
         }
@@ -625,9 +653,11 @@ impl RunningXcorr {
             let d = &mut self.dirs[di];
             let varu = nf * u.s2 - u.s1 * u.s1;
             prepare_lags(d, u.s1, v, n, nf);
-            for (j, (&i, w)) in d.li.iter().zip(&d.w).enumerate() {
-                let cov = w[0] * d.k[i] + w[1] * d.k[i + 1];
-                let varv = w[2] * d.var[i] + w[3] * d.x[i] + w[4] * d.var[i + 1];
+            for (j, (&i, &f)) in d.li.iter().zip(&d.f).enumerate() {
+                let cov = (1.0 - f) * d.k[i] + f * d.k[i + 1];
+                let varv = (1.0 - f) * (1.0 - f) * d.var[i]
+                    + 2.0 * f * (1.0 - f) * d.x[i]
+                    + f * f * d.var[i + 1];
                 out[d.g0 + j] = if varu < MIN_VAR || varv < MIN_VAR {
                     f64::NAN
                 } else {
@@ -681,13 +711,14 @@ fn slide_lags(d: &mut Direction, un: f64, uo: f64, v: &Ring, n: usize, old: usiz
 
 #[inline(always)]
 fn prepare_lags(d: &mut Direction, su: f64, v: &WindowSums, n: usize, nf: f64) {
-    for l in 0..d.lags.len() {
-        let j = n.wrapping_sub(d.lags[l]);
+    let per_lag = d.k.iter_mut().zip(d.var.iter_mut()).zip(d.x.iter_mut());
+    for (((k, var), x), (&lag, &c)) in per_lag.zip(d.lags.iter().zip(&d.c)) {
+        let j = n.wrapping_sub(lag);
         let w1 = v.h1.at(j);
         let w1n = v.h1.at(j.wrapping_sub(1));
-        d.k[l] = nf * d.c[l] - su * w1;
-        d.var[l] = nf * v.h2.at(j) - w1 * w1;
-        d.x[l] = nf * v.h11.at(j) - w1 * w1n;
+        *k = nf * c - su * w1;
+        *var = nf * v.h2.at(j) - w1 * w1;
+        *x = nf * v.h11.at(j) - w1 * w1n;
     }
 }
 
