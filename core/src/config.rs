@@ -395,8 +395,15 @@ mod tests {
         let mut c = EstimatorConfig::default();
         c.threshold.median = Some(4);
         assert!(c.validate().is_err());
-        let mut c = EstimatorConfig::default();
-        c.delta_phi_deg = f64::NAN;
+        let c = EstimatorConfig {
+            delta_phi_deg: f64::NAN,
+            ..Default::default()
+        };
+        assert!(c.validate().is_err());
+        let c = EstimatorConfig {
+            fe_hz: Some(50.0),
+            ..Default::default()
+        };
         assert!(c.validate().is_err());
     }
 

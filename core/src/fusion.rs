@@ -177,7 +177,8 @@ impl Fusion {
     /// A fusion with a validated configuration.
     pub fn new(cfg: FusionConfig) -> Result<Fusion, ConfigError> {
         cfg.validate()?;
-        let w_ref = 1.0 / (cfg.xcorr_sigma_dps.min(cfg.threshold_sigma_dps)).powi(2);
+        let s_best = cfg.xcorr_sigma_dps.min(cfg.threshold_sigma_dps);
+        let w_ref = 1.0 / (s_best * s_best);
         Ok(Fusion {
             buf: VecDeque::with_capacity(cfg.capacity),
             scratch: Vec::with_capacity(cfg.capacity),

@@ -171,7 +171,7 @@ fn threshold_without_interpolation_gives_multiples_of_te() {
         let r = run(c, Kind::Bars, -150.0, fe, 4.0, 9);
         assert!(r.values.len() > 20, "Fe {fe}: {}", r.values.len());
         for of in &r.values {
-            let dt_samples = 4.3 / of.abs() as f64 * fe;
+            let dt_samples = 4.3 / of.abs() * fe;
             assert!(
                 (dt_samples - dt_samples.round()).abs() < 1e-4,
                 "Fe {fe}: OF {of} → Δt = {dt_samples} Te"
