@@ -1,0 +1,294 @@
+//! `totflow-hil`: the harness binary (`spec/cli.md`). anyhow lives here only.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+
+use totflow_hil::board::{self, Board, BoardFaults, Link};
+use totflow_hil::replay::{ReplayWriter, TruthWriter};
+use totflow_hil::scenario::{SCENARIOS, Scenario, SimOptions};
+use totflow_hil::scene::SceneKind;
+use totflow_hil::sim::FaultConfig;
+
+#[derive(Parser)]
+#[command(
+    name = "totflow-hil",
+    version,
+    about = "Simulated M²APix retina, virtual sensor board and stream checker for totflow"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// List the scenarios: name, default sampling rate, duration, description.
+    Scenarios,
+    /// Simulate a scenario into a replay file (spec/files.md, replay v1), as fast as possible.
+    Sim(SimArgs),
+    /// Stream a scenario in real time as sensor-board frames on a serial port (a virtual board).
+    Board(BoardArgs),
+    /// Run board → bridge → MAVLink → decoder and compare with the truth (issue 5).
+    Check(PendingArgs),
+    /// Write the paper-replica tables and plots (issue 5).
+    Report(PendingArgs),
+}
+
+#[derive(Args)]
+struct ScenarioArgs {
+    /// Scenario name (see `totflow-hil scenarios`).
+    #[arg(long)]
+    scenario: String,
+    /// Sampling rate Fe in Hz [default: the scenario's, see `scenarios`].
+    #[arg(long)]
+    fe: Option<f64>,
+    /// Seed of all random draws (scene, mismatch, noise, faults).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Duration in seconds of simulated time [default: the scenario's].
+    #[arg(long)]
+    duration: Option<f64>,
+    /// Scene: natural (procedural 1/f), grass, gravel or brick [default: the scenario's].
+    #[arg(long)]
+    scene: Option<String>,
+}
+
+impl ScenarioArgs {
+    fn options(&self, faults: FaultConfig) -> Result<(&'static Scenario, SimOptions)> {
+        let scenario = Scenario::by_name(&self.scenario)?;
+        let scene = match &self.scene {
+            None => None,
+            Some(name) => Some(SceneKind::from_name(name).with_context(|| {
+                format!("unknown scene {name:?}: use natural, grass, gravel or brick")
+            })?),
+        };
+        Ok((
+            scenario,
+            SimOptions {
+                fe_hz: self.fe,
+                seed: self.seed,
+                duration_s: self.duration,
+                scene,
+                faults,
+            },
+        ))
+    }
+}
+
+#[derive(Args)]
+struct SimArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// Replay file to write (CSV, replay v1).
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write the ground truth (CSV: t_s, of_dps, displacement, irradiance, distance, phase, flight).
+    #[arg(long)]
+    truth: Option<PathBuf>,
+    /// Add of_true_dps, gyro_y_dps (body pitch rate) and irradiance_w_cm2 columns to the replay file.
+    #[arg(long)]
+    truth_columns: bool,
+    /// Sampling-time jitter, standard deviation in µs.
+    #[arg(long, default_value_t = 0.0)]
+    jitter_us: f64,
+    /// Probability that a sample is dropped.
+    #[arg(long, default_value_t = 0.0)]
+    drop_rate: f64,
+    /// Probability that a sample has a glitched pixel (NaN, > 1, < 0).
+    #[arg(long, default_value_t = 0.0)]
+    glitch_rate: f64,
+}
+
+#[derive(Args)]
+struct BoardArgs {
+    #[command(flatten)]
+    scenario: ScenarioArgs,
+    /// `pty` (create a virtual serial port pair, print `PTY <path>` first) or a serial device path.
+    #[arg(long)]
+    port: String,
+    /// Baud rate for a device (a pty ignores it). 1 kHz needs ≥ 460800 (42-byte frames).
+    #[arg(long, default_value_t = 921_600)]
+    baud: u32,
+    /// Probability that a frame is corrupted (bit flip, garbage before it, or cut).
+    #[arg(long, default_value_t = 0.0)]
+    corrupt_rate: f64,
+    /// Probability that a frame is not sent (sequence gap).
+    #[arg(long, default_value_t = 0.0)]
+    drop_rate: f64,
+    /// Disconnect after S seconds of streaming [default: never].
+    #[arg(long, value_name = "S")]
+    disconnect_after: Option<f64>,
+    /// Reconnect S seconds after a disconnection, then repeat the cycle [default: stop at the first
+    /// disconnection]. A pty stays open and goes silent; a device is closed and reopened.
+    #[arg(long, value_name = "S")]
+    reconnect_after: Option<f64>,
+}
+
+#[derive(Args)]
+struct PendingArgs {
+    /// Accepted and ignored until issue 5.
+    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
+    rest: Vec<String>,
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("totflow-hil: error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<ExitCode> {
+    match cli.command {
+        Command::Scenarios => {
+            let mut out = std::io::stdout().lock();
+            writeln!(
+                out,
+                "{:<13} {:>7} {:>8}  description",
+                "name", "fe_hz", "dur_s"
+            )?;
+            for s in SCENARIOS {
+                writeln!(
+                    out,
+                    "{:<13} {:>7} {:>8.1}  {}",
+                    s.name,
+                    s.default_fe_hz,
+                    s.duration_s()?,
+                    s.description
+                )?;
+            }
+            Ok(ExitCode::SUCCESS)
+        }
+        Command::Sim(a) => sim(a),
+        Command::Board(a) => board_cmd(a),
+        Command::Check(_) | Command::Report(_) => {
+            eprintln!("totflow-hil: not implemented yet (issue 5)");
+            Ok(ExitCode::from(2))
+        }
+    }
+}
+
+fn sim(a: SimArgs) -> Result<ExitCode> {
+    if !(a.jitter_us >= 0.0 && a.jitter_us.is_finite()) {
+        bail!("--jitter-us must be ≥ 0");
+    }
+    let faults = FaultConfig {
+        jitter_s: a.jitter_us * 1e-6,
+        drop_rate: a.drop_rate,
+        glitch_rate: a.glitch_rate,
+    };
+    let (scenario, opts) = a.scenario.options(faults)?;
+    let wall = Instant::now();
+    let mut sim = scenario.simulator(&opts)?;
+    let cfg = sim.config().clone();
+    let comments = vec![
+        format!("totflow-hil {} sim", env!("CARGO_PKG_VERSION")),
+        format!(
+            "scenario={} fe_hz={} seed={} duration_s={} scene={}",
+            scenario.name,
+            cfg.fe_hz,
+            cfg.seed,
+            cfg.duration_s,
+            sim.world().scene.name()
+        ),
+        format!(
+            "faults: jitter_s={} drop_rate={} glitch_rate={}",
+            cfg.faults.jitter_s, cfg.faults.drop_rate, cfg.faults.glitch_rate
+        ),
+        scenario.description.to_string(),
+    ];
+    let extra: &[&str] = if a.truth_columns {
+        &["of_true_dps", "gyro_y_dps", "irradiance_w_cm2"]
+    } else {
+        &[]
+    };
+    let mut out = ReplayWriter::create(&a.out, &comments, extra)?;
+    let mut truth = match &a.truth {
+        Some(p) => {
+            let f = File::create(p).with_context(|| format!("creating {}", p.display()))?;
+            Some(TruthWriter::new(BufWriter::new(f), &comments)?)
+        }
+        None => None,
+    };
+    let mut n = 0u64;
+    let mut last_t = 0.0;
+    while let Some(s) = sim.next_sample() {
+        let x = [
+            s.truth.of_dps,
+            s.truth.flight.map(|f| f.pitch_rate_dps).unwrap_or(0.0),
+            s.truth.irradiance_w_cm2,
+        ];
+        out.write(&s.sample, &x)
+            .with_context(|| format!("writing {}", a.out.display()))?;
+        if let Some(t) = truth.as_mut() {
+            t.write(&s.truth).context("writing the truth file")?;
+        }
+        n += 1;
+        last_t = s.sample.t_s;
+    }
+    out.finish()
+        .with_context(|| format!("writing {}", a.out.display()))?;
+    if let Some(t) = truth {
+        t.finish().context("writing the truth file")?;
+    }
+    let secs = wall.elapsed().as_secs_f64();
+    let simulated = cfg.duration_s.min(last_t + 1.0 / cfg.fe_hz);
+    eprintln!(
+        "{}: {n} samples, {simulated:.3} s simulated at {} Hz in {secs:.3} s wall ({:.0}× real time) -> {}",
+        scenario.name,
+        cfg.fe_hz,
+        simulated / secs.max(1e-9),
+        a.out.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+fn board_cmd(a: BoardArgs) -> Result<ExitCode> {
+    let (scenario, opts) = a.scenario.options(FaultConfig::default())?;
+    let faults = BoardFaults {
+        corrupt_rate: a.corrupt_rate,
+        drop_rate: a.drop_rate,
+        disconnect_after_s: a.disconnect_after,
+        reconnect_after_s: a.reconnect_after,
+    };
+    let sim = scenario.simulator(&opts)?;
+    let fe = sim.config().fe_hz;
+    let mut board = Board::new(sim, faults, opts.seed).map_err(anyhow::Error::msg)?;
+    let mut link = if a.port == "pty" {
+        let link = Link::pty()?;
+        println!("PTY {}", link.name());
+        link
+    } else {
+        let link = Link::device(PathBuf::from(&a.port), a.baud)?;
+        println!("PORT {}", link.name());
+        link
+    };
+    std::io::stdout().flush()?;
+    eprintln!(
+        "{}: streaming at {fe} Hz on {} (Ctrl-C to stop)",
+        scenario.name,
+        link.name()
+    );
+    let report = board::stream(&mut board, &mut link, || true)?;
+    let b = report.board;
+    eprintln!(
+        "sent {} frames ({} corrupted, {} dropped, {} while disconnected, {} disconnections), {} refused by the port (nobody reading)",
+        b.frames_sent,
+        b.frames_corrupted,
+        b.frames_dropped,
+        b.frames_while_disconnected,
+        b.disconnections,
+        report.tx_timeouts
+    );
+    Ok(ExitCode::SUCCESS)
+}

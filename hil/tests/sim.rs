@@ -1,0 +1,543 @@
+//! Physics of the simulated retina: adaptation, geometry of the time of travel, truth, noise,
+//! determinism. Every expected value is computed here from the model's stated parameters.
+
+use totflow_hil::lighting::Lighting;
+use totflow_hil::motion::{Motion, OfProfile, OfSegment, OfShape};
+use totflow_hil::optics::{OpticsConfig, View};
+use totflow_hil::replay::ReplayWriter;
+use totflow_hil::scenario::{SCENARIOS, Scenario, SimOptions};
+use totflow_hil::scene::{NaturalConfig, SceneKind, Surface};
+use totflow_hil::sim::{SimConfig, SimSample, Simulator, World};
+
+fn constant_world(of_dps: f64, irradiance_w_cm2: f64, duration_s: f64) -> World {
+    World {
+        motion: Motion::Pattern(
+            OfProfile::new(vec![OfSegment {
+                duration_s,
+                distance_m: 0.4,
+                shape: OfShape::Hold { of_dps },
+            }])
+            .unwrap(),
+        ),
+        lighting: Lighting::constant(irradiance_w_cm2),
+        scene: SceneKind::Natural,
+        natural: NaturalConfig::default(),
+        texture_width_m: 1.0,
+    }
+}
+
+fn run(world: World, cfg: SimConfig) -> Vec<SimSample> {
+    Simulator::new(world, cfg).unwrap().collect()
+}
+
+fn pixel(samples: &[SimSample], k: usize) -> Vec<f64> {
+    samples.iter().map(|s| f64::from(s.sample.v[k])).collect()
+}
+
+fn mean(x: &[f64]) -> f64 {
+    x.iter().sum::<f64>() / x.len() as f64
+}
+
+fn std(x: &[f64]) -> f64 {
+    let m = mean(x);
+    (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt()
+}
+
+/// Pearson correlation of x[t] with y[t + lag].
+fn corr_at(x: &[f64], y: &[f64], lag: usize) -> f64 {
+    let n = x.len() - lag;
+    let (a, b) = (&x[..n], &y[lag..lag + n]);
+    let (ma, mb) = (mean(a), mean(b));
+    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+    for i in 0..n {
+        let (da, db) = (a[i] - ma, b[i] - mb);
+        sab += da * db;
+        saa += da * da;
+        sbb += db * db;
+    }
+    sab / (saa * sbb).sqrt()
+}
+
+/// Lag (samples, refined by a parabola through the peak and its neighbours) of the best correlation
+/// of y behind x, in 0..=max_lag, and the peak correlation.
+fn best_lag(x: &[f64], y: &[f64], max_lag: usize) -> (f64, f64) {
+    let rho: Vec<f64> = (0..=max_lag).map(|l| corr_at(x, y, l)).collect();
+    let (i, &peak) =
+        rho.iter().enumerate().fold(
+            (0, &f64::MIN),
+            |best, c| if c.1 > best.1 { c } else { best },
+        );
+    if i == 0 || i == max_lag {
+        return (i as f64, peak);
+    }
+    let (a, b, c) = (rho[i - 1], rho[i], rho[i + 1]);
+    let den = a - 2.0 * b + c;
+    let offset = if den < 0.0 { 0.5 * (a - c) / den } else { 0.0 };
+    (i as f64 + offset, peak)
+}
+
+/// The paper's band-pass in its simplest form (first-order high-pass at 3 Hz, first-order low-pass at
+/// 30 Hz), the same on every signal so it leaves the delays between them unchanged: without it the 1/f
+/// texture's slow components make the correlation peak too flat to locate to the millisecond.
+fn band_pass(x: &[f64], fe: f64) -> Vec<f64> {
+    let a_hp = (-2.0 * std::f64::consts::PI * 3.0 / fe).exp();
+    let a_lp = 1.0 - (-2.0 * std::f64::consts::PI * 30.0 / fe).exp();
+    let (mut slow, mut y) = (x[0], 0.0);
+    x.iter()
+        .map(|&v| {
+            slow = a_hp * slow + (1.0 - a_hp) * v;
+            y += a_lp * ((v - slow) - y);
+            y
+        })
+        .collect()
+}
+
+#[test]
+fn time_of_travel_between_adjacent_pixels_is_delta_phi_over_of() {
+    let fe = 1000.0;
+    let optics = OpticsConfig::default();
+    for of_dps in [100.0, 250.0, -100.0] {
+        let samples = run(
+            constant_world(of_dps, 7e-4, 8.0),
+            SimConfig::new(fe, 11, 8.0),
+        );
+        // Skip the first second: the band-pass settles.
+        let filtered: Vec<Vec<f64>> = (0..12)
+            .map(|k| band_pass(&pixel(&samples, k), fe))
+            .collect();
+        let px = |k: usize| filtered[k][1000..].to_vec();
+        // Δφ / |OF|: 43 ms at 100 °/s, 17.2 ms at 250 °/s.
+        let expected_ms = optics.inter_pixel_deg / of_dps.abs() * 1000.0;
+        let mut lags = Vec::new();
+        for k in [0usize, 2, 4, 6, 9] {
+            // Positive OF: the lower-index pixel leads; negative: the higher-index one.
+            let (lead, lag) = if of_dps > 0.0 { (k, k + 1) } else { (k + 1, k) };
+            let (l, rho) = best_lag(&px(lead), &px(lag), 200);
+            assert!(
+                (l - expected_ms).abs() <= 2.0,
+                "OF {of_dps}: p{lead} → p{lag} peaks at {l:.1} ms, expected {expected_ms:.1} ms"
+            );
+            assert!(rho > 0.9, "OF {of_dps}: peak ρ {rho}");
+            // The other order correlates worse at every delay that the true order would allow.
+            let (_, rho_wrong) = best_lag(&px(lag), &px(lead), (expected_ms / 4.0) as usize);
+            assert!(
+                rho_wrong < rho - 0.05,
+                "wrong direction ρ {rho_wrong} vs {rho}"
+            );
+            lags.push(l);
+        }
+        let m = mean(&lags);
+        assert!(
+            (m - expected_ms).abs() <= 0.6,
+            "OF {of_dps}: mean delay {m:.2} ms over 5 pairs, expected {expected_ms:.2} ms ({lags:?})"
+        );
+    }
+}
+
+/// A scene that varies along one axis only, to look at the geometry without texture statistics.
+struct OneAxis {
+    along_x: bool,
+}
+
+impl Surface for OneAxis {
+    fn reflectance(&self, x_m: f64, y_m: f64, _resolution_m: f64) -> f64 {
+        let u = if self.along_x { x_m } else { y_m };
+        // A few incommensurate sinusoids (period 1 m along x, where it must be periodic).
+        let w = 2.0 * std::f64::consts::PI * u;
+        0.5 + 0.15 * (3.0 * w).sin() + 0.1 * (7.0 * w + 1.0).sin() + 0.05 * (19.0 * w + 2.0).sin()
+    }
+    fn period_x_m(&self) -> f64 {
+        1.0
+    }
+}
+
+#[test]
+fn row_b_is_half_a_pixel_along_and_dphi_sqrt3_over_2_below_row_a() {
+    let optics = OpticsConfig::default();
+    let d = 0.4;
+    let dphi = optics.inter_pixel_deg;
+    // Along x: with a y-invariant scene, p_{k+6}(s) = p_k(s − Δφ/2) and p_{k+1}(s) = p_k(s − Δφ).
+    let view = View::build(&OneAxis { along_x: true }, d, &optics);
+    let (mut a, mut b) = ([0.0; 12], [0.0; 12]);
+    for i in 0..200 {
+        let s = i as f64 * 0.37;
+        view.reflectances(s, &mut a);
+        view.reflectances(s - dphi / 2.0, &mut b);
+        for k in 0..5 {
+            assert!((a[k + 6] - b[k]).abs() < 1e-4, "s {s}: p{} vs p{k}", k + 6);
+        }
+        view.reflectances(s - dphi, &mut b);
+        for k in 0..5 {
+            assert!((a[k + 1] - b[k]).abs() < 1e-4 && (a[k + 7] - b[k + 6]).abs() < 1e-4);
+        }
+    }
+    // Across: with an x-invariant scene, row A sees the profile at y = 0 and row B at y = −Δφ·√3/2.
+    let view = View::build(&OneAxis { along_x: false }, d, &optics);
+    view.reflectances(0.0, &mut a);
+    let sigma = optics.sigma_deg();
+    let blurred_at = |y_deg: f64| {
+        // Gaussian-weighted average across y, computed here independently (fine trapezoid rule).
+        let (mut num, mut den) = (0.0, 0.0);
+        for j in -4000..=4000 {
+            let v = j as f64 * 0.001 * sigma;
+            let w = (-0.5 * (v / sigma).powi(2)).exp();
+            let y_m = (y_deg + v).to_radians() * d;
+            num += w * OneAxis { along_x: false }.reflectance(0.0, y_m, 0.0);
+            den += w;
+        }
+        num / den
+    };
+    let (ya, yb) = (blurred_at(0.0), blurred_at(-dphi * 3f64.sqrt() / 2.0));
+    assert!(
+        (ya - yb).abs() > 0.02,
+        "the test scene must tell the rows apart"
+    );
+    for k in 0..6 {
+        assert!((a[k] - ya).abs() < 2e-3, "p{k}: {} vs {ya}", a[k]);
+        assert!(
+            (a[k + 6] - yb).abs() < 2e-3,
+            "p{}: {} vs {yb}",
+            k + 6,
+            a[k + 6]
+        );
+    }
+}
+
+#[test]
+fn contrast_is_light_independent_from_1e5_to_1e1_and_outputs_do_not_saturate() {
+    let mut stds = Vec::new();
+    for e in [1e-5, 1e-4, 1e-3, 1e-2, 1e-1] {
+        let samples = run(
+            constant_world(100.0, e, 3.0),
+            SimConfig::new(1000.0, 5, 3.0),
+        );
+        let s = &samples[1000..];
+        let all: Vec<f64> = (0..12).flat_map(|k| pixel(s, k)).collect();
+        assert!(all.iter().all(|v| (0.0..=1.0).contains(v)));
+        let clipped = samples
+            .iter()
+            .flat_map(|s| s.codes)
+            .filter(|&c| c == 0 || c == 1023)
+            .count();
+        assert_eq!(clipped, 0, "E = {e}: {clipped} clipped codes");
+        let m = mean(&all);
+        assert!((0.3..0.7).contains(&m), "E = {e}: mean output {m}");
+        stds.push((
+            e,
+            mean(&(0..12).map(|k| std(&pixel(s, k))).collect::<Vec<_>>()),
+        ));
+    }
+    let top = stds.last().unwrap().1;
+    for &(e, sd) in &stds {
+        // The dark current (1e-6 equivalent) costs ≈ 1e-6 / (0.4 E + 1e-6) of the contrast: 20 % at 1e-5.
+        let dark_loss = 1e-6 / (0.4 * e + 1e-6);
+        let expected = top * (1.0 - dark_loss);
+        assert!(
+            (sd / expected - 1.0).abs() < 0.12,
+            "E = {e}: contrast {sd:.4} vs {expected:.4} (at 1e-1: {top:.4})"
+        );
+    }
+    assert!(
+        stds[0].1 > 0.7 * top,
+        "contrast at 1e-5 {:.4} vs {top:.4}",
+        stds[0].1
+    );
+}
+
+#[test]
+fn three_decade_steps_recover_within_a_few_tau() {
+    let scenario = Scenario::by_name("light-step").unwrap();
+    let world = scenario.world().unwrap();
+    let cfg = scenario.config(
+        &world,
+        &SimOptions {
+            seed: 3,
+            ..SimOptions::default()
+        },
+    );
+    let stepped: Vec<SimSample> = run(world.clone(), cfg.clone());
+    let tau = cfg.pixel.tau_s;
+    // Steps are where two keyframes share a time and the level changes.
+    let steps: Vec<(f64, f64, f64)> = world
+        .lighting
+        .keyframes
+        .windows(2)
+        .filter(|w| w[0].0 == w[1].0 && w[0].1 != w[1].1)
+        .map(|w| (w[0].0, w[0].1, w[1].1))
+        .collect();
+    assert!(steps.len() >= 4);
+    let mut seen_big = false;
+    for (t, before, after) in steps {
+        let decades = (after / before).log10();
+        // Reference: the same world (same texture, same motion, same noise) always at the new level.
+        let mut constant = world.clone();
+        constant.lighting = Lighting::constant(after);
+        let reference = run(constant, cfg.clone());
+        // Mean |difference| of the 12 outputs over a window.
+        let diff = |t0: f64, t1: f64| {
+            let d: Vec<f64> = stepped
+                .iter()
+                .zip(&reference)
+                .filter(|(s, _)| s.sample.t_s >= t0 && s.sample.t_s < t1)
+                .flat_map(|(s, r)| {
+                    (0..12).map(move |k| f64::from((s.sample.v[k] - r.sample.v[k]).abs()))
+                })
+                .collect();
+            mean(&d)
+        };
+        let just_after = diff(t + 0.005, t + 0.1);
+        let late = diff(t + 4.0 * tau, t + 2.95);
+        // The step is visible at first (the outputs are driven towards 1 or 0) …
+        assert!(
+            just_after > 0.25,
+            "step at {t} s ({decades:+.1} decades): only {just_after:.3} off just after"
+        );
+        // … and absorbed after a few τ: the outputs are those of a sensor adapted to the new level.
+        assert!(
+            late < 0.04,
+            "step at {t} s ({decades:+.1} decades): still {late:.3} off after 4 τ"
+        );
+        // And every output stayed inside [0, 1] without clipping at the ADC's ends for long.
+        seen_big |= decades.abs() >= 2.99;
+    }
+    assert!(seen_big, "the scenario has no ±3-decade step");
+    assert!(stepped.iter().all(|s| s.sample.is_valid()));
+}
+
+#[test]
+fn truth_displacement_is_the_integral_of_of() {
+    // Eq. 2 has a closed-form integral: s(t) = 180/π (B t − A sin(2πft)/(2πf)) with
+    // A = (Vmax − Vmin)/2d, B = (Vmax + Vmin)/2d (the cosine term starts at its minimum).
+    let samples: Vec<SimSample> = Scenario::by_name("paper-sine")
+        .unwrap()
+        .simulator(&SimOptions {
+            duration_s: Some(10.0),
+            ..SimOptions::default()
+        })
+        .unwrap()
+        .collect();
+    let (a, b, f) = ((1.22 - 0.18) / 0.8, (1.22 + 0.18) / 0.8, 0.2);
+    for s in samples.iter().step_by(97) {
+        let t = s.truth.t_s;
+        let exact = (b * t
+            - a * (2.0 * std::f64::consts::PI * f * t).sin() / (2.0 * std::f64::consts::PI * f))
+            .to_degrees();
+        assert!(
+            (s.truth.displacement_deg - exact).abs() < 1e-3,
+            "t = {t}: {} vs {exact}",
+            s.truth.displacement_deg
+        );
+    }
+    // Flight: displacement = trapezoidal sum of the per-sample OF, and OF = −(v/h + q).
+    let flight: Vec<SimSample> = Scenario::by_name("paper-flight")
+        .unwrap()
+        .simulator(&SimOptions::default())
+        .unwrap()
+        .collect();
+    let mut s_sum = 0.0;
+    for w in flight.windows(2) {
+        s_sum += 0.5 * (w[0].truth.of_dps + w[1].truth.of_dps) * (w[1].truth.t_s - w[0].truth.t_s);
+        let tr = &w[1].truth;
+        let fl = tr.flight.unwrap();
+        let of = -(fl.speed_m_s / fl.height_m + fl.pitch_rate_dps.to_radians()).to_degrees();
+        assert!((tr.of_dps - of).abs() < 1e-9);
+    }
+    let last = flight.last().unwrap().truth.displacement_deg;
+    assert!((s_sum - last).abs() < 0.05, "∑ {s_sum} vs {last}");
+    // The flight goes forward: most of the way the image moves towards −x.
+    assert!(last < -1000.0, "flight displacement {last}");
+    let peak = flight.iter().map(|s| s.truth.of_dps).fold(0.0f64, f64::min);
+    assert!((-260.0..-200.0).contains(&peak), "peak OF {peak}");
+}
+
+#[test]
+fn low_light_has_a_much_worse_signal_to_noise_ratio() {
+    let snr = |e: f64| {
+        let noisy = run(
+            constant_world(100.0, e, 3.0),
+            SimConfig::new(1000.0, 9, 3.0),
+        );
+        let mut cfg = SimConfig::new(1000.0, 9, 3.0);
+        cfg.pixel.shot_quantum_w_cm2 = 0.0;
+        cfg.pixel.adc_noise_lsb = 0.0;
+        let clean = run(constant_world(100.0, e, 3.0), cfg);
+        let (mut sig, mut noise) = (0.0, 0.0);
+        for k in 0..12 {
+            let c = pixel(&clean[1000..], k);
+            let n: Vec<f64> = pixel(&noisy[1000..], k)
+                .iter()
+                .zip(&c)
+                .map(|(a, b)| a - b)
+                .collect();
+            sig += std(&c);
+            noise += std(&n);
+        }
+        sig / noise
+    };
+    let (dim, mid, lab) = (snr(6e-7), snr(7e-6), snr(7e-4));
+    eprintln!("per-sample SNR: {dim:.2} at 6e-7 W/cm², {mid:.2} at 7e-6, {lab:.1} at 7e-4");
+    assert!(
+        dim < mid && mid < lab,
+        "SNR must grow with light: {dim} {mid} {lab}"
+    );
+    assert!(lab > 10.0, "SNR at 7e-4: {lab}");
+    assert!(dim < 1.5, "SNR at 6e-7: {dim}");
+    assert!(lab / dim > 10.0, "SNR 7e-4 {lab} vs 6e-7 {dim}");
+}
+
+fn replay_bytes(name: &str, seed: u64, duration_s: f64) -> Vec<u8> {
+    let sim = Scenario::by_name(name)
+        .unwrap()
+        .simulator(&SimOptions {
+            seed,
+            duration_s: Some(duration_s),
+            ..SimOptions::default()
+        })
+        .unwrap();
+    let mut w = ReplayWriter::new(Vec::new(), &[format!("{name} seed {seed}")], &[]).unwrap();
+    for s in sim {
+        w.write(&s.sample, &[]).unwrap();
+    }
+    w.finish().unwrap()
+}
+
+#[test]
+fn same_seed_gives_identical_bytes_and_another_seed_does_not() {
+    let a = replay_bytes("paper-flight", 7, 2.0);
+    let b = replay_bytes("paper-flight", 7, 2.0);
+    let c = replay_bytes("paper-flight", 8, 2.0);
+    assert_eq!(a, b);
+    assert_ne!(a, c);
+    assert!(a.len() > 2000 * 13 * 8);
+}
+
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    })
+}
+
+/// "Identical on any machine": the bytes are pinned. The simulator uses only integer random numbers,
+/// the pure-Rust `libm` and Rust's own float formatting, so this hash must not depend on the platform.
+/// If you changed the model or a default on purpose, update the pins (and say so in the commit).
+#[test]
+fn output_bytes_are_pinned_across_machines() {
+    let flight = fnv1a(&replay_bytes("paper-flight", 1, 0.5));
+    let sine = fnv1a(&replay_bytes("paper-sine", 1, 0.5));
+    assert_eq!(
+        (flight, sine),
+        (0x229c_dccc_5fb4_92f5, 0x9719_1ced_009e_8602),
+        "pinned replay hashes changed: {flight:#x}, {sine:#x}"
+    );
+}
+
+#[test]
+fn every_scenario_runs_at_every_paper_rate() {
+    for sc in SCENARIOS {
+        for fe in [1000.0, 500.0, 250.0, 100.0] {
+            let samples: Vec<SimSample> = sc
+                .simulator(&SimOptions {
+                    fe_hz: Some(fe),
+                    duration_s: Some(1.0),
+                    ..SimOptions::default()
+                })
+                .unwrap()
+                .collect();
+            assert_eq!(samples.len(), fe as usize, "{} at {fe} Hz", sc.name);
+            for w in samples.windows(2) {
+                assert!((w[1].sample.t_s - w[0].sample.t_s - 1.0 / fe).abs() < 1e-9);
+            }
+            assert!(samples.iter().all(|s| s.sample.is_valid()));
+        }
+        assert!(!sc.description.is_empty() && sc.default_fe_hz >= 100);
+    }
+    // Down-sampling keeps the truth: the 250 Hz run samples the same OF as every 4th 1 kHz sample.
+    let at = |fe: f64| -> Vec<f64> {
+        Scenario::by_name("accel")
+            .unwrap()
+            .simulator(&SimOptions {
+                fe_hz: Some(fe),
+                ..SimOptions::default()
+            })
+            .unwrap()
+            .map(|s| s.truth.of_dps)
+            .collect()
+    };
+    let (fast, slow) = (at(1000.0), at(250.0));
+    for (i, of) in slow.iter().enumerate() {
+        assert!((fast[4 * i] - of).abs() < 1e-9);
+    }
+    // `accel` really exceeds the paper's 260 °/s².
+    let max_acc = fast
+        .windows(2)
+        .map(|w| ((w[1] - w[0]) * 1000.0).abs())
+        .fold(0.0, f64::max);
+    assert!(max_acc > 260.0, "max OF acceleration {max_acc}");
+}
+
+#[test]
+fn reverse_changes_sign_and_unknown_names_are_errors() {
+    let of: Vec<f64> = Scenario::by_name("reverse")
+        .unwrap()
+        .simulator(&SimOptions::default())
+        .unwrap()
+        .map(|s| s.truth.of_dps)
+        .collect();
+    assert!(of.iter().any(|&o| o > 100.0) && of.iter().any(|&o| o < -100.0));
+    assert!(Scenario::by_name("nope").is_err());
+}
+
+#[test]
+fn faults_jitter_drops_and_glitches() {
+    let mut opts = SimOptions {
+        duration_s: Some(2.0),
+        ..SimOptions::default()
+    };
+    opts.faults.jitter_s = 30e-6;
+    opts.faults.drop_rate = 0.05;
+    opts.faults.glitch_rate = 0.02;
+    let samples: Vec<SimSample> = Scenario::by_name("reverse")
+        .unwrap()
+        .simulator(&opts)
+        .unwrap()
+        .collect();
+    let n = samples.len();
+    // 1000 instants at 500 Hz, 5 % dropped.
+    assert!((900..990).contains(&n), "{n} samples");
+    let glitched = samples.iter().filter(|s| !s.sample.is_valid()).count();
+    assert!((5..45).contains(&glitched), "{glitched} glitched");
+    let mut jitter = Vec::new();
+    for w in samples.windows(2) {
+        assert!(w[1].sample.t_s > w[0].sample.t_s);
+    }
+    for s in &samples {
+        let nominal = (s.sample.t_s * 500.0).round() / 500.0;
+        jitter.push(s.sample.t_s - nominal);
+    }
+    let sd = std(&jitter);
+    assert!((20e-6..40e-6).contains(&sd), "jitter sd {sd}");
+    // Glitched codes are above full scale, so the board's frames carry them faithfully.
+    for s in samples.iter().filter(|s| !s.sample.is_valid()) {
+        assert!(s.codes.iter().any(|&c| c > 1023));
+    }
+}
+
+#[test]
+fn textures_scenes_all_give_usable_contrast() {
+    for scene in [
+        SceneKind::Natural,
+        SceneKind::Grass,
+        SceneKind::Gravel,
+        SceneKind::Brick,
+    ] {
+        let mut w = constant_world(100.0, 1e-3, 2.0);
+        w.scene = scene;
+        let samples = run(w, SimConfig::new(500.0, 2, 2.0));
+        let c = mean(
+            &(0..12)
+                .map(|k| std(&pixel(&samples, k)))
+                .collect::<Vec<_>>(),
+        );
+        assert!(c > 0.01, "{scene:?}: contrast {c}");
+    }
+}
