@@ -367,7 +367,7 @@ impl Estimator {
             let (dmin, dmax) = (self.cfg.threshold.dt_min_s, self.cfg.threshold.dt_max_s);
             for l in 0..N_LMS {
                 let (a, b) = lms_pixels(l);
-                let out = self.thr[l].handle(&ev[a], &ev[b], te, dmin, dmax);
+                let out = self.thr[l].handle(self.idx, &ev[a], &ev[b], te, dmin, dmax);
                 self.stats.threshold_outliers += out.outliers as u64;
                 if !emit {
                     continue;

@@ -4,12 +4,11 @@
 //! ([`Hysteresis`]): an **ON** event when it rises through `+high`, re-armed
 //! when it falls back below `+low`; an **OFF** event when it falls through
 //! `−high`, re-armed above `−low` (high = 5 % of full scale, low = half of
-//! it). Per LMS ([`ThresholdLms`]) and per polarity, the first pixel to cross
-//! starts the counter and the other pixel's crossing of the same polarity
-//! stops it: Δt = t₂ − t₁, signed positive when the lower-index pixel led.
-//! Δt outside [4 ms, 717 ms] is an outlier (no output); crossings wait at
-//! most 717 ms for their partner (see [`ThresholdLms`] for how partners are
-//! chosen). Crossing times are sub-sample (linear
+//! it). Per LMS ([`ThresholdLms`]) and per polarity, a crossing of one pixel
+//! followed by a crossing of the other gives Δt = t₂ − t₁, signed positive
+//! when the lower-index pixel led (see [`ThresholdLms`] for how the pairs are
+//! chosen in a bidirectional LMS). Δt outside [4 ms, 717 ms] is an outlier
+//! (no output). Crossing times are sub-sample (linear
 //! interpolation between the two samples around the threshold) when enabled,
 //! else whole samples — Δt is then a multiple of Te, as in the paper.
 
@@ -90,46 +89,6 @@ impl Hysteresis {
     }
 }
 
-/// Unmatched crossings kept per pixel and polarity.
-const QUEUE: usize = 4;
-
-/// Recent unmatched crossings of one pixel and one polarity, oldest first.
-#[derive(Clone, Copy, Debug, Default)]
-struct Queue {
-    c: [Option<Crossing>; QUEUE],
-    len: usize,
-}
-
-impl Queue {
-    fn push(&mut self, c: Crossing) {
-        if self.len == QUEUE {
-            self.c.copy_within(1.., 0);
-            self.len -= 1;
-        }
-        self.c[self.len] = Some(c);
-        self.len += 1;
-    }
-    /// Drops crossings older than `max_age` samples before `now`.
-    fn expire(&mut self, now: f64, max_age: f64) {
-        let keep = self.c[..self.len]
-            .iter()
-            .position(|c| c.is_some_and(|c| now - c.t <= max_age));
-        let first = keep.unwrap_or(self.len);
-        self.c.copy_within(first..self.len, 0);
-        self.len -= first;
-    }
-    /// Removes entries `0..=j` and returns entry `j`.
-    fn take_through(&mut self, j: usize) -> Option<Crossing> {
-        let c = self.c[j];
-        self.c.copy_within(j + 1..self.len, 0);
-        self.len -= j + 1;
-        c
-    }
-    fn clear(&mut self) {
-        self.len = 0;
-    }
-}
-
 fn slope_ratio(x: f64, y: f64) -> f64 {
     let (lo, hi) = if x < y { (x, y) } else { (y, x) };
     if hi > 0.0 { lo / hi } else { 1.0 }
@@ -144,21 +103,41 @@ pub struct ThresholdOutput {
     pub outliers: u32,
 }
 
+/// A crossing of pixel `a` (`px = 0`) or `b` (`px = 1`).
+#[derive(Clone, Copy, Debug)]
+struct Tagged {
+    px: u8,
+    c: Crossing,
+}
+
+/// The crossings of one polarity of one LMS, merged in time order.
+#[derive(Clone, Copy, Debug, Default)]
+struct Chain {
+    /// The newest crossing not yet paired for good.
+    last: Option<Tagged>,
+    /// When `last` is the second crossing of a candidate pair, its first one.
+    first: Option<Tagged>,
+}
+
 /// Per-LMS matcher of the two pixels' crossings.
 ///
-/// A crossing of one pixel is matched with an unmatched crossing of the same
-/// polarity of the other pixel from the last `dt_max`: of those, the one with
-/// the most similar slope (the same contrast, band-passed by the same filter,
-/// gives the same slope on both pixels). Older unmatched crossings are then
-/// dropped as missed. This keeps the pairs aligned when the next contrast
-/// reaches the first pixel before the previous one reached the second (Δt
-/// longer than the spacing of contrasts), where a single "start/stop" counter
-/// would pair the wrong crossings and, in a bidirectional LMS, report the
-/// wrong sign. With no candidate, the crossing waits for its partner.
+/// In the merged, time-ordered crossings of one polarity, a pair is two
+/// adjacent crossings of different pixels; the time of travel is their gap.
+/// Which gaps are travels is ambiguous for a bidirectional LMS: for a
+/// rightward motion `a₁ b₁ a₂ b₂ …` the travels are the a→b gaps, but a
+/// leftward reading pairs `b₁ a₂`. A "first crossing starts, next one
+/// stops" counter gets this wrong for ever after a single crossing missed by
+/// the leading pixel (each orphan of the trailing pixel captures the next
+/// contrast: a run of wrong-sign outputs). Here a candidate pair is kept only
+/// until a **shorter** adjacent pair competes for its second crossing, and is
+/// confirmed once no such pair can come any more (its own gap has elapsed
+/// after its second crossing). The travel of one contrast is shorter than
+/// the interval between successive contrasts wherever the sampling of the
+/// texture is unambiguous (Δφ below half the contrast spacing), so this picks
+/// the right pairs and drops orphans at once; outputs come Δt late.
 #[derive(Clone, Copy, Debug)]
 pub struct ThresholdLms {
-    // [polarity][0 = pixel a, 1 = pixel b]
-    q: [[Queue; 2]; 2],
+    chains: [Chain; 2],
     median: Option<Median>,
 }
 
@@ -166,24 +145,26 @@ impl ThresholdLms {
     /// With an optional median filter of `median` outputs.
     pub fn new(median: Option<usize>) -> ThresholdLms {
         ThresholdLms {
-            q: Default::default(),
+            chains: [Chain::default(); 2],
             median: median.map(Median::new),
         }
     }
 
     /// Forgets pending crossings and the median history.
     pub fn reset(&mut self) {
-        self.q.iter_mut().flatten().for_each(Queue::clear);
+        self.chains = [Chain::default(); 2];
         if let Some(m) = &mut self.median {
             m.reset();
         }
     }
 
-    /// Matches this sample's crossings of pixel `a` (lower index) and `b`.
-    /// `te_s` converts samples to seconds; Δt must lie in `[dt_min_s, dt_max_s]`.
+    /// Handles sample number `now` (same time base as the crossings) and its
+    /// crossings of pixel `a` (lower index) and `b`. `te_s` converts samples
+    /// to seconds; Δt must lie in `[dt_min_s, dt_max_s]`.
     #[inline]
     pub fn handle(
         &mut self,
+        now: f64,
         ea: &PixelEvents,
         eb: &PixelEvents,
         te_s: f64,
@@ -191,42 +172,62 @@ impl ThresholdLms {
         dt_max_s: f64,
     ) -> ThresholdOutput {
         let mut out = ThresholdOutput::default();
-        if ea.on.is_none() && ea.off.is_none() && eb.on.is_none() && eb.off.is_none() {
-            return out;
-        }
-        let max_age = dt_max_s / te_s;
+        let max_gap = dt_max_s / te_s;
         for (pol, (ca, cb)) in [(ea.on, eb.on), (ea.off, eb.off)].into_iter().enumerate() {
+            let ch = &mut self.chains[pol];
+            if ch.last.is_none() && ca.is_none() && cb.is_none() {
+                continue;
+            }
             // Crossings of the same sample are taken in time order.
-            let mut evs = [(0usize, ca), (1usize, cb)];
+            let mut evs = [(0u8, ca), (1u8, cb)];
             if let (Some(x), Some(y)) = (ca, cb)
                 && y.t < x.t
             {
                 evs.swap(0, 1);
             }
+            let mut done: Option<(Tagged, Tagged)> = None;
             for (px, c) in evs {
                 let Some(c) = c else { continue };
-                let other = &mut self.q[pol][1 - px];
-                other.expire(c.t, max_age);
-                let best = (0..other.len)
-                    .filter_map(|j| other.c[j].map(|o| (j, slope_ratio(o.slope, c.slope))))
-                    .max_by(|x, y| x.1.total_cmp(&y.1));
-                match best {
-                    Some((j, score)) => {
-                        let Some(o) = other.take_through(j) else {
-                            continue;
-                        };
-                        let dt = (c.t - o.t) * te_s;
-                        if dt < dt_min_s {
-                            out.outliers += 1;
+                let new = Tagged { px, c };
+                match (ch.first, ch.last) {
+                    (Some(f), Some(l)) => {
+                        let g0 = l.c.t - f.c.t;
+                        let g = c.t - l.c.t;
+                        if l.px != px && g < g0 {
+                            // A shorter pair takes `l`: `f` was an orphan.
+                            ch.first = Some(l);
                         } else {
-                            // The other pixel led: it is `a` (positive OF) when this one is `b`.
-                            let sdt = if px == 1 { dt } else { -dt };
-                            out.dt[pol] = Some((sdt, score));
+                            done = Some((f, l));
+                            ch.first = None;
                         }
                     }
-                    None => self.q[pol][px].push(c),
+                    (None, Some(l)) if l.px != px && c.t - l.c.t <= max_gap => ch.first = Some(l),
+                    _ => ch.first = None,
                 }
+                ch.last = Some(new);
             }
+            // A candidate whose gap has elapsed after its second crossing can
+            // no longer be beaten: confirm it.
+            if let (Some(f), Some(l)) = (ch.first, ch.last)
+                && now - l.c.t >= l.c.t - f.c.t
+            {
+                if done.is_some() {
+                    // Two pairs in one sample (a rare burst): keep the newer.
+                    out.outliers += 1;
+                }
+                done = Some((f, l));
+                ch.first = None;
+                ch.last = None;
+            }
+            let Some((f, l)) = done else { continue };
+            let dt = (l.c.t - f.c.t) * te_s;
+            if dt < dt_min_s || dt > dt_max_s {
+                out.outliers += 1;
+                continue;
+            }
+            // The first crossing was `a`: positive OF.
+            let sdt = if f.px == 0 { dt } else { -dt };
+            out.dt[pol] = Some((sdt, slope_ratio(f.c.slope, l.c.slope)));
         }
         if let Some(m) = &mut self.median {
             for slot in out.dt.iter_mut() {
@@ -244,6 +245,8 @@ impl ThresholdLms {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use alloc::vec;
+    use alloc::vec::Vec;
 
     fn ev(t: f64) -> PixelEvents {
         PixelEvents {
@@ -256,58 +259,72 @@ mod tests {
         off: None,
     };
 
-    #[test]
-    fn signed_in_both_directions() {
-        let mut l = ThresholdLms::new(None);
-        assert_eq!(l.handle(&ev(10.0), &NONE, 1e-3, 0.004, 0.717).dt[0], None);
-        let o = l.handle(&NONE, &ev(53.0), 1e-3, 0.004, 0.717);
-        assert!((o.dt[0].unwrap().0 - 0.043).abs() < 1e-12);
-        l.handle(&NONE, &ev(100.0), 1e-3, 0.004, 0.717);
-        let o = l.handle(&ev(120.0), &NONE, 1e-3, 0.004, 0.717);
-        assert!((o.dt[0].unwrap().0 + 0.020).abs() < 1e-12);
+    /// Runs sample ticks 0..until with ON crossings of pixel 0 (`a`) or 1
+    /// (`b`) at the given integer samples; returns (tick, signed Δt in ms) and
+    /// the outlier count.
+    fn drive(l: &mut ThresholdLms, crossings: &[(u32, u8)], until: u32) -> (Vec<(u32, f64)>, u32) {
+        let mut out = Vec::new();
+        let mut outliers = 0;
+        for n in 0..until {
+            let mut e = [NONE, NONE];
+            for &(t, px) in crossings.iter().filter(|c| c.0 == n) {
+                e[px as usize] = ev(t as f64);
+            }
+            let o = l.handle(n as f64, &e[0], &e[1], 1e-3, 0.004, 0.717);
+            outliers += o.outliers;
+            if let Some((dt, _)) = o.dt[0] {
+                out.push((n, (dt * 1e3 * 1e6).round() / 1e6));
+            }
+        }
+        (out, outliers)
     }
 
     #[test]
-    fn gate_and_restart() {
+    fn signed_in_both_directions_confirmed_after_their_gap() {
         let mut l = ThresholdLms::new(None);
-        l.handle(&ev(0.0), &NONE, 1e-3, 0.004, 0.717);
-        // Too fast: outlier, both consumed.
-        let o = l.handle(&NONE, &ev(2.0), 1e-3, 0.004, 0.717);
-        assert_eq!((o.dt[0], o.outliers), (None, 1));
-        // Too slow: the late crossing becomes the new start.
-        l.handle(&ev(10.0), &NONE, 1e-3, 0.004, 0.717);
-        let o = l.handle(&NONE, &ev(900.0), 1e-3, 0.004, 0.717);
-        assert_eq!((o.dt[0], o.outliers), (None, 0));
-        let o = l.handle(&ev(950.0), &NONE, 1e-3, 0.004, 0.717);
-        assert!((o.dt[0].unwrap().0 + 0.050).abs() < 1e-12);
-        // Same pixel twice with equal slopes: the newest crossing is the partner.
-        l.handle(&ev(1000.0), &NONE, 1e-3, 0.004, 0.717);
-        l.handle(&ev(1100.0), &NONE, 1e-3, 0.004, 0.717);
-        let o = l.handle(&NONE, &ev(1110.0), 1e-3, 0.004, 0.717);
-        assert!((o.dt[0].unwrap().0 - 0.010).abs() < 1e-12);
+        let (o, _) = drive(&mut l, &[(10, 0), (53, 1), (100, 1), (120, 0)], 300);
+        assert_eq!(o, vec![(96, 43.0), (140, -20.0)]);
     }
 
     #[test]
-    fn interleaved_contrasts_pair_by_slope() {
-        let e = |t: f64, slope: f64| PixelEvents {
-            on: Some(Crossing { t, slope }),
-            off: None,
-        };
+    fn an_orphan_does_not_start_a_run_of_wrong_signs() {
+        // Rightward motion, Δt = 5 samples, contrasts every 100; `a` misses the one at 100.
         let mut l = ThresholdLms::new(None);
-        // The second contrast reaches `a` before the first reaches `b`.
-        l.handle(&e(0.0, 1.0), &NONE, 1e-3, 0.004, 0.717);
-        l.handle(&e(30.0, 2.0), &NONE, 1e-3, 0.004, 0.717);
-        let o1 = l.handle(&NONE, &e(43.0, 1.05), 1e-3, 0.004, 0.717);
-        let o2 = l.handle(&NONE, &e(73.0, 1.9), 1e-3, 0.004, 0.717);
-        assert!((o1.dt[0].unwrap().0 - 0.043).abs() < 1e-12, "{o1:?}");
-        assert!((o2.dt[0].unwrap().0 - 0.043).abs() < 1e-12, "{o2:?}");
-        // A crossing missed by `b`: the unmatched older one is dropped, not paired later.
-        l.handle(&e(100.0, 1.0), &NONE, 1e-3, 0.004, 0.717);
-        l.handle(&e(130.0, 3.0), &NONE, 1e-3, 0.004, 0.717);
-        let o3 = l.handle(&NONE, &e(173.0, 3.0), 1e-3, 0.004, 0.717);
-        assert!((o3.dt[0].unwrap().0 - 0.043).abs() < 1e-12, "{o3:?}");
-        let o4 = l.handle(&NONE, &e(300.0, 1.0), 1e-3, 0.004, 0.717);
-        assert_eq!(o4.dt[0], None);
+        let cs = [
+            (0, 0),
+            (5, 1),
+            (105, 1),
+            (200, 0),
+            (205, 1),
+            (300, 0),
+            (305, 1),
+            (400, 0),
+            (405, 1),
+        ];
+        let (o, outliers) = drive(&mut l, &cs, 600);
+        assert_eq!(o, vec![(10, 5.0), (210, 5.0), (310, 5.0), (410, 5.0)]);
+        assert_eq!(outliers, 0);
+        // The same for a leftward motion.
+        let mut l = ThresholdLms::new(None);
+        let cs: Vec<(u32, u8)> = cs.iter().map(|&(t, p)| (t, 1 - p)).collect();
+        let (o, _) = drive(&mut l, &cs, 600);
+        assert_eq!(o, vec![(10, -5.0), (210, -5.0), (310, -5.0), (410, -5.0)]);
+    }
+
+    #[test]
+    fn gate_and_stale_crossings() {
+        let mut l = ThresholdLms::new(None);
+        // Too fast (2 ms < 4 ms): an outlier, both consumed.
+        let (o, outliers) = drive(&mut l, &[(0, 0), (2, 1)], 10);
+        assert_eq!((o.len(), outliers), (0, 1));
+        // Too slow: the late crossing pairs with the next one instead.
+        let mut l = ThresholdLms::new(None);
+        let (o, outliers) = drive(&mut l, &[(10, 0), (900, 1), (950, 0)], 1100);
+        assert_eq!((o, outliers), (vec![(1000, -50.0)], 0));
+        // Same pixel twice: the newer crossing is the partner.
+        let mut l = ThresholdLms::new(None);
+        let (o, _) = drive(&mut l, &[(0, 0), (100, 0), (110, 1)], 200);
+        assert_eq!(o, vec![(120, 10.0)]);
     }
 
     #[test]

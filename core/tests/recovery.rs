@@ -118,9 +118,9 @@ fn xcorr_recovers_signed_of() {
 /// crossing linearly on a curved edge is a large part of Δt (the regime where
 /// the paper's thresholding is poor: Figs. 10–11). The 1/f texture gives
 /// band-passed signals below the 5 % threshold at |OF| ≤ 50 °/s: no output
-/// there is the threshold doing its job. Sign: the majority must be right;
-/// bidirectional matching produces wrong-sign pairs on textures of identical
-/// edges (see `ThresholdLms`), which the fusion and the median option remove.
+/// there is the threshold doing its job. Sign: at most 5 % wrong; the
+/// remaining wrong-sign pairs of a bidirectional LMS come from contrasts
+/// closer together than Δφ (spatial aliasing, see `ThresholdLms`).
 #[test]
 fn threshold_recovers_signed_of() {
     let mut checked = 0;
@@ -153,7 +153,7 @@ fn threshold_recovers_signed_of() {
                         (r.med / truth - 1.0).abs() <= rel,
                         "{label} (tolerance {rel})"
                     );
-                    assert!(r.wrong_sign < 0.5, "{label}");
+                    assert!(r.wrong_sign <= 0.05, "{label}");
                     checked += 1;
                 }
             }
@@ -189,10 +189,8 @@ fn threshold_without_interpolation_gives_multiples_of_te() {
     }
 }
 
-/// The optional median filter (Roubieu 2013) passes the true OF through and
-/// does not bias it. It removes isolated matching errors only: the
-/// wrong-sign runs of a bidirectional LMS (see `ThresholdLms`) are longer
-/// than its window, so it lowers the outlier share only a little.
+/// The optional median filter (Roubieu 2013) passes the true OF through,
+/// does not bias it, and does not add outliers.
 #[test]
 fn threshold_median_filter_keeps_the_truth() {
     let share_off = |r: &Run, truth: f64| {
