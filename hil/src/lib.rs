@@ -17,6 +17,7 @@
 //! retina, so p0 sees a contrast before p1.
 
 pub mod board;
+pub mod cli;
 pub mod frame;
 pub mod lighting;
 pub mod motion;

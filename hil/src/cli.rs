@@ -1,4 +1,5 @@
-//! `totflow-hil`: the harness binary (`spec/cli.md`). anyhow lives here only.
+//! The `totflow-hil` command line (`spec/cli.md`); the binary is a thin `main` in the root
+//! package. anyhow lives here only, at the binary's edge.
 
 use std::fs::File;
 use std::io::{BufWriter, Write};
@@ -9,11 +10,11 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
-use totflow_hil::board::{self, Board, BoardFaults, Link};
-use totflow_hil::replay::{ReplayWriter, TruthWriter};
-use totflow_hil::scenario::{SCENARIOS, Scenario, SimOptions};
-use totflow_hil::scene::SceneKind;
-use totflow_hil::sim::FaultConfig;
+use crate::board::{self, Board, BoardFaults, Link};
+use crate::replay::{ReplayWriter, TruthWriter};
+use crate::scenario::{SCENARIOS, Scenario, SimOptions};
+use crate::scene::SceneKind;
+use crate::sim::FaultConfig;
 
 #[derive(Parser)]
 #[command(
@@ -137,7 +138,8 @@ struct PendingArgs {
     rest: Vec<String>,
 }
 
-fn main() -> ExitCode {
+/// The `totflow-hil` command line (the root package's `totflow-hil` binary calls this).
+pub fn main() -> ExitCode {
     let cli = Cli::parse();
     match run(cli) {
         Ok(code) => code,

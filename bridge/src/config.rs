@@ -1,0 +1,390 @@
+//! Configuration: command line and TOML file (same keys; the command line
+//! wins), validated into a [`RunConfig`] before anything is opened.
+
+use std::path::PathBuf;
+
+use clap::Parser;
+use serde::Deserialize;
+use totflow_core::{EstimatorConfig, FusionConfig, Method};
+
+use crate::component::{ComponentConfig, MAX_RATE_HZ, MIN_RATE_HZ, MessageSet};
+use crate::link::ConnSpec;
+use crate::source::SourceSpec;
+
+/// Default output: a GCS or SITL listening on the standard port.
+pub const DEFAULT_OUT: &str = "udpout:127.0.0.1:14550";
+
+/// `totflow [run] [OPTIONS]` — the MAVLink optical-flow bridge.
+#[derive(Parser, Debug, Default, Clone)]
+#[command(
+    name = "totflow",
+    version,
+    about = "M²APix time-of-travel optical flow → MAVLink OPTICAL_FLOW (ArduPilot) and OPTICAL_FLOW_RAD (PX4)",
+    long_about = "Reads retina samples from SRC, estimates optical flow with the time-of-travel methods of \
+Vanhoutte et al. 2017, fuses the 10 local motion sensors and streams MAVLink 2 flow messages at a fixed rate to \
+every --out. With no options it runs the built-in simulated retina (paper-flight) in real time and sends to \
+udpout:127.0.0.1:14550. `totflow run [OPTIONS]` is the same command. RUST_LOG=debug for more logging."
+)]
+pub struct Args {
+    /// Sample source: sim[:SCENARIO] | replay:PATH.csv | serial:PATH:BAUD | pty [default: sim:paper-flight]
+    #[arg(long, value_name = "SRC")]
+    pub source: Option<String>,
+    /// Output, repeatable; each gets the same stream: serial:PATH:BAUD, udpout:HOST:PORT, udpin:HOST:PORT,
+    /// tcpout:HOST:PORT, tcpin:HOST:PORT, pty, file:PATH, tlog:PATH [default: udpout:127.0.0.1:14550]
+    #[arg(long = "out", value_name = "CONN")]
+    pub out: Vec<String>,
+    /// Rate of each flow message, Hz (1…1000); changeable at run time with MAV_CMD_SET_MESSAGE_INTERVAL [default: 100]
+    #[arg(long, value_name = "HZ", allow_hyphen_values = true)]
+    pub rate: Option<f64>,
+    /// Time-of-travel method: threshold | xcorr | hybrid [default: xcorr]
+    #[arg(long, value_name = "M")]
+    pub method: Option<String>,
+    /// Messages to send, comma-separated: flow (OPTICAL_FLOW, ArduPilot), flow_rad (OPTICAL_FLOW_RAD, PX4),
+    /// heartbeat [default: flow,flow_rad,heartbeat]
+    #[arg(long, value_name = "LIST")]
+    pub messages: Option<String>,
+    /// MAVLink system id: the vehicle's, 1…255 [default: 1]
+    #[arg(long, value_name = "N")]
+    pub sysid: Option<u32>,
+    /// MAVLink component id, 1…255 [default: 158 = MAV_COMP_ID_PERIPHERAL]
+    #[arg(long, value_name = "N")]
+    pub compid: Option<u32>,
+    /// Yaw of the sensor's x axis from the vehicle's forward axis, degrees, sensor facing down [default: 0]
+    #[arg(long = "mount-yaw", value_name = "DEG", allow_hyphen_values = true)]
+    pub mount_yaw: Option<f64>,
+    /// realtime | max | FACTOR (e.g. 4 = four times real time). In max, message times and rates follow
+    /// sample time [default: realtime]
+    #[arg(long, value_name = "SPEED")]
+    pub speed: Option<String>,
+    /// Stop after S seconds of sample time [default: run until the source ends or Ctrl-C]
+    #[arg(long, value_name = "S", allow_hyphen_values = true)]
+    pub duration: Option<f64>,
+    /// Write every per-LMS measurement to this CSV (t_s,lms,method,of_dps,score)
+    #[arg(long, value_name = "PATH")]
+    pub measurements: Option<PathBuf>,
+    /// Write one row per flow output to this CSV (t_s,of_dps,quality,n_meas,…)
+    #[arg(long, value_name = "PATH")]
+    pub fused: Option<PathBuf>,
+    /// Stop at the first malformed replay row instead of counting and skipping it
+    #[arg(long)]
+    pub strict: bool,
+    /// TOML file with the same keys as these options (mount_yaw for --mount-yaw; out is a list)
+    #[arg(long, value_name = "FILE")]
+    pub config: Option<PathBuf>,
+}
+
+/// The TOML file: the same keys as the flags.
+#[derive(Deserialize, Debug, Default)]
+#[serde(deny_unknown_fields)]
+pub struct FileConfig {
+    source: Option<String>,
+    out: Option<Vec<String>>,
+    rate: Option<f64>,
+    method: Option<String>,
+    messages: Option<String>,
+    sysid: Option<u32>,
+    compid: Option<u32>,
+    mount_yaw: Option<f64>,
+    speed: Option<String>,
+    duration: Option<f64>,
+    measurements: Option<PathBuf>,
+    fused: Option<PathBuf>,
+    strict: Option<bool>,
+}
+
+/// How fast sample time runs against the wall clock.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Speed {
+    /// Paced by the wall clock, times `factor` (1 = real time).
+    Paced {
+        /// Sample seconds per wall second.
+        factor: f64,
+    },
+    /// As fast as possible; everything follows sample time.
+    Max,
+}
+
+/// A validated configuration.
+#[derive(Clone, Debug)]
+pub struct RunConfig {
+    /// Where samples come from.
+    pub source: SourceSpec,
+    /// Outputs.
+    pub outputs: Vec<ConnSpec>,
+    /// Estimator settings.
+    pub estimator: EstimatorConfig,
+    /// Fusion settings.
+    pub fusion: FusionConfig,
+    /// MAVLink component settings.
+    pub component: ComponentConfig,
+    /// Pacing.
+    pub speed: Speed,
+    /// Sample-time limit, s.
+    pub duration_s: Option<f64>,
+    /// Measurement log.
+    pub measurements: Option<PathBuf>,
+    /// Fused output log.
+    pub fused: Option<PathBuf>,
+    /// Strict replay.
+    pub strict: bool,
+}
+
+/// A configuration that cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// A value is wrong; the message names the option.
+    #[error("{0}")]
+    Invalid(String),
+    /// The TOML file cannot be read or parsed.
+    #[error("config file {path}: {why}")]
+    File {
+        /// The file.
+        path: String,
+        /// What went wrong.
+        why: String,
+    },
+}
+
+fn invalid(s: String) -> ConfigError {
+    ConfigError::Invalid(s)
+}
+
+/// Parses a `--messages` list.
+pub fn parse_messages(s: &str) -> Result<MessageSet, ConfigError> {
+    let mut m = MessageSet {
+        flow: false,
+        flow_rad: false,
+        heartbeat: false,
+    };
+    for part in s.split(',').map(str::trim).filter(|p| !p.is_empty()) {
+        match part {
+            "flow" => m.flow = true,
+            "flow_rad" => m.flow_rad = true,
+            "heartbeat" => m.heartbeat = true,
+            other => {
+                return Err(invalid(format!(
+                    "--messages: unknown message '{other}' (expected flow, flow_rad, heartbeat)"
+                )));
+            }
+        }
+    }
+    if !(m.flow || m.flow_rad) {
+        return Err(invalid(format!(
+            "--messages '{s}': select at least one of flow, flow_rad"
+        )));
+    }
+    Ok(m)
+}
+
+fn parse_speed(s: &str) -> Result<Speed, ConfigError> {
+    match s {
+        "realtime" => Ok(Speed::Paced { factor: 1.0 }),
+        "max" => Ok(Speed::Max),
+        f => match f.parse::<f64>() {
+            Ok(x) if x.is_finite() && x > 0.0 && x <= 10_000.0 => Ok(Speed::Paced { factor: x }),
+            _ => Err(invalid(format!(
+                "--speed '{s}': expected realtime, max or a factor in (0, 10000]"
+            ))),
+        },
+    }
+}
+
+impl RunConfig {
+    /// Merges the TOML file (if any) under the command line and validates.
+    pub fn from_args(args: &Args) -> Result<RunConfig, ConfigError> {
+        let file = match &args.config {
+            Some(p) => {
+                let text = std::fs::read_to_string(p).map_err(|e| ConfigError::File {
+                    path: p.display().to_string(),
+                    why: e.to_string(),
+                })?;
+                toml::from_str::<FileConfig>(&text).map_err(|e| ConfigError::File {
+                    path: p.display().to_string(),
+                    why: e.to_string(),
+                })?
+            }
+            None => FileConfig::default(),
+        };
+        let source = args
+            .source
+            .clone()
+            .or(file.source)
+            .unwrap_or_else(|| "sim".into());
+        let source: SourceSpec = source
+            .parse()
+            .map_err(|e: crate::source::SourceError| invalid(e.to_string()))?;
+        let outs = if !args.out.is_empty() {
+            args.out.clone()
+        } else {
+            file.out.unwrap_or_default()
+        };
+        let outs = if outs.is_empty() {
+            vec![DEFAULT_OUT.to_string()]
+        } else {
+            outs
+        };
+        let outputs = outs
+            .iter()
+            .map(|o| {
+                o.parse::<ConnSpec>()
+                    .map_err(|e| invalid(format!("--out '{o}': {e}")))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        let rate = args.rate.or(file.rate).unwrap_or(100.0);
+        if !(rate.is_finite() && (MIN_RATE_HZ..=MAX_RATE_HZ).contains(&rate)) {
+            return Err(invalid(format!(
+                "--rate {rate}: expected {MIN_RATE_HZ}…{MAX_RATE_HZ} Hz"
+            )));
+        }
+        let method = match args
+            .method
+            .clone()
+            .or(file.method)
+            .as_deref()
+            .unwrap_or("xcorr")
+        {
+            "threshold" => Method::Threshold,
+            "xcorr" => Method::Xcorr,
+            "hybrid" => Method::Hybrid,
+            m => {
+                return Err(invalid(format!(
+                    "--method '{m}': expected threshold, xcorr or hybrid"
+                )));
+            }
+        };
+        let messages = parse_messages(
+            args.messages
+                .clone()
+                .or(file.messages)
+                .as_deref()
+                .unwrap_or("flow,flow_rad,heartbeat"),
+        )?;
+        let id = |name: &str, v: Option<u32>, default: u32| -> Result<u8, ConfigError> {
+            let v = v.unwrap_or(default);
+            u8::try_from(v)
+                .ok()
+                .filter(|&x| x >= 1)
+                .ok_or_else(|| invalid(format!("--{name} {v}: expected 1…255")))
+        };
+        let sysid = id("sysid", args.sysid.or(file.sysid), 1)?;
+        let compid = id("compid", args.compid.or(file.compid), 158)?;
+        if (sysid, compid) == (1, 1) {
+            return Err(invalid(
+                "--sysid 1 --compid 1 is the autopilot's own id: ArduPilot drops it as loopback"
+                    .into(),
+            ));
+        }
+        let mount_yaw_deg = args.mount_yaw.or(file.mount_yaw).unwrap_or(0.0);
+        if !(mount_yaw_deg.is_finite() && (-360.0..=360.0).contains(&mount_yaw_deg)) {
+            return Err(invalid(format!(
+                "--mount-yaw {mount_yaw_deg}: expected degrees in −360…360"
+            )));
+        }
+        let speed = parse_speed(
+            args.speed
+                .clone()
+                .or(file.speed)
+                .as_deref()
+                .unwrap_or("realtime"),
+        )?;
+        let duration_s = args.duration.or(file.duration);
+        if let Some(d) = duration_s
+            && !(d.is_finite() && d > 0.0)
+        {
+            return Err(invalid(format!("--duration {d}: expected seconds > 0")));
+        }
+        let estimator = EstimatorConfig {
+            method,
+            ..Default::default()
+        };
+        estimator.validate().map_err(|e| invalid(e.to_string()))?;
+        Ok(RunConfig {
+            source,
+            outputs,
+            estimator,
+            fusion: FusionConfig::default(),
+            component: ComponentConfig {
+                sysid,
+                compid,
+                rate_hz: rate,
+                messages,
+                mount_yaw_deg,
+            },
+            speed,
+            duration_s,
+            measurements: args.measurements.clone().or(file.measurements),
+            fused: args.fused.clone().or(file.fused),
+            strict: args.strict || file.strict.unwrap_or(false),
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn parse(v: &[&str]) -> Result<RunConfig, ConfigError> {
+        let mut a = vec!["totflow"];
+        a.extend_from_slice(v);
+        RunConfig::from_args(&Args::try_parse_from(a).map_err(|e| invalid(e.to_string()))?)
+    }
+
+    #[test]
+    fn defaults() {
+        let c = parse(&[]).unwrap();
+        assert_eq!(c.source.to_string(), "sim:paper-flight");
+        assert_eq!(c.outputs[0].to_string(), DEFAULT_OUT);
+        assert_eq!(c.component.rate_hz, 100.0);
+        assert_eq!((c.component.sysid, c.component.compid), (1, 158));
+        assert!(
+            c.component.messages.flow
+                && c.component.messages.flow_rad
+                && c.component.messages.heartbeat
+        );
+        assert_eq!(c.speed, Speed::Paced { factor: 1.0 });
+    }
+
+    #[test]
+    fn bad_values_name_the_option() {
+        for (args, what) in [
+            (&["--rate", "0"][..], "--rate"),
+            (&["--rate", "5000"], "--rate"),
+            (&["--method", "magic"], "--method"),
+            (&["--messages", "flow,oops"], "oops"),
+            (&["--messages", "heartbeat"], "--messages"),
+            (&["--sysid", "300"], "--sysid"),
+            (&["--sysid", "1", "--compid", "1"], "loopback"),
+            (&["--speed", "fast"], "--speed"),
+            (&["--duration", "-1"], "--duration"),
+            (&["--source", "usb"], "--source"),
+            (&["--out", "carrier-pigeon:1"], "--out"),
+            (&["--mount-yaw", "nan"], "--mount-yaw"),
+        ] {
+            let e = parse(args).unwrap_err().to_string();
+            assert!(e.contains(what), "{args:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn toml_file_with_cli_override() {
+        let dir = std::env::temp_dir().join(format!("totflow-cfg-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("c.toml");
+        std::fs::write(
+            &p,
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\n",
+        )
+        .unwrap();
+        let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
+        assert_eq!(c.source.to_string(), "sim:reverse");
+        assert_eq!(c.outputs.len(), 2);
+        assert_eq!(c.component.rate_hz, 200.0);
+        assert_eq!(c.component.mount_yaw_deg, 90.0);
+        assert_eq!(c.speed, Speed::Max);
+        std::fs::write(&p, "rat = 5\n").unwrap();
+        let e = parse(&["--config", p.to_str().unwrap()])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("rat"), "{e}");
+    }
+}

@@ -1,0 +1,601 @@
+//! Sample sources: one trait, one backend per kind of address
+//! (`sim[:SCENARIO]`, `replay:PATH.csv`, `serial:PATH:BAUD`, `pty`).
+//!
+//! A source hands out [`SourceEvent`]s: samples, bad input it skipped (with
+//! the reason, for the log and the counters), "nothing yet" and the end.
+//! Live sources (a sensor board on a serial port or a pty) survive the port
+//! going away: they log it, retry with backoff and resume when it is back.
+
+use std::fmt;
+use std::io::Read;
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use serialport::SerialPort;
+use totflow_core::{Sample, TimeUs};
+use totflow_hil::frame::FrameDecoder;
+use totflow_hil::replay::{ReplayError, ReplayReader};
+
+/// Default scenario of the `sim` source.
+pub const DEFAULT_SCENARIO: &str = "paper-flight";
+
+/// A parsed `--source` address.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum SourceSpec {
+    /// The built-in simulated retina running a named scenario.
+    Sim {
+        /// Scenario name (`totflow-hil scenarios`).
+        scenario: String,
+    },
+    /// A replay file, v1.
+    Replay {
+        /// Path of the CSV file.
+        path: String,
+    },
+    /// A sensor board streaming sample frames on a serial port.
+    Serial {
+        /// Device path.
+        path: String,
+        /// Baud rate.
+        baud: u32,
+    },
+    /// A virtual serial port created for a board to connect to.
+    Pty,
+}
+
+/// A source address that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum SourceError {
+    /// Not one of the address forms.
+    #[error(
+        "bad --source '{0}': expected sim[:SCENARIO], replay:PATH.csv, serial:PATH:BAUD or pty"
+    )]
+    Syntax(String),
+    /// Unknown scenario or bad simulator settings.
+    #[error("sim source: {0}")]
+    Sim(#[from] totflow_hil::sim::SimError),
+    /// The replay file cannot be read.
+    #[error("replay source: {0}")]
+    Replay(#[from] ReplayError),
+    /// The serial port or pty cannot be opened.
+    #[error("serial source {path}: {source}")]
+    Port {
+        /// The device.
+        path: String,
+        /// Why.
+        source: serialport::Error,
+    },
+}
+
+impl FromStr for SourceSpec {
+    type Err = SourceError;
+    fn from_str(s: &str) -> Result<Self, SourceError> {
+        let bad = || SourceError::Syntax(s.to_string());
+        if s == "sim" {
+            return Ok(SourceSpec::Sim {
+                scenario: DEFAULT_SCENARIO.into(),
+            });
+        }
+        if s == "pty" {
+            return Ok(SourceSpec::Pty);
+        }
+        if let Some(name) = s.strip_prefix("sim:") {
+            return if name.is_empty() {
+                Err(bad())
+            } else {
+                Ok(SourceSpec::Sim {
+                    scenario: name.into(),
+                })
+            };
+        }
+        if let Some(path) = s.strip_prefix("replay:") {
+            return if path.is_empty() {
+                Err(bad())
+            } else {
+                Ok(SourceSpec::Replay { path: path.into() })
+            };
+        }
+        if let Some(rest) = s.strip_prefix("serial:") {
+            let (path, baud) = rest.rsplit_once(':').ok_or_else(bad)?;
+            let baud: u32 = baud.parse().map_err(|_| bad())?;
+            if path.is_empty() || baud == 0 {
+                return Err(bad());
+            }
+            return Ok(SourceSpec::Serial {
+                path: path.into(),
+                baud,
+            });
+        }
+        Err(bad())
+    }
+}
+
+impl fmt::Display for SourceSpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SourceSpec::Sim { scenario } => write!(f, "sim:{scenario}"),
+            SourceSpec::Replay { path } => write!(f, "replay:{path}"),
+            SourceSpec::Serial { path, baud } => write!(f, "serial:{path}:{baud}"),
+            SourceSpec::Pty => write!(f, "pty"),
+        }
+    }
+}
+
+/// What a source has for the bridge.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SourceEvent {
+    /// One sample.
+    Sample(Sample),
+    /// Input that was skipped, with the reason (already counted).
+    Bad(String),
+    /// Nothing available within the wait.
+    Idle,
+    /// No more samples, ever (end of file or scenario).
+    End,
+    /// A fatal error (strict replay mode).
+    Fatal(String),
+}
+
+/// Counters of a source.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct SourceStats {
+    /// Samples delivered.
+    pub samples: u64,
+    /// Bad rows or corrupt frames skipped.
+    pub bad: u64,
+    /// Frames missing according to the board's sequence numbers.
+    pub missing: u64,
+    /// Times the port was (re)opened after a loss.
+    pub reconnects: u64,
+}
+
+/// A sample source. Only [`Source::poll`] is required.
+pub trait Source {
+    /// The next event, waiting at most `wait` (live sources only; files and
+    /// the simulator never wait).
+    fn poll(&mut self, wait: Duration) -> SourceEvent;
+    /// Whether samples arrive in real time by nature (a board), rather than
+    /// as fast as they are read (a file, the simulator).
+    fn is_live(&self) -> bool {
+        false
+    }
+    /// For the operator, e.g. `pty /dev/pts/4`.
+    fn describe(&self) -> String {
+        String::from("source")
+    }
+    /// Counters.
+    fn stats(&self) -> SourceStats {
+        SourceStats::default()
+    }
+}
+
+/// Opens the source for `spec`. `strict` makes a replay stop at its first bad row.
+pub fn open(spec: &SourceSpec, strict: bool) -> Result<Box<dyn Source>, SourceError> {
+    Ok(match spec {
+        SourceSpec::Sim { scenario } => Box::new(SimSource::new(scenario)?),
+        SourceSpec::Replay { path } => Box::new(ReplaySource::new(path, strict)?),
+        SourceSpec::Serial { path, baud } => Box::new(BoardSource::serial(path, *baud)?),
+        SourceSpec::Pty => Box::new(BoardSource::pty()?),
+    })
+}
+
+fn to_core(s: &totflow_hil::Sample) -> Sample {
+    Sample {
+        t: TimeUs::from_secs_f64(s.t_s),
+        px: s.v,
+    }
+}
+
+/// The built-in simulated retina.
+pub struct SimSource {
+    sim: totflow_hil::Simulator,
+    name: String,
+    stats: SourceStats,
+    /// The truth of the last sample handed out (for the harness).
+    pub last_truth: Option<totflow_hil::Truth>,
+}
+
+impl SimSource {
+    /// Runs scenario `name` with its defaults.
+    pub fn new(name: &str) -> Result<SimSource, SourceError> {
+        let sc = totflow_hil::Scenario::by_name(name)?;
+        let sim = sc.simulator(&totflow_hil::SimOptions {
+            seed: 1,
+            ..Default::default()
+        })?;
+        Ok(SimSource {
+            sim,
+            name: name.to_string(),
+            stats: SourceStats::default(),
+            last_truth: None,
+        })
+    }
+}
+
+impl Source for SimSource {
+    fn poll(&mut self, _wait: Duration) -> SourceEvent {
+        match self.sim.next_sample() {
+            Some(s) => {
+                self.stats.samples += 1;
+                self.last_truth = Some(s.truth);
+                SourceEvent::Sample(to_core(&s.sample))
+            }
+            None => SourceEvent::End,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("sim:{}", self.name)
+    }
+    fn stats(&self) -> SourceStats {
+        self.stats
+    }
+}
+
+/// A replay file.
+pub struct ReplaySource {
+    rd: ReplayReader<std::io::BufReader<std::fs::File>>,
+    strict: bool,
+    path: String,
+    stats: SourceStats,
+}
+
+impl ReplaySource {
+    /// Opens `path`.
+    pub fn new(path: &str, strict: bool) -> Result<ReplaySource, SourceError> {
+        let rd = ReplayReader::open(path)?.strict(strict);
+        Ok(ReplaySource {
+            rd,
+            strict,
+            path: path.to_string(),
+            stats: SourceStats::default(),
+        })
+    }
+}
+
+impl Source for ReplaySource {
+    fn poll(&mut self, _wait: Duration) -> SourceEvent {
+        match self.rd.next_sample() {
+            Some(Ok(s)) => {
+                self.stats.samples += 1;
+                SourceEvent::Sample(to_core(&s))
+            }
+            Some(Err(e)) => {
+                self.stats.bad += 1;
+                if self.strict {
+                    SourceEvent::Fatal(e.to_string())
+                } else {
+                    SourceEvent::Bad(e.to_string())
+                }
+            }
+            None => SourceEvent::End,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("replay:{}", self.path)
+    }
+    fn stats(&self) -> SourceStats {
+        self.stats
+    }
+}
+
+/// Backoff between attempts to reopen a lost port.
+const BACKOFF_MIN: Duration = Duration::from_millis(100);
+const BACKOFF_MAX: Duration = Duration::from_secs(2);
+
+enum Port {
+    /// A device path, reopened when lost.
+    Device {
+        path: String,
+        baud: u32,
+        port: Option<Box<dyn SerialPort>>,
+        retry_at: Instant,
+        backoff: Duration,
+    },
+    /// Our own pty: the master we read, and the slave kept open so the
+    /// master never sees a hang-up when the board closes its end.
+    Pty {
+        master: serialport::TTYPort,
+        _slave: serialport::TTYPort,
+        path: String,
+    },
+}
+
+/// A sensor board streaming sample frames (format in the README), on a
+/// serial device or on a pty we create.
+pub struct BoardSource {
+    port: Port,
+    dec: FrameDecoder,
+    buf: Vec<u8>,
+    stats: SourceStats,
+    seen_corrupt: u64,
+    lost_logged: bool,
+}
+
+fn open_device(path: &str, baud: u32) -> Result<Box<dyn SerialPort>, serialport::Error> {
+    serialport::new(path, baud)
+        .timeout(Duration::from_millis(5))
+        .exclusive(false)
+        .open()
+}
+
+impl BoardSource {
+    /// A board on the serial device `path`.
+    pub fn serial(path: &str, baud: u32) -> Result<BoardSource, SourceError> {
+        let port = open_device(path, baud).map_err(|source| SourceError::Port {
+            path: path.into(),
+            source,
+        })?;
+        Ok(Self::with(Port::Device {
+            path: path.into(),
+            baud,
+            port: Some(port),
+            retry_at: Instant::now(),
+            backoff: BACKOFF_MIN,
+        }))
+    }
+
+    /// A pty for a board to connect to; its path is in [`Source::describe`].
+    pub fn pty() -> Result<BoardSource, SourceError> {
+        let err = |source| SourceError::Port {
+            path: "pty".into(),
+            source,
+        };
+        let (mut master, slave) = serialport::TTYPort::pair().map_err(err)?;
+        master.set_timeout(Duration::from_millis(5)).map_err(err)?;
+        let path = slave.name().unwrap_or_else(|| "?".into());
+        Ok(Self::with(Port::Pty {
+            master,
+            _slave: slave,
+            path,
+        }))
+    }
+
+    fn with(port: Port) -> BoardSource {
+        BoardSource {
+            port,
+            dec: FrameDecoder::new(),
+            buf: vec![0u8; 4096],
+            stats: SourceStats::default(),
+            seen_corrupt: 0,
+            lost_logged: false,
+        }
+    }
+
+    /// Reads what is there into the decoder; handles loss and reopening.
+    fn fill(&mut self, wait: Duration) {
+        let n = match &mut self.port {
+            Port::Pty { master, .. } => {
+                let _ = master.set_timeout(wait.max(Duration::from_millis(1)));
+                match master.read(&mut self.buf) {
+                    Ok(n) => n,
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                        ) =>
+                    {
+                        0
+                    }
+                    Err(e) => {
+                        if !self.lost_logged {
+                            tracing::warn!("pty source: {e}; waiting for a board");
+                            self.lost_logged = true;
+                        }
+                        std::thread::sleep(wait.min(Duration::from_millis(20)));
+                        0
+                    }
+                }
+            }
+            Port::Device {
+                path,
+                baud,
+                port,
+                retry_at,
+                backoff,
+            } => {
+                if port.is_none() && Instant::now() >= *retry_at {
+                    match open_device(path, *baud) {
+                        Ok(p) => {
+                            tracing::info!("serial source {path}: reopened");
+                            *port = Some(p);
+                            *backoff = BACKOFF_MIN;
+                            self.stats.reconnects += 1;
+                            self.lost_logged = false;
+                        }
+                        Err(e) => {
+                            tracing::debug!("serial source {path}: reopen failed: {e}");
+                            *retry_at = Instant::now() + *backoff;
+                            *backoff = (*backoff * 2).min(BACKOFF_MAX);
+                        }
+                    }
+                }
+                match port {
+                    None => {
+                        std::thread::sleep(wait.min(Duration::from_millis(20)));
+                        0
+                    }
+                    Some(p) => {
+                        let _ = p.set_timeout(wait.max(Duration::from_millis(1)));
+                        match p.read(&mut self.buf) {
+                            Ok(0) => 0,
+                            Ok(n) => n,
+                            Err(e)
+                                if matches!(
+                                    e.kind(),
+                                    std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                                ) =>
+                            {
+                                0
+                            }
+                            Err(e) => {
+                                if !self.lost_logged {
+                                    tracing::warn!("serial source {path}: lost ({e}); retrying");
+                                    self.lost_logged = true;
+                                }
+                                *port = None;
+                                *retry_at = Instant::now() + *backoff;
+                                0
+                            }
+                        }
+                    }
+                }
+            }
+        };
+        if n > 0 {
+            self.dec.push(&self.buf[..n]);
+        }
+    }
+}
+
+impl Source for BoardSource {
+    fn poll(&mut self, wait: Duration) -> SourceEvent {
+        if let Some(f) = self.dec.poll() {
+            return self.deliver(f);
+        }
+        self.fill(wait);
+        match self.dec.poll() {
+            Some(f) => self.deliver(f),
+            None => self.corrupt_or_idle(),
+        }
+    }
+    fn is_live(&self) -> bool {
+        true
+    }
+    fn describe(&self) -> String {
+        match &self.port {
+            Port::Pty { path, .. } => format!("pty {path}"),
+            Port::Device { path, baud, .. } => format!("serial:{path}:{baud}"),
+        }
+    }
+    fn stats(&self) -> SourceStats {
+        let d = self.dec.stats();
+        SourceStats {
+            bad: d.corrupt,
+            missing: d.missing_frames,
+            ..self.stats
+        }
+    }
+}
+
+impl BoardSource {
+    fn deliver(&mut self, f: totflow_hil::frame::Frame) -> SourceEvent {
+        self.stats.samples += 1;
+        SourceEvent::Sample(to_core(&f.sample()))
+    }
+    fn corrupt_or_idle(&mut self) -> SourceEvent {
+        let c = self.dec.stats().corrupt;
+        if c > self.seen_corrupt {
+            let n = c - self.seen_corrupt;
+            self.seen_corrupt = c;
+            return SourceEvent::Bad(format!("{n} corrupt sample frame(s) skipped"));
+        }
+        SourceEvent::Idle
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn addresses_parse_and_print() {
+        for s in [
+            "sim:paper-steps",
+            "replay:a.csv",
+            "serial:/dev/ttyUSB0:921600",
+            "pty",
+        ] {
+            assert_eq!(s.parse::<SourceSpec>().unwrap().to_string(), s);
+        }
+        assert_eq!(
+            "sim".parse::<SourceSpec>().unwrap().to_string(),
+            "sim:paper-flight"
+        );
+        for bad in [
+            "",
+            "sim:",
+            "serial:/dev/x",
+            "serial:/dev/x:fast",
+            "udp:1",
+            "replay:",
+        ] {
+            let e = bad.parse::<SourceSpec>().unwrap_err().to_string();
+            assert!(e.contains(bad) && e.contains("expected"), "{e}");
+        }
+        assert!(
+            open(
+                &SourceSpec::Sim {
+                    scenario: "nope".into()
+                },
+                false
+            )
+            .is_err()
+        );
+        assert!(
+            open(
+                &SourceSpec::Replay {
+                    path: "/nonexistent.csv".into()
+                },
+                false
+            )
+            .is_err()
+        );
+    }
+
+    #[test]
+    fn sim_source_streams_samples_in_order() {
+        let mut s = open(&"sim:reverse".parse().unwrap(), false).unwrap();
+        let mut last = None;
+        for _ in 0..1000 {
+            match s.poll(Duration::ZERO) {
+                SourceEvent::Sample(x) => {
+                    assert!(last.is_none_or(|l: TimeUs| x.t > l));
+                    last = Some(x.t);
+                }
+                e => panic!("{e:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn a_board_on_our_pty_is_read_and_survives_a_reconnect() {
+        use std::io::Write;
+        use totflow_hil::frame::Frame;
+        let mut src = BoardSource::pty().unwrap();
+        let path = src.describe().trim_start_matches("pty ").to_string();
+        let frame = |seq: u32| {
+            Frame {
+                seq,
+                t_us: 1_000_000 + seq as u64 * 1000,
+                codes: [512; 12],
+                flags: 0,
+            }
+            .encode()
+        };
+        let mut got = 0;
+        for round in 0..2u32 {
+            let mut board = serialport::new(&path, 921_600)
+                .exclusive(false)
+                .open()
+                .unwrap();
+            for i in 0..20 {
+                let seq = round * 100 + i;
+                let mut bytes = frame(seq).to_vec();
+                if i == 10 {
+                    bytes[20] ^= 0xFF; // one corrupt frame
+                }
+                board.write_all(&bytes).unwrap();
+            }
+            board.write_all(b"garbage").unwrap();
+            drop(board);
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_millis(500) {
+                if let SourceEvent::Sample(_) = src.poll(Duration::from_millis(5)) {
+                    got += 1;
+                }
+            }
+        }
+        assert_eq!(got, 38);
+        assert!(src.stats().bad >= 2, "{:?}", src.stats());
+    }
+}

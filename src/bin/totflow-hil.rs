@@ -1,0 +1,4 @@
+//! The `totflow-hil` harness binary.
+fn main() -> std::process::ExitCode {
+    totflow_hil::cli::main()
+}

@@ -1,0 +1,4 @@
+//! The `totflow` bridge binary.
+fn main() {
+    totflow_bridge::cli::main();
+}
