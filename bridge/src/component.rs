@@ -779,6 +779,73 @@ mod tests {
     }
 
     #[test]
+    fn a_downward_rangefinder_fills_distances_for_a_second() {
+        use mavlink::dialects::common::DISTANCE_SENSOR_DATA;
+        let mut c = Component::new(cfg(0.0));
+        let ap = MavHeader {
+            system_id: 1,
+            component_id: 1,
+            sequence: 0,
+        };
+        let d = |cm: u16, orientation| {
+            MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+                min_distance: 10,
+                max_distance: 400,
+                current_distance: cm,
+                orientation,
+                ..Default::default()
+            })
+        };
+        // Facing forward, or out of range: not ours to use.
+        c.handle_message(
+            TimeUs(0),
+            0,
+            &ap,
+            &d(40, MavSensorOrientation::MAV_SENSOR_ROTATION_NONE),
+        );
+        c.handle_message(
+            TimeUs(0),
+            0,
+            &ap,
+            &d(5, MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270),
+        );
+        c.handle_message(
+            TimeUs(0),
+            0,
+            &ap,
+            &d(40, MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270),
+        );
+        c.start(TimeUs(0));
+        let mut at = |t: i64| {
+            c.handle_timeout(TimeUs(t), &est(-57.29578));
+            std::iter::from_fn(|| c.poll_output()).collect::<Vec<_>>()
+        };
+        at(0);
+        let out = at(10_000);
+        for o in &out {
+            match &o.msg {
+                MavMessage::OPTICAL_FLOW(f) => {
+                    assert!((f.ground_distance - 0.4).abs() < 1e-6);
+                    // 1 rad/s about Y at 0.4 m, no body rates known: 0.4 m/s forward.
+                    assert!((f.flow_comp_m_y - 0.4).abs() < 1e-5 && f.flow_comp_m_x == 0.0);
+                }
+                MavMessage::OPTICAL_FLOW_RAD(r) => {
+                    assert!((r.distance - 0.4).abs() < 1e-6 && r.time_delta_distance_us == 10_000);
+                }
+                _ => {}
+            }
+        }
+        assert_eq!(out.len(), 2);
+        // Stale after 1 s.
+        let out = at(1_200_000);
+        assert!(out.iter().all(|o| match &o.msg {
+            MavMessage::OPTICAL_FLOW(f) => f.ground_distance < 0.0,
+            MavMessage::OPTICAL_FLOW_RAD(r) => r.distance < 0.0,
+            _ => true,
+        }));
+    }
+
+    #[test]
     fn invalid_estimates_send_quality_zero() {
         let mut c = Component::new(cfg(0.0));
         let bad = Estimate::default();

@@ -25,6 +25,66 @@ use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
 use crate::source::{self, Source, SourceEvent, SourceStats};
 
+/// A latency histogram with 1 µs bins up to 100 ms (exact percentiles, no allocation per value).
+#[derive(Clone, Debug)]
+pub struct Hist {
+    bins: Vec<u32>,
+    n: u64,
+}
+
+impl Default for Hist {
+    fn default() -> Self {
+        Hist {
+            bins: vec![0; 100_001],
+            n: 0,
+        }
+    }
+}
+
+impl Hist {
+    /// Adds one value in µs (clamped to 0…100 ms).
+    pub fn add(&mut self, us: i64) {
+        let i = us.clamp(0, 100_000) as usize;
+        self.bins[i] = self.bins[i].saturating_add(1);
+        self.n += 1;
+    }
+    /// The `q` quantile in µs (`None` when empty).
+    pub fn quantile(&self, q: f64) -> Option<u32> {
+        if self.n == 0 {
+            return None;
+        }
+        let target = ((self.n as f64) * q).ceil().max(1.0) as u64;
+        let mut acc = 0u64;
+        for (i, &c) in self.bins.iter().enumerate() {
+            acc += c as u64;
+            if acc >= target {
+                return Some(i as u32);
+            }
+        }
+        Some(100_000)
+    }
+    fn show(&self) -> String {
+        match (self.quantile(0.5), self.quantile(0.99), self.quantile(1.0)) {
+            (Some(a), Some(b), Some(c)) => {
+                format!("p50 {a} µs, p99 {b} µs, max {c} µs ({} values)", self.n)
+            }
+            _ => "no data".into(),
+        }
+    }
+}
+
+/// Wall-clock timing of a paced or live run.
+#[derive(Clone, Debug, Default)]
+pub struct Timing {
+    /// From taking a sample in to its measurements being in the fusion.
+    pub processing: Hist,
+    /// From a message's due time to its hand-over to every output.
+    pub lateness: Hist,
+    /// Age of the newest sample when a flow message is handed to the outputs
+    /// (sample to wire: waiting for the message slot + processing + lateness).
+    pub sample_to_wire: Hist,
+}
+
 /// What a run did, for the summary and the tests.
 #[derive(Clone, Debug, Default)]
 pub struct Summary {
@@ -44,15 +104,24 @@ pub struct Summary {
     pub source: SourceStats,
     /// Duration in the schedule's time base, s.
     pub duration_s: f64,
+    /// Wall-clock timing (paced and live runs only).
+    pub timing: Option<Timing>,
+    /// Schedule times of the first and last OPTICAL_FLOW (or _RAD when flow is off).
+    pub flow_span: Option<(TimeUs, TimeUs)>,
 }
 
 impl Summary {
     /// Achieved OPTICAL_FLOW rate over the run, Hz.
     pub fn flow_rate_hz(&self) -> f64 {
-        if self.duration_s > 0.0 {
-            self.component.flow_sent as f64 / self.duration_s
-        } else {
-            0.0
+        // n messages span n − 1 periods between the first and the last.
+        let n = self
+            .component
+            .flow_sent
+            .max(self.component.flow_rad_sent)
+            .saturating_sub(1) as f64;
+        match self.flow_span {
+            Some((a, b)) if b > a => n / ((b - a) as f64 * 1e-6),
+            _ => 0.0,
         }
     }
 }
@@ -79,6 +148,15 @@ impl std::fmt::Display for Summary {
             "  commands answered   {} ({} unsupported), inbound ignored {}",
             c.commands, c.unsupported, c.ignored
         )?;
+        if let Some(t) = &self.timing {
+            writeln!(f, "  timing: sample processing   {}", t.processing.show())?;
+            writeln!(f, "  timing: message lateness    {}", t.lateness.show())?;
+            writeln!(
+                f,
+                "  timing: sample to wire      {}",
+                t.sample_to_wire.show()
+            )?;
+        }
         for (name, s) in &self.links {
             writeln!(
                 f,
@@ -117,6 +195,11 @@ struct Pump {
     last_est: Estimate,
     sum: Summary,
     status: Option<Status>,
+    timing: Timing,
+    /// Wall instant of the newest sample taken in.
+    last_sample_wall: Option<Instant>,
+    /// Maps schedule time to wall time (paced and live), for lateness.
+    sched_wall: Option<(TimeUs, Instant, f64)>,
 }
 
 struct Status {
@@ -141,6 +224,7 @@ impl Pump {
     }
 
     fn process(&mut self, s: &Sample) -> anyhow::Result<()> {
+        let t_in = Instant::now();
         self.sum.samples += 1;
         self.est.handle_sample(s);
         let host = self.live.then(|| TimeUs(self.host_us()));
@@ -166,6 +250,12 @@ impl Pump {
             }
             self.fusion.push(&fm);
         }
+        if self.speed != Speed::Max {
+            self.timing
+                .processing
+                .add(t_in.elapsed().as_micros() as i64);
+            self.last_sample_wall = Some(t_in);
+        }
         Ok(())
     }
 
@@ -180,6 +270,15 @@ impl Pump {
             self.comp.handle_timeout(due, &e);
             let after = self.comp.stats();
             self.last_est = e;
+            let sent_flow = if after.flow_sent + before.flow_sent > 0 {
+                after.flow_sent > before.flow_sent
+            } else {
+                after.flow_rad_sent > before.flow_rad_sent
+            };
+            if sent_flow {
+                let first = self.sum.flow_span.map_or(due, |s| s.0);
+                self.sum.flow_span = Some((first, due));
+            }
             if (after.flow_sent > before.flow_sent || after.flow_rad_sent > before.flow_rad_sent)
                 && let Some(w) = &mut self.logs.fused
             {
@@ -196,6 +295,21 @@ impl Pump {
                 )?;
             }
             self.flush_outputs(due);
+            if let Some((t_ref, w_ref, factor)) = self.sched_wall {
+                let wall_due = w_ref
+                    + Duration::from_secs_f64(((due - t_ref) as f64 * 1e-6 / factor).max(0.0));
+                let now = Instant::now();
+                self.timing
+                    .lateness
+                    .add(now.saturating_duration_since(wall_due).as_micros() as i64);
+                if after.flow_sent > before.flow_sent
+                    && let Some(ls) = self.last_sample_wall
+                {
+                    self.timing
+                        .sample_to_wire
+                        .add(now.saturating_duration_since(ls).as_micros() as i64);
+                }
+            }
         }
         Ok(())
     }
@@ -315,6 +429,9 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             flow_at_last: 0,
             last: Instant::now(),
         }),
+        timing: Timing::default(),
+        last_sample_wall: None,
+        sched_wall: None,
     };
     let mut t0: Option<TimeUs> = None;
     let mut now = TimeUs(0);
@@ -409,6 +526,15 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         if !started && t0.is_some() {
             p.comp.start(now);
             started = true;
+            if !max {
+                // Schedule time `now` is this wall instant (live: host clock; paced: the mapping).
+                let (t_ref, w_ref) = if live {
+                    (TimeUs(0), p.start)
+                } else {
+                    (t0.unwrap_or(now), wall0)
+                };
+                p.sched_wall = Some((t_ref, w_ref, if live { 1.0 } else { factor }));
+            }
         }
         p.emit_due(now)?;
         p.inbound(now);
@@ -462,5 +588,6 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();
     sum.source = src.stats();
     sum.duration_s = (now - t0.unwrap_or(now)) as f64 * 1e-6;
+    sum.timing = (cfg.speed != Speed::Max).then(|| p.timing.clone());
     Ok(sum)
 }
