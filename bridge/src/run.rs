@@ -378,6 +378,27 @@ impl Pump {
     }
 }
 
+/// Takes in what a live source has (bounded, so a flood cannot starve the
+/// schedule), waiting at most `wait` for the first read. True at its end.
+fn drain_live(p: &mut Pump, src: &mut dyn Source, wait: Duration) -> anyhow::Result<bool> {
+    let mut w = wait;
+    for _ in 0..1000 {
+        let ev = src.poll(w);
+        w = Duration::ZERO;
+        match ev {
+            SourceEvent::Sample(s) => p.process(&s)?,
+            SourceEvent::Bad(why) => {
+                p.sum.bad_input += 1;
+                tracing::debug!("{why}");
+            }
+            SourceEvent::Idle => break,
+            SourceEvent::End => return Ok(true),
+            SourceEvent::Fatal(why) => anyhow::bail!("{why}"),
+        }
+    }
+    Ok(false)
+}
+
 /// Runs the bridge until the source ends, `--duration` passes or `stop` is set.
 pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut src: Box<dyn Source> = source::open(&cfg.source, cfg.strict)?;
@@ -456,21 +477,13 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         // 1. Take in samples.
         let max = cfg.speed == Speed::Max;
         if live {
-            let wait = p
-                .comp
-                .next_due()
-                .map(|d| Duration::from_micros((d.0 - p.host_us()).clamp(0, 5_000) as u64))
-                .unwrap_or(Duration::from_millis(5));
-            match src.poll(wait) {
-                SourceEvent::Sample(s) => p.process(&s)?,
-                SourceEvent::Bad(why) => {
-                    p.sum.bad_input += 1;
-                    tracing::debug!("{why}");
-                }
-                SourceEvent::Idle => {}
-                SourceEvent::End => ended = true,
-                SourceEvent::Fatal(why) => anyhow::bail!("{why}"),
-            }
+            // Block on the port until data comes or the next message is due
+            // (the port's timeout is millisecond-grained: messages may leave up
+            // to ~1 ms late; the rate does not drift, as due times are fixed),
+            // then take in everything that has arrived.
+            let until = p.comp.next_due().map_or(5_000, |d| d.0 - p.host_us());
+            let wait = Duration::from_micros(until.clamp(0, 5_000) as u64);
+            ended |= drain_live(&mut p, src.as_mut(), wait)?;
             now = TimeUs(p.host_us().max(now.0));
         } else {
             // Files and the simulator: samples are released at their due time

@@ -311,6 +311,16 @@ pub struct BoardSource {
     lost_logged: bool,
 }
 
+/// The port timeout for a wait: zero stays zero (a non-blocking read of what
+/// is there), anything else is at least the port's 1 ms grain.
+fn port_timeout(wait: Duration) -> Duration {
+    if wait.is_zero() {
+        wait
+    } else {
+        wait.max(Duration::from_millis(1))
+    }
+}
+
 fn open_device(path: &str, baud: u32) -> Result<Box<dyn SerialPort>, serialport::Error> {
     serialport::new(path, baud)
         .timeout(Duration::from_millis(5))
@@ -365,7 +375,7 @@ impl BoardSource {
     fn fill(&mut self, wait: Duration) {
         let n = match &mut self.port {
             Port::Pty { master, .. } => {
-                let _ = master.set_timeout(wait.max(Duration::from_millis(1)));
+                let _ = master.set_timeout(port_timeout(wait));
                 match master.read(&mut self.buf) {
                     Ok(n) => n,
                     Err(e)
@@ -415,7 +425,7 @@ impl BoardSource {
                         0
                     }
                     Some(p) => {
-                        let _ = p.set_timeout(wait.max(Duration::from_millis(1)));
+                        let _ = p.set_timeout(port_timeout(wait));
                         match p.read(&mut self.buf) {
                             Ok(0) => 0,
                             Ok(n) => n,
