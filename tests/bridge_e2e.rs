@@ -671,3 +671,67 @@ fn serial_source_reads_a_virtual_board() {
     assert!(good.len() > 200, "{}", good.len());
     assert!((median(good) + 150f64.to_radians()).abs() < 0.1);
 }
+
+/// Malformed replay rows: counted and skipped by default (the stream goes on),
+/// the first one stops a `--strict` run with file, line and reason.
+#[test]
+fn replay_with_bad_rows_skips_them_or_stops_when_strict() {
+    let replay = tmp("glitchy.csv");
+    run_ok(
+        hil()
+            .args([
+                "sim",
+                "--scenario",
+                "reverse",
+                "--duration",
+                "4",
+                "--glitch-rate",
+                "0.002",
+                "--out",
+            ])
+            .arg(&replay),
+    );
+    let raw = tmp("glitchy.bin");
+    let stdout = run_ok(
+        totflow()
+            .args([
+                "--source",
+                &format!("replay:{}", replay.display()),
+                "--speed",
+                "max",
+                "--out",
+            ])
+            .arg(format!("file:{}", raw.display())),
+    );
+    let bad: u64 = stdout
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("bad input skipped"))
+        .and_then(|v| v.trim().parse().ok())
+        .expect("summary line");
+    assert!(bad > 0, "{stdout}");
+    let (frames, undecodable) = decode_v2(&std::fs::read(&raw).unwrap());
+    assert_eq!(undecodable, 0);
+    let n_flow = frames
+        .iter()
+        .filter(|(_, _, m)| matches!(m, MavMessage::OPTICAL_FLOW(_)))
+        .count();
+    assert!((395..=402).contains(&n_flow), "{n_flow}");
+    let out = totflow()
+        .args([
+            "--source",
+            &format!("replay:{}", replay.display()),
+            "--speed",
+            "max",
+            "--strict",
+            "--out",
+        ])
+        .arg(format!("file:{}", tmp("strict.bin").display()))
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("glitchy.csv:") && err.contains("error"),
+        "{err}"
+    );
+}
