@@ -23,7 +23,7 @@ pub fn main() {
         .with_ansi(std::io::stderr().is_terminal())
         .init();
     if let Err(e) = run(&args) {
-        eprintln!("totflow: error: {e:#}");
+        eprintln!("totflow: error: {}", chain(&e));
         std::process::exit(1);
     }
 }
@@ -36,4 +36,18 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let summary = crate::run::run(&cfg, stop)?;
     print!("{summary}");
     Ok(())
+}
+
+/// The error and its causes, leaving out a cause whose text the message
+/// before it already contains (many errors embed their source).
+fn chain(e: &anyhow::Error) -> String {
+    let mut out = e.to_string();
+    for cause in e.chain().skip(1) {
+        let c = cause.to_string();
+        if !out.contains(&c) {
+            out.push_str(": ");
+            out.push_str(&c);
+        }
+    }
+    out
 }
