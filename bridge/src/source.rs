@@ -7,7 +7,6 @@
 //! going away: they log it, retry with backoff and resume when it is back.
 
 use std::fmt;
-use std::io::Read;
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
@@ -311,6 +310,23 @@ pub struct BoardSource {
     lost_logged: bool,
 }
 
+/// Reads what a port has within `wait`; "nothing yet" is `Ok(0)`, anything
+/// else (a hang-up, the device gone) is an error.
+fn read_port(p: &mut dyn SerialPort, buf: &mut [u8], wait: Duration) -> std::io::Result<usize> {
+    let _ = p.set_timeout(port_timeout(wait));
+    match p.read(buf) {
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+            ) =>
+        {
+            Ok(0)
+        }
+        r => r,
+    }
+}
+
 /// The port timeout for a wait: zero stays zero (a non-blocking read of what
 /// is there), anything else is at least the port's 1 ms grain.
 fn port_timeout(wait: Duration) -> Duration {
@@ -374,28 +390,17 @@ impl BoardSource {
     /// Reads what is there into the decoder; handles loss and reopening.
     fn fill(&mut self, wait: Duration) {
         let n = match &mut self.port {
-            Port::Pty { master, .. } => {
-                let _ = master.set_timeout(port_timeout(wait));
-                match master.read(&mut self.buf) {
-                    Ok(n) => n,
-                    Err(e)
-                        if matches!(
-                            e.kind(),
-                            std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
-                        ) =>
-                    {
-                        0
+            Port::Pty { master, .. } => match read_port(master, &mut self.buf, wait) {
+                Ok(n) => n,
+                Err(e) => {
+                    if !self.lost_logged {
+                        tracing::warn!("pty source: {e}; waiting for a board");
+                        self.lost_logged = true;
                     }
-                    Err(e) => {
-                        if !self.lost_logged {
-                            tracing::warn!("pty source: {e}; waiting for a board");
-                            self.lost_logged = true;
-                        }
-                        std::thread::sleep(wait.min(Duration::from_millis(20)));
-                        0
-                    }
+                    std::thread::sleep(wait.min(Duration::from_millis(20)));
+                    0
                 }
-            }
+            },
             Port::Device {
                 path,
                 baud,
@@ -424,30 +429,18 @@ impl BoardSource {
                         std::thread::sleep(wait.min(Duration::from_millis(20)));
                         0
                     }
-                    Some(p) => {
-                        let _ = p.set_timeout(port_timeout(wait));
-                        match p.read(&mut self.buf) {
-                            Ok(0) => 0,
-                            Ok(n) => n,
-                            Err(e)
-                                if matches!(
-                                    e.kind(),
-                                    std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
-                                ) =>
-                            {
-                                0
+                    Some(p) => match read_port(p.as_mut(), &mut self.buf, wait) {
+                        Ok(n) => n,
+                        Err(e) => {
+                            if !self.lost_logged {
+                                tracing::warn!("serial source {path}: lost ({e}); retrying");
+                                self.lost_logged = true;
                             }
-                            Err(e) => {
-                                if !self.lost_logged {
-                                    tracing::warn!("serial source {path}: lost ({e}); retrying");
-                                    self.lost_logged = true;
-                                }
-                                *port = None;
-                                *retry_at = Instant::now() + *backoff;
-                                0
-                            }
+                            *port = None;
+                            *retry_at = Instant::now() + *backoff;
+                            0
                         }
-                    }
+                    },
                 }
             }
         };
