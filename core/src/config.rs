@@ -87,6 +87,13 @@ pub struct XcorrConfig {
     /// Lowest cross-correlation rate the automatic hybrid decimation may go
     /// to, Hz. [P] §6 suggests 250 Hz.
     pub hybrid_min_rate_hz: f64,
+    /// Noise gate: no output when the band-passed standard deviation of
+    /// either pixel over the window is below this fraction of full scale. [D]
+    /// 0.004 ≈ 3 × the band-passed noise of a 10-bit pixel with ≈ 9 effective
+    /// bits (≈ 1.5e-3 FS): without it, two windows of pure noise have only a
+    /// handful of independent samples after the 3–30 Hz band-pass, and among
+    /// 478 delays some reach ρ > 0.99 — invented flow when nothing moves.
+    pub min_std: f64,
 }
 
 impl Default for XcorrConfig {
@@ -99,6 +106,7 @@ impl Default for XcorrConfig {
             rho_min: 0.99,
             decimation: None,
             hybrid_min_rate_hz: 250.0,
+            min_std: 0.004,
         }
     }
 }
@@ -328,6 +336,12 @@ impl EstimatorConfig {
             "xcorr.rho_min",
             x.rho_min,
             "0 < ρ_min < 1",
+        )?;
+        check(
+            x.min_std >= 0.0 && x.min_std < 0.5,
+            "xcorr.min_std",
+            x.min_std,
+            "0 ≤ min_std < 0.5 (fraction of full scale)",
         )?;
         if let Some(d) = x.decimation {
             check(

@@ -330,6 +330,7 @@ impl Estimator {
                 fx,
             )
             .is_ok();
+        self.grid.set_min_std(x.min_std);
         if !ok {
             self.coeffs = None;
         }

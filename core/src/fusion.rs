@@ -55,6 +55,8 @@ pub struct FusionConfig {
     pub cv_ref: f64,
     /// Most measurements kept. [D] 8192 (0.8 s of 10 LMSs at 1 kHz).
     pub capacity: usize,
+    /// Distinct LMSs the inliers must come from for a new estimate. [D] 2.
+    pub min_lms: usize,
 }
 
 impl Default for FusionConfig {
@@ -70,6 +72,7 @@ impl Default for FusionConfig {
             n_half: 2.0,
             cv_ref: 0.1,
             capacity: 8192,
+            min_lms: 2,
         }
     }
 }
@@ -143,6 +146,7 @@ struct Entry {
     t: TimeUs,
     of: f64,
     w: f64,
+    lms: u8,
 }
 
 /// The fusion (see the module docs).
@@ -216,7 +220,12 @@ impl Fusion {
             self.buf.pop_front();
             self.dropped += 1;
         }
-        self.buf.push_back(Entry { t: m.t, of, w });
+        self.buf.push_back(Entry {
+            t: m.t,
+            of,
+            w,
+            lms: m.lms,
+        });
     }
 
     /// Forgets every measurement and the held estimate.
@@ -244,15 +253,18 @@ impl Fusion {
         let w_all: f64 = self.scratch.iter().map(|e| e.1).sum();
         let (m, s) = self.center_scale();
         let k = self.cfg.reject_k * s;
-        let (mut sw, mut swx, mut n_used) = (0.0, 0.0, 0u32);
-        for &(x, w) in &self.scratch {
-            if libm::fabs(x - m) <= k {
-                sw += w;
-                swx += w * x;
+        let (mut sw, mut swx, mut n_used, mut lms_seen) = (0.0, 0.0, 0u32, 0u64);
+        for e in self.buf.iter().filter(|e| e.t <= now) {
+            if libm::fabs(e.of - m) <= k {
+                sw += e.w;
+                swx += e.w * e.of;
                 n_used += 1;
+                lms_seen |= 1u64 << (e.lms % 64);
             }
         }
-        if n_used == 0 {
+        // One LMS alone is no consensus: a spurious match of one pixel pair
+        // must not become the estimate (the held one ages instead).
+        if n_used == 0 || (lms_seen.count_ones() as usize) < self.cfg.min_lms {
             return self.aged(now);
         }
         let of = swx / sw;
@@ -326,7 +338,8 @@ mod tests {
     fn meas(t: i64, of: f64, method: MethodKind) -> Measurement {
         Measurement {
             t: TimeUs(t),
-            lms: 0,
+            // Spread the measurements over the 10 LMSs.
+            lms: ((t / 1000 + t) % 10) as u8,
             method,
             of_dps: of as f32,
             score: 1.0,
@@ -365,9 +378,12 @@ mod tests {
     #[test]
     fn few_or_disagreeing_measurements_lower_quality() {
         let x = MethodKind::Xcorr;
+        // One LMS alone is no consensus: no estimate.
         let one = fuse(&[(100.0, x)]);
+        assert!(!one.valid && one.quality == 0, "{one:?}");
+        let two = fuse(&[(100.0, x); 2]);
         let many = fuse(&[(100.0, x); 20]);
-        assert!(one.quality < many.quality && one.quality >= 1);
+        assert!(two.quality < many.quality && two.quality >= 1);
         let spread: Vec<_> = (0..20).map(|i| (70.0 + 3.0 * i as f64, x)).collect();
         let spread = fuse(&spread);
         assert!(spread.quality < many.quality / 2, "{spread:?} vs {many:?}");

@@ -60,6 +60,9 @@ pub struct Grid {
     pub max_lag: usize,
     /// History depth the correlators need: N + max_lag + 1.
     pub history: usize,
+    /// Smallest window variance (N·Σ(x − x̄)², quantised units) treated as a
+    /// signal; below it ρ is not computed (see [`Grid::set_min_std`]).
+    pub min_var: f64,
 }
 
 /// Why a grid cannot be built.
@@ -92,6 +95,7 @@ impl Grid {
             per_sign: 0,
             max_lag: 0,
             history: 0,
+            min_var: MIN_VAR,
         };
         g.rebuild(
             delta_phi_deg,
@@ -149,6 +153,13 @@ impl Grid {
         self.max_lag = max_lag;
         self.history = n + max_lag + 1;
         Ok(())
+    }
+
+    /// Sets the noise gate: windows whose standard deviation is below
+    /// `min_std` (fraction of full scale) on either signal give no output.
+    pub fn set_min_std(&mut self, min_std: f64) {
+        let s = min_std * QUANT_SCALE * self.n as f64;
+        self.min_var = (s * s).max(MIN_VAR);
     }
 
     /// Number of grid points (both signs).
@@ -360,7 +371,7 @@ impl DirectXcorr {
         }
         // Same scale as the running sums' N·Σu² − (Σu)² = N·Σ(u − ū)².
         let nf = n as f64;
-        if suu * nf < MIN_VAR || svv * nf < MIN_VAR {
+        if suu * nf < grid.min_var || svv * nf < grid.min_var {
             return None;
         }
         Some(suv / libm::sqrt(suu * svv))
@@ -590,7 +601,7 @@ impl RunningXcorr {
         {
             let d = &mut self.dirs[di];
             let varu = nf * u.s2 - u.s1 * u.s1;
-            if varu < MIN_VAR {
+            if varu < grid.min_var {
                 continue;
             }
             any = true;
@@ -626,7 +637,7 @@ impl RunningXcorr {
                 for (j, &f) in d.f[j0..j1].iter().enumerate() {
                     let cov = k0 + f * dk;
                     let varv = v0 + f * (b + f * c);
-                    if (cov > 0.0) & (cov * cov > tv * varv) & (varv >= MIN_VAR) {
+                    if (cov > 0.0) & (cov * cov > tv * varv) & (varv >= grid.min_var) {
                         let rho = cov / libm::sqrt(varu * varv);
                         if best.is_none_or(|(_, b)| rho > b) {
                             best = Some((d.g0 + j0 + j, rho));
