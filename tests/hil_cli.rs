@@ -142,11 +142,15 @@ fn bad_arguments_fail_cleanly() {
         .unwrap();
     assert_eq!(out.status.code(), Some(1));
     assert!(String::from_utf8_lossy(&out.stderr).contains("/nonexistent/dir/z.csv"));
-    for cmd in ["check", "report"] {
-        let out = bin().args([cmd, "--scenario", "all"]).output().unwrap();
-        assert_eq!(out.status.code(), Some(2));
-        assert!(String::from_utf8_lossy(&out.stderr).contains("not implemented yet (issue 5)"));
-    }
+    // `report` needs --out; an unwritable one is an error naming it.
+    let out = bin().args(["report"]).output().unwrap();
+    assert_eq!(out.status.code(), Some(2));
+    let out = bin()
+        .args(["report", "--out", "/proc/no/such/dir"])
+        .output()
+        .unwrap();
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("/proc/no/such/dir"));
 }
 
 #[test]

@@ -198,6 +198,8 @@ struct Pump {
     timing: Timing,
     /// Wall instant of the newest sample taken in.
     last_sample_wall: Option<Instant>,
+    /// The newest sample's instant when the previous flow message left.
+    last_flow_sample: Option<Instant>,
     /// Maps schedule time to wall time (paced and live), for lateness.
     sched_wall: Option<(TimeUs, Instant, f64)>,
 }
@@ -302,12 +304,17 @@ impl Pump {
                 self.timing
                     .lateness
                     .add(now.saturating_duration_since(wall_due).as_micros() as i64);
+                // Only messages that carry a sample newer than the previous
+                // message's (not those sent while a board is away).
                 if after.flow_sent > before.flow_sent
                     && let Some(ls) = self.last_sample_wall
                 {
-                    self.timing
-                        .sample_to_wire
-                        .add(now.saturating_duration_since(ls).as_micros() as i64);
+                    if self.last_flow_sample != Some(ls) {
+                        self.timing
+                            .sample_to_wire
+                            .add(now.saturating_duration_since(ls).as_micros() as i64);
+                    }
+                    self.last_flow_sample = Some(ls);
                 }
             }
         }
@@ -452,6 +459,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         }),
         timing: Timing::default(),
         last_sample_wall: None,
+        last_flow_sample: None,
         sched_wall: None,
     };
     let mut t0: Option<TimeUs> = None;

@@ -11,6 +11,7 @@ use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
 use crate::board::{self, Board, BoardFaults, Link};
+use crate::check;
 use crate::replay::{ReplayWriter, TruthWriter};
 use crate::scenario::{SCENARIOS, Scenario, SimOptions};
 use crate::scene::SceneKind;
@@ -35,10 +36,10 @@ enum Command {
     Sim(SimArgs),
     /// Stream a scenario in real time as sensor-board frames on a serial port (a virtual board).
     Board(BoardArgs),
-    /// Run board → bridge → MAVLink → decoder and compare with the truth (issue 5).
-    Check(PendingArgs),
-    /// Write the paper-replica tables and plots (issue 5).
-    Report(PendingArgs),
+    /// Run the chain (board or replay → `totflow` → MAVLink → decoder) and compare with the truth.
+    Check(CheckArgs),
+    /// Replicate the paper's experiments: PNG plots, CSV data and summary.md with the paper's numbers beside ours.
+    Report(ReportArgs),
 }
 
 #[derive(Args)]
@@ -132,10 +133,62 @@ struct BoardArgs {
 }
 
 #[derive(Args)]
-struct PendingArgs {
-    /// Accepted and ignored until issue 5.
-    #[arg(trailing_var_arg = true, allow_hyphen_values = true)]
-    rest: Vec<String>,
+struct CheckArgs {
+    /// Scenario name, a comma-separated list, or `all`.
+    #[arg(long)]
+    scenario: String,
+    /// Time-of-travel method given to `totflow --method`: threshold, xcorr or hybrid.
+    #[arg(long, default_value = "xcorr")]
+    method: String,
+    /// Sampling rate Fe in Hz [default: each scenario's].
+    #[arg(long)]
+    fe: Option<f64>,
+    /// `max`: simulate a replay file and run `totflow --speed max` on it (fast, message times are
+    /// sample times); `realtime`: the virtual board streams into `totflow --source pty` in real
+    /// time and the output pty (and UDP for `reverse`) is decoded on arrival.
+    #[arg(long, default_value = "max")]
+    speed: String,
+    /// Run each scenario for S seconds of simulated time instead of its full length.
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Seed of the simulation.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Write check.csv (one row per scenario and stream) and NAME.csv (t, truth, flow, quality).
+    #[arg(long, value_name = "DIR")]
+    report: Option<PathBuf>,
+}
+
+#[derive(Args)]
+struct ReportArgs {
+    /// Directory for fig5/fig6/flight/errors PNGs, their CSV data and summary.md (created if missing).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
+}
+
+fn report_cmd(a: ReportArgs) -> Result<ExitCode> {
+    let bar = indicatif::ProgressBar::new(1);
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} {msg} [{elapsed}]")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+    );
+    let t0 = Instant::now();
+    let r = crate::report::report(&a.out, |done, total, label| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
+        bar.set_message(label.to_string());
+    });
+    bar.finish_and_clear();
+    let r = r.with_context(|| format!("report into {}", a.out.display()))?;
+    for f in &r.files {
+        println!("{}", f.display());
+    }
+    eprintln!(
+        "report written to {} in {:.1} s",
+        a.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The `totflow-hil` command line (the root package's `totflow-hil` binary calls this).
@@ -173,10 +226,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
         Command::Sim(a) => sim(a),
         Command::Board(a) => board_cmd(a),
-        Command::Check(_) | Command::Report(_) => {
-            eprintln!("totflow-hil: not implemented yet (issue 5)");
-            Ok(ExitCode::from(2))
-        }
+        Command::Check(a) => check_cmd(a),
+        Command::Report(a) => report_cmd(a),
     }
 }
 
@@ -253,6 +304,33 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
         a.out.display()
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn check_cmd(a: CheckArgs) -> Result<ExitCode> {
+    let mode = check::Mode::from_name(&a.speed)
+        .with_context(|| format!("--speed {:?}: use max or realtime", a.speed))?;
+    if let Some(d) = a.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration must be > 0 s");
+    }
+    let opts = check::CheckOptions {
+        scenarios: check::CheckOptions::scenarios_from(&a.scenario)?,
+        method: a.method,
+        fe_hz: a.fe,
+        duration_s: a.duration,
+        seed: a.seed,
+        mode,
+        report_dir: a.report,
+        totflow_bin: check::CheckOptions::default_totflow_bin()?,
+    };
+    let mut out = std::io::stdout().lock();
+    let ok = check::run(&opts, &mut out)?;
+    Ok(if ok {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 fn board_cmd(a: BoardArgs) -> Result<ExitCode> {

@@ -12,11 +12,13 @@
 //! - [`replay`]: replay v1 CSV writer and reader (`spec/files.md`).
 //! - [`frame`]: the sensor board's binary frame, encoder and resynchronising decoder.
 //! - [`board`]: the virtual sensor board that streams a scenario in real time over a serial port.
+//! - [`check`]: `totflow-hil check`, the whole chain against the truth.
 //!
 //! Sign convention (fixed, `retina-and-algorithms.md`): positive OF = the image moves towards +x on the
 //! retina, so p0 sees a contrast before p1.
 
 pub mod board;
+pub mod check;
 pub mod cli;
 pub mod frame;
 pub mod lighting;
@@ -24,6 +26,7 @@ pub mod motion;
 pub mod optics;
 pub mod pixel;
 pub mod replay;
+pub mod report;
 pub mod rng;
 pub mod sample;
 pub mod scenario;
