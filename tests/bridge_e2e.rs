@@ -579,11 +579,19 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
             }
         })
         .collect();
-    let t_off = series
-        .iter()
-        .find(|(t, q)| *t > 2.0 && *q == 0)
-        .expect("quality never fell")
-        .0;
+    // The board's absence: the first run of quality 0 lasting ≥ 0.4 s after 2 s
+    // (short drops of quality at the scenario's own hard moments do not count).
+    let zero_run = |from: f64| {
+        series.iter().find(|(t, q)| {
+            *t > from
+                && *q == 0
+                && series
+                    .iter()
+                    .filter(|(u, _)| *u >= *t && *u < *t + 0.4)
+                    .all(|(_, q)| *q == 0)
+        })
+    };
+    let t_off = zero_run(2.0).expect("quality never fell").0;
     let t_on = series
         .iter()
         .find(|(t, q)| *t > t_off && *q > 0)

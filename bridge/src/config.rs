@@ -68,6 +68,9 @@ pub struct Args {
     /// Stop at the first malformed replay row instead of counting and skipping it
     #[arg(long)]
     pub strict: bool,
+    /// Lowest fused quality sent as valid (0…255, 0 = no gate); below it the message carries quality 0 [default: 20]
+    #[arg(long = "min-quality", value_name = "Q")]
+    pub min_quality: Option<u32>,
     /// TOML file with the same keys as these options (mount_yaw for --mount-yaw; out is a list)
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -90,6 +93,7 @@ pub struct FileConfig {
     measurements: Option<PathBuf>,
     fused: Option<PathBuf>,
     strict: Option<bool>,
+    min_quality: Option<u32>,
 }
 
 /// How fast sample time runs against the wall clock.
@@ -293,6 +297,9 @@ impl RunConfig {
         {
             return Err(invalid(format!("--duration {d}: expected seconds > 0")));
         }
+        let min_quality = args.min_quality.or(file.min_quality).unwrap_or(20);
+        let min_quality = u8::try_from(min_quality)
+            .map_err(|_| invalid(format!("--min-quality {min_quality}: expected 0…255")))?;
         let estimator = EstimatorConfig {
             method,
             ..Default::default()
@@ -302,7 +309,10 @@ impl RunConfig {
             source,
             outputs,
             estimator,
-            fusion: FusionConfig::default(),
+            fusion: FusionConfig {
+                min_quality,
+                ..Default::default()
+            },
             component: ComponentConfig {
                 sysid,
                 compid,
@@ -359,6 +369,7 @@ mod tests {
             (&["--source", "usb"], "--source"),
             (&["--out", "carrier-pigeon:1"], "--out"),
             (&["--mount-yaw", "nan"], "--mount-yaw"),
+            (&["--min-quality", "300"], "--min-quality"),
         ] {
             let e = parse(args).unwrap_err().to_string();
             assert!(e.contains(what), "{args:?}: {e}");

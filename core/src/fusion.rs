@@ -19,7 +19,10 @@
 //!    are few, when they disagree (larger relative spread) and when many are
 //!    rejected. A valid estimate never has quality 0 (PX4 ignores 0).
 //!
-//! With no measurement in the window the last estimate is held and ages: its
+//! A new estimate needs inliers from at least `min_lms` (2) LMSs (else the
+//! window counts as empty) and a quality of at least `min_quality` (20; else
+//! the estimate is invalid and the held one is dropped). With no measurement
+//! in the window the last estimate is held and ages: its
 //! quality falls linearly from its last value to 0 at `max_age_s` after the
 //! newest measurement it used, and after that the estimate is invalid
 //! (quality 0). Time is passed in; nothing here reads a clock.
@@ -57,6 +60,12 @@ pub struct FusionConfig {
     pub capacity: usize,
     /// Distinct LMSs the inliers must come from for a new estimate. [D] 2.
     pub min_lms: usize,
+    /// Lowest quality of a new estimate; below it the estimate is invalid
+    /// and the held one is dropped. [D] 20 (≈ 8 %):
+    /// ArduPilot fuses any quality > 0 and PX4's `EKF2_OF_QMIN` defaults to
+    /// 1, so an estimate the fusion itself rates as nearly worthless must not
+    /// reach them as valid. 0 disables the gate.
+    pub min_quality: u8,
 }
 
 impl Default for FusionConfig {
@@ -73,6 +82,7 @@ impl Default for FusionConfig {
             cv_ref: 0.1,
             capacity: 8192,
             min_lms: 2,
+            min_quality: 20,
         }
     }
 }
@@ -274,6 +284,17 @@ impl Fusion {
         let r = cv / self.cfg.cv_ref;
         let a = (sw / w_all) / (1.0 + r * r);
         let q = libm::round(255.0 * c * a).clamp(1.0, 255.0) as u8;
+        if q < self.cfg.min_quality {
+            // Measurements that disagree this much are evidence against the
+            // held estimate too: drop it rather than let it age on.
+            self.last = None;
+            return Estimate {
+                t: now,
+                n_total,
+                spread_dps: s as f32,
+                ..Default::default()
+            };
+        }
         let est = Estimate {
             t: now,
             of_dps: of as f32,
@@ -392,6 +413,34 @@ mod tests {
             t.quality < many.quality,
             "thresholding is less precise: {t:?}"
         );
+    }
+
+    #[test]
+    fn worthless_estimates_are_invalid_and_drop_the_held_one() {
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        for i in 0..20 {
+            f.push(&meas(i * 1000, 100.0, MethodKind::Xcorr));
+        }
+        assert!(f.estimate(TimeUs(20_000)).valid);
+        // Three LMSs that disagree widely: quality below 20.
+        for (t, v) in [(61_000, 60.0), (62_000, 100.0), (63_000, 140.0)] {
+            f.push(&meas(t, v, MethodKind::Xcorr));
+        }
+        let e = f.estimate(TimeUs(63_000));
+        assert!(!e.valid && e.quality == 0, "{e:?}");
+        // Nothing new: the dropped estimate does not come back by ageing.
+        assert!(!f.estimate(TimeUs(150_000)).valid);
+        // With the gate off the same window gives a (poor) valid estimate.
+        let mut g = Fusion::new(FusionConfig {
+            min_quality: 0,
+            ..Default::default()
+        })
+        .unwrap();
+        for (t, v) in [(61_000, 60.0), (62_000, 100.0), (63_000, 140.0)] {
+            g.push(&meas(t, v, MethodKind::Xcorr));
+        }
+        let e = g.estimate(TimeUs(63_000));
+        assert!(e.valid && e.quality < 20, "{e:?}");
     }
 
     #[test]
