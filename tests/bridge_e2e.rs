@@ -10,8 +10,8 @@ use std::sync::mpsc;
 use std::thread;
 use std::time::{Duration, Instant};
 
+use mavlink::MavHeader;
 use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult};
-use mavlink::{MavHeader, MavlinkVersion};
 
 fn totflow() -> Command {
     Command::new(env!("CARGO_BIN_EXE_totflow"))
@@ -45,35 +45,10 @@ fn peer_script() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/py/udp_peer.py")
 }
 
-/// Splits a byte stream into MAVLink 2 frames and decodes each with the
-/// `mavlink` crate. Returns (byte offset of the frame end, header, message)
-/// and the number of frames that failed to decode.
+/// MAVLink 2 frames of a byte stream, decoded by the `mavlink` crate (the
+/// harness's splitter): (end offset, header, message) and the undecodable count.
 fn decode_v2(bytes: &[u8]) -> (Vec<(usize, MavHeader, MavMessage)>, usize) {
-    let mut out = Vec::new();
-    let mut bad = 0;
-    let mut i = 0;
-    while i < bytes.len() {
-        if bytes[i] != 0xFD || i + 10 > bytes.len() {
-            i += 1;
-            continue;
-        }
-        let len = 12 + bytes[i + 1] as usize + if bytes[i + 2] & 1 != 0 { 13 } else { 0 };
-        if i + len > bytes.len() {
-            break;
-        }
-        let mut rd = mavlink::MavlinkReader::new(&bytes[i..i + len]);
-        match rd.read_message::<MavMessage>(MavlinkVersion::V2) {
-            Ok((h, m)) => {
-                out.push((i + len, h, m));
-                i += len;
-            }
-            Err(_) => {
-                bad += 1;
-                i += 1;
-            }
-        }
-    }
-    (out, bad)
+    totflow_hil::check::split_v2_frames(bytes)
 }
 
 fn run_ok(cmd: &mut Command) -> String {

@@ -572,6 +572,17 @@ struct Decoded {
 /// Splits `bytes` into MAVLink 2 frames and decodes each; returns (end offset, message) and the
 /// number of frames that did not decode.
 fn split_v2(bytes: &[u8]) -> (Vec<(usize, MavMessage)>, usize) {
+    let (frames, bad) = split_v2_frames(bytes);
+    (
+        frames.into_iter().map(|(end, _, m)| (end, m)).collect(),
+        bad,
+    )
+}
+
+/// Splits a byte stream into MAVLink 2 frames (length from the header, signed frames included)
+/// and decodes each exact frame with the `mavlink` crate: (end offset, header, message) and the
+/// number of candidate frames that did not decode. Shared with the end-to-end tests.
+pub fn split_v2_frames(bytes: &[u8]) -> (Vec<(usize, mavlink::MavHeader, MavMessage)>, usize) {
     let mut out = Vec::new();
     let mut bad = 0;
     let mut i = 0;
@@ -586,8 +597,8 @@ fn split_v2(bytes: &[u8]) -> (Vec<(usize, MavMessage)>, usize) {
         }
         let mut rd = mavlink::MavlinkReader::new(&bytes[i..i + len]);
         match rd.read_message::<MavMessage>(MavlinkVersion::V2) {
-            Ok((_, m)) => {
-                out.push((i + len, m));
+            Ok((h, m)) => {
+                out.push((i + len, h, m));
                 i += len;
             }
             Err(_) => {
