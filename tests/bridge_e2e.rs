@@ -11,7 +11,9 @@ use std::thread;
 use std::time::{Duration, Instant};
 
 use mavlink::MavHeader;
-use mavlink::dialects::common::{COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult};
+use mavlink::dialects::common::{
+    COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult, OPTICAL_FLOW_DATA,
+};
 
 fn totflow() -> Command {
     Command::new(env!("CARGO_BIN_EXE_totflow"))
@@ -49,6 +51,20 @@ fn peer_script() -> PathBuf {
 /// harness's splitter): (end offset, header, message) and the undecodable count.
 fn decode_v2(bytes: &[u8]) -> (Vec<(usize, MavHeader, MavMessage)>, usize) {
     totflow_hil::check::split_v2_frames(bytes)
+}
+
+/// The OPTICAL_FLOW messages among decoded frames, in order.
+fn optical_flows(frames: &[(usize, MavHeader, MavMessage)]) -> Vec<OPTICAL_FLOW_DATA> {
+    frames
+        .iter()
+        .filter_map(|(_, _, m)| {
+            if let MavMessage::OPTICAL_FLOW(f) = m {
+                Some(f.clone())
+            } else {
+                None
+            }
+        })
+        .collect()
 }
 
 fn run_ok(cmd: &mut Command) -> String {
@@ -212,15 +228,8 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
         assert!(w[1].integrated_xgyro.is_nan() && w[1].distance < 0.0);
     }
     // Forward flight with the default mounting: +Y body flow, nothing invented on X.
-    let flows: Vec<_> = frames
-        .iter()
-        .filter_map(|(_, _, m)| {
-            if let MavMessage::OPTICAL_FLOW(f) = m {
-                Some(f.clone())
-            } else {
-                None
-            }
-        })
+    let flows: Vec<_> = optical_flows(&frames)
+        .into_iter()
         .filter(|f| f.quality > 0)
         .collect();
     assert!(flows.len() > 900, "{}", flows.len());
@@ -295,15 +304,8 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
         &format!("file:{}", raw90.display()),
     ]));
     let (frames, _) = decode_v2(&std::fs::read(&raw90).unwrap());
-    let flows: Vec<_> = frames
-        .iter()
-        .filter_map(|(_, _, m)| {
-            if let MavMessage::OPTICAL_FLOW(f) = m {
-                Some(f.clone())
-            } else {
-                None
-            }
-        })
+    let flows: Vec<_> = optical_flows(&frames)
+        .into_iter()
         .filter(|f| f.quality > 0)
         .collect();
     assert!(flows.len() > 300);
@@ -634,16 +636,7 @@ fn serial_source_reads_a_virtual_board() {
     );
     let (frames, bad) = decode_v2(&std::fs::read(&raw).unwrap());
     assert_eq!(bad, 0);
-    let flows: Vec<_> = frames
-        .iter()
-        .filter_map(|(_, _, m)| {
-            if let MavMessage::OPTICAL_FLOW(f) = m {
-                Some(f.clone())
-            } else {
-                None
-            }
-        })
-        .collect();
+    let flows = optical_flows(&frames);
     assert!((380..=410).contains(&flows.len()), "{}", flows.len());
     // `reverse` starts at +150 °/s: −2.6 rad/s about body Y once measuring.
     let good: Vec<f64> = flows
