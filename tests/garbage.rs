@@ -5,7 +5,7 @@ use mavlink::MavHeader;
 use mavlink::dialects::common::{HEARTBEAT_DATA, MavMessage};
 use proptest::prelude::*;
 use totflow_bridge::link::Framer;
-use totflow_hil::frame::{Frame, FrameDecoder};
+use totflow_core::wire::frame::{Frame, FrameDecoder};
 
 fn heartbeat() -> Vec<u8> {
     let mut v = Vec::new();
@@ -40,10 +40,8 @@ proptest! {
     fn board_frame_decoder_survives_garbage(garbage in proptest::collection::vec(any::<u8>(), 0..600)) {
         let mut d = FrameDecoder::new();
         let good = Frame { flags: 0, seq: 5, t_us: 123, codes: [100; 12] }.encode();
-        d.push(&garbage);
-        d.push(&good);
-        let mut seqs = Vec::new();
-        while let Some(fr) = d.poll() { seqs.push(fr.seq); }
+        let mut seqs: Vec<u32> = d.frames(&garbage).map(|f| f.seq).collect();
+        seqs.extend(d.frames(&good).map(|f| f.seq));
         prop_assert!(seqs.contains(&5), "{seqs:?}");
     }
 }

@@ -5,8 +5,8 @@ use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
+use totflow_core::wire::frame::FrameDecoder;
 use totflow_hil::SCENARIOS;
-use totflow_hil::frame::FrameDecoder;
 use totflow_hil::replay::{ReplayError, ReplayReader};
 
 fn bin() -> Command {
@@ -189,8 +189,7 @@ fn board_binary_prints_the_pty_path_and_streams_frames() {
     while start.elapsed() < Duration::from_secs(3) && seqs.last() != Some(&249) {
         match port.read(&mut buf) {
             Ok(n) => {
-                dec.push(&buf[..n]);
-                while let Some(f) = dec.poll() {
+                for f in dec.frames(&buf[..n]) {
                     seqs.push(f.seq);
                 }
             }

@@ -394,6 +394,7 @@ fn drain_live(p: &mut Pump, src: &mut dyn Source, wait: Duration) -> anyhow::Res
         w = Duration::ZERO;
         match ev {
             SourceEvent::Sample(s) => p.process(&s)?,
+            SourceEvent::Restart => p.est.restart_time_base(),
             SourceEvent::Bad(why) => {
                 p.sum.bad_input += 1;
                 tracing::debug!("{why}");
@@ -505,6 +506,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                                 pending = Some(s);
                                 break;
                             }
+                            SourceEvent::Restart => p.est.restart_time_base(),
                             SourceEvent::Bad(why) => {
                                 p.sum.bad_input += 1;
                                 tracing::warn!("skipped: {why}");

@@ -10,9 +10,11 @@ use std::fmt;
 use std::str::FromStr;
 use std::time::{Duration, Instant};
 
+use std::collections::VecDeque;
+
 use serialport::SerialPort;
-use totflow_core::{Sample, TimeUs};
-use totflow_hil::frame::FrameDecoder;
+use totflow_core::Sample;
+use totflow_core::wire::frame::{Frame, FrameDecoder};
 use totflow_hil::replay::{ReplayError, ReplayReader};
 
 /// Default scenario of the `sim` source.
@@ -125,6 +127,9 @@ impl fmt::Display for SourceSpec {
 pub enum SourceEvent {
     /// One sample.
     Sample(Sample),
+    /// The source restarted its clock (a board's `RESTART` flag): the samples that follow are on
+    /// a new time base.
+    Restart,
     /// Input that was skipped, with the reason (already counted).
     Bad(String),
     /// Nothing available within the wait.
@@ -178,20 +183,11 @@ pub fn open(spec: &SourceSpec, strict: bool) -> Result<Box<dyn Source>, SourceEr
     })
 }
 
-fn to_core(s: &totflow_hil::Sample) -> Sample {
-    Sample {
-        t: TimeUs::from_secs_f64(s.t_s),
-        px: s.v,
-    }
-}
-
 /// The built-in simulated retina.
 pub struct SimSource {
     sim: totflow_hil::Simulator,
     name: String,
     stats: SourceStats,
-    /// The truth of the last sample handed out (for the harness).
-    pub last_truth: Option<totflow_hil::Truth>,
 }
 
 impl SimSource {
@@ -206,7 +202,6 @@ impl SimSource {
             sim,
             name: name.to_string(),
             stats: SourceStats::default(),
-            last_truth: None,
         })
     }
 }
@@ -216,8 +211,7 @@ impl Source for SimSource {
         match self.sim.next_sample() {
             Some(s) => {
                 self.stats.samples += 1;
-                self.last_truth = Some(s.truth);
-                SourceEvent::Sample(to_core(&s.sample))
+                SourceEvent::Sample(s.sample)
             }
             None => SourceEvent::End,
         }
@@ -256,7 +250,7 @@ impl Source for ReplaySource {
         match self.rd.next_sample() {
             Some(Ok(s)) => {
                 self.stats.samples += 1;
-                SourceEvent::Sample(to_core(&s))
+                SourceEvent::Sample(s)
             }
             Some(Err(e)) => {
                 self.stats.bad += 1;
@@ -304,6 +298,10 @@ enum Port {
 pub struct BoardSource {
     port: Port,
     dec: FrameDecoder,
+    /// Frames decoded and not handed out yet (a read may complete several).
+    frames: VecDeque<Frame>,
+    /// The last frame handed out was a restart and its sample is still to come.
+    restart_sent: bool,
     buf: Vec<u8>,
     stats: SourceStats,
     seen_corrupt: u64,
@@ -380,6 +378,8 @@ impl BoardSource {
         BoardSource {
             port,
             dec: FrameDecoder::new(),
+            frames: VecDeque::new(),
+            restart_sent: false,
             buf: vec![0u8; 4096],
             stats: SourceStats::default(),
             seen_corrupt: 0,
@@ -445,19 +445,28 @@ impl BoardSource {
             }
         };
         if n > 0 {
-            self.dec.push(&self.buf[..n]);
+            self.frames.extend(self.dec.frames(&self.buf[..n]));
         }
     }
 }
 
 impl Source for BoardSource {
     fn poll(&mut self, wait: Duration) -> SourceEvent {
-        if let Some(f) = self.dec.poll() {
-            return self.deliver(f);
+        if self.frames.is_empty() {
+            self.fill(wait);
         }
-        self.fill(wait);
-        match self.dec.poll() {
-            Some(f) => self.deliver(f),
+        match self.frames.front().copied() {
+            Some(f) if f.is_restart() && !self.restart_sent => {
+                // The restart first, then (next poll) its sample.
+                self.restart_sent = true;
+                SourceEvent::Restart
+            }
+            Some(f) => {
+                self.frames.pop_front();
+                self.restart_sent = false;
+                self.stats.samples += 1;
+                SourceEvent::Sample(f.sample())
+            }
             None => self.corrupt_or_idle(),
         }
     }
@@ -481,10 +490,6 @@ impl Source for BoardSource {
 }
 
 impl BoardSource {
-    fn deliver(&mut self, f: totflow_hil::frame::Frame) -> SourceEvent {
-        self.stats.samples += 1;
-        SourceEvent::Sample(to_core(&f.sample()))
-    }
     fn corrupt_or_idle(&mut self) -> SourceEvent {
         let c = self.dec.stats().corrupt;
         if c > self.seen_corrupt {
@@ -547,6 +552,7 @@ mod tests {
 
     #[test]
     fn sim_source_streams_samples_in_order() {
+        use totflow_core::TimeUs;
         let mut s = open(&"sim:reverse".parse().unwrap(), false).unwrap();
         let mut last = None;
         for _ in 0..1000 {
@@ -563,7 +569,7 @@ mod tests {
     #[test]
     fn a_board_on_our_pty_is_read_and_survives_a_reconnect() {
         use std::io::Write;
-        use totflow_hil::frame::Frame;
+        use totflow_core::wire::frame::Frame;
         let mut src = BoardSource::pty().unwrap();
         let path = src.describe().trim_start_matches("pty ").to_string();
         let frame = |seq: u32| {

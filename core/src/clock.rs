@@ -45,6 +45,25 @@ pub struct ClockStats {
     pub time_base_restarts: u64,
 }
 
+/// What the clock is told (the matching [`crate::EstimatorConfig`] fields).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct ClockConfig {
+    /// A fixed sampling rate, Hz; `None` derives it from the timestamps.
+    pub fe_hz: Option<f64>,
+    /// Lowest rate that is locked, Hz.
+    pub min_fe_hz: f64,
+    /// Highest rate that is locked, Hz.
+    pub max_fe_hz: f64,
+    /// Intervals averaged to lock the rate.
+    pub lock_intervals: u32,
+    /// Timestamp jitter tolerated, µs.
+    pub jitter_us: i64,
+    /// Longest gap (missing samples) still filled.
+    pub max_fill: u32,
+    /// Non-increasing timestamps in a row taken as a new time base.
+    pub backwards_restart: u32,
+}
+
 /// The clock (see the module docs).
 #[derive(Clone, Debug)]
 pub struct SampleClock {
@@ -75,26 +94,17 @@ const REFINE_AFTER: u64 = 256;
 const MAX_DRIFT: f64 = 0.02;
 
 impl SampleClock {
-    /// A clock; `fe_hz` fixes the rate, else it is derived.
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        fe_hz: Option<f64>,
-        min_fe_hz: f64,
-        max_fe_hz: f64,
-        lock_intervals: u32,
-        jitter_us: i64,
-        max_fill: u32,
-        backwards_restart: u32,
-    ) -> SampleClock {
-        let fixed = fe_hz.map(|f| 1e6 / f);
+    /// A clock; `cfg.fe_hz` fixes the rate, else it is derived.
+    pub fn new(cfg: ClockConfig) -> SampleClock {
+        let fixed = cfg.fe_hz.map(|f| 1e6 / f);
         SampleClock {
             fixed_te_us: fixed,
-            min_te_us: 1e6 / max_fe_hz,
-            max_te_us: 1e6 / min_fe_hz,
-            lock_intervals,
-            jitter_us: jitter_us as f64,
-            max_fill,
-            backwards_restart,
+            min_te_us: 1e6 / cfg.max_fe_hz,
+            max_te_us: 1e6 / cfg.min_fe_hz,
+            lock_intervals: cfg.lock_intervals,
+            jitter_us: cfg.jitter_us as f64,
+            max_fill: cfg.max_fill,
+            backwards_restart: cfg.backwards_restart,
             last: None,
             locked: fixed.is_some(),
             te_lock_us: fixed.unwrap_or(0.0),
@@ -136,6 +146,16 @@ impl SampleClock {
             self.stats.locking += 1;
             Tick::Locking
         }
+    }
+
+    /// Forgets the time base: the next timestamp starts a new segment whatever its value (a
+    /// sensor board that says it restarted). Counted as a time-base restart.
+    pub fn restart(&mut self) {
+        if self.last.is_some() {
+            self.stats.time_base_restarts += 1;
+        }
+        self.last = None;
+        self.backwards = 0;
     }
 
     /// Classifies timestamp `t`.
@@ -219,7 +239,15 @@ mod tests {
     use super::*;
 
     fn clock(fe: Option<f64>) -> SampleClock {
-        SampleClock::new(fe, 100.0, 2000.0, 16, 100, 4, 16)
+        SampleClock::new(ClockConfig {
+            fe_hz: fe,
+            min_fe_hz: 100.0,
+            max_fe_hz: 2000.0,
+            lock_intervals: 16,
+            jitter_us: 100,
+            max_fill: 4,
+            backwards_restart: 16,
+        })
     }
 
     #[test]

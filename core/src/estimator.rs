@@ -16,12 +16,12 @@ use alloc::collections::VecDeque;
 use alloc::vec::Vec;
 
 use crate::bandpass::{Bandpass, BandpassCoeffs};
-use crate::clock::{ClockStats, SampleClock, Tick};
+use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
 use crate::retina::{N_LMS, N_PIXELS, lms_pixels};
 use crate::threshold::{Hysteresis, PixelEvents, ThresholdLms};
 use crate::time::TimeUs;
-use crate::xcorr::{DirectXcorr, Grid, Hit, Miss, RunningXcorr, quantise};
+use crate::xcorr::{DirectXcorr, Grid, GridSpec, Hit, Miss, RunningXcorr, quantise};
 
 /// One retina sample: a timestamp and the 12 pixel outputs normalised to
 /// [0, 1] of full scale (Michaelis–Menten V/Vmax), pixel order of the spec.
@@ -31,6 +31,13 @@ pub struct Sample {
     pub t: TimeUs,
     /// `p0..p11`.
     pub px: [f32; N_PIXELS],
+}
+
+impl Sample {
+    /// True when every value is a number in [0, 1] (what the estimator accepts).
+    pub fn is_valid(&self) -> bool {
+        self.px.iter().all(|v| (0.0..=1.0).contains(v))
+    }
 }
 
 /// Which method produced a measurement.
@@ -157,22 +164,15 @@ impl Estimator {
                 "window_s × max rate must stay ≤ 1023 samples",
             ));
         }
-        let grid = Grid::new(
-            cfg.delta_phi_deg,
-            x.window_s,
-            x.of_min_dps,
-            x.of_max_dps,
-            x.of_step_dps,
-            max_fe,
-        )
-        .map_err(|_| {
+        let spec = GridSpec::from_config(&cfg);
+        let grid = Grid::new(&spec, max_fe).map_err(|_| {
             invalid(
                 "xcorr.window_s",
                 x.window_s,
                 "window must span 3 samples at the lowest xcorr rate",
             )
         })?;
-        let hist = Grid::capacity_for(cfg.delta_phi_deg, x.window_s, x.of_min_dps, max_fe);
+        let hist = Grid::capacity_for(&spec, max_fe);
         let uses_xcorr = cfg.method != Method::Threshold;
         let n_xc = if uses_xcorr { N_LMS } else { 0 };
         let xc = if direct {
@@ -186,15 +186,15 @@ impl Estimator {
         };
         let t = &cfg.threshold;
         Ok(Estimator {
-            clock: SampleClock::new(
-                cfg.fe_hz,
-                cfg.min_fe_hz,
-                cfg.max_fe_hz,
-                cfg.lock_intervals,
-                cfg.jitter_us,
-                cfg.max_fill_samples,
-                cfg.backwards_restart,
-            ),
+            clock: SampleClock::new(ClockConfig {
+                fe_hz: cfg.fe_hz,
+                min_fe_hz: cfg.min_fe_hz,
+                max_fe_hz: cfg.max_fe_hz,
+                lock_intervals: cfg.lock_intervals,
+                jitter_us: cfg.jitter_us,
+                max_fill: cfg.max_fill_samples,
+                backwards_restart: cfg.backwards_restart,
+            }),
             coeffs: None,
             bp: [Bandpass::default(); N_PIXELS],
             hyst: [Hysteresis::default(); N_PIXELS],
@@ -244,11 +244,7 @@ impl Estimator {
     /// [`Estimator::poll_measurement`].
     pub fn handle_sample(&mut self, s: &Sample) {
         self.stats.samples += 1;
-        if !s
-            .px
-            .iter()
-            .all(|v| v.is_finite() && (0.0..=1.0).contains(v))
-        {
+        if !s.is_valid() {
             self.stats.bad_values += 1;
             return;
         }
@@ -277,6 +273,14 @@ impl Estimator {
                 self.process(s.t, &s.px, true);
             }
         }
+    }
+
+    /// A new time base (the source restarted its clock, e.g. a sensor board's `RESTART` flag):
+    /// the next sample starts a new segment, whatever its timestamp, instead of being rejected
+    /// as going backwards or taken as a jump.
+    pub fn restart_time_base(&mut self) {
+        self.clock.restart();
+        self.active = false;
     }
 
     /// The oldest queued measurement. Each call removes it from the queue;
@@ -319,17 +323,7 @@ impl Estimator {
         self.decimation = c.xcorr_decimation(fe);
         let x = &c.xcorr;
         let fx = fe / self.decimation as f64;
-        let ok = self
-            .grid
-            .rebuild(
-                c.delta_phi_deg,
-                x.window_s,
-                x.of_min_dps,
-                x.of_max_dps,
-                x.of_step_dps,
-                fx,
-            )
-            .is_ok();
+        let ok = self.grid.rebuild(&GridSpec::from_config(c), fx).is_ok();
         self.grid.set_min_std(x.min_std);
         if !ok {
             self.coeffs = None;

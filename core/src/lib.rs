@@ -42,6 +42,7 @@ pub mod median;
 pub mod retina;
 pub mod threshold;
 pub mod time;
+pub mod wire;
 pub mod xcorr;
 
 pub use config::{

@@ -76,16 +76,37 @@ pub enum GridError {
     Empty,
 }
 
+/// What a grid is made of (everything but the sampling rate).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct GridSpec {
+    /// Inter-pixel angle Δφ, degrees.
+    pub delta_phi_deg: f64,
+    /// Correlation window Tw, s.
+    pub window_s: f64,
+    /// Smallest |OF| of the grid, °/s.
+    pub of_min_dps: f64,
+    /// Largest |OF| of the grid, °/s.
+    pub of_max_dps: f64,
+    /// Grid step, °/s.
+    pub of_step_dps: f64,
+}
+
+impl GridSpec {
+    /// The grid an estimator configuration asks for.
+    pub fn from_config(cfg: &crate::config::EstimatorConfig) -> GridSpec {
+        GridSpec {
+            delta_phi_deg: cfg.delta_phi_deg,
+            window_s: cfg.xcorr.window_s,
+            of_min_dps: cfg.xcorr.of_min_dps,
+            of_max_dps: cfg.xcorr.of_max_dps,
+            of_step_dps: cfg.xcorr.of_step_dps,
+        }
+    }
+}
+
 impl Grid {
-    /// Builds the grid for `fe_hz` with the given parameters.
-    pub fn new(
-        delta_phi_deg: f64,
-        window_s: f64,
-        of_min_dps: f64,
-        of_max_dps: f64,
-        of_step_dps: f64,
-        fe_hz: f64,
-    ) -> Result<Grid, GridError> {
+    /// Builds the grid of `spec` for the rate `fe_hz`.
+    pub fn new(spec: &GridSpec, fe_hz: f64) -> Result<Grid, GridError> {
         let mut g = Grid {
             n: 0,
             of_dps: Vec::new(),
@@ -97,27 +118,19 @@ impl Grid {
             history: 0,
             min_var: MIN_VAR,
         };
-        g.rebuild(
+        g.rebuild(spec, fe_hz)?;
+        Ok(g)
+    }
+
+    /// Rebuilds in place (reusing capacity) for a new sampling rate.
+    pub fn rebuild(&mut self, spec: &GridSpec, fe_hz: f64) -> Result<(), GridError> {
+        let GridSpec {
             delta_phi_deg,
             window_s,
             of_min_dps,
             of_max_dps,
             of_step_dps,
-            fe_hz,
-        )?;
-        Ok(g)
-    }
-
-    /// Rebuilds in place (reusing capacity) for a new sampling rate.
-    pub fn rebuild(
-        &mut self,
-        delta_phi_deg: f64,
-        window_s: f64,
-        of_min_dps: f64,
-        of_max_dps: f64,
-        of_step_dps: f64,
-        fe_hz: f64,
-    ) -> Result<(), GridError> {
+        } = *spec;
         let n = libm::round(window_s * fe_hz) as usize;
         if !(3..=MAX_WINDOW).contains(&n) {
             return Err(GridError::Window(n));
@@ -178,10 +191,10 @@ impl Grid {
         g == 0 || g + 1 == self.len() || g + 1 == self.per_sign || g == self.per_sign
     }
 
-    /// The most delays the grid may need for any rate up to `fe_hz`.
-    pub fn capacity_for(delta_phi_deg: f64, window_s: f64, of_min_dps: f64, fe_hz: f64) -> usize {
-        let n = libm::round(window_s * fe_hz) as usize;
-        n + libm::ceil(delta_phi_deg / of_min_dps * fe_hz) as usize + 3
+    /// The most delays the grid of `spec` may need for any rate up to `fe_hz`.
+    pub fn capacity_for(spec: &GridSpec, fe_hz: f64) -> usize {
+        let n = libm::round(spec.window_s * fe_hz) as usize;
+        n + libm::ceil(spec.delta_phi_deg / spec.of_min_dps * fe_hz) as usize + 3
     }
 }
 
@@ -737,8 +750,16 @@ fn prepare_lags(d: &mut Direction, su: f64, v: &WindowSums, n: usize, nf: f64) {
 mod tests {
     use super::*;
 
+    const SPEC: GridSpec = GridSpec {
+        delta_phi_deg: 4.3,
+        window_s: 0.14,
+        of_min_dps: 10.0,
+        of_max_dps: 1200.0,
+        of_step_dps: 5.0,
+    };
+
     fn grid(fe: f64) -> Grid {
-        Grid::new(4.3, 0.14, 10.0, 1200.0, 5.0, fe).unwrap()
+        Grid::new(&SPEC, fe).unwrap()
     }
 
     #[test]
@@ -755,7 +776,7 @@ mod tests {
         assert!(g.is_edge(0) && g.is_edge(238) && g.is_edge(239) && g.is_edge(477));
         assert!(!g.is_edge(1) && !g.is_edge(300));
         assert_eq!(g.history, 140 + 431 + 1);
-        assert!(g.history <= Grid::capacity_for(4.3, 0.14, 10.0, 1000.0));
+        assert!(g.history <= Grid::capacity_for(&SPEC, 1000.0));
         assert_eq!(grid(500.0).n, 70);
         assert_eq!(grid(250.0).n, 35);
     }

@@ -6,9 +6,10 @@
 mod common;
 
 use common::{Kind, Retina};
+use totflow_core::EstimatorConfig;
 use totflow_core::bandpass::{Bandpass, BandpassCoeffs};
 use totflow_core::retina::{N_LMS, N_PIXELS, lms_pixels};
-use totflow_core::xcorr::{DirectXcorr, Grid, Hit, Miss, RunningXcorr, quantise};
+use totflow_core::xcorr::{DirectXcorr, Grid, GridSpec, Hit, Miss, RunningXcorr, quantise};
 
 const TOL: f64 = 1e-6;
 const RHO_MIN: f64 = 0.99;
@@ -117,7 +118,7 @@ fn compare(
 #[test]
 fn running_equals_direct_on_ten_minutes_at_1khz() {
     let fe = 1000.0;
-    let g = Grid::new(4.3, 0.14, 10.0, 1200.0, 5.0, fe).unwrap();
+    let g = Grid::new(&GridSpec::from_config(&EstimatorConfig::default()), fe).unwrap();
     let mut fe_ = FrontEnd::new(fe);
     let mut run: Vec<RunningXcorr> = (0..N_LMS)
         .map(|_| {
@@ -186,7 +187,7 @@ fn running_equals_direct_on_ten_minutes_at_1khz() {
 #[test]
 fn no_drift_after_one_hour_at_1khz() {
     let fe = 1000.0;
-    let g = Grid::new(4.3, 0.14, 10.0, 1200.0, 5.0, fe).unwrap();
+    let g = Grid::new(&GridSpec::from_config(&EstimatorConfig::default()), fe).unwrap();
     let mut fe_ = FrontEnd::new(fe);
     // One LMS per row.
     let lms = [0usize, 7];

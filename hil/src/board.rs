@@ -1,4 +1,4 @@
-//! The virtual sensor board: a scenario streamed as [`crate::frame`] frames, in real time, over a serial
+//! The virtual sensor board: a scenario streamed as [`totflow_core::wire::frame`] frames, in real time, over a serial
 //! port (a pty pair or a real device), with fault injection.
 //!
 //! Split in two:
@@ -13,9 +13,9 @@ use std::time::{Duration, Instant};
 
 use serialport::{SerialPort, TTYPort};
 
-use crate::frame::{FLAG_RESTART, FRAME_LEN, Frame};
 use crate::rng::Rng;
 use crate::sim::Simulator;
+use totflow_core::wire::frame::{FLAG_RESTART, FRAME_LEN, Frame};
 
 /// Faults the board injects.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -140,7 +140,8 @@ impl Board {
         }
         loop {
             let s = self.sim.next_sample()?;
-            let t_s = s.sample.t_s;
+            let t_s = s.sample.t.as_secs_f64();
+            let t_us = s.sample.t.0.max(0) as u64;
             // Link state changes are decided on sample time.
             if self.connected {
                 if let Some(after) = self.faults.disconnect_after_s
@@ -169,7 +170,7 @@ impl Board {
                     self.connected = true;
                     self.phase_start_s = t_s;
                     self.flags = FLAG_RESTART;
-                    let frame = self.frame_bytes(&s.codes, t_s);
+                    let frame = self.frame_bytes(&s.codes, t_us);
                     self.pending = frame.map(|bytes| BoardEvent {
                         t_s,
                         action: BoardAction::Send(bytes),
@@ -183,7 +184,7 @@ impl Board {
                 self.seq = self.seq.wrapping_add(1);
                 continue;
             }
-            if let Some(bytes) = self.frame_bytes(&s.codes, t_s) {
+            if let Some(bytes) = self.frame_bytes(&s.codes, t_us) {
                 return Some(BoardEvent {
                     t_s,
                     action: BoardAction::Send(bytes),
@@ -193,11 +194,11 @@ impl Board {
     }
 
     /// Encode one sample (advancing the sequence), apply drop/corruption; None when dropped.
-    fn frame_bytes(&mut self, codes: &[u16; 12], t_s: f64) -> Option<Vec<u8>> {
+    fn frame_bytes(&mut self, codes: &[u16; 12], t_us: u64) -> Option<Vec<u8>> {
         let frame = Frame {
             flags: self.flags,
             seq: self.seq,
-            t_us: (t_s * 1e6).round() as u64,
+            t_us,
             codes: *codes,
         };
         self.seq = self.seq.wrapping_add(1);
@@ -255,7 +256,7 @@ pub enum BoardError {
 }
 
 /// Where the board's bytes go.
-pub enum Link {
+pub enum BoardPort {
     /// The master side of a pty pair we created (the slave handle is kept open so writes never fail
     /// for lack of a reader). A disconnection here is silence: closing a pty destroys it.
     Pty {
@@ -275,19 +276,19 @@ pub enum Link {
     },
 }
 
-impl Link {
-    /// Create a pty pair; the path to give the bridge is [`Link::name`].
+impl BoardPort {
+    /// Create a pty pair; the path to give the bridge is [`BoardPort::name`].
     pub fn pty() -> Result<Self, BoardError> {
         let (master, slave) = TTYPort::pair().map_err(|source| BoardError::Serial {
             port: "pty".into(),
             source,
         })?;
-        Ok(Link::Pty { master, slave })
+        Ok(BoardPort::Pty { master, slave })
     }
 
     /// Open an existing serial device (8N1, not exclusive).
     pub fn device(path: PathBuf, baud: u32) -> Result<Self, BoardError> {
-        let mut link = Link::Device {
+        let mut link = BoardPort::Device {
             path,
             baud,
             port: None,
@@ -299,13 +300,13 @@ impl Link {
     /// The device path a peer should open.
     pub fn name(&self) -> String {
         match self {
-            Link::Pty { slave, .. } => slave.name().unwrap_or_else(|| "?".into()),
-            Link::Device { path, .. } => path.display().to_string(),
+            BoardPort::Pty { slave, .. } => slave.name().unwrap_or_else(|| "?".into()),
+            BoardPort::Device { path, .. } => path.display().to_string(),
         }
     }
 
     fn connect(&mut self) -> Result<(), BoardError> {
-        if let Link::Device { path, baud, port } = self {
+        if let BoardPort::Device { path, baud, port } = self {
             let name = path.display().to_string();
             let p = serialport::new(name.clone(), *baud)
                 .timeout(Duration::from_millis(100))
@@ -320,7 +321,7 @@ impl Link {
     }
 
     fn disconnect(&mut self) {
-        if let Link::Device { port, .. } = self {
+        if let BoardPort::Device { port, .. } = self {
             *port = None;
         }
     }
@@ -330,7 +331,7 @@ impl Link {
     fn drain(&mut self, timeout: Duration) {
         let start = Instant::now();
         match self {
-            Link::Pty { slave, .. } => {
+            BoardPort::Pty { slave, .. } => {
                 // Bytes written to the master reach the slave's queue asynchronously, so an empty
                 // queue only counts once it has stayed empty for a few polls.
                 let mut empty_polls = 0;
@@ -340,7 +341,7 @@ impl Link {
                     empty_polls = if waiting { 0 } else { empty_polls + 1 };
                 }
             }
-            Link::Device { port, .. } => {
+            BoardPort::Device { port, .. } => {
                 if let Some(p) = port {
                     let _ = p.flush();
                 }
@@ -352,8 +353,8 @@ impl Link {
     fn write_frame(&mut self, bytes: &[u8]) -> Result<bool, BoardError> {
         let name = self.name();
         let w: &mut dyn Write = match self {
-            Link::Pty { master, .. } => master,
-            Link::Device { port, .. } => match port {
+            BoardPort::Pty { master, .. } => master,
+            BoardPort::Device { port, .. } => match port {
                 Some(p) => p,
                 None => return Ok(false),
             },
@@ -383,7 +384,7 @@ pub struct StreamReport {
 /// ends or `keep_going` returns false; then wait up to 1 s for the peer to read the last frames.
 pub fn stream(
     board: &mut Board,
-    link: &mut Link,
+    link: &mut BoardPort,
     mut keep_going: impl FnMut() -> bool,
 ) -> Result<StreamReport, BoardError> {
     let start = Instant::now();

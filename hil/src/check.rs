@@ -56,7 +56,7 @@ use std::time::{Duration, Instant};
 use mavlink::MavlinkVersion;
 use mavlink::dialects::common::MavMessage;
 
-use crate::board::{self, Board, BoardError, BoardFaults, Link};
+use crate::board::{self, Board, BoardError, BoardFaults, BoardPort};
 use crate::replay::ReplayWriter;
 use crate::scenario::{SCENARIOS, Scenario, SimOptions};
 use crate::sim::SimError;
@@ -1294,7 +1294,7 @@ fn run_realtime(
         let sim = scenario.simulator(opts)?;
         let mut board =
             Board::new(sim, BoardFaults::default(), opts.seed).map_err(CheckError::Usage)?;
-        let mut link = Link::device(PathBuf::from(&src), 921_600)?;
+        let mut link = BoardPort::device(PathBuf::from(&src), 921_600)?;
         let start = Instant::now();
         board::stream(&mut board, &mut link, || true)?;
         Ok((start, Instant::now()))

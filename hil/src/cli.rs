@@ -10,7 +10,7 @@ use std::time::Instant;
 use anyhow::{Context, Result, bail};
 use clap::{Args, Parser, Subcommand};
 
-use crate::board::{self, Board, BoardFaults, Link};
+use crate::board::{self, Board, BoardFaults, BoardPort};
 use crate::check;
 use crate::replay::{ReplayWriter, TruthWriter};
 use crate::scenario::{SCENARIOS, Scenario, SimOptions};
@@ -287,7 +287,7 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
             t.write(&s.truth).context("writing the truth file")?;
         }
         n += 1;
-        last_t = s.sample.t_s;
+        last_t = s.sample.t.as_secs_f64();
     }
     out.finish()
         .with_context(|| format!("writing {}", a.out.display()))?;
@@ -345,11 +345,11 @@ fn board_cmd(a: BoardArgs) -> Result<ExitCode> {
     let fe = sim.config().fe_hz;
     let mut board = Board::new(sim, faults, opts.seed).map_err(anyhow::Error::msg)?;
     let mut link = if a.port == "pty" {
-        let link = Link::pty()?;
+        let link = BoardPort::pty()?;
         println!("PTY {}", link.name());
         link
     } else {
-        let link = Link::device(PathBuf::from(&a.port), a.baud)?;
+        let link = BoardPort::device(PathBuf::from(&a.port), a.baud)?;
         println!("PORT {}", link.name());
         link
     };

@@ -4,28 +4,35 @@
 //! the replay file format, and the virtual sensor board's serial frame format.
 //!
 //! - [`scenario::Scenario`] / [`sim::Simulator`]: a streaming sample source (`next_sample()`, or
-//!   iterate) of [`sample::Sample`]s with their [`sample::Truth`]. Time is simulated: nothing in the
+//!   iterate) of [`Sample`]s (the core's type, time in µs) with their [`sample::Truth`]. Time is simulated: nothing in the
 //!   simulator reads a clock, the same seed gives the same samples on any machine.
 //! - The model, module by module: [`optics`] (pixel directions, Gaussian acceptance integrated over a
 //!   2-D [`scene`]), [`motion`] (OF profiles and flights, sign conventions derived there), [`lighting`]
 //!   (levels, steps, bands, flicker), [`pixel`] (Michaelis–Menten adaptation, dark current, noise, ADC).
-//! - [`replay`]: replay v1 CSV writer and reader (`spec/files.md`).
-//! - [`frame`]: the sensor board's binary frame, encoder and resynchronising decoder.
-//! - [`board`]: the virtual sensor board that streams a scenario in real time over a serial port.
-//! - [`check`]: `totflow-hil check`, the whole chain against the truth.
+//! - [`replay`]: replay v1 CSV files, writer and reader, over the row codec of
+//!   [`totflow_core::wire::replay`] (`spec/files.md`).
+//! - The sensor board's frame is [`totflow_core::wire::frame`] (shared with the bridge and firmware).
+//!
+//! Feature `harness` (default; the bridge turns it off and links only the simulator):
+//! - `board`: the virtual sensor board that streams a scenario in real time over a serial port.
+//! - `check`: `totflow-hil check`, the whole chain against the truth; `report`: the paper replica;
+//!   `cli`: the `totflow-hil` command line.
 //!
 //! Sign convention (fixed, `retina-and-algorithms.md`): positive OF = the image moves towards +x on the
 //! retina, so p0 sees a contrast before p1.
 
+#[cfg(feature = "harness")]
 pub mod board;
+#[cfg(feature = "harness")]
 pub mod check;
+#[cfg(feature = "harness")]
 pub mod cli;
-pub mod frame;
 pub mod lighting;
 pub mod motion;
 pub mod optics;
 pub mod pixel;
 pub mod replay;
+#[cfg(feature = "harness")]
 pub mod report;
 pub mod rng;
 pub mod sample;

@@ -5,60 +5,33 @@
 //! t_s,p0,p1,p2,p3,p4,p5,p6,p7,p8,p9,p10,p11[,more named columns]
 //! 0.000000,0.412512,…
 //! ```
-//! The reader checks every row (column count, numbers, NaN, values in [0, 1], strictly increasing time)
-//! and reports bad rows with the file, the line number and the reason. In strict mode the first bad row
-//! ends the stream; otherwise bad rows are reported and skipped and the stream goes on.
+//! The row codec itself (one line ↔ one [`Sample`]) is [`totflow_core::wire::replay`], shared with
+//! the bridge and usable on a microcontroller; this module is the file shell around it: comments,
+//! the header, line numbers, UTF-8, strict or skip. The reader checks every row (column count,
+//! numbers, NaN, values in [0, 1], strictly increasing time) and reports bad rows with the file, the
+//! line number and the reason. In strict mode the first bad row ends the stream; otherwise bad rows
+//! are reported and skipped and the stream goes on.
 
 use std::fmt::{self, Write as _};
 use std::fs::File;
 use std::io::{self, BufRead, BufReader, BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-use crate::sample::{ADC_FULL_SCALE, N_PIXELS, Sample};
+use crate::sample::Sample;
+use totflow_core::wire::replay::{self as codec, Header, RowParser};
 
-/// The 13 mandatory columns.
-pub const REQUIRED_COLUMNS: [&str; 1 + N_PIXELS] = [
-    "t_s", "p0", "p1", "p2", "p3", "p4", "p5", "p6", "p7", "p8", "p9", "p10", "p11",
-];
+pub use totflow_core::wire::replay::REQUIRED_COLUMNS;
 
-/// Why a row was rejected.
+/// Why a row was rejected: the codec's reason, or a line that is not text.
 #[derive(Debug, Clone, PartialEq)]
 pub enum RowReason {
-    /// Not as many fields as header columns.
-    ColumnCount {
-        /// Fields found.
-        found: usize,
-        /// Columns in the header.
-        expected: usize,
+    /// The row codec's reason ([`codec::RowError`]), with the offending field's text when it is one.
+    Row {
+        /// What is wrong.
+        error: codec::RowError,
+        /// The field's text, for "not a number".
+        text: Option<String>,
     },
-    /// A field that is not a number.
-    NotANumber {
-        /// Column name.
-        column: String,
-        /// The field's text.
-        text: String,
-    },
-    /// NaN or infinite.
-    NotFinite {
-        /// Column name.
-        column: String,
-    },
-    /// A pixel value outside [0, 1].
-    OutOfRange {
-        /// Column name.
-        column: String,
-        /// The value.
-        value: f64,
-    },
-    /// `t_s` not greater than the previous good row's.
-    TimeNotIncreasing {
-        /// This row's time.
-        t_s: f64,
-        /// Previous good row's time.
-        previous_t_s: f64,
-    },
-    /// A `#` comment after the header (comments are only allowed before it).
-    CommentAfterHeader,
     /// The line is not valid UTF-8.
     NotUtf8,
 }
@@ -66,27 +39,11 @@ pub enum RowReason {
 impl fmt::Display for RowReason {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         match self {
-            RowReason::ColumnCount { found, expected } => {
-                write!(
-                    f,
-                    "wrong column count: {found} fields, header has {expected}"
-                )
-            }
-            RowReason::NotANumber { column, text } => write!(f, "{column}: not a number: {text:?}"),
-            RowReason::NotFinite { column } => write!(f, "{column}: NaN or infinite"),
-            RowReason::OutOfRange { column, value } => {
-                write!(f, "{column}: {value} is outside [0, 1]")
-            }
-            RowReason::TimeNotIncreasing { t_s, previous_t_s } => write!(
-                f,
-                "time going backwards: t_s = {t_s} after {previous_t_s} (must increase strictly)"
-            ),
-            RowReason::CommentAfterHeader => {
-                write!(
-                    f,
-                    "comment after the header (comments are allowed only before it)"
-                )
-            }
+            RowReason::Row {
+                error,
+                text: Some(t),
+            } => write!(f, "{error}: {t:?}"),
+            RowReason::Row { error, text: None } => write!(f, "{error}"),
             RowReason::NotUtf8 => write!(f, "not valid UTF-8"),
         }
     }
@@ -145,8 +102,6 @@ pub struct ReplayWriter<W: Write> {
     out: W,
     extra: usize,
     line: String,
-    /// `{:.6}` of every 10-bit code's value `c / 1023`: the values the simulator writes, formatted once.
-    code_text: Vec<String>,
 }
 
 impl ReplayWriter<BufWriter<File>> {
@@ -175,35 +130,20 @@ impl<W: Write> ReplayWriter<W> {
             header.push_str(e);
         }
         writeln!(out, "{header}")?;
-        let full = f32::from(ADC_FULL_SCALE);
         Ok(Self {
             out,
             extra: extra_columns.len(),
             line: String::with_capacity(256),
-            code_text: (0..=ADC_FULL_SCALE)
-                .map(|c| format!("{:.6}", f32::from(c) / full))
-                .collect(),
         })
     }
 
-    /// Write one row: time with µs resolution, values with 6 decimals (enough to recover a 10-bit
-    /// code), then the extra columns (as many as declared; missing ones are written empty).
-    /// Values are written as they are, NaN included: the writer is also used to make bad files.
+    /// Write one row ([`codec::format_row`]: time exactly in µs, values read back bit for bit),
+    /// then the extra columns (as many as declared; missing ones are written empty). Values are
+    /// written as they are, NaN included: the writer is also used to make bad files.
     pub fn write(&mut self, s: &Sample, extra: &[f64]) -> io::Result<()> {
         self.line.clear();
         // Writing to a String cannot fail.
-        let _ = write!(self.line, "{:.6}", s.t_s);
-        let full = f32::from(ADC_FULL_SCALE);
-        for &v in &s.v {
-            // Fast path for exact code values; anything else (glitches, other sources) is formatted.
-            let code = (v * full).round();
-            if (0.0..=full).contains(&code) && code / full == v {
-                self.line.push(',');
-                self.line.push_str(&self.code_text[code as usize]);
-            } else {
-                let _ = write!(self.line, ",{v:.6}");
-            }
-        }
+        let _ = codec::format_row(s, &mut self.line);
         for i in 0..self.extra {
             match extra.get(i) {
                 Some(x) => {
@@ -229,8 +169,8 @@ pub struct ReplayReader<R: BufRead> {
     path: PathBuf,
     strict: bool,
     columns: Vec<String>,
+    rows: RowParser,
     line_no: u64,
-    previous_t_s: Option<f64>,
     buf: Vec<u8>,
     extras: Vec<String>,
     done: bool,
@@ -278,10 +218,7 @@ impl<R: BufRead> ReplayReader<R> {
             if text.is_empty() || text.starts_with('#') {
                 continue;
             }
-            let columns: Vec<String> = text.split(',').map(|c| c.trim().to_string()).collect();
-            if columns.len() < REQUIRED_COLUMNS.len()
-                || columns.iter().zip(REQUIRED_COLUMNS).any(|(c, r)| c != r)
-            {
+            let Ok(header) = Header::parse(text) else {
                 return Err(ReplayError::Header {
                     path,
                     line: line_no,
@@ -290,14 +227,15 @@ impl<R: BufRead> ReplayReader<R> {
                         REQUIRED_COLUMNS.join(",")
                     ),
                 });
-            }
+            };
+            let columns: Vec<String> = text.split(',').map(|c| c.trim().to_string()).collect();
             return Ok(Self {
                 input,
                 path,
                 strict: false,
                 columns,
+                rows: RowParser::new(header),
                 line_no,
-                previous_t_s: None,
                 buf,
                 extras: Vec::new(),
                 done: false,
@@ -344,52 +282,26 @@ impl<R: BufRead> ReplayReader<R> {
     }
 
     fn parse_row(&mut self, text: &str) -> Result<Sample, RowReason> {
-        if text.starts_with('#') {
-            return Err(RowReason::CommentAfterHeader);
-        }
-        let fields: Vec<&str> = text.split(',').map(str::trim).collect();
-        if fields.len() != self.columns.len() {
-            return Err(RowReason::ColumnCount {
-                found: fields.len(),
-                expected: self.columns.len(),
-            });
-        }
-        let number = |i: usize| -> Result<f64, RowReason> {
-            let x: f64 = fields[i].parse().map_err(|_| RowReason::NotANumber {
-                column: self.columns[i].clone(),
-                text: fields[i].to_string(),
-            })?;
-            if !x.is_finite() {
-                return Err(RowReason::NotFinite {
-                    column: self.columns[i].clone(),
-                });
+        match self.rows.parse(text) {
+            Ok(s) => {
+                self.extras.clear();
+                self.extras.extend(
+                    text.split(',')
+                        .skip(REQUIRED_COLUMNS.len())
+                        .map(|f| f.trim().to_string()),
+                );
+                Ok(s)
             }
-            Ok(x)
-        };
-        let t_s = number(0)?;
-        let mut v = [0.0f32; N_PIXELS];
-        for (k, v) in v.iter_mut().enumerate() {
-            let x = number(k + 1)?;
-            if !(0.0..=1.0).contains(&x) {
-                return Err(RowReason::OutOfRange {
-                    column: self.columns[k + 1].clone(),
-                    value: x,
-                });
+            Err(error) => {
+                let text = match error {
+                    codec::RowError::NotANumber { column } => {
+                        text.split(',').nth(column).map(|f| f.trim().to_string())
+                    }
+                    _ => None,
+                };
+                Err(RowReason::Row { error, text })
             }
-            *v = x as f32;
         }
-        if let Some(previous_t_s) = self.previous_t_s
-            && t_s <= previous_t_s
-        {
-            return Err(RowReason::TimeNotIncreasing { t_s, previous_t_s });
-        }
-        self.extras.clear();
-        self.extras.extend(
-            fields[REQUIRED_COLUMNS.len()..]
-                .iter()
-                .map(|s| s.to_string()),
-        );
-        Ok(Sample { t_s, v })
     }
 
     /// Next row: `None` at the end, `Some(Err(Row))` for a bad row (then the end, in strict mode).
@@ -429,7 +341,6 @@ impl<R: BufRead> ReplayReader<R> {
             self.buf = buf;
             return Some(match result {
                 Ok(s) => {
-                    self.previous_t_s = Some(s.t_s);
                     self.rows_ok += 1;
                     Ok(s)
                 }

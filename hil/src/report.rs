@@ -27,9 +27,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use plotters::prelude::*;
-use totflow_core::{
-    Estimator, EstimatorConfig, Fusion, FusionConfig, Method, MethodKind, Sample, TimeUs,
-};
+use totflow_core::{Estimator, EstimatorConfig, Fusion, FusionConfig, Method, MethodKind, TimeUs};
 
 use crate::scenario::{Scenario, SimOptions};
 use crate::sim::SimError;
@@ -116,10 +114,7 @@ pub fn run(scenario: &str, fe_hz: f64, method: Method) -> Result<Run, ReportErro
     while let Some(s) = sim.next_sample() {
         r.truth
             .push((s.truth.of_dps, s.truth.irradiance_w_cm2, s.truth.phase));
-        let sample = Sample {
-            t: TimeUs::from_secs_f64(s.sample.t_s),
-            px: s.sample.v,
-        };
+        let sample = s.sample;
         let t0 = Instant::now();
         est.handle_sample(&sample);
         busy += t0.elapsed();

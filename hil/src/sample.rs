@@ -1,23 +1,10 @@
-//! The sample and ground-truth types that leave the simulator.
+//! The sample and ground-truth types that leave the simulator. The sample is the core's one
+//! sample type ([`totflow_core::Sample`], time in µs), the same the estimator, the wire codecs
+//! and the bridge use.
 
-/// Number of Michaelis–Menten pixels of the M²APix retina (paper §2).
-pub const N_PIXELS: usize = 12;
-
-/// Full-scale code of the 10-bit ADC: a code `c` is the normalised output `c / ADC_FULL_SCALE`.
-pub const ADC_FULL_SCALE: u16 = 1023;
-
-/// One retina sample: time and the 12 pixel outputs normalised to [0, 1] (V / Vmax), pixel order of
-/// `retina-and-algorithms.md` (`p0..p5` row A, `p6..p11` row B).
-///
-/// Values outside [0, 1] or NaN occur only when the simulator's glitch injection is on: they are the
-/// malformed input a reader must reject.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Sample {
-    /// Sample time, seconds.
-    pub t_s: f64,
-    /// Normalised pixel outputs.
-    pub v: [f32; N_PIXELS],
-}
+pub use totflow_core::Sample;
+pub use totflow_core::retina::N_PIXELS;
+pub use totflow_core::wire::frame::ADC_FULL_SCALE;
 
 /// Flight-specific ground truth (paper §5: the OF a downward sensor sees comes from the forward speed,
 /// the height and the pitch rate).
@@ -51,20 +38,4 @@ pub struct Truth {
     pub phase: &'static str,
     /// Flight quantities, for flight scenarios.
     pub flight: Option<FlightTruth>,
-}
-
-impl Sample {
-    /// A sample from 10-bit ADC codes (`code / 1023`); codes above full scale give values above 1.
-    pub fn from_codes(t_s: f64, codes: &[u16; N_PIXELS]) -> Self {
-        let mut v = [0.0f32; N_PIXELS];
-        for (v, &c) in v.iter_mut().zip(codes) {
-            *v = f32::from(c) / f32::from(ADC_FULL_SCALE);
-        }
-        Self { t_s, v }
-    }
-
-    /// True when every value is a number in [0, 1].
-    pub fn is_valid(&self) -> bool {
-        self.t_s.is_finite() && self.v.iter().all(|v| (0.0..=1.0).contains(v))
-    }
 }

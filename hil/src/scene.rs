@@ -249,9 +249,11 @@ pub struct Image {
     data: Vec<f32>,
 }
 
-const GRASS_PNG: &[u8] = include_bytes!("../data/textures/grass.png");
-const GRAVEL_PNG: &[u8] = include_bytes!("../data/textures/gravel.png");
-const BRICK_PNG: &[u8] = include_bytes!("../data/textures/brick.png");
+// Binary PGM (P5, 8-bit grey, sRGB-encoded): a lossless copy of the PNGs of
+// `shared/data/textures/`, so that the simulator needs no image decoder (the bridge links it).
+const GRASS_PGM: &[u8] = include_bytes!("../data/textures/grass.pgm");
+const GRAVEL_PGM: &[u8] = include_bytes!("../data/textures/gravel.pgm");
+const BRICK_PGM: &[u8] = include_bytes!("../data/textures/brick.pgm");
 
 /// sRGB transfer function inverse: encoded value in [0, 1] → linear.
 pub fn srgb_to_linear(c: f64) -> f64 {
@@ -263,65 +265,57 @@ pub fn srgb_to_linear(c: f64) -> f64 {
 }
 
 impl Image {
-    /// Decode a PNG (8- or 16-bit, grey or colour; colour is converted to luma) into linear reflectance.
+    /// Decode a binary PGM (`P5`, maxval 255, sRGB-encoded grey) into linear reflectance.
     /// `width_m` is the physical width the image covers.
-    pub fn from_png(name: &'static str, bytes: &[u8], width_m: f64) -> Result<Self, SceneError> {
+    pub fn from_pgm(name: &'static str, bytes: &[u8], width_m: f64) -> Result<Self, SceneError> {
         let err = |reason: String| SceneError::Texture { name, reason };
-        let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
-        decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
-        let mut reader = decoder.read_info().map_err(|e| err(e.to_string()))?;
-        let size = reader
-            .output_buffer_size()
-            .ok_or_else(|| err("image too large".into()))?;
-        let mut buf = vec![0u8; size];
-        let info = reader
-            .next_frame(&mut buf)
-            .map_err(|e| err(e.to_string()))?;
-        let channels = match info.color_type {
-            png::ColorType::Grayscale => 1,
-            png::ColorType::GrayscaleAlpha => 2,
-            png::ColorType::Rgb => 3,
-            png::ColorType::Rgba => 4,
-            png::ColorType::Indexed => return Err(err("indexed colour not expanded".into())),
-        };
-        let (w, h) = (info.width as usize, info.height as usize);
+        // Header: "P5", width, height, maxval, separated by whitespace, then one whitespace byte.
+        let mut fields = [0usize; 3];
+        let mut pos = 2;
+        if bytes.get(..2) != Some(b"P5") {
+            return Err(err("not a binary PGM (P5)".into()));
+        }
+        for f in fields.iter_mut() {
+            while bytes.get(pos).is_some_and(u8::is_ascii_whitespace) {
+                pos += 1;
+            }
+            let start = pos;
+            while bytes.get(pos).is_some_and(u8::is_ascii_digit) {
+                pos += 1;
+            }
+            *f = std::str::from_utf8(&bytes[start..pos])
+                .ok()
+                .and_then(|t| t.parse().ok())
+                .ok_or_else(|| err("bad PGM header".into()))?;
+        }
+        let [w, h, maxval] = fields;
+        if maxval != 255 {
+            return Err(err(format!("maxval {maxval}: only 8-bit PGM is supported")));
+        }
+        let data = bytes
+            .get(pos + 1..)
+            .filter(|d| d.len() == w * h)
+            .ok_or_else(|| err("truncated image data".into()))?;
         if w < 2 || h < 2 || !width_m.is_finite() || width_m <= 0.0 {
             return Err(err(format!("bad size {w}x{h} / width {width_m} m")));
         }
         let lut: Vec<f32> = (0..256)
             .map(|c| srgb_to_linear(c as f64 / 255.0) as f32)
             .collect();
-        let mut data = Vec::with_capacity(w * h);
-        for row in buf.chunks(info.line_size).take(h) {
-            for px in row.chunks(channels).take(w) {
-                let y = if channels >= 3 {
-                    // Luma of the linearised channels (Rec. 709 weights).
-                    0.2126 * lut[px[0] as usize]
-                        + 0.7152 * lut[px[1] as usize]
-                        + 0.0722 * lut[px[2] as usize]
-                } else {
-                    lut[px[0] as usize]
-                };
-                data.push(y);
-            }
-        }
-        if data.len() != w * h {
-            return Err(err("truncated image data".into()));
-        }
         Ok(Self {
             width: w,
             height: h,
             texel_m: width_m / w as f64,
-            data,
+            data: data.iter().map(|&c| lut[c as usize]).collect(),
         })
     }
 
     /// One of the embedded textures.
     pub fn embedded(kind: SceneKind, width_m: f64) -> Result<Self, SceneError> {
         match kind {
-            SceneKind::Grass => Self::from_png("grass.png", GRASS_PNG, width_m),
-            SceneKind::Gravel => Self::from_png("gravel.png", GRAVEL_PNG, width_m),
-            SceneKind::Brick => Self::from_png("brick.png", BRICK_PNG, width_m),
+            SceneKind::Grass => Self::from_pgm("grass.pgm", GRASS_PGM, width_m),
+            SceneKind::Gravel => Self::from_pgm("gravel.pgm", GRAVEL_PGM, width_m),
+            SceneKind::Brick => Self::from_pgm("brick.pgm", BRICK_PGM, width_m),
             SceneKind::Natural => Err(SceneError::Config(
                 "the natural scene is procedural, not an image".into(),
             )),
@@ -404,5 +398,35 @@ mod tests {
             assert!((img.period_x_m() - 2.0).abs() < 1e-12);
         }
         assert!((srgb_to_linear(0.5) - 0.214).abs() < 1e-3);
+        assert!(Image::from_pgm("x", b"P5\n2 2\n255\n\x00\x01\x02", 1.0).is_err());
+        assert!(Image::from_pgm("x", b"P6\n2 2\n255\n\x00\x01\x02\x03", 1.0).is_err());
+        assert!(Image::from_pgm("x", b"P5\n2 2\n255\n\x00\x01\x02\x03", 1.0).is_ok());
+    }
+
+    /// The embedded PGMs are the shared PNGs, pixel for pixel (checked where `shared/` is present).
+    #[test]
+    fn embedded_pgms_are_the_shared_pngs() {
+        let dir =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/textures");
+        for (name, pgm) in [
+            ("grass", GRASS_PGM),
+            ("gravel", GRAVEL_PGM),
+            ("brick", BRICK_PGM),
+        ] {
+            let Ok(bytes) = std::fs::read(dir.join(format!("{name}.png"))) else {
+                eprintln!("skipped: {} not found", dir.display());
+                return;
+            };
+            let mut reader = png::Decoder::new(std::io::Cursor::new(bytes))
+                .read_info()
+                .unwrap();
+            let mut buf = vec![0u8; reader.output_buffer_size().unwrap()];
+            let info = reader.next_frame(&mut buf).unwrap();
+            assert_eq!(
+                (info.width, info.height, info.color_type),
+                (512, 512, png::ColorType::Grayscale)
+            );
+            assert_eq!(&pgm[pgm.len() - 512 * 512..], &buf[..512 * 512], "{name}");
+        }
     }
 }

@@ -13,6 +13,8 @@ use crate::pixel::{PixelArray, PixelConfig};
 use crate::rng::Rng;
 use crate::sample::{ADC_FULL_SCALE, FlightTruth, N_PIXELS, Sample, Truth};
 use crate::scene::{Image, Natural, NaturalConfig, SceneError, SceneKind};
+use totflow_core::TimeUs;
+use totflow_core::wire::frame::Frame;
 
 /// Errors building a simulation.
 #[derive(Debug, thiserror::Error)]
@@ -305,7 +307,14 @@ impl Simulator {
                 continue;
             }
             self.last_t_s = t_s;
-            let mut sample = Sample::from_codes(t_s, &codes);
+            let mut sample = Frame {
+                flags: 0,
+                seq: 0,
+                t_us: 0,
+                codes,
+            }
+            .sample();
+            sample.t = TimeUs::from_secs_f64(t_s);
             if self.faults.chance(self.cfg.faults.glitch_rate) {
                 let k = self.faults.below(N_PIXELS as u64) as usize;
                 let (v, c) = match self.faults.below(3) {
@@ -313,7 +322,7 @@ impl Simulator {
                     1 => (1.5, ADC_FULL_SCALE + ADC_FULL_SCALE / 2),
                     _ => (-0.25, u16::MAX),
                 };
-                sample.v[k] = v;
+                sample.px[k] = v;
                 codes[k] = c;
             }
             return Some(SimSample {

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
-use totflow_hil::board::{self, Board, BoardAction, BoardFaults, Link};
-use totflow_hil::frame::{FLAG_RESTART, FRAME_LEN, Frame, FrameDecoder};
+use totflow_core::wire::frame::{FLAG_RESTART, FRAME_LEN, Frame, FrameDecoder};
+use totflow_hil::board::{self, Board, BoardAction, BoardFaults, BoardPort};
 use totflow_hil::rng::Rng;
 use totflow_hil::scenario::{Scenario, SimOptions};
 use totflow_hil::{SimSample, Simulator};
@@ -31,7 +31,7 @@ fn frames_of(samples: &[SimSample]) -> Vec<Frame> {
         .map(|(i, s)| Frame {
             flags: if i == 0 { FLAG_RESTART } else { 0 },
             seq: i as u32,
-            t_us: (s.sample.t_s * 1e6).round() as u64,
+            t_us: (s.sample.t.as_secs_f64() * 1e6).round() as u64,
             codes: s.codes,
         })
         .collect()
@@ -48,11 +48,8 @@ fn frames_round_trip_through_the_decoder_in_any_chunking() {
     let mut i = 0;
     while i < stream.len() {
         let n = (1 + rng.below(100) as usize).min(stream.len() - i);
-        dec.push(&stream[i..i + n]);
+        out.extend(dec.frames(&stream[i..i + n]));
         i += n;
-        while let Some(f) = dec.poll() {
-            out.push(f);
-        }
     }
     assert_eq!(out, frames);
     let st = dec.stats();
@@ -62,9 +59,7 @@ fn frames_round_trip_through_the_decoder_in_any_chunking() {
     );
     // The sample a frame carries is the simulator's sample.
     for (f, s) in out.iter().zip(&samples) {
-        let back = f.sample();
-        assert!((back.t_s - s.sample.t_s).abs() < 1e-6);
-        assert_eq!(back.v, s.sample.v);
+        assert_eq!(f.sample(), s.sample);
     }
 }
 
@@ -110,8 +105,7 @@ fn corrupted_stream_resynchronises_and_counts_what_it_lost() {
     let mut dec = FrameDecoder::new();
     let mut got = Vec::new();
     for chunk in stream.chunks(37) {
-        dec.push(chunk);
-        while let Some(f) = dec.poll() {
+        for f in dec.frames(chunk) {
             got.push(f);
         }
     }
@@ -150,8 +144,7 @@ fn board_faults_are_what_the_decoder_sees() {
                     "a frame sent while disconnected at {}",
                     ev.t_s
                 );
-                dec.push(&bytes);
-                while let Some(f) = dec.poll() {
+                for f in dec.frames(&bytes) {
                     restart_flags += usize::from(f.flags & FLAG_RESTART != 0);
                 }
             }
@@ -216,7 +209,7 @@ fn board_without_reconnect_stops_at_the_disconnection() {
 fn board_streams_real_time_frames_over_a_pty() {
     let fe = 500.0;
     let duration_s = 1.0;
-    let mut link = Link::pty().unwrap();
+    let mut link = BoardPort::pty().unwrap();
     let path = link.name();
     assert!(path.starts_with("/dev/"), "{path}");
     // The peer opens the slave by its path, as the bridge would.
@@ -245,8 +238,7 @@ fn board_streams_real_time_frames_over_a_pty() {
     while start.elapsed() < Duration::from_secs_f64(duration_s + 1.0) && frames.len() < 500 {
         match peer.read(&mut buf) {
             Ok(n) => {
-                dec.push(&buf[..n]);
-                while let Some(f) = dec.poll() {
+                for f in dec.frames(&buf[..n]) {
                     first_at.get_or_insert(start.elapsed());
                     frames.push((start.elapsed(), f));
                 }
@@ -283,7 +275,10 @@ fn board_streams_real_time_frames_over_a_pty() {
     for (i, (_, f)) in frames.iter().enumerate() {
         assert_eq!(f.seq, i as u32);
         assert_eq!(f.codes, expected[i].codes);
-        assert_eq!(f.t_us, (expected[i].sample.t_s * 1e6).round() as u64);
+        assert_eq!(
+            f.t_us,
+            (expected[i].sample.t.as_secs_f64() * 1e6).round() as u64
+        );
     }
     assert_eq!(frames[0].1.flags & FLAG_RESTART, FLAG_RESTART);
 }

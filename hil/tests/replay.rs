@@ -2,6 +2,8 @@
 
 use std::io::Cursor;
 
+use totflow_core::TimeUs;
+use totflow_core::wire::replay::RowError;
 use totflow_hil::replay::{ReplayError, ReplayReader, ReplayWriter, RowReason};
 use totflow_hil::scenario::{Scenario, SimOptions};
 use totflow_hil::{Sample, SimSample};
@@ -40,11 +42,10 @@ fn round_trip_recovers_every_code_and_time() {
     while let Some(row) = r.next_sample() {
         let got = row.unwrap();
         let want = &samples[n];
-        assert!((got.t_s - want.sample.t_s).abs() < 1e-9);
+        // Bit for bit: the same sample a board's frame would give.
+        assert_eq!(got, want.sample);
         for k in 0..12 {
-            let code = (got.v[k] * 1023.0).round() as u16;
-            assert_eq!(code, want.codes[k]);
-            assert!((got.v[k] - want.sample.v[k]).abs() < 1e-6);
+            assert_eq!((got.px[k] * 1023.0).round() as u16, want.codes[k]);
         }
         let of: f64 = r.last_extras()[0].parse().unwrap();
         assert!((of - want.truth.of_dps).abs() < 1e-9);
@@ -94,34 +95,58 @@ fn lenient_reader_reports_each_bad_row_with_line_and_reason_and_goes_on() {
     let mut bad = Vec::new();
     for r in results {
         match r {
-            Ok(s) => good.push(s.t_s),
+            Ok(s) => good.push(s.t.0),
             Err(ReplayError::Row(e)) => bad.push((e.line, e.reason.clone(), e.to_string())),
             Err(e) => panic!("unexpected {e}"),
         }
     }
-    assert_eq!(good, vec![0.0, 0.005, 0.007]);
+    assert_eq!(good, vec![0, 5_000, 7_000]);
     let lines: Vec<u64> = bad.iter().map(|b| b.0).collect();
     assert_eq!(lines, vec![5, 6, 7, 8, 9, 12, 13, 14]);
-    assert!(matches!(
-        bad[0].1,
-        RowReason::ColumnCount {
+    let codec = |r: &RowReason| match r {
+        RowReason::Row { error, .. } => *error,
+        RowReason::NotUtf8 => panic!("not utf-8"),
+    };
+    assert_eq!(
+        codec(&bad[0].1),
+        RowError::ColumnCount {
             found: 3,
             expected: 14
         }
+    );
+    assert_eq!(
+        bad[1].1,
+        RowReason::Row {
+            error: RowError::NotANumber { column: 1 },
+            text: Some("abc".into())
+        }
+    );
+    assert_eq!(codec(&bad[2].1), RowError::NotFinite { column: 1 });
+    assert_eq!(
+        codec(&bad[3].1),
+        RowError::OutOfRange {
+            column: 1,
+            value: 1.5
+        }
+    );
+    assert_eq!(
+        codec(&bad[4].1),
+        RowError::TimeNotIncreasing {
+            t: TimeUs(-500),
+            previous: TimeUs(0)
+        }
+    );
+    assert!(matches!(
+        codec(&bad[5].1),
+        RowError::TimeNotIncreasing { .. }
     ));
+    assert_eq!(codec(&bad[6].1), RowError::CommentAfterHeader);
+    assert!(matches!(codec(&bad[7].1), RowError::OutOfRange { value, .. } if value == -0.1));
     assert!(
-        matches!(&bad[1].1, RowReason::NotANumber { column, text } if column == "p0" && text == "abc")
+        bad[1].2.ends_with("p0: not a number: \"abc\""),
+        "{}",
+        bad[1].2
     );
-    assert!(matches!(&bad[2].1, RowReason::NotFinite { column } if column == "p0"));
-    assert!(
-        matches!(&bad[3].1, RowReason::OutOfRange { column, value } if column == "p0" && *value == 1.5)
-    );
-    assert!(
-        matches!(bad[4].1, RowReason::TimeNotIncreasing { t_s, previous_t_s } if t_s == -0.0005 && previous_t_s == 0.0)
-    );
-    assert!(matches!(bad[5].1, RowReason::TimeNotIncreasing { .. }));
-    assert!(matches!(bad[6].1, RowReason::CommentAfterHeader));
-    assert!(matches!(&bad[7].1, RowReason::OutOfRange { value, .. } if *value == -0.1));
     // Messages name the file, the line and the reason.
     assert_eq!(
         bad[0].2,

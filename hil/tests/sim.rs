@@ -31,7 +31,7 @@ fn run(world: World, cfg: SimConfig) -> Vec<SimSample> {
 }
 
 fn pixel(samples: &[SimSample], k: usize) -> Vec<f64> {
-    samples.iter().map(|s| f64::from(s.sample.v[k])).collect()
+    samples.iter().map(|s| f64::from(s.sample.px[k])).collect()
 }
 
 fn mean(x: &[f64]) -> f64 {
@@ -278,9 +278,9 @@ fn three_decade_steps_recover_within_a_few_tau() {
             let d: Vec<f64> = stepped
                 .iter()
                 .zip(&reference)
-                .filter(|(s, _)| s.sample.t_s >= t0 && s.sample.t_s < t1)
+                .filter(|(s, _)| s.sample.t.as_secs_f64() >= t0 && s.sample.t.as_secs_f64() < t1)
                 .flat_map(|(s, r)| {
-                    (0..12).map(move |k| f64::from((s.sample.v[k] - r.sample.v[k]).abs()))
+                    (0..12).map(move |k| f64::from((s.sample.px[k] - r.sample.px[k]).abs()))
                 })
                 .collect();
             mean(&d)
@@ -420,13 +420,16 @@ fn fnv1a(bytes: &[u8]) -> u64 {
 /// "Identical on any machine": the bytes are pinned. The simulator uses only integer random numbers,
 /// the pure-Rust `libm` and Rust's own float formatting, so this hash must not depend on the platform.
 /// If you changed the model or a default on purpose, update the pins (and say so in the commit).
+/// (Re-pinned when replay rows moved to the core's codec, which writes values in their shortest
+/// exact form instead of 6 decimals; the samples were checked unchanged: the old 6-decimal
+/// formatting of the new samples still gave the old pins 0x229c…92f5 / 0x9719…8602.)
 #[test]
 fn output_bytes_are_pinned_across_machines() {
     let flight = fnv1a(&replay_bytes("paper-flight", 1, 0.5));
     let sine = fnv1a(&replay_bytes("paper-sine", 1, 0.5));
     assert_eq!(
         (flight, sine),
-        (0x229c_dccc_5fb4_92f5, 0x9719_1ced_009e_8602),
+        (0xa6e5_48c8_d4d1_68fe, 0x294e_0b1c_12c0_5c0a),
         "pinned replay hashes changed: {flight:#x}, {sine:#x}"
     );
 }
@@ -445,7 +448,10 @@ fn every_scenario_runs_at_every_paper_rate() {
                 .collect();
             assert_eq!(samples.len(), fe as usize, "{} at {fe} Hz", sc.name);
             for w in samples.windows(2) {
-                assert!((w[1].sample.t_s - w[0].sample.t_s - 1.0 / fe).abs() < 1e-9);
+                assert!(
+                    (w[1].sample.t.as_secs_f64() - w[0].sample.t.as_secs_f64() - 1.0 / fe).abs()
+                        < 1e-9
+                );
             }
             assert!(samples.iter().all(|s| s.sample.is_valid()));
         }
@@ -508,11 +514,11 @@ fn faults_jitter_drops_and_glitches() {
     assert!((5..45).contains(&glitched), "{glitched} glitched");
     let mut jitter = Vec::new();
     for w in samples.windows(2) {
-        assert!(w[1].sample.t_s > w[0].sample.t_s);
+        assert!(w[1].sample.t.as_secs_f64() > w[0].sample.t.as_secs_f64());
     }
     for s in &samples {
-        let nominal = (s.sample.t_s * 500.0).round() / 500.0;
-        jitter.push(s.sample.t_s - nominal);
+        let nominal = (s.sample.t.as_secs_f64() * 500.0).round() / 500.0;
+        jitter.push(s.sample.t.as_secs_f64() - nominal);
     }
     let sd = std(&jitter);
     assert!((20e-6..40e-6).contains(&sd), "jitter sd {sd}");
