@@ -94,26 +94,22 @@ fn main() {
             if let Ok(n) = port.read(&mut buf) {
                 let t = t0.elapsed().as_secs_f64();
                 pending.extend_from_slice(&buf[..n]);
-                // Count OPTICAL_FLOW frames (MAVLink 2, id 100) by their header.
-                let mut i = 0;
-                while i + 12 <= pending.len() {
-                    if pending[i] != 0xFD {
-                        i += 1;
-                        continue;
-                    }
-                    let len = 12 + pending[i + 1] as usize;
-                    if i + len > pending.len() {
-                        break;
-                    }
-                    let id = pending[i + 7] as u32
-                        | (pending[i + 8] as u32) << 8
-                        | (pending[i + 9] as u32) << 16;
-                    if id == 100 {
-                        arrivals.push(t);
-                    }
-                    i += len;
-                }
-                pending.drain(..i);
+                // Count OPTICAL_FLOW frames with the harness's decoder (the mavlink crate's
+                // reader); a partial frame at the end waits for the next read.
+                let got = totflow_hil::check::read_v2_frames(&pending);
+                arrivals.extend(
+                    got.frames
+                        .iter()
+                        .filter(|f| {
+                            matches!(
+                                f.msg,
+                                mavlink::dialects::common::MavMessage::OPTICAL_FLOW(_)
+                            )
+                        })
+                        .map(|_| t),
+                );
+                let end = got.frames.last().map_or(0, |f| f.end);
+                pending.drain(..end);
             }
             if cpu_at.is_none() && t0.elapsed().as_secs_f64() > 1.0 {
                 cpu_at = cpu_s(pid).map(|c| (c, Instant::now()));

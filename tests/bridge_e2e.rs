@@ -1,7 +1,7 @@
 //! End-to-end tests of the `totflow` binary: separate processes, real ptys
 //! and sockets, streams decoded by the project's decoder (the `mavlink`
-//! crate) and by pymavlink (an independent implementation, installed by
-//! `.ci/run` into `.venv`).
+//! crate) and by pymavlink (an independent implementation, which the tests
+//! install into `.venv` themselves when it is missing: `tests/common`).
 
 use std::io::{BufRead, BufReader, Read, Write};
 use std::path::PathBuf;
@@ -29,28 +29,25 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-/// The Python with pymavlink: `$TOTFLOW_PYTHON`, else `.venv/bin/python` (made by `.ci/run`).
+mod common;
+
+/// The Python with pymavlink (found or set up by `common::python`).
 fn python() -> PathBuf {
-    if let Ok(p) = std::env::var("TOTFLOW_PYTHON") {
-        return p.into();
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
-    assert!(
-        p.exists(),
-        "{} missing: run .ci/run (it creates .venv with pymavlink)",
-        p.display()
-    );
-    p
+    common::python()
 }
 
 fn peer_script() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/py/udp_peer.py")
 }
 
-/// MAVLink 2 frames of a byte stream, decoded by the `mavlink` crate (the
-/// harness's splitter): (end offset, header, message) and the undecodable count.
+/// MAVLink 2 frames of a byte stream, read by the `mavlink` crate's reader (the
+/// harness's decoder, `check::read_v2_frames`): (end offset, header, message) and
+/// the undecodable count (stretches skipped between frames; a read that starts or
+/// stops mid-frame is not counted).
 fn decode_v2(bytes: &[u8]) -> (Vec<(usize, MavHeader, MavMessage)>, usize) {
-    totflow_hil::check::split_v2_frames(bytes)
+    let f = totflow_hil::check::read_v2_frames(bytes);
+    let frames = f.frames.into_iter().map(|x| (x.end, x.header, x.msg));
+    (frames.collect(), f.undecodable)
 }
 
 /// The OPTICAL_FLOW messages among decoded frames, in order.
@@ -155,6 +152,158 @@ fn command(cmd: MavCmd, p1: f32, p2: f32) -> Vec<u8> {
     });
     mavlink::write_v2_msg(&mut v, h, &m).unwrap();
     v
+}
+
+// Real-time tests judge what is on the wire. Rates come from the messages' own `time_usec`
+// (schedule time: sample time, which a paced or live run maps onto the host clock) and from counts,
+// never from when a reader got the frames: a reader descheduled for a moment reads a burst, which
+// is no rate error. Where the wall clock is the point, it is compared with schedule time over a
+// long span, or with a statistic that one late read cannot move, and the tolerance says why.
+
+/// A step of schedule time of at least this many periods is slots missing.
+const MISSING_STEP: f64 = 1.5;
+
+/// OPTICAL_FLOW_RAD intervals as received, in order: (time_usec, integration_time_us). They tile
+/// time, so an interval that starts later than the previous received message's `time_usec` says
+/// the messages in between were sent and never arrived: lost on the way (over UDP, a peer that
+/// fell behind its socket buffer; on a pty, the bridge discards its queue once more than 2048
+/// bytes wait unread, ≈ 0.2 s of these streams — a reader away that long, or the bridge's own
+/// catch-up after it was descheduled). Returns those stretches `(from, to]` of schedule time (µs)
+/// and the violations: intervals that start earlier than the previous message (overlaps).
+fn rad_intervals(r: &[(u64, u32)]) -> (Vec<(u64, u64)>, Vec<String>) {
+    let (mut lost, mut bad) = (Vec::new(), Vec::new());
+    for w in r.windows(2) {
+        let start = w[1].0 as i64 - i64::from(w[1].1);
+        let prev = w[0].0 as i64;
+        if start > prev {
+            lost.push((prev as u64, start as u64));
+        } else if start < prev {
+            bad.push(format!(
+                "time_usec {} − integration_time_us {} = {start} < previous time_usec {prev}",
+                w[1].0, w[1].1
+            ));
+        }
+    }
+    (lost, bad)
+}
+
+/// What one message type's `time_usec` (schedule time, µs, in order as received) says about its
+/// schedule at the expected period; `lost`: the stretches [`rad_intervals`] found lost on the way.
+/// A step of about 2 periods or more is slots missing: lost on the way where it overlaps such a
+/// stretch, else not sent by the bridge (its schedule skips missed slots rather than bursting).
+/// Arrival times play no part.
+#[derive(Debug)]
+struct Cadence {
+    /// Messages.
+    #[allow(dead_code)] // shown in assertion messages
+    n: usize,
+    /// Schedule time from the first to the last message, s.
+    span_s: f64,
+    /// Messages per second of schedule time, over the steps not lost on the way.
+    rate_hz: f64,
+    /// Slots the bridge did not send.
+    skipped: usize,
+    /// Slots lost on the way (the bridge sent them), in `lost_gaps` stretches.
+    lost: usize,
+    lost_gaps: usize,
+    /// The longest step of schedule time, ms.
+    longest_step_ms: f64,
+    /// Steps that do not advance (a repeated or earlier `time_usec`).
+    backwards: usize,
+}
+
+impl Cadence {
+    /// What a rare stall may cost on the way: at most 2 stretches lost, 100 slots in all (1 s at
+    /// 100 Hz).
+    fn little_lost(&self) -> bool {
+        self.lost_gaps <= 2 && self.lost <= 100
+    }
+}
+
+fn cadence(t: &[u64], period_us: f64, lost: &[(u64, u64)]) -> Cadence {
+    let mut c = Cadence {
+        n: t.len(),
+        span_s: 0.0,
+        rate_hz: f64::NAN,
+        skipped: 0,
+        lost: 0,
+        lost_gaps: 0,
+        longest_step_ms: 0.0,
+        backwards: 0,
+    };
+    if let (Some(a), Some(b)) = (t.first(), t.last()) {
+        c.span_s = (*b as f64 - *a as f64) * 1e-6;
+    }
+    let (mut steps, mut step_us) = (0usize, 0f64);
+    for w in t.windows(2) {
+        let step = w[1] as f64 - w[0] as f64;
+        c.longest_step_ms = c.longest_step_ms.max(step * 1e-3);
+        if step <= 0.0 {
+            c.backwards += 1;
+            continue;
+        }
+        let missing = ((step / period_us).round() as usize).saturating_sub(1);
+        if step >= MISSING_STEP * period_us {
+            if lost.iter().any(|&(lo, hi)| w[0] < hi && w[1] > lo) {
+                c.lost += missing;
+                c.lost_gaps += 1;
+                continue;
+            }
+            c.skipped += missing;
+        }
+        steps += 1;
+        step_us += step;
+    }
+    c.rate_hz = steps as f64 / (step_us * 1e-6);
+    c
+}
+
+/// The `time_usec` of messages as received (arrival s, time_usec µs).
+fn usec(m: &[(f64, u64)]) -> Vec<u64> {
+    m.iter().map(|x| x.1).collect()
+}
+
+/// How late each message reached the reader, s: arrival − schedule time, less the smallest such
+/// difference of the run (the least-late message is taken as on time).
+fn lateness(m: &[(f64, u64)]) -> Vec<f64> {
+    let d: Vec<f64> = m.iter().map(|(a, t)| a - *t as f64 * 1e-6).collect();
+    let least = d.iter().copied().fold(f64::INFINITY, f64::min);
+    d.iter().map(|x| x - least).collect()
+}
+
+/// The reader's wall-clock seconds per second of schedule time over a run of messages (arrival s,
+/// time_usec µs), between the least-late message of the first 0.5 s of schedule time and that of
+/// the last 0.5 s (one read delayed at either end cannot move it). Returns (ratio, schedule span
+/// between the two, s).
+fn wall_per_schedule(m: &[(f64, u64)]) -> (f64, f64) {
+    let t = |x: &(f64, u64)| x.1 as f64 * 1e-6;
+    let (t0, t1) = (t(&m[0]), t(&m[m.len() - 1]));
+    let least_late = |a: f64, b: f64| {
+        m.iter()
+            .filter(|x| t(x) >= a && t(x) <= b)
+            .min_by(|x, y| (x.0 - t(x)).total_cmp(&(y.0 - t(y))))
+            .unwrap()
+    };
+    let (first, last) = (least_late(t0, t0 + 0.5), least_late(t1 - 0.5, t1));
+    let span = t(last) - t(first);
+    ((last.0 - first.0) / span, span)
+}
+
+/// The numbers of the list at `path` (object keys, outermost first) in the JSON the peer prints.
+fn json_list(js: &str, path: &[&str]) -> Vec<f64> {
+    let mut at = 0;
+    for (i, key) in path.iter().enumerate() {
+        let k = format!("\"{key}\": {}", if i + 1 == path.len() { '[' } else { '{' });
+        at += js[at..]
+            .find(&k)
+            .unwrap_or_else(|| panic!("{path:?} not in {js}"))
+            + k.len();
+    }
+    let end = js[at..].find(']').unwrap();
+    js[at..at + end]
+        .split(',')
+        .filter_map(|x| x.trim().parse().ok())
+        .collect()
 }
 
 #[test]
@@ -349,21 +498,52 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         .spawn()
         .unwrap();
     let (path, _rd) = wait_line(&mut child, "OUT PTY");
-    let frames = read_pty(&path, 12.0, vec![]);
+    let frames = read_pty(&path, 12.5, vec![]);
     let status = child.wait().unwrap();
     assert!(status.success());
-    // Arrival rate on the pty over 10 s of wall time: within 1 % of 100 Hz.
-    let t: Vec<f64> = frames
+    let flow: Vec<(f64, u64)> = frames
         .iter()
-        .filter(|(_, _, m)| matches!(m, MavMessage::OPTICAL_FLOW(_)))
-        .map(|x| x.0)
-        .filter(|&t| (1.0..11.0).contains(&t))
+        .filter_map(|(a, _, m)| match m {
+            MavMessage::OPTICAL_FLOW(f) => Some((*a, f.time_usec)),
+            _ => None,
+        })
         .collect();
-    let rate = (t.len() - 1) as f64 / (t[t.len() - 1] - t[0]);
+    // OPTICAL_FLOW_RAD intervals tile time across the whole run (50 Hz part included), but where
+    // frames were lost on the way.
+    let rad: Vec<(u64, u32)> = frames
+        .iter()
+        .filter_map(|(_, _, m)| match m {
+            MavMessage::OPTICAL_FLOW_RAD(r) => Some((r.time_usec, r.integration_time_us)),
+            _ => None,
+        })
+        .collect();
+    let (lost, broken) = rad_intervals(&rad);
+    assert!(broken.is_empty(), "pty OPTICAL_FLOW_RAD: {broken:?}");
+    // OPTICAL_FLOW on the pty in schedule time: within 1 % of 100 Hz over ≥ 10 s, at most 10
+    // slots not sent and little lost on the way (a bridge descheduled for > 10 ms is real, but
+    // must be rare).
+    let c = cadence(&usec(&flow), 10_000.0, &lost);
     assert!(
-        (rate / 100.0 - 1.0).abs() < 0.01,
-        "pty rate {rate} Hz ({} msgs)",
-        t.len()
+        c.span_s >= 10.0
+            && c.backwards == 0
+            && (c.rate_hz / 100.0 - 1.0).abs() < 0.01
+            && c.skipped <= 10
+            && c.little_lost(),
+        "pty OPTICAL_FLOW: {c:?}"
+    );
+    // Real time: schedule time advances with the wall clock, measured over ≥ 10 s as the reader's
+    // wall-clock span between two messages against their schedule span. Within 2 %: on a loaded
+    // machine each end's arrival can be late by up to ~0.1 s of descheduling (reader or bridge),
+    // 2 × 0.1 s / 10 s; each end is the least-late message of its 0.5 s, so one read delayed
+    // longer than that at either end does not count.
+    let (ratio, span) = wall_per_schedule(&flow);
+    let late = lateness(&flow);
+    assert!(
+        span >= 10.0 && (ratio - 1.0).abs() < 0.02,
+        "{ratio} s of wall time per s of schedule time over {span} s (messages reached the \
+         reader up to {:.3} s late, median {:.4} s)",
+        late.iter().copied().fold(0.0, f64::max),
+        median(late.clone())
     );
     let out = py.wait_with_output().unwrap();
     assert!(
@@ -383,28 +563,78 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
             "{cmd}: {js}"
         );
     }
-    // The UDP stream's OPTICAL_FLOW_RAD rate: 100 Hz before the command, 50 Hz after.
-    let arr = |name: &str| -> Vec<f64> {
-        let key = format!("\"{name}\": [");
-        let i = js.find("\"arrivals\"").unwrap();
-        let s = &js[i..];
-        let j = s.find(&key).unwrap() + key.len();
-        let end = s[j..].find(']').unwrap();
-        s[j..j + end]
-            .split(',')
-            .filter_map(|x| x.trim().parse().ok())
-            .collect()
+    // The UDP stream's OPTICAL_FLOW_RAD: 100 Hz before the command, 50 Hz after, from the
+    // `time_usec` and `integration_time_us` pymavlink decoded. The peer's arrival times (same
+    // order and length as those lists) only locate the command: the bridge applied it where it
+    // answered it, so the first RAD that arrived after the ACK closes the interval it cut.
+    let field = |name: &str, f: &str| -> Vec<u64> {
+        let v = json_list(&js, &["types", name, f]);
+        v.into_iter().map(|x| x as u64).collect()
     };
-    let rad = arr("OPTICAL_FLOW_RAD");
-    let count = |a: f64, b: f64| rad.iter().filter(|&&t| t >= a && t < b).count() as f64 / (b - a);
-    let (before, after) = (count(1.0, 6.5), count(8.0, 12.0));
-    assert!((before / 100.0 - 1.0).abs() < 0.02, "before {before}");
-    assert!((after / 50.0 - 1.0).abs() < 0.03, "after {after}");
-    let flow = arr("OPTICAL_FLOW");
-    let f_after = flow.iter().filter(|&&t| (8.0..12.0).contains(&t)).count() as f64 / 4.0;
+    let rad_t = field("OPTICAL_FLOW_RAD", "time_usec");
+    let rad_int = field("OPTICAL_FLOW_RAD", "integration_time_us");
+    let rad_arr = json_list(&js, &["arrivals", "OPTICAL_FLOW_RAD"]);
     assert!(
-        (f_after / 100.0 - 1.0).abs() < 0.02,
-        "OPTICAL_FLOW unchanged: {f_after}"
+        rad_t.len() == rad_int.len() && rad_t.len() == rad_arr.len(),
+        "{js}"
+    );
+    let rad: Vec<(u64, u32)> = rad_t
+        .iter()
+        .zip(&rad_int)
+        .map(|(&t, &i)| (t, i as u32))
+        .collect();
+    let (lost, broken) = rad_intervals(&rad);
+    assert!(broken.is_empty(), "UDP OPTICAL_FLOW_RAD: {broken:?}");
+    let ack_key = format!("{{\"command\": 511, \"result\": {acc}, \"t\": ");
+    let i = js.find(&ack_key).unwrap() + ack_key.len();
+    let t_ack: f64 = js[i..i + js[i..].find('}').unwrap()]
+        .trim()
+        .parse()
+        .unwrap();
+    let k = rad_arr.iter().take_while(|&&a| a < t_ack).count();
+    assert!(
+        k > 0 && k + 1 < rad.len(),
+        "ACK at {t_ack} s, {} RADs",
+        rad.len()
+    );
+    // The peer sends the command 7 s (its clock) after the first frame: in schedule time the
+    // interval changed between 6.5 and 8 s after the first RAD (the peer's first read, its send
+    // and the bridge's handling may each be late by ~0.1 s on a loaded machine).
+    let t_change = (rad_t[k] - rad_t[0]) as f64 * 1e-6;
+    assert!(
+        (6.5..8.0).contains(&t_change),
+        "interval changed at {t_change} s"
+    );
+    let (before, after) = (
+        cadence(&rad_t[..k], 10_000.0, &lost),
+        cadence(&rad_t[k + 1..], 20_000.0, &lost),
+    );
+    assert!(
+        (before.rate_hz / 100.0 - 1.0).abs() < 0.02
+            && before.skipped <= 5
+            && before.backwards == 0
+            && before.little_lost(),
+        "before: {before:?}"
+    );
+    assert!(
+        (after.rate_hz / 50.0 - 1.0).abs() < 0.03
+            && after.skipped <= 3
+            && after.backwards == 0
+            && after.little_lost()
+            && after.span_s >= 3.0,
+        "after: {after:?}"
+    );
+    let flow_after: Vec<u64> = field("OPTICAL_FLOW", "time_usec")
+        .into_iter()
+        .filter(|&t| t > rad_t[k])
+        .collect();
+    let f_after = cadence(&flow_after, 10_000.0, &lost);
+    assert!(
+        (f_after.rate_hz / 100.0 - 1.0).abs() < 0.02
+            && f_after.skipped <= 5
+            && f_after.little_lost()
+            && f_after.span_s >= 3.0,
+        "OPTICAL_FLOW unchanged: {f_after:?}"
     );
 }
 
@@ -458,23 +688,54 @@ fn set_message_interval_over_the_pty_and_unknown_commands() {
         acks.iter()
             .all(|(c, a)| *c == 158 && a.target_system == 255 && a.target_component == 190)
     );
-    let n = |name: fn(&MavMessage) -> bool, a: f64, b: f64| {
-        frames
-            .iter()
-            .filter(|(t, _, m)| *t >= a && *t < b && name(m))
-            .count() as f64
-            / (b - a)
+    // Rates in schedule time (`time_usec`), split where the bridge answered each command in the
+    // stream (it applies a command where it sends its ACK), not at the reader's clock.
+    let ack_at: Vec<usize> = frames
+        .iter()
+        .enumerate()
+        .filter(|(_, (_, _, m))| matches!(m, MavMessage::COMMAND_ACK(_)))
+        .map(|(i, _)| i)
+        .collect();
+    let times = |part: &[(f64, MavHeader, MavMessage)], id: u32| -> Vec<(u64, u32)> {
+        part.iter()
+            .filter_map(|(_, _, m)| match (id, m) {
+                (100, MavMessage::OPTICAL_FLOW(f)) => Some((f.time_usec, 0)),
+                (106, MavMessage::OPTICAL_FLOW_RAD(r)) => {
+                    Some((r.time_usec, r.integration_time_us))
+                }
+                _ => None,
+            })
+            .collect()
     };
-    let is_flow = |m: &MavMessage| matches!(m, MavMessage::OPTICAL_FLOW(_));
-    let is_rad = |m: &MavMessage| matches!(m, MavMessage::OPTICAL_FLOW_RAD(_));
-    assert!((n(is_flow, 0.5, 1.9) / 100.0 - 1.0).abs() < 0.05);
+    let t = |v: Vec<(u64, u32)>| -> Vec<u64> { v.into_iter().map(|x| x.0).collect() };
+    let rad = times(&frames[..ack_at[1]], 106);
+    let (lost, broken) = rad_intervals(&rad);
+    assert!(broken.is_empty(), "{broken:?}");
+    let flow_before = cadence(&t(times(&frames[..ack_at[0]], 100)), 10_000.0, &lost);
     assert!(
-        (n(is_flow, 2.5, 5.0) / 20.0 - 1.0).abs() < 0.1,
-        "{}",
-        n(is_flow, 2.5, 5.0)
+        (flow_before.rate_hz / 100.0 - 1.0).abs() < 0.05
+            && flow_before.span_s >= 1.0
+            && flow_before.backwards == 0
+            && flow_before.little_lost(),
+        "{flow_before:?}"
     );
-    assert!(n(is_rad, 0.5, 1.9) > 90.0);
-    assert_eq!(n(is_rad, 2.5, 5.0), 0.0);
+    let flow_after = cadence(&t(times(&frames[ack_at[0]..], 100)), 50_000.0, &lost);
+    assert!(
+        (flow_after.rate_hz / 20.0 - 1.0).abs() < 0.1
+            && flow_after.span_s >= 2.5
+            && flow_after.backwards == 0
+            && flow_after.little_lost(),
+        "{flow_after:?}"
+    );
+    let rad_before = cadence(&t(rad), 10_000.0, &lost);
+    assert!(
+        rad_before.rate_hz > 90.0
+            && rad_before.span_s >= 1.0
+            && rad_before.backwards == 0
+            && rad_before.little_lost(),
+        "{rad_before:?}"
+    );
+    assert_eq!(times(&frames[ack_at[1]..], 106).len(), 0);
 }
 
 /// A virtual sensor board connects to the bridge's `pty` source, corrupts
@@ -483,7 +744,7 @@ fn set_message_interval_over_the_pty_and_unknown_commands() {
 #[test]
 fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
     let mut bridge = totflow()
-        .args(["--source", "pty", "--duration", "9", "--out", "pty"])
+        .args(["--source", "pty", "--duration", "10", "--out", "pty"])
         .stdout(Stdio::piped())
         .stderr(Stdio::null())
         .spawn()
@@ -499,7 +760,9 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
         .to_string();
     let (tx, rx) = mpsc::channel();
     let reader = thread::spawn(move || {
-        let f = read_pty(&out_path, 8.5, vec![]);
+        // 9.5 s: room for a board that starts late on a loaded machine (the windows below end
+        // ≈ 2 s after it came back, ≈ 7.2 s in on an idle machine).
+        let f = read_pty(&out_path, 9.5, vec![]);
         tx.send(()).ok();
         f
     });
@@ -526,69 +789,150 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
     let mut summary = String::new();
     rd.read_to_string(&mut summary).ok();
     summary.push_str(&String::from_utf8_lossy(&out.stdout));
-    let q = |a: f64, b: f64| -> Vec<u8> {
-        frames
-            .iter()
-            .filter(|(t, _, _)| *t >= a && *t < b)
-            .filter_map(|(_, _, m)| {
-                if let MavMessage::OPTICAL_FLOW(f) = m {
-                    Some(f.quality)
-                } else {
-                    None
-                }
-            })
-            .collect()
-    };
-    // Messages keep their rate the whole time, with or without the board.
-    for (a, b) in [(0.5, 2.5), (3.5, 4.5), (6.5, 8.0)] {
-        let n = q(a, b).len() as f64 / (b - a);
-        assert!((n / 100.0 - 1.0).abs() < 0.05, "{a}–{b} s: {n} Hz");
-    }
-    // The board streams for 3 s, goes away for 1 s, comes back: find when the
-    // quality fell to 0 (after the estimate aged out) and when it came back.
-    let series: Vec<(f64, u8)> = frames
+    // Everything below is in schedule time: `time_usec`, which in a live run is the bridge's host
+    // clock. The board's moments are located in the stream itself (when the estimate first became
+    // valid, when it fell to 0 for good), not on the reader's clock or from when the board process
+    // was started, which on a loaded machine can be late by a second.
+    let flow: Vec<(f64, u64, u8)> = frames
         .iter()
-        .filter_map(|(t, _, m)| {
-            if let MavMessage::OPTICAL_FLOW(f) = m {
-                Some((*t, f.quality))
-            } else {
-                None
-            }
+        .filter_map(|(a, _, m)| match m {
+            MavMessage::OPTICAL_FLOW(f) => Some((*a, f.time_usec, f.quality)),
+            _ => None,
         })
         .collect();
-    // The board's absence: the first run of quality 0 lasting ≥ 0.4 s after 2 s
-    // (short drops of quality at the scenario's own hard moments do not count).
-    let zero_run = |from: f64| {
-        series.iter().find(|(t, q)| {
-            *t > from
-                && *q == 0
-                && series
-                    .iter()
-                    .filter(|(u, _)| *u >= *t && *u < *t + 0.4)
-                    .all(|(_, q)| *q == 0)
-        })
-    };
-    let t_off = zero_run(2.0).expect("quality never fell").0;
-    let t_on = series
+    let sched: Vec<(f64, u64)> = flow.iter().map(|f| (f.0, f.1)).collect();
+    let t = |f: &(f64, u64, u8)| f.1 as f64 * 1e-6;
+    // Messages keep their rate the whole time, with or without the board: the OPTICAL_FLOW_RAD
+    // intervals tile time across the board's absence (but where frames were lost on the way), and
+    // OPTICAL_FLOW is within 1 % of 100 Hz over the whole run, with at most 10 slots not sent and
+    // little lost on the way (a bridge descheduled for > 10 ms is real but must be rare).
+    let rad: Vec<(u64, u32)> = frames
         .iter()
-        .find(|(t, q)| *t > t_off && *q > 0)
-        .expect("quality never came back")
-        .0;
-    assert!((3.0..4.8).contains(&t_off), "fell at {t_off}");
+        .filter_map(|(_, _, m)| match m {
+            MavMessage::OPTICAL_FLOW_RAD(r) => Some((r.time_usec, r.integration_time_us)),
+            _ => None,
+        })
+        .collect();
+    let (lost, broken) = rad_intervals(&rad);
+    assert!(broken.is_empty(), "OPTICAL_FLOW_RAD: {broken:?}");
+    let c = cadence(&usec(&sched), 10_000.0, &lost);
+    assert!(
+        c.span_s >= 8.0
+            && c.backwards == 0
+            && (c.rate_hz / 100.0 - 1.0).abs() < 0.01
+            && c.skipped <= 10
+            && c.little_lost(),
+        "{c:?}"
+    );
+    // The board streams for 3 s, goes away for 1 s, comes back: find when the quality first
+    // became valid, when it fell to 0 (after the estimate aged out) and when it came back.
+    let t_valid = flow
+        .iter()
+        .find(|f| f.2 > 0)
+        .map(t)
+        .expect("quality never > 0");
+    // The board's absence: the first run of quality 0 lasting ≥ 0.4 s after that, starting with a
+    // message that reached the reader on time (≤ 50 ms late). Short drops at the scenario's own
+    // hard moments do not count, nor does a bridge descheduled for a while: the slots it missed
+    // carry an estimate aged by the stall (quality 0 after 0.25 s, see below), all sent late.
+    let late = lateness(&sched);
+    let zero_run = |from: f64| {
+        (0..flow.len())
+            .find(|&i| {
+                let s = t(&flow[i]);
+                s > from
+                    && late[i] <= 0.05
+                    && flow[i..]
+                        .iter()
+                        .take_while(|g| t(g) < s + 0.4)
+                        .all(|g| g.2 == 0)
+            })
+            .map(|i| t(&flow[i]))
+    };
+    let t_off = zero_run(t_valid).expect("quality never fell");
+    let t_on = flow
+        .iter()
+        .find(|f| t(f) > t_off && f.2 > 0)
+        .map(t)
+        .expect("quality never came back");
+    // Of its 3 s the board spends ≈ 0.6 s refilling the band-pass and the cross-correlation
+    // history, and the estimate ages out 0.25 s after it left: it falls ≈ 2.65 s after it first
+    // became valid (2.66 s on an idle machine). ±0.4 s: either moment can be late by a board or a
+    // bridge descheduled for a few 0.1 s on a loaded machine (stalls of 0.3 s and more seen under
+    // stress-ng).
+    assert!(
+        (2.25..3.05).contains(&(t_off - t_valid)),
+        "valid at {t_valid} s, fell at {t_off} s"
+    );
     // Away 1 s, then the band-pass and the cross-correlation history refill (≈0.6 s).
     assert!((0.6..2.5).contains(&(t_on - t_off)), "{t_off} → {t_on}");
-    let good = |v: Vec<u8>| v.iter().filter(|&&x| x > 0).count() as f64 / v.len().max(1) as f64;
+    // While the board is away the bridge goes on sending: at the rate, in schedule time, and on
+    // time in wall time — half of these messages reached the reader within 50 ms of their schedule
+    // time. A reader or a bridge descheduled now and then delays a few of them; a bridge that
+    // stopped while the port was gone and caught up afterwards would delay most of them by a large
+    // part of the 1 s absence.
+    let away: Vec<u64> = flow
+        .iter()
+        .filter(|f| (t_off..t_on).contains(&t(f)))
+        .map(|f| f.1)
+        .collect();
+    let ca = cadence(&away, 10_000.0, &lost);
     assert!(
-        good(q(1.5, t_off - 0.3)) > 0.9,
-        "before: {:?}",
-        q(1.5, t_off - 0.3)
+        (ca.rate_hz / 100.0 - 1.0).abs() < 0.05 && ca.skipped <= 5 && ca.little_lost(),
+        "while away: {ca:?}"
     );
-    // (the board repeats the cycle: 3 s connected, 1 s away)
+    let late_away: Vec<f64> = flow
+        .iter()
+        .zip(&late)
+        .filter(|(f, _)| (t_off..t_on).contains(&t(f)))
+        .map(|(_, l)| *l)
+        .collect();
+    let m = median(late_away.clone());
+    assert!(m < 0.05, "while away, median lateness {m} s: {late_away:?}");
+    // Validity while the board is connected, in windows clear of the moments above: from 0.3 s
+    // after the estimate became valid (as the old 1.5 s did on an idle machine) to 0.6 s before it
+    // fell (the board left ≈ 0.25 s before; 0.35 s more because a board descheduled just before it
+    // leaves lets the estimate age out early by the length of that stall, a few 0.1 s under
+    // load); after the reconnection from 0.2 s to 2 s (it leaves again
+    // ≈ 2.4 s after, the board repeating its cycle). A process descheduled for a moment is not the
+    // board going away, but the estimate cannot tell: samples the bridge reads late are stamped
+    // when read, so the slots it emits late (catching up after being descheduled) carry an estimate
+    // aged by the stall (quality 0 after 0.25 s). Messages that reached the reader > 50 ms late,
+    // and the 0.1 s after each, are therefore left out (and counted; ≥ 0.5 s of messages must be
+    // left to judge); of the rest > 90 % must be valid (corrupt frames are dropped and the gap
+    // interpolated: they must not cost validity).
+    let stalled: Vec<f64> = flow
+        .iter()
+        .zip(&late)
+        .filter(|(_, l)| **l > 0.05)
+        .map(|(f, _)| t(f))
+        .collect();
+    let q = |a: f64, b: f64| -> (Vec<u8>, usize) {
+        let w: Vec<&(f64, u64, u8)> = flow.iter().filter(|f| (a..b).contains(&t(f))).collect();
+        let kept: Vec<u8> = w
+            .iter()
+            .filter(|f| !stalled.iter().any(|s| (*s..*s + 0.1).contains(&t(f))))
+            .map(|f| f.2)
+            .collect();
+        let left_out = w.len() - kept.len();
+        (kept, left_out)
+    };
+    let good = |v: &[u8]| v.iter().filter(|&&x| x > 0).count() as f64 / v.len().max(1) as f64;
     assert!(
-        good(q(t_on + 0.2, t_on + 2.0)) > 0.9,
-        "after: {:?}",
-        q(t_on + 0.2, t_on + 2.0)
+        t(&flow[flow.len() - 1]) >= t_on + 2.0,
+        "stream ends at {} s, before {t_on} + 2 s",
+        t(&flow[flow.len() - 1])
     );
+    for (what, a, b) in [
+        ("before", t_valid + 0.3, t_off - 0.6),
+        ("after", t_on + 0.2, t_on + 2.0),
+    ] {
+        let (v, left_out) = q(a, b);
+        assert!(
+            good(&v) > 0.9 && v.len() >= 50,
+            "{what} ({a:.2}–{b:.2} s, {left_out} late messages left out): {v:?}"
+        );
+    }
     let bad: u64 = summary
         .lines()
         .find_map(|l| l.trim().strip_prefix("bad input skipped"))

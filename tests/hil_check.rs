@@ -92,7 +92,8 @@ fn realtime_board_to_pty_and_udp_keeps_rate_and_sign() {
     );
     let c = row(&stdout, "reverse");
     assert_eq!(c[15], "PASS", "{stdout}");
-    // Rate from arrival times on the output pty.
+    // Rate from the messages' own time_usec on the output pty (not from when a descheduled
+    // reader saw them).
     assert!((num(c[11]) / 100.0 - 1.0).abs() < 0.01, "{stdout}");
     assert!(num(c[10]) >= 95.0, "sign agreement: {stdout}");
     // The same stream also came over UDP.

@@ -7,24 +7,16 @@ use clap::Parser;
 use serde::Deserialize;
 use totflow_core::{EstimatorConfig, FusionConfig, Method};
 
-use crate::component::{ComponentConfig, MAX_RATE_HZ, MIN_RATE_HZ, MessageSet};
 use crate::link::ConnSpec;
+use crate::peripheral::{MAX_RATE_HZ, MIN_RATE_HZ, MessageSet, PeripheralConfig};
 use crate::source::SourceSpec;
 
 /// Default output: a GCS or SITL listening on the standard port.
 pub const DEFAULT_OUT: &str = "udpout:127.0.0.1:14550";
 
-/// `totflow [run] [OPTIONS]` — the MAVLink optical-flow bridge.
+/// The options of `totflow [run]` (the command itself is [`crate::cli`]'s).
 #[derive(Parser, Debug, Default, Clone)]
-#[command(
-    name = "totflow",
-    version,
-    about = "M²APix time-of-travel optical flow → MAVLink OPTICAL_FLOW (ArduPilot) and OPTICAL_FLOW_RAD (PX4)",
-    long_about = "Reads retina samples from SRC, estimates optical flow with the time-of-travel methods of \
-Vanhoutte et al. 2017, fuses the 10 local motion sensors and streams MAVLink 2 flow messages at a fixed rate to \
-every --out. With no options it runs the built-in simulated retina (paper-flight) in real time and sends to \
-udpout:127.0.0.1:14550. `totflow run [OPTIONS]` is the same command. RUST_LOG=debug for more logging."
-)]
+#[command(name = "totflow")]
 pub struct Args {
     /// Sample source: sim[:SCENARIO] | replay:PATH.csv | serial:PATH:BAUD | pty [default: sim:paper-flight]
     #[arg(long, value_name = "SRC")]
@@ -119,8 +111,10 @@ pub struct RunConfig {
     pub estimator: EstimatorConfig,
     /// Fusion settings.
     pub fusion: FusionConfig,
-    /// MAVLink component settings.
-    pub component: ComponentConfig,
+    /// MAVLink peripheral settings.
+    pub peripheral: PeripheralConfig,
+    /// Yaw of the retina's x axis from the vehicle's forward axis, degrees, facing down.
+    pub mount_yaw_deg: f64,
     /// Pacing.
     pub speed: Speed,
     /// Sample-time limit, s.
@@ -313,13 +307,13 @@ impl RunConfig {
                 min_quality,
                 ..Default::default()
             },
-            component: ComponentConfig {
+            peripheral: PeripheralConfig {
                 sysid,
                 compid,
                 rate_hz: rate,
                 messages,
-                mount_yaw_deg,
             },
+            mount_yaw_deg,
             speed,
             duration_s,
             measurements: args.measurements.clone().or(file.measurements),
@@ -344,12 +338,12 @@ mod tests {
         let c = parse(&[]).unwrap();
         assert_eq!(c.source.to_string(), "sim:paper-flight");
         assert_eq!(c.outputs[0].to_string(), DEFAULT_OUT);
-        assert_eq!(c.component.rate_hz, 100.0);
-        assert_eq!((c.component.sysid, c.component.compid), (1, 158));
+        assert_eq!(c.peripheral.rate_hz, 100.0);
+        assert_eq!((c.peripheral.sysid, c.peripheral.compid), (1, 158));
         assert!(
-            c.component.messages.flow
-                && c.component.messages.flow_rad
-                && c.component.messages.heartbeat
+            c.peripheral.messages.flow
+                && c.peripheral.messages.flow_rad
+                && c.peripheral.messages.heartbeat
         );
         assert_eq!(c.speed, Speed::Paced { factor: 1.0 });
     }
@@ -389,8 +383,8 @@ mod tests {
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
         assert_eq!(c.source.to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);
-        assert_eq!(c.component.rate_hz, 200.0);
-        assert_eq!(c.component.mount_yaw_deg, 90.0);
+        assert_eq!(c.peripheral.rate_hz, 200.0);
+        assert_eq!(c.mount_yaw_deg, 90.0);
         assert_eq!(c.speed, Speed::Max);
         std::fs::write(&p, "rat = 5\n").unwrap();
         let e = parse(&["--config", p.to_str().unwrap()])

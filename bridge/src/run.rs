@@ -1,15 +1,13 @@
-//! The pump: source → estimator → fusion → component (scheduler) → links,
-//! plus inbound MAVLink from every link, logs, the live status line and the
-//! summary. This is the only place that reads the wall clock.
+//! The pump: feeds → estimator → fusion → rig → peripheral → links, plus inbound MAVLink from
+//! every link, logs, the live status line and the summary. Time comes from the [`Pacer`] of the
+//! speed mode (the only clock reads are there and in the wall-clock timing statistics).
 //!
-//! Time bases: in `max` everything follows sample time. Paced (real time or
-//! a factor) file and simulator sources are released at the wall time their
-//! timestamps ask for and the schedule runs on the same mapping. A live board
-//! has its own clock: its timestamps drive the estimator (exact sample
-//! spacing), while the fusion and the schedule run on the host's monotonic
-//! clock, each measurement stamped with the host time of the sample that
-//! completed it — so messages keep their rate (with quality falling to 0)
-//! while the board is unplugged.
+//! Time bases: in `max` everything follows sample time. Paced (real time or a factor) file and
+//! simulator sources are released at the wall time their timestamps ask for and the schedule runs
+//! on the same mapping. A live board has its own clock: its timestamps drive the estimator (exact
+//! sample spacing), while the fusion and the schedule run on the host's monotonic clock, each
+//! measurement stamped with the host time of the pass that took its sample in — so messages keep
+//! their rate (with quality falling to 0) while the board is unplugged.
 
 use std::fs::File;
 use std::io::{BufWriter, IsTerminal, Write};
@@ -18,12 +16,13 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
-use totflow_core::{Estimate, Estimator, Fusion, MethodKind, Sample, TimeUs};
+use totflow_core::{Estimate, Estimator, Fusion, Measurement, MethodKind, Mount, Sample, TimeUs};
 
-use crate::component::{Component, ComponentStats, Dest};
 use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
-use crate::source::{self, Source, SourceEvent, SourceStats};
+use crate::pacer::{Event, Feed, Mapping, Pacer};
+use crate::peripheral::{Emitted, Peripheral, PeripheralStats, Transmit};
+use crate::source::{self, SourceStats};
 
 /// A latency histogram with 1 µs bins up to 100 ms (exact percentiles, no allocation per value).
 #[derive(Clone, Debug)]
@@ -56,7 +55,7 @@ impl Hist {
         let target = ((self.n as f64) * q).ceil().max(1.0) as u64;
         let mut acc = 0u64;
         for (i, &c) in self.bins.iter().enumerate() {
-            acc += c as u64;
+            acc += u64::from(c);
             if acc >= target {
                 return Some(i as u32);
             }
@@ -96,8 +95,8 @@ pub struct Summary {
     pub threshold_measurements: u64,
     /// Cross-correlation measurements.
     pub xcorr_measurements: u64,
-    /// Messages sent, by type.
-    pub component: ComponentStats,
+    /// Messages sent, by type, and inbound counters.
+    pub peripheral: PeripheralStats,
     /// Per output: description and counters.
     pub links: Vec<(String, LinkStats)>,
     /// Source counters.
@@ -106,19 +105,17 @@ pub struct Summary {
     pub duration_s: f64,
     /// Wall-clock timing (paced and live runs only).
     pub timing: Option<Timing>,
-    /// Schedule times of the first and last OPTICAL_FLOW (or _RAD when flow is off).
+    /// Schedule times of the first and last scheduled flow message.
     pub flow_span: Option<(TimeUs, TimeUs)>,
+    /// Scheduled flow messages (OPTICAL_FLOW, or OPTICAL_FLOW_RAD when only that is on).
+    pub flow_ticks: u64,
 }
 
 impl Summary {
-    /// Achieved OPTICAL_FLOW rate over the run, Hz.
+    /// Achieved flow-message rate over the run, Hz (from the schedule times of the messages).
     pub fn flow_rate_hz(&self) -> f64 {
         // n messages span n − 1 periods between the first and the last.
-        let n = self
-            .component
-            .flow_sent
-            .max(self.component.flow_rad_sent)
-            .saturating_sub(1) as f64;
+        let n = self.flow_ticks.saturating_sub(1) as f64;
         match self.flow_span {
             Some((a, b)) if b > a => n / ((b - a) as f64 * 1e-6),
             _ => 0.0,
@@ -136,7 +133,7 @@ impl std::fmt::Display for Summary {
             "  measurements        {} xcorr, {} threshold",
             self.xcorr_measurements, self.threshold_measurements
         )?;
-        let c = &self.component;
+        let c = &self.peripheral;
         writeln!(
             f,
             "  messages sent       {} OPTICAL_FLOW, {} OPTICAL_FLOW_RAD, {} HEARTBEAT",
@@ -147,6 +144,12 @@ impl std::fmt::Display for Summary {
             f,
             "  commands answered   {} ({} unsupported), inbound ignored {}",
             c.commands, c.unsupported, c.ignored
+        )?;
+        let r = &c.rejected;
+        writeln!(
+            f,
+            "  inbound refused     {} ATTITUDE, {} HIGHRES_IMU, {} SCALED_IMU, {} DISTANCE_SENSOR",
+            r.attitude, r.highres_imu, r.scaled_imu, r.distance_sensor
         )?;
         if let Some(t) = &self.timing {
             writeln!(f, "  timing: sample processing   {}", t.processing.show())?;
@@ -168,11 +171,6 @@ impl std::fmt::Display for Summary {
     }
 }
 
-struct Logs {
-    meas: Option<BufWriter<File>>,
-    fused: Option<BufWriter<File>>,
-}
-
 fn create_log(path: &std::path::Path, header: &str) -> anyhow::Result<BufWriter<File>> {
     let f =
         File::create(path).map_err(|e| anyhow::anyhow!("cannot create {}: {e}", path.display()))?;
@@ -181,81 +179,105 @@ fn create_log(path: &std::path::Path, header: &str) -> anyhow::Result<BufWriter<
     Ok(w)
 }
 
-/// Everything the pump owns.
-struct Pump {
+/// One retina: its estimator, fusion and mounting.
+struct Retina {
     est: Estimator,
     fusion: Fusion,
-    comp: Component,
-    links: Vec<Box<dyn Link>>,
-    logs: Logs,
-    live: bool,
-    speed: Speed,
-    start: Instant,
-    epoch_us: u64,
-    last_est: Estimate,
-    sum: Summary,
-    status: Option<Status>,
-    timing: Timing,
-    /// Wall instant of the newest sample taken in.
-    last_sample_wall: Option<Instant>,
-    /// The newest sample's instant when the previous flow message left.
-    last_flow_sample: Option<Instant>,
-    /// Maps schedule time to wall time (paced and live), for lateness.
-    sched_wall: Option<(TimeUs, Instant, f64)>,
+    mount: Mount,
 }
 
 struct Status {
+    printed: bool,
     next: Instant,
     meas_at_last: u64,
     flow_at_last: u64,
     last: Instant,
 }
 
-impl Pump {
-    fn host_us(&self) -> i64 {
-        self.start.elapsed().as_micros() as i64
-    }
+/// Everything the pump owns.
+struct Pump {
+    retinas: Vec<Retina>,
+    periph: Peripheral,
+    links: Vec<Box<dyn Link>>,
+    meas_log: Option<BufWriter<File>>,
+    fused_log: Option<BufWriter<File>>,
+    /// Live runs: the host clock, on which measurements are stamped when their sample is taken in.
+    live_clock: Option<Mapping>,
+    /// Wall time of tlog stamps when paced at real time (sample time otherwise).
+    wall_tlog: Option<(Instant, u64)>,
+    map: Option<Mapping>,
+    last_est: Estimate,
+    sum: Summary,
+    status: Option<Status>,
+    timing: Option<Timing>,
+    /// Wall instant of the newest sample taken in (paced and live).
+    last_sample_wall: Option<Instant>,
+    /// The newest sample's instant when the previous flow message left.
+    last_flow_sample: Option<Instant>,
+    started: bool,
+}
 
-    /// Timestamp for tlog: wall clock when paced, schedule time in max.
+impl Pump {
+    /// Timestamp for tlog: wall clock when paced at real time or slower, schedule time otherwise.
     fn tlog_us(&self, now: TimeUs) -> u64 {
-        match self.speed {
-            Speed::Max => now.0.max(0) as u64,
-            Speed::Paced { factor } if factor > 1.0 => now.0.max(0) as u64,
-            Speed::Paced { .. } => self.epoch_us + self.start.elapsed().as_micros() as u64,
+        match self.wall_tlog {
+            Some((start, epoch_us)) => epoch_us + start.elapsed().as_micros() as u64,
+            None => now.0.max(0) as u64,
         }
     }
 
-    fn process(&mut self, s: &Sample) -> anyhow::Result<()> {
-        let t_in = Instant::now();
+    fn event(&mut self, i: usize, ev: Event) -> anyhow::Result<()> {
+        match ev {
+            Event::Sample(s) => self.process(i, &s),
+            Event::Restart => {
+                tracing::info!("source {i}: the board restarted (new time base)");
+                self.retinas[i].est.restart_time_base();
+                Ok(())
+            }
+            Event::Bad(why) => {
+                self.sum.bad_input += 1;
+                tracing::debug!("skipped: {why}");
+                Ok(())
+            }
+        }
+    }
+
+    fn log_measurement(&mut self, m: &Measurement) -> anyhow::Result<()> {
+        if let Some(w) = &mut self.meas_log {
+            writeln!(
+                w,
+                "{:.6},{},{},{},{}",
+                m.t.as_secs_f64(),
+                m.lms,
+                m.method.as_str(),
+                m.of_dps,
+                m.score
+            )?;
+        }
+        Ok(())
+    }
+
+    fn process(&mut self, i: usize, s: &Sample) -> anyhow::Result<()> {
+        let t_in = (self.timing.is_some() || self.live_clock.is_some()).then(Instant::now);
+        let host = self.live_clock.zip(t_in).map(|(m, w)| m.sample_time(w));
         self.sum.samples += 1;
-        self.est.handle_sample(s);
-        let host = self.live.then(|| TimeUs(self.host_us()));
-        while let Some(m) = self.est.poll_measurement() {
+        self.retinas[i].est.handle_sample(s);
+        while let Some(m) = self.retinas[i].est.poll_measurement() {
             match m.method {
                 MethodKind::Threshold => self.sum.threshold_measurements += 1,
                 MethodKind::Xcorr => self.sum.xcorr_measurements += 1,
             }
-            if let Some(w) = &mut self.logs.meas {
-                writeln!(
-                    w,
-                    "{:.6},{},{},{},{}",
-                    m.t.as_secs_f64(),
-                    m.lms,
-                    m.method.as_str(),
-                    m.of_dps,
-                    m.score
-                )?;
-            }
+            self.log_measurement(&m)?;
             let mut fm = m;
             if let Some(h) = host {
+                // Board time → host time, keeping how far back the measurement looks.
+                fm.described = h + -(m.t - m.described);
                 fm.t = h;
             }
-            self.fusion.push(&fm);
+            self.retinas[i].fusion.push(&fm);
         }
-        if self.speed != Speed::Max {
-            self.timing
-                .processing
-                .add(t_in.elapsed().as_micros() as i64);
+        if let (Some(t_in), Some(t)) = (t_in, &mut self.timing) {
+            t.processing.add(t_in.elapsed().as_micros() as i64);
             self.last_sample_wall = Some(t_in);
         }
         Ok(())
@@ -263,56 +285,38 @@ impl Pump {
 
     /// Emits every message due at or before `now`.
     fn emit_due(&mut self, now: TimeUs) -> anyhow::Result<()> {
-        while let Some(due) = self.comp.next_due() {
+        while let Some(mut due) = self.periph.next_due() {
             if due > now {
                 break;
             }
-            let e = self.fusion.estimate(due);
-            let before = self.comp.stats();
-            self.comp.handle_timeout(due, &e);
-            let after = self.comp.stats();
+            // Paced or live and late by a whole period (the process was descheduled): skip the
+            // missed slots rather than send them in a burst. The peripheral's schedules advance
+            // by whole periods past `now` (no drift); the OPTICAL_FLOW_RAD interval stretches
+            // over the stall, so it stays contiguous. In `max` every slot is sent (sample time
+            // is not late).
+            if self.map.is_some() && now - due >= self.periph.shortest_period_us() {
+                due = now;
+            }
+            let rates = self.periph.body_rates(due);
+            let r = &mut self.retinas[0];
+            let e = r.fusion.estimate(due);
+            let flow = r.mount.body_flow(&e, rates);
+            let em = self.periph.handle_timeout(due, &flow);
             self.last_est = e;
-            let sent_flow = if after.flow_sent + before.flow_sent > 0 {
-                after.flow_sent > before.flow_sent
-            } else {
-                after.flow_rad_sent > before.flow_rad_sent
-            };
-            if sent_flow {
-                let first = self.sum.flow_span.map_or(due, |s| s.0);
-                self.sum.flow_span = Some((first, due));
-            }
-            if (after.flow_sent > before.flow_sent || after.flow_rad_sent > before.flow_rad_sent)
-                && let Some(w) = &mut self.logs.fused
-            {
-                writeln!(
-                    w,
-                    "{:.6},{},{},{},{},{},{}",
-                    due.as_secs_f64(),
-                    e.of_dps,
-                    if e.valid { e.quality } else { 0 },
-                    e.n_used,
-                    e.spread_dps,
-                    e.age_s,
-                    e.valid as u8
-                )?;
-            }
-            self.flush_outputs(due);
-            if let Some((t_ref, w_ref, factor)) = self.sched_wall {
-                let wall_due = w_ref
-                    + Duration::from_secs_f64(((due - t_ref) as f64 * 1e-6 / factor).max(0.0));
-                let now = Instant::now();
-                self.timing
-                    .lateness
-                    .add(now.saturating_duration_since(wall_due).as_micros() as i64);
-                // Only messages that carry a sample newer than the previous
-                // message's (not those sent while a board is away).
-                if after.flow_sent > before.flow_sent
+            self.account(due, &em, &e)?;
+            self.transmit(due);
+            if let (Some(m), Some(t)) = (self.map, &mut self.timing) {
+                let wall = Instant::now();
+                t.lateness
+                    .add(wall.saturating_duration_since(m.wall(due)).as_micros() as i64);
+                // Only messages that carry a sample newer than the previous message's (not those
+                // sent while a board is away).
+                if em.flow > 0
                     && let Some(ls) = self.last_sample_wall
                 {
                     if self.last_flow_sample != Some(ls) {
-                        self.timing
-                            .sample_to_wire
-                            .add(now.saturating_duration_since(ls).as_micros() as i64);
+                        t.sample_to_wire
+                            .add(wall.saturating_duration_since(ls).as_micros() as i64);
                     }
                     self.last_flow_sample = Some(ls);
                 }
@@ -321,17 +325,59 @@ impl Pump {
         Ok(())
     }
 
-    fn flush_outputs(&mut self, now: TimeUs) {
+    /// Counts a scheduled tick's messages and logs the fused estimate it carried.
+    fn account(&mut self, due: TimeUs, em: &Emitted, e: &Estimate) -> anyhow::Result<()> {
+        let m = self.periph.stats();
+        // The flow span follows OPTICAL_FLOW, or OPTICAL_FLOW_RAD when OPTICAL_FLOW is off.
+        let ticked = if m.flow_sent > 0 {
+            em.flow > 0
+        } else {
+            em.flow_rad > 0
+        };
+        if ticked {
+            let first = self.sum.flow_span.map_or(due, |s| s.0);
+            self.sum.flow_span = Some((first, due));
+            self.sum.flow_ticks += 1;
+        }
+        if em.any_flow()
+            && let Some(w) = &mut self.fused_log
+        {
+            writeln!(
+                w,
+                "{:.6},{},{},{},{},{},{}",
+                due.as_secs_f64(),
+                e.of_dps,
+                if e.valid { e.quality } else { 0 },
+                e.n_used,
+                e.spread_dps,
+                e.age_s,
+                u8::from(e.valid)
+            )?;
+        }
+        Ok(())
+    }
+
+    /// Writes every queued frame to its links (encoded once by the peripheral).
+    fn transmit(&mut self, now: TimeUs) {
         let t_us = self.tlog_us(now);
-        while let Some(o) = self.comp.poll_output() {
+        while let Some(Transmit { dest, bytes, .. }) = self.periph.poll_transmit() {
             for (i, l) in self.links.iter_mut().enumerate() {
-                if o.dest == Dest::All || o.dest == Dest::Link(i) {
+                if dest.includes(i) {
                     // Send errors are counted inside the link; a bad link never stops the others.
-                    if let Err(e) = l.send(t_us, o.header, &o.msg) {
+                    if let Err(e) = l.send(t_us, &bytes) {
                         tracing::debug!("{}: {e}", l.describe());
                     }
                 }
             }
+        }
+        while let Some(n) = self.periph.poll_notice() {
+            tracing::warn!(
+                "refusing {} from {}/{}: {} (counted; logged once per peer)",
+                n.message,
+                n.sysid,
+                n.compid,
+                n.reason
+            );
         }
     }
 
@@ -351,10 +397,10 @@ impl Pump {
                         self.links[i].describe()
                     );
                 }
-                self.comp.handle_message(now, i, &h, &msg);
+                let _ = self.periph.handle_message(now, i, &h, &msg);
             }
         }
-        self.flush_outputs(now);
+        self.transmit(now);
     }
 
     fn status_line(&mut self, now: TimeUs) {
@@ -365,19 +411,26 @@ impl Pump {
         }
         let dt = (wall - st.last).as_secs_f64().max(1e-3);
         let meas = self.sum.threshold_measurements + self.sum.xcorr_measurements;
-        let flows = self.comp.stats().flow_sent + self.comp.stats().flow_rad_sent;
+        let ps = self.periph.stats();
+        let flows = ps.flow_sent + ps.flow_rad_sent;
         let e = &self.last_est;
-        let s = self.est.stats();
-        let bad = self.sum.bad_input + s.bad_values + s.clock.rejected;
+        let bad: u64 = self.sum.bad_input
+            + self
+                .retinas
+                .iter()
+                .map(|r| r.est.stats().bad_values + r.est.stats().clock.rejected)
+                .sum::<u64>();
         eprint!(
-            "\r\x1b[2Kt {:8.2} s | OF {:+8.1} °/s | q {:3} | {:6.0} meas/s | {:5.0} msg/s | bad {}",
+            "\r\x1b[2Kt {:8.2} s | OF {:+8.1} °/s | q {:3} | {:6.0} meas/s | {:5.0} msg/s | bad {} | refused {}",
             now.as_secs_f64(),
             e.of_dps,
             if e.valid { e.quality } else { 0 },
             (meas - st.meas_at_last) as f64 / dt,
             (flows - st.flow_at_last) as f64 / dt,
-            bad
+            bad,
+            ps.rejected.total()
         );
+        st.printed = true;
         st.meas_at_last = meas;
         st.flow_at_last = flows;
         st.last = wall;
@@ -385,212 +438,120 @@ impl Pump {
     }
 }
 
-/// Takes in what a live source has (bounded, so a flood cannot starve the
-/// schedule), waiting at most `wait` for the first read. True at its end.
-fn drain_live(p: &mut Pump, src: &mut dyn Source, wait: Duration) -> anyhow::Result<bool> {
-    let mut w = wait;
-    for _ in 0..1000 {
-        let ev = src.poll(w);
-        w = Duration::ZERO;
-        match ev {
-            SourceEvent::Sample(s) => p.process(&s)?,
-            SourceEvent::Restart => p.est.restart_time_base(),
-            SourceEvent::Bad(why) => {
-                p.sum.bad_input += 1;
-                tracing::debug!("{why}");
-            }
-            SourceEvent::Idle => break,
-            SourceEvent::End => return Ok(true),
-            SourceEvent::Fatal(why) => anyhow::bail!("{why}"),
-        }
-    }
-    Ok(false)
-}
-
-/// Runs the bridge until the source ends, `--duration` passes or `stop` is set.
+/// Runs the bridge until the sources end, `--duration` passes or `stop` is set.
 pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
-    let mut src: Box<dyn Source> = source::open(&cfg.source, cfg.strict)?;
-    let live = src.is_live();
-    tracing::info!("source {}", src.describe());
-    if matches!(cfg.source, crate::source::SourceSpec::Pty) {
-        println!("SOURCE PTY {}", src.describe().trim_start_matches("pty "));
+    let opened = source::open(&cfg.source, cfg.strict)?;
+    if let Some(p) = &opened.pty_path {
+        println!("SOURCE PTY {p}");
     }
+    let live = opened.source.is_live();
+    tracing::info!("source {}", opened.source.describe());
+    let mut feeds = vec![Feed::new(opened.source)];
     let mut links = Vec::new();
     for spec in &cfg.outputs {
-        let l = link::open(spec).map_err(|e| anyhow::anyhow!("--out {spec}: {e}"))?;
-        if matches!(spec, link::ConnSpec::Pty) {
-            println!("OUT PTY {}", l.describe().trim_start_matches("pty "));
+        let o = link::open(spec).map_err(|e| anyhow::anyhow!("--out {spec}: {e}"))?;
+        if let Some(p) = &o.pty_path {
+            println!("OUT PTY {p}");
         }
-        tracing::info!("output {}", l.describe());
-        links.push(l);
+        tracing::info!("output {}", o.link.describe());
+        links.push(o.link);
     }
     let _ = std::io::stdout().flush();
-    let logs = Logs {
-        meas: cfg
-            .measurements
-            .as_deref()
-            .map(|p| create_log(p, "t_s,lms,method,of_dps,score"))
-            .transpose()?,
-        fused: cfg
-            .fused
-            .as_deref()
-            .map(|p| create_log(p, "t_s,of_dps,quality,n_meas,spread_dps,age_s,valid"))
-            .transpose()?,
+    let factor = match cfg.speed {
+        Speed::Paced { factor } => Some(factor),
+        Speed::Max => None,
     };
+    let mut pacer = Pacer::new(live, factor);
     let epoch_us = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64);
     let mut p = Pump {
-        est: Estimator::new(cfg.estimator)?,
-        fusion: Fusion::new(cfg.fusion)?,
-        comp: Component::new(cfg.component),
+        retinas: vec![Retina {
+            est: Estimator::new(cfg.estimator)?,
+            fusion: Fusion::new(cfg.fusion)?,
+            mount: Mount::new(cfg.mount_yaw_deg),
+        }],
+        periph: Peripheral::new(cfg.peripheral),
         links,
-        logs,
-        live,
-        speed: cfg.speed,
-        start: Instant::now(),
-        epoch_us,
+        meas_log: cfg
+            .measurements
+            .as_deref()
+            .map(|p| create_log(p, "t_s,lms,method,of_dps,score"))
+            .transpose()?,
+        fused_log: cfg
+            .fused
+            .as_deref()
+            .map(|p| create_log(p, "t_s,of_dps,quality,n_meas,spread_dps,age_s,valid"))
+            .transpose()?,
+        live_clock: if live { pacer.mapping() } else { None },
+        wall_tlog: (live || factor.is_some_and(|f| f <= 1.0)).then(|| (Instant::now(), epoch_us)),
+        map: None,
         last_est: Estimate::default(),
         sum: Summary::default(),
         status: std::io::stderr().is_terminal().then(|| Status {
+            printed: false,
             next: Instant::now(),
             meas_at_last: 0,
             flow_at_last: 0,
             last: Instant::now(),
         }),
-        timing: Timing::default(),
+        timing: factor.is_some().then(Timing::default),
         last_sample_wall: None,
         last_flow_sample: None,
-        sched_wall: None,
+        started: false,
     };
+    let dur_us = cfg.duration_s.map(|d| (d * 1e6).round() as i64);
     let mut t0: Option<TimeUs> = None;
     let mut now = TimeUs(0);
-    let mut pending: Option<Sample> = None;
-    let mut ended = false;
-    let mut started = false;
-    let dur_us = cfg.duration_s.map(|d| (d * 1e6).round() as i64);
-    let factor = match cfg.speed {
-        Speed::Paced { factor } => factor,
-        Speed::Max => 0.0,
-    };
-    let mut wall0 = Instant::now();
-    if live {
-        // The schedule runs on host time from the start, samples or not.
-        now = TimeUs(0);
-        t0 = Some(now);
-    }
+    let mut failed: Option<anyhow::Error> = None;
     loop {
         if stop.load(Ordering::Relaxed) {
             break;
         }
-        // 1. Take in samples.
-        let max = cfg.speed == Speed::Max;
-        if live {
-            // Block on the port until data comes or the next message is due
-            // (the port's timeout is millisecond-grained: messages may leave up
-            // to ~1 ms late; the rate does not drift, as due times are fixed),
-            // then take in everything that has arrived.
-            let until = p.comp.next_due().map_or(5_000, |d| d.0 - p.host_us());
-            let wait = Duration::from_micros(until.clamp(0, 5_000) as u64);
-            ended |= drain_live(&mut p, src.as_mut(), wait)?;
-            now = TimeUs(p.host_us().max(now.0));
-        } else {
-            // Files and the simulator: samples are released at their due time
-            // (all of them at once when running flat out; at most a burst of
-            // 1000 per pass, so commands and the schedule are served meanwhile).
-            for _ in 0..1000 {
-                if pending.is_none() && !ended {
-                    loop {
-                        match src.poll(Duration::ZERO) {
-                            SourceEvent::Sample(s) => {
-                                pending = Some(s);
-                                break;
-                            }
-                            SourceEvent::Restart => p.est.restart_time_base(),
-                            SourceEvent::Bad(why) => {
-                                p.sum.bad_input += 1;
-                                tracing::warn!("skipped: {why}");
-                            }
-                            SourceEvent::Idle => break,
-                            SourceEvent::End => {
-                                ended = true;
-                                break;
-                            }
-                            SourceEvent::Fatal(why) => anyhow::bail!("{why}"),
-                        }
-                    }
+        // 1. Take in what is due; the pacer says what time it is.
+        let next_due = p.periph.next_due();
+        let pass = pacer
+            .pass(&mut feeds, next_due, &mut |i, ev| {
+                if failed.is_none()
+                    && let Err(e) = p.event(i, ev)
+                {
+                    failed = Some(e);
                 }
-                let Some(s) = pending else { break };
-                if t0.is_none() {
-                    t0 = Some(s.t);
-                    wall0 = Instant::now();
-                }
-                let release = max || {
-                    let due = (s.t - t0.unwrap_or(s.t)) as f64 / factor;
-                    wall0.elapsed().as_secs_f64() * 1e6 >= due
-                };
-                if !release {
-                    break;
-                }
-                p.process(&s)?;
-                pending = None;
-                if max {
-                    // In max mode the schedule follows each sample.
-                    now = s.t;
-                    break;
-                }
-            }
-            if !max && let Some(t) = t0 {
-                let mapped = t.0 + (wall0.elapsed().as_secs_f64() * 1e6 * factor) as i64;
-                now = TimeUs(mapped.max(now.0));
-            }
+            })
+            .map_err(|why| anyhow::anyhow!("{why}"))?;
+        if let Some(e) = failed.take() {
+            return Err(e);
         }
-        // 2. Messages due, inbound commands, status.
-        if !started && t0.is_some() {
-            p.comp.start(now);
-            started = true;
-            if !max {
-                // Schedule time `now` is this wall instant (live: host clock; paced: the mapping).
-                let (t_ref, w_ref) = if live {
-                    (TimeUs(0), p.start)
-                } else {
-                    (t0.unwrap_or(now), wall0)
-                };
-                p.sched_wall = Some((t_ref, w_ref, if live { 1.0 } else { factor }));
+        let Some(t) = pass.now else {
+            if pass.ended {
+                break;
             }
+            pacer.idle(&feeds, None);
+            continue;
+        };
+        now = TimeUs(t.0.max(now.0));
+        // 2. Messages due, inbound commands, status.
+        if !p.started {
+            p.periph.start(now);
+            p.started = true;
+            p.map = pacer.mapping();
+            t0 = Some(now);
         }
         p.emit_due(now)?;
         p.inbound(now);
         p.status_line(now);
-        if let (Some(d), Some(t)) = (dur_us, t0)
-            && now - t >= d
+        if let (Some(d), Some(t0)) = (dur_us, t0)
+            && now - t0 >= d
         {
             break;
         }
-        if ended && pending.is_none() {
+        if pass.ended {
             break;
         }
         // 3. Sleep until the next event when paced.
-        if !max && !live {
-            let next_sample_wall =
-                pending.map(|s| (s.t - t0.unwrap_or(s.t)) as f64 / factor * 1e-6);
-            let next_msg_wall = p
-                .comp
-                .next_due()
-                .map(|d| (d - t0.unwrap_or(d)) as f64 / factor * 1e-6);
-            let next = [next_sample_wall, next_msg_wall]
-                .into_iter()
-                .flatten()
-                .fold(f64::INFINITY, f64::min);
-            let el = wall0.elapsed().as_secs_f64();
-            if next.is_finite() && next > el {
-                std::thread::sleep(Duration::from_secs_f64((next - el).min(0.005)));
-            }
-        }
+        pacer.idle(&feeds, p.periph.next_due());
     }
-    if let Some(st) = &p.status
-        && st.last > p.start
-    {
+    if p.status.as_ref().is_some_and(|st| st.printed) {
         eprintln!();
     }
     for l in p.links.iter_mut() {
@@ -598,19 +559,18 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             tracing::warn!("{}: {e}", l.describe());
         }
     }
-    if let Some(w) = &mut p.logs.meas {
+    for w in [&mut p.meas_log, &mut p.fused_log].into_iter().flatten() {
         w.flush()?;
     }
-    if let Some(w) = &mut p.logs.fused {
-        w.flush()?;
-    }
-    let s = p.est.stats();
     let mut sum = p.sum.clone();
-    sum.bad_input += s.bad_values + s.clock.rejected;
-    sum.component = p.comp.stats();
+    for r in &p.retinas {
+        let s = r.est.stats();
+        sum.bad_input += s.bad_values + s.clock.rejected;
+    }
+    sum.peripheral = p.periph.stats();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();
-    sum.source = src.stats();
+    sum.source = feeds[0].source.stats();
     sum.duration_s = (now - t0.unwrap_or(now)) as f64 * 1e-6;
-    sum.timing = (cfg.speed != Speed::Max).then(|| p.timing.clone());
+    sum.timing = p.timing.clone();
     Ok(sum)
 }

@@ -8,11 +8,11 @@
 
 use std::fmt;
 use std::str::FromStr;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use std::collections::VecDeque;
 
-use serialport::SerialPort;
+use crate::port::Port;
 use totflow_core::Sample;
 use totflow_core::wire::frame::{Frame, FrameDecoder};
 use totflow_hil::replay::{ReplayError, ReplayReader};
@@ -173,13 +173,32 @@ pub trait Source {
     }
 }
 
+/// An opened source, with what the operator must be told about it.
+pub struct OpenedSource {
+    /// The source.
+    pub source: Box<dyn Source>,
+    /// For `pty`: the slave path the board must open; `None` otherwise.
+    pub pty_path: Option<String>,
+}
+
 /// Opens the source for `spec`. `strict` makes a replay stop at its first bad row.
-pub fn open(spec: &SourceSpec, strict: bool) -> Result<Box<dyn Source>, SourceError> {
-    Ok(match spec {
+pub fn open(spec: &SourceSpec, strict: bool) -> Result<OpenedSource, SourceError> {
+    let source: Box<dyn Source> = match spec {
         SourceSpec::Sim { scenario } => Box::new(SimSource::new(scenario)?),
         SourceSpec::Replay { path } => Box::new(ReplaySource::new(path, strict)?),
         SourceSpec::Serial { path, baud } => Box::new(BoardSource::serial(path, *baud)?),
-        SourceSpec::Pty => Box::new(BoardSource::pty()?),
+        SourceSpec::Pty => {
+            let board = BoardSource::pty()?;
+            let pty_path = board.pty_path().map(str::to_string);
+            return Ok(OpenedSource {
+                source: Box::new(board),
+                pty_path,
+            });
+        }
+    };
+    Ok(OpenedSource {
+        source,
+        pty_path: None,
     })
 }
 
@@ -271,31 +290,10 @@ impl Source for ReplaySource {
     }
 }
 
-/// Backoff between attempts to reopen a lost port.
-const BACKOFF_MIN: Duration = Duration::from_millis(100);
-const BACKOFF_MAX: Duration = Duration::from_secs(2);
-
-enum Port {
-    /// A device path, reopened when lost.
-    Device {
-        path: String,
-        baud: u32,
-        port: Option<Box<dyn SerialPort>>,
-        retry_at: Instant,
-        backoff: Duration,
-    },
-    /// Our own pty: the master we read, and the slave kept open so the
-    /// master never sees a hang-up when the board closes its end.
-    Pty {
-        master: serialport::TTYPort,
-        _slave: serialport::TTYPort,
-        path: String,
-    },
-}
-
 /// A sensor board streaming sample frames (format in the README), on a
 /// serial device or on a pty we create.
 pub struct BoardSource {
+    /// Reopened after a loss (device) or kept with its slave (pty), see [`Port`].
     port: Port,
     dec: FrameDecoder,
     /// Frames decoded and not handed out yet (a read may complete several).
@@ -305,73 +303,30 @@ pub struct BoardSource {
     buf: Vec<u8>,
     stats: SourceStats,
     seen_corrupt: u64,
-    lost_logged: bool,
-}
-
-/// Reads what a port has within `wait`; "nothing yet" is `Ok(0)`, anything
-/// else (a hang-up, the device gone) is an error.
-fn read_port(p: &mut dyn SerialPort, buf: &mut [u8], wait: Duration) -> std::io::Result<usize> {
-    let _ = p.set_timeout(port_timeout(wait));
-    match p.read(buf) {
-        Err(e)
-            if matches!(
-                e.kind(),
-                std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
-            ) =>
-        {
-            Ok(0)
-        }
-        r => r,
-    }
-}
-
-/// The port timeout for a wait: zero stays zero (a non-blocking read of what
-/// is there), anything else is at least the port's 1 ms grain.
-fn port_timeout(wait: Duration) -> Duration {
-    if wait.is_zero() {
-        wait
-    } else {
-        wait.max(Duration::from_millis(1))
-    }
-}
-
-fn open_device(path: &str, baud: u32) -> Result<Box<dyn SerialPort>, serialport::Error> {
-    serialport::new(path, baud)
-        .timeout(Duration::from_millis(5))
-        .exclusive(false)
-        .open()
 }
 
 impl BoardSource {
     /// A board on the serial device `path`.
     pub fn serial(path: &str, baud: u32) -> Result<BoardSource, SourceError> {
-        let port = open_device(path, baud).map_err(|source| SourceError::Port {
+        let port = Port::open_device(path, baud).map_err(|source| SourceError::Port {
             path: path.into(),
             source,
         })?;
-        Ok(Self::with(Port::Device {
-            path: path.into(),
-            baud,
-            port: Some(port),
-            retry_at: Instant::now(),
-            backoff: BACKOFF_MIN,
-        }))
+        Ok(Self::with(port))
     }
 
-    /// A pty for a board to connect to; its path is in [`Source::describe`].
+    /// A pty for a board to connect to, at [`Self::pty_path`].
     pub fn pty() -> Result<BoardSource, SourceError> {
-        let err = |source| SourceError::Port {
+        let port = Port::open_pty().map_err(|source| SourceError::Port {
             path: "pty".into(),
             source,
-        };
-        let (mut master, slave) = serialport::TTYPort::pair().map_err(err)?;
-        master.set_timeout(Duration::from_millis(5)).map_err(err)?;
-        let path = slave.name().unwrap_or_else(|| "?".into());
-        Ok(Self::with(Port::Pty {
-            master,
-            _slave: slave,
-            path,
-        }))
+        })?;
+        Ok(Self::with(port))
+    }
+
+    /// For a pty source: the slave path the board must open.
+    pub fn pty_path(&self) -> Option<&str> {
+        self.port.pty_path()
     }
 
     fn with(port: Port) -> BoardSource {
@@ -383,67 +338,14 @@ impl BoardSource {
             buf: vec![0u8; 4096],
             stats: SourceStats::default(),
             seen_corrupt: 0,
-            lost_logged: false,
         }
     }
 
-    /// Reads what is there into the decoder; handles loss and reopening.
+    /// Reads what arrives within `wait` into the decoder. A loss is logged and retried by the
+    /// port; the decoder resynchronises on whatever comes after it.
     fn fill(&mut self, wait: Duration) {
-        let n = match &mut self.port {
-            Port::Pty { master, .. } => match read_port(master, &mut self.buf, wait) {
-                Ok(n) => n,
-                Err(e) => {
-                    if !self.lost_logged {
-                        tracing::warn!("pty source: {e}; waiting for a board");
-                        self.lost_logged = true;
-                    }
-                    std::thread::sleep(wait.min(Duration::from_millis(20)));
-                    0
-                }
-            },
-            Port::Device {
-                path,
-                baud,
-                port,
-                retry_at,
-                backoff,
-            } => {
-                if port.is_none() && Instant::now() >= *retry_at {
-                    match open_device(path, *baud) {
-                        Ok(p) => {
-                            tracing::info!("serial source {path}: reopened");
-                            *port = Some(p);
-                            *backoff = BACKOFF_MIN;
-                            self.stats.reconnects += 1;
-                            self.lost_logged = false;
-                        }
-                        Err(e) => {
-                            tracing::debug!("serial source {path}: reopen failed: {e}");
-                            *retry_at = Instant::now() + *backoff;
-                            *backoff = (*backoff * 2).min(BACKOFF_MAX);
-                        }
-                    }
-                }
-                match port {
-                    None => {
-                        std::thread::sleep(wait.min(Duration::from_millis(20)));
-                        0
-                    }
-                    Some(p) => match read_port(p.as_mut(), &mut self.buf, wait) {
-                        Ok(n) => n,
-                        Err(e) => {
-                            if !self.lost_logged {
-                                tracing::warn!("serial source {path}: lost ({e}); retrying");
-                                self.lost_logged = true;
-                            }
-                            *port = None;
-                            *retry_at = Instant::now() + *backoff;
-                            0
-                        }
-                    },
-                }
-            }
-        };
+        let n = self.port.read(&mut self.buf, wait).unwrap_or(0);
+        self.stats.reconnects = self.port.reconnects();
         if n > 0 {
             self.frames.extend(self.dec.frames(&self.buf[..n]));
         }
@@ -474,10 +376,7 @@ impl Source for BoardSource {
         true
     }
     fn describe(&self) -> String {
-        match &self.port {
-            Port::Pty { path, .. } => format!("pty {path}"),
-            Port::Device { path, baud, .. } => format!("serial:{path}:{baud}"),
-        }
+        self.port.describe()
     }
     fn stats(&self) -> SourceStats {
         let d = self.dec.stats();
@@ -553,7 +452,7 @@ mod tests {
     #[test]
     fn sim_source_streams_samples_in_order() {
         use totflow_core::TimeUs;
-        let mut s = open(&"sim:reverse".parse().unwrap(), false).unwrap();
+        let mut s = open(&"sim:reverse".parse().unwrap(), false).unwrap().source;
         let mut last = None;
         for _ in 0..1000 {
             match s.poll(Duration::ZERO) {
@@ -569,9 +468,11 @@ mod tests {
     #[test]
     fn a_board_on_our_pty_is_read_and_survives_a_reconnect() {
         use std::io::Write;
+        use std::time::Instant;
         use totflow_core::wire::frame::Frame;
         let mut src = BoardSource::pty().unwrap();
-        let path = src.describe().trim_start_matches("pty ").to_string();
+        let path = src.pty_path().unwrap().to_string();
+        assert_eq!(src.describe(), format!("pty {path}"));
         let frame = |seq: u32| {
             Frame {
                 seq,

@@ -120,6 +120,10 @@ pub struct EstimatorConfig {
     pub highpass_hz: f64,
     /// Band-pass low-pass corner (2nd-order Butterworth), Hz. [P] §3.1: 30 Hz.
     pub lowpass_hz: f64,
+    /// Delay of the band-passed signals behind the light, s: measurements are stamped this much
+    /// before the moment their pixel signals describe. [D] 0.01 s: the 30 Hz Butterworth
+    /// low-pass's group delay (√2/(2π·30 Hz) = 7.5 ms) plus the 3 Hz high-pass's at ≈ 12 Hz.
+    pub filter_delay_s: f64,
     /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
     pub method: Method,
     /// Thresholding parameters.
@@ -157,6 +161,7 @@ impl Default for EstimatorConfig {
             delta_phi_deg: 4.3,
             highpass_hz: 3.0,
             lowpass_hz: 30.0,
+            filter_delay_s: 0.01,
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),
@@ -197,6 +202,12 @@ fn check(ok: bool, field: &'static str, value: f64, why: &'static str) -> Result
 impl EstimatorConfig {
     /// Checks every field; the [`crate::Estimator`] only accepts a valid config.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        check(
+            (0.0..=0.5).contains(&self.filter_delay_s),
+            "filter_delay_s",
+            self.filter_delay_s,
+            "0…0.5 s",
+        )?;
         let t = &self.threshold;
         let x = &self.xcorr;
         check(

@@ -64,6 +64,10 @@ impl MethodKind {
 pub struct Measurement {
     /// Time of the sample the measurement was completed on.
     pub t: TimeUs,
+    /// The moment the measurement describes (≤ `t`): a correlation window's centre, a
+    /// thresholding pair's midpoint, less the band-pass's delay
+    /// ([`EstimatorConfig::filter_delay_s`]). The fusion extrapolates from it to the present.
+    pub described: TimeUs,
     /// LMS index 0..10.
     pub lms: u8,
     /// Method.
@@ -367,10 +371,12 @@ impl Estimator {
                 if !emit {
                     continue;
                 }
-                for (dt, score) in out.dt.into_iter().flatten() {
+                for (dt, score, mid) in out.dt.into_iter().flatten() {
                     self.stats.threshold_measurements += 1;
+                    let back = (self.idx - mid).max(0.0) * te + self.cfg.filter_delay_s;
                     self.emit(Measurement {
                         t,
+                        described: t + -(libm::round(back * 1e6) as i64),
                         lms: l as u8,
                         method: MethodKind::Threshold,
                         of_dps: (dphi / dt) as f32,
@@ -412,8 +418,13 @@ impl Estimator {
             match r {
                 Ok(hit) => {
                     self.stats.xcorr_measurements += 1;
+                    // The window spans [t − Tw, t] of one pixel and the same span Δt earlier of
+                    // the other: it describes the motion around its centre.
+                    let span = (self.grid.n as f64 + libm::fabs(hit.delay_samples)) * tex;
+                    let back = 0.5 * span + self.cfg.filter_delay_s;
                     self.emit(Measurement {
                         t,
+                        described: t + -(libm::round(back * 1e6) as i64),
                         lms: l as u8,
                         method: MethodKind::Xcorr,
                         of_dps: (dphi / (hit.delay_samples * tex)) as f32,

@@ -66,6 +66,21 @@ pub struct FusionConfig {
     /// 1, so an estimate the fusion itself rates as nearly worthless must not
     /// reach them as valid. 0 disables the gate.
     pub min_quality: u8,
+    /// Latency compensation: extrapolate the fused value from the moment its measurements
+    /// describe ([`Measurement::described`]) to the present with the trend of the recent
+    /// measurements. [D] on. Off: the estimate is the plain weighted mean (it then lags by
+    /// the correlation window and delay, ≈ 0.1 s).
+    pub lag_compensation: bool,
+    /// Measurements (by arrival) the trend is fitted over, s. [D] 0.15 s: several windows'
+    /// worth of centres, short against the flight's changes of acceleration.
+    pub trend_window_s: f64,
+    /// Longest extrapolation, s. [D] 0.3 s (the centre of a window at the 10 °/s grid end).
+    pub max_extrapolation_s: f64,
+    /// Largest trend used, °/s². [D] 2000 °/s² (the paper's flights stay below 260 °/s²; a
+    /// step's transition must not throw the estimate further than that).
+    pub max_slope_dps2: f64,
+    /// Fraction of the lag that is extrapolated. [D] 1.
+    pub extrapolation_gain: f64,
 }
 
 impl Default for FusionConfig {
@@ -83,6 +98,11 @@ impl Default for FusionConfig {
             capacity: 8192,
             min_lms: 2,
             min_quality: 20,
+            lag_compensation: false,
+            trend_window_s: 0.15,
+            max_extrapolation_s: 0.3,
+            max_slope_dps2: 2000.0,
+            extrapolation_gain: 1.0,
         }
     }
 }
@@ -123,6 +143,25 @@ impl FusionConfig {
         if !pos(self.cv_ref) {
             return bad("fusion.cv_ref", self.cv_ref, "> 0");
         }
+        if !pos(self.trend_window_s) || self.trend_window_s > 10.0 {
+            return bad(
+                "fusion.trend_window_s",
+                self.trend_window_s,
+                "0 < window ≤ 10 s",
+            );
+        }
+        if !(self.max_extrapolation_s.is_finite()
+            && (0.0..=2.0).contains(&self.max_extrapolation_s))
+        {
+            return bad(
+                "fusion.max_extrapolation_s",
+                self.max_extrapolation_s,
+                "0…2 s",
+            );
+        }
+        if !(self.max_slope_dps2.is_finite() && self.max_slope_dps2 >= 0.0) {
+            return bad("fusion.max_slope_dps2", self.max_slope_dps2, "≥ 0");
+        }
         if !(1..=1 << 20).contains(&self.capacity) {
             return bad("fusion.capacity", self.capacity as f64, "1..=1048576");
         }
@@ -154,6 +193,8 @@ pub struct Estimate {
 #[derive(Clone, Copy, Debug)]
 struct Entry {
     t: TimeUs,
+    /// The moment it describes, s relative to `t` (≤ 0).
+    back_s: f64,
     of: f64,
     w: f64,
     lms: u8,
@@ -166,6 +207,8 @@ pub struct Fusion {
     scratch: Vec<(f64, f64)>,
     dev: Vec<(f64, f64)>,
     last: Option<(Estimate, TimeUs)>,
+    /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
+    slope: f64,
     w_ref: f64,
     dropped: u64,
 }
@@ -198,6 +241,7 @@ impl Fusion {
             scratch: Vec::with_capacity(cfg.capacity),
             dev: Vec::with_capacity(cfg.capacity),
             last: None,
+            slope: 0.0,
             w_ref,
             dropped: 0,
             cfg,
@@ -232,6 +276,7 @@ impl Fusion {
         }
         self.buf.push_back(Entry {
             t: m.t,
+            back_s: -((m.t - m.described).max(0) as f64) * 1e-6,
             of,
             w,
             lms: m.lms,
@@ -242,17 +287,23 @@ impl Fusion {
     pub fn reset(&mut self) {
         self.buf.clear();
         self.last = None;
+        self.slope = 0.0;
     }
 
     /// The estimate at `now` (see the module docs).
     pub fn estimate(&mut self, now: TimeUs) -> Estimate {
         let win = libm::round(self.cfg.window_s * 1e6) as i64;
-        while self.buf.front().is_some_and(|e| now - e.t >= win) {
+        let keep = if self.cfg.lag_compensation {
+            win.max(libm::round(self.cfg.trend_window_s * 1e6) as i64)
+        } else {
+            win
+        };
+        while self.buf.front().is_some_and(|e| now - e.t >= keep) {
             self.buf.pop_front();
         }
         self.scratch.clear();
         let mut newest: Option<TimeUs> = None;
-        for e in self.buf.iter().filter(|e| e.t <= now) {
+        for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < win) {
             self.scratch.push((e.of, e.w));
             newest = Some(newest.map_or(e.t, |n: TimeUs| n.max(e.t)));
         }
@@ -263,11 +314,12 @@ impl Fusion {
         let w_all: f64 = self.scratch.iter().map(|e| e.1).sum();
         let (m, s) = self.center_scale();
         let k = self.cfg.reject_k * s;
-        let (mut sw, mut swx, mut n_used, mut lms_seen) = (0.0, 0.0, 0u32, 0u64);
-        for e in self.buf.iter().filter(|e| e.t <= now) {
+        let (mut sw, mut swx, mut swtau, mut n_used, mut lms_seen) = (0.0, 0.0, 0.0, 0u32, 0u64);
+        for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < win) {
             if libm::fabs(e.of - m) <= k {
                 sw += e.w;
                 swx += e.w * e.of;
+                swtau += e.w * ((e.t - now) as f64 * 1e-6 + e.back_s);
                 n_used += 1;
                 lms_seen |= 1u64 << (e.lms % 64);
             }
@@ -277,7 +329,10 @@ impl Fusion {
         if n_used == 0 || (lms_seen.count_ones() as usize) < self.cfg.min_lms {
             return self.aged(now);
         }
-        let of = swx / sw;
+        let mut of = swx / sw;
+        if self.cfg.lag_compensation {
+            of += self.trend(now, of, swtau / sw, s);
+        }
         let n_eff = sw / self.w_ref;
         let c = n_eff / (n_eff + self.cfg.n_half);
         let cv = s / libm::fmax(libm::fabs(m), 10.0);
@@ -307,6 +362,58 @@ impl Fusion {
         };
         self.last = Some((est, newest));
         est
+    }
+
+    /// The correction from the inliers' mean described time `tau_s` (s, relative to `now`) to
+    /// `now`: the weighted least-squares trend of the measurements of the last
+    /// `trend_window_s` that lie within `reject_k` robust σ of the line through (`tau_s`, `of`)
+    /// with the previous trend, times the extrapolation. Stores the trend.
+    fn trend(&mut self, now: TimeUs, of: f64, tau_s: f64, s: f64) -> f64 {
+        let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
+        let b0 = self.slope;
+        self.dev.clear();
+        for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < tw) {
+            let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
+            self.dev
+                .push((libm::fabs(e.of - (of + b0 * (tau - tau_s))), e.w));
+        }
+        let s_t = libm::fmax(1.4826 * weighted_median(&mut self.dev), s);
+        let k = self.cfg.reject_k * s_t;
+        let (mut sw, mut st, mut sx) = (0.0, 0.0, 0.0);
+        let inlier = |e: &Entry| {
+            let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
+            (libm::fabs(e.of - (of + b0 * (tau - tau_s))) <= k).then_some((tau, e.of, e.w))
+        };
+        for (tau, x, w) in self
+            .buf
+            .iter()
+            .filter(|e| e.t <= now && now - e.t < tw)
+            .filter_map(inlier)
+        {
+            sw += w;
+            st += w * tau;
+            sx += w * x;
+        }
+        if sw <= 0.0 {
+            return 0.0;
+        }
+        let (tc, xc) = (st / sw, sx / sw);
+        let (mut stt, mut stx) = (0.0, 0.0);
+        for (tau, x, w) in self
+            .buf
+            .iter()
+            .filter(|e| e.t <= now && now - e.t < tw)
+            .filter_map(inlier)
+        {
+            stt += w * (tau - tc) * (tau - tc);
+            stx += w * (tau - tc) * (x - xc);
+        }
+        // A weak prior towards no trend: one reference measurement at a 20 ms lever, so that
+        // measurements all describing the same moment give no slope.
+        let lambda = self.w_ref * 0.02 * 0.02;
+        let b = (stx / (stt + lambda)).clamp(-self.cfg.max_slope_dps2, self.cfg.max_slope_dps2);
+        self.slope = b;
+        b * self.cfg.extrapolation_gain * (-tau_s).clamp(0.0, self.cfg.max_extrapolation_s)
     }
 
     /// Weighted median and robust scale of `scratch`.
@@ -359,6 +466,7 @@ mod tests {
     fn meas(t: i64, of: f64, method: MethodKind) -> Measurement {
         Measurement {
             t: TimeUs(t),
+            described: TimeUs(t),
             // Spread the measurements over the 10 LMSs.
             lms: ((t / 1000 + t) % 10) as u8,
             method,

@@ -40,6 +40,7 @@ pub mod estimator;
 pub mod fusion;
 pub mod median;
 pub mod retina;
+pub mod rig;
 pub mod threshold;
 pub mod time;
 pub mod wire;
@@ -50,4 +51,5 @@ pub use config::{
 };
 pub use estimator::{Estimator, EstimatorStats, Measurement, MethodKind, Sample};
 pub use fusion::{Estimate, Fusion, FusionConfig};
+pub use rig::{BodyFlow, Mount};
 pub use time::TimeUs;

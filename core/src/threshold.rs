@@ -97,8 +97,9 @@ fn slope_ratio(x: f64, y: f64) -> f64 {
 /// The result of one LMS for one sample.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct ThresholdOutput {
-    /// Up to one measurement per polarity: (signed Δt in seconds, score).
-    pub dt: [Option<(f64, f64)>; 2],
+    /// Up to one measurement per polarity: (signed Δt in seconds, score, the pair's midpoint as
+    /// a sample index of the same time base as `now`: the moment the measurement describes).
+    pub dt: [Option<(f64, f64, f64)>; 2],
     /// Matched pairs whose Δt fell outside the accepted range.
     pub outliers: u32,
 }
@@ -227,14 +228,15 @@ impl ThresholdLms {
             }
             // The first crossing was `a`: positive OF.
             let sdt = if f.px == 0 { dt } else { -dt };
-            out.dt[pol] = Some((sdt, slope_ratio(f.c.slope, l.c.slope)));
+            let mid = 0.5 * (f.c.t + l.c.t);
+            out.dt[pol] = Some((sdt, slope_ratio(f.c.slope, l.c.slope), mid));
         }
         if let Some(m) = &mut self.median {
             for slot in out.dt.iter_mut() {
-                if let Some((dt, score)) = *slot {
+                if let Some((dt, score, mid)) = *slot {
                     // The median runs on OF (the quantity that outliers corrupt),
                     // back-converted to a signed Δt.
-                    *slot = m.push(1.0 / dt).map(|inv| (1.0 / inv, score));
+                    *slot = m.push(1.0 / dt).map(|inv| (1.0 / inv, score, mid));
                 }
             }
         }
@@ -272,7 +274,7 @@ mod tests {
             }
             let o = l.handle(n as f64, &e[0], &e[1], 1e-3, 0.004, 0.717);
             outliers += o.outliers;
-            if let Some((dt, _)) = o.dt[0] {
+            if let Some((dt, _, _)) = o.dt[0] {
                 out.push((n, (dt * 1e3 * 1e6).round() / 1e6));
             }
         }

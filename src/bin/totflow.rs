@@ -1,4 +1,4 @@
 //! The `totflow` bridge binary.
-fn main() {
-    totflow_bridge::cli::main();
+fn main() -> std::process::ExitCode {
+    totflow_bridge::cli::main()
 }

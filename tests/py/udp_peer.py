@@ -5,7 +5,10 @@ udp_peer.py listen PORT SECONDS [COMMANDS_AT]
     if COMMANDS_AT is given, at that many seconds after the first frame sends
     SET_MESSAGE_INTERVAL(106 -> 50 Hz), MAV_CMD_COMPONENT_ARM_DISARM (which
     totflow does not support) and REQUEST_MESSAGE(HEARTBEAT) to the address
-    the frames came from. Prints one JSON object with arrival times per type.
+    the frames came from. Prints one JSON object with the fields of `decode`
+    (per type, e.g. types.OPTICAL_FLOW_RAD.time_usec) and, under "arrivals",
+    each message's arrival time (s after the first frame, this host's
+    monotonic clock), per type, in the same order as those field lists.
 
 udp_peer.py decode FILE [tlog]
     Decodes a raw MAVLink file (or a .tlog with 8-byte timestamps) and prints

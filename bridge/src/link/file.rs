@@ -12,7 +12,7 @@ use std::time::{Duration, Instant};
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
 
-use super::{Link, LinkError, LinkStats, WarnGate, encode_v2};
+use super::{Link, LinkError, LinkStats, WarnGate};
 
 const FLUSH_EVERY: Duration = Duration::from_secs(1);
 
@@ -22,6 +22,7 @@ pub struct FileLink {
     tlog: bool,
     out: BufWriter<File>,
     stats: LinkStats,
+    /// tlog: the record (timestamp + frame) assembled, so it is written in one piece.
     tx: Vec<u8>,
     last_flush: Instant,
     warn: WarnGate,
@@ -48,13 +49,18 @@ impl FileLink {
 }
 
 impl Link for FileLink {
-    fn send(&mut self, t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError> {
-        encode_v2(&mut self.tx, header, msg, &self.conn)?;
-        if self.tlog {
+    fn send(&mut self, t_us: u64, frame: &[u8]) -> Result<bool, LinkError> {
+        let record = if self.tlog {
             // Timestamp first, in the same buffer, so record and frame are written together.
-            self.tx.splice(0..0, t_us.to_be_bytes());
-        }
-        let mut res = self.out.write_all(&self.tx);
+            self.tx.clear();
+            self.tx.extend_from_slice(&t_us.to_be_bytes());
+            self.tx.extend_from_slice(frame);
+            &self.tx[..]
+        } else {
+            frame
+        };
+        let mut res = self.out.write_all(record);
+        let len = record.len() as u64;
         if res.is_ok() && self.last_flush.elapsed() >= FLUSH_EVERY {
             self.last_flush = Instant::now();
             res = self.out.flush();
@@ -62,7 +68,7 @@ impl Link for FileLink {
         match res {
             Ok(()) => {
                 self.stats.frames_sent += 1;
-                self.stats.bytes_sent += self.tx.len() as u64;
+                self.stats.bytes_sent += len;
                 Ok(true)
             }
             Err(e) => {
@@ -111,11 +117,14 @@ mod tests {
     fn raw_file_decodes() {
         let path = tmp("raw.bin");
         let mut link = match open(&ConnSpec::File { path: path.clone() }) {
-            Ok(l) => l,
+            Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };
         for i in 0..10u8 {
-            assert_eq!(link.send(123, ours(i), &heartbeat()).ok(), Some(true));
+            assert_eq!(
+                link.send(123, &frame(ours(i), &heartbeat())).ok(),
+                Some(true)
+            );
         }
         assert!(link.flush().is_ok());
         assert!(link.try_recv().is_none());
@@ -132,7 +141,7 @@ mod tests {
     fn tlog_has_be_timestamps_before_each_frame() {
         let path = tmp("x.tlog");
         let mut link = match open(&ConnSpec::Tlog { path: path.clone() }) {
-            Ok(l) => l,
+            Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };
         let t0 = 1_765_000_000_000_000u64;
@@ -143,7 +152,7 @@ mod tests {
                 command_long()
             };
             assert_eq!(
-                link.send(t0 + i * 10_000, ours(i as u8), &msg).ok(),
+                link.send(t0 + i * 10_000, &frame(ours(i as u8), &msg)).ok(),
                 Some(true)
             );
         }

@@ -24,8 +24,6 @@ pub struct Framer {
     /// Currently inside a run of skipped bytes (a run counts once, plus once per failed frame).
     in_junk: bool,
     bad: u64,
-    /// Raw bytes of the frame last returned by `next_message`.
-    last: Vec<u8>,
 }
 
 enum Candidate {
@@ -63,12 +61,6 @@ impl Framer {
     /// Number of bad frames / junk runs seen so far.
     pub fn bad_frames(&self) -> u64 {
         self.bad
-    }
-
-    /// Raw bytes (STX to CRC, signature included) of the message last returned by
-    /// [`Self::next_message`]; empty before the first.
-    pub fn last_frame(&self) -> &[u8] {
-        &self.last
     }
 
     /// Bytes waiting (an incomplete frame, or frames not yet taken).
@@ -193,8 +185,6 @@ impl Framer {
                     let parsed = rd.read_any_message::<MavMessage>();
                     match parsed {
                         Ok(m) => {
-                            self.last.clear();
-                            self.last.extend_from_slice(&self.buf[..len]);
                             self.buf.drain(..len);
                             self.in_junk = false;
                             return Some(m);

@@ -6,9 +6,9 @@
 //! port unplugged, a TCP peer gone) are counted in [`LinkStats`], logged rate-limited with
 //! `tracing::warn!`, and retried with backoff; they are never returned as `Err` on every call.
 //!
-//! This module owns no policy about *what* is sent: frames are encoded with
-//! [`mavlink::write_v2_msg`] from the header and message the caller gives (the caller manages
-//! the sequence number). It does not read the clock for message content: `t_us` is passed in.
+//! Links carry bytes and own no policy about *what* is sent: the caller encodes each message
+//! once with [`mavlink::write_v2_msg`] (managing the sequence number) and hands the same frame
+//! to every link. Nothing here reads the clock for message content: `t_us` is passed in.
 //!
 //! Forms: `serial:PATH:BAUD`, `udpout:HOST:PORT`, `udpin:HOST:PORT`, `tcpout:HOST:PORT`,
 //! `tcpin:HOST:PORT`, `pty`, `file:PATH`, `tlog:PATH` (see [`ConnSpec`]).
@@ -25,6 +25,7 @@ mod frame;
 mod serial;
 mod tcp;
 mod udp;
+mod writer;
 
 pub use file::FileLink;
 pub use frame::Framer;
@@ -184,9 +185,6 @@ pub enum LinkError {
         #[source]
         source: std::io::Error,
     },
-    /// The message could not be encoded as a MAVLink 2 frame.
-    #[error("cannot encode a MAVLink frame for `{conn}`: {reason}")]
-    Encode { conn: String, reason: String },
 }
 
 /// Counters of one link. All are cumulative since the link was opened.
@@ -210,12 +208,13 @@ pub struct LinkStats {
 
 /// A MAVLink transport. Polled from one thread; see the module docs.
 pub trait Link: Send {
-    /// Encodes `msg` as one MAVLink 2 frame (mavlink::write_v2_msg) and sends it.
-    /// `t_us` is the timestamp for tlog (µs since the Unix epoch, or sample time); others ignore it.
+    /// Sends `frame`, one complete MAVLink 2 frame already encoded by the caller (the same bytes
+    /// go to every link, so each message is encoded once). `t_us` is the timestamp for tlog (µs
+    /// since the Unix epoch, or sample time); others ignore it.
     /// Never blocks for more than a few ms: a slow/absent peer means the frame is dropped and
     /// counted. Returns Ok(true) if sent, Ok(false) if dropped (not connected / backpressure /
     /// transport fault, all counted and logged rate-limited).
-    fn send(&mut self, t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError>;
+    fn send(&mut self, t_us: u64, frame: &[u8]) -> Result<bool, LinkError>;
     /// Non-blocking: the next complete inbound MAVLink message, if any (v1 or v2).
     /// Garbage/CRC-failing bytes are skipped, counted in `bad_frames`, and parsing resynchronises.
     fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)>;
@@ -227,16 +226,14 @@ pub trait Link: Send {
     fn flush(&mut self) -> Result<(), LinkError> {
         Ok(())
     }
-    /// Raw bytes (STX to CRC, MAVLink 2 signature included) of the message most recently
-    /// returned by `try_recv`, e.g. to verify a signature. `None` for output-only links or
-    /// before the first message.
-    fn last_frame(&self) -> Option<&[u8]> {
-        None
-    }
-    /// For a `pty` link: the slave path peers must open (also in `describe`).
-    fn pty_path(&self) -> Option<&str> {
-        None
-    }
+}
+
+/// An opened link, with what the operator must be told about it.
+pub struct Opened {
+    /// The link.
+    pub link: Box<dyn Link>,
+    /// For `pty`: the slave path a peer (MAVProxy, an autopilot) must open; `None` otherwise.
+    pub pty_path: Option<String>,
 }
 
 /// Opens a link. Never blocks on a peer: tcpin listens non-blocking, tcpout connects in a
@@ -244,33 +241,28 @@ pub trait Link: Send {
 ///
 /// Errors: a malformed/unresolvable address, a port that cannot be bound, a serial device that
 /// cannot be opened at start, a file that cannot be created.
-pub fn open(spec: &ConnSpec) -> Result<Box<dyn Link>, LinkError> {
-    Ok(match spec {
+pub fn open(spec: &ConnSpec) -> Result<Opened, LinkError> {
+    let link: Box<dyn Link> = match spec {
         ConnSpec::Serial { path, baud } => Box::new(SerialLink::open_device(path, *baud)?),
-        ConnSpec::Pty => Box::new(SerialLink::open_pty()?),
+        ConnSpec::Pty => {
+            let link = SerialLink::open_pty()?;
+            let pty_path = link.pty_path().map(str::to_string);
+            return Ok(Opened {
+                link: Box::new(link),
+                pty_path,
+            });
+        }
         ConnSpec::UdpOut { addr } => Box::new(UdpLink::open_out(addr)?),
         ConnSpec::UdpIn { addr } => Box::new(UdpLink::open_in(addr)?),
         ConnSpec::TcpOut { addr } => Box::new(TcpOutLink::open(addr)?),
         ConnSpec::TcpIn { addr } => Box::new(TcpInLink::open(addr)?),
         ConnSpec::File { path } => Box::new(FileLink::create(path, false)?),
         ConnSpec::Tlog { path } => Box::new(FileLink::create(path, true)?),
+    };
+    Ok(Opened {
+        link,
+        pty_path: None,
     })
-}
-
-/// Encodes one MAVLink 2 frame into `buf` (cleared first).
-pub(crate) fn encode_v2(
-    buf: &mut Vec<u8>,
-    header: MavHeader,
-    msg: &MavMessage,
-    conn: &str,
-) -> Result<(), LinkError> {
-    buf.clear();
-    mavlink::write_v2_msg(buf, header, msg)
-        .map(|_| ())
-        .map_err(|e| LinkError::Encode {
-            conn: conn.to_string(),
-            reason: e.to_string(),
-        })
 }
 
 /// Rate limiter for warnings: the first occurrence, then at most one every [`WARN_EVERY`].
@@ -308,7 +300,7 @@ impl WarnGate {
     }
 }
 
-/// Exponential reconnect backoff: 100 ms doubling to 2 s.
+/// Exponential reconnect backoff: 100 ms doubling to 2 s (links, and [`crate::port::Port`]).
 #[derive(Debug)]
 pub(crate) struct Backoff {
     delay: Duration,

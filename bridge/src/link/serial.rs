@@ -1,30 +1,25 @@
-//! Serial devices (`serial:PATH:BAUD`) and pseudo-terminals (`pty`).
-//!
-//! Both are a [`TTYPort`] written frame by frame and polled for input with a zero timeout.
-//! - A serial device that disappears (BrokenPipe/EIO: USB unplugged) is closed, logged once and
-//!   re-opened with backoff (100 ms → 2 s); sends meanwhile are dropped and counted.
-//! - A pty keeps the master *and its own slave handle*: with the slave held open, a peer that
-//!   opens and closes the slave path never hangs the master up, and the slave's termios (raw)
-//!   survives between peers. While nobody reads the slave, its input queue would fill with stale
-//!   frames that a later peer would receive first; once more than [`PTY_STALE_BYTES`] wait
-//!   unread, the queue is flushed.
+//! Serial devices (`serial:PATH:BAUD`) and pseudo-terminals (`pty`): MAVLink over a
+//! [`Port`], written frame by frame and polled for input with a zero wait.
+//! - The port does the surviving: a device that disappears (BrokenPipe/EIO: USB unplugged) is
+//!   closed, logged once and reopened with backoff (100 ms → 2 s); sends meanwhile are dropped
+//!   and counted. A pty keeps its own slave handle, so a peer closing it never hangs us up.
+//! - While nobody reads a pty slave, its input queue would fill with stale frames that a later
+//!   peer would receive first; once more than [`PTY_STALE_BYTES`] wait unread, the queue is
+//!   flushed.
 //! - Backpressure (TimedOut/WouldBlock, or more queued than a ~20 ms budget on a device) drops
 //!   the frame; a partially written frame is completed before any new frame is written.
 
-use std::fs::File;
-use std::io::{self, Read, Write};
 use std::time::{Duration, Instant};
 
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
-use serialport::{ClearBuffer, SerialPort, TTYPort};
 
-use super::{Backoff, Framer, Link, LinkError, LinkStats, WarnGate, encode_v2, is_transient};
+use super::writer::{PartialWriter, WriteOutcome};
+use super::{Framer, Link, LinkError, LinkStats, WarnGate};
+use crate::port::Port;
 
-/// Poll timeout of a write: bounds how long `send` waits for room in the driver queue.
-const WRITE_TIMEOUT: Duration = Duration::from_millis(2);
 /// After a write timed out, frames are dropped without trying for this long, so a port nobody
-/// drains costs at most one `WRITE_TIMEOUT` wait per `HOLDOFF`.
+/// drains costs at most one write timeout per `HOLDOFF`.
 const HOLDOFF: Duration = Duration::from_millis(20);
 /// Unread bytes in the pty slave's input queue above which nobody is considered to read it.
 pub const PTY_STALE_BYTES: u32 = 2048;
@@ -32,77 +27,19 @@ pub const PTY_STALE_BYTES: u32 = 2048;
 const READS_PER_POLL: usize = 4;
 const READ_CHUNK: usize = 1024;
 
-enum Kind {
-    Device { path: String, baud: u32 },
-    Pty { slave_path: String, slave: TTYPort },
-}
-
 /// A serial device or a pty master. Build with [`SerialLink::open_device`] or
 /// [`SerialLink::open_pty`].
 pub struct SerialLink {
-    kind: Kind,
-    conn: String,
-    port: Option<TTYPort>,
-    /// Devices only: a second, non-blocking handle on the same device for writes, so a frame
-    /// that does not fit the driver queue can never block (see `open_nonblocking_writer`).
-    writer: Option<File>,
+    port: Port,
+    /// Devices only: max bytes queued in the driver before frames are dropped.
+    budget: Option<u32>,
     framer: Framer,
     stats: LinkStats,
-    backoff: Backoff,
-    /// Rest of a partially written frame.
-    pending: Vec<u8>,
+    writer: PartialWriter,
     /// No write attempts before this instant (the last one timed out).
     holdoff_until: Option<Instant>,
-    tx: Vec<u8>,
     rx: Box<[u8]>,
-    warn_fault: WarnGate,
-    warn_reopen: WarnGate,
     warn_stale: WarnGate,
-}
-
-fn open_tty(path: &str, baud: u32) -> serialport::Result<TTYPort> {
-    serialport::new(path, baud)
-        .timeout(Duration::ZERO)
-        .exclusive(false)
-        .open_native()
-}
-
-/// Opens `path` again with O_NONBLOCK for writing. The termios settings are the device's, set
-/// by the serialport handle that stays open. std has no O_NONBLOCK constant and libc is not a
-/// dependency, hence the per-architecture values; elsewhere writes go through the port.
-#[cfg(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-))]
-fn open_nonblocking_writer(path: &str) -> Option<File> {
-    use std::os::unix::fs::OpenOptionsExt;
-    const O_NOCTTY: i32 = 0o400;
-    const O_NONBLOCK: i32 = 0o4000;
-    std::fs::OpenOptions::new()
-        .write(true)
-        .custom_flags(O_NOCTTY | O_NONBLOCK)
-        .open(path)
-        .ok()
-}
-
-#[cfg(not(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-)))]
-fn open_nonblocking_writer(_path: &str) -> Option<File> {
-    None
 }
 
 /// Max bytes queued in the driver before frames are dropped: about 20 ms of line time,
@@ -112,21 +49,15 @@ fn queue_budget(baud: u32) -> u32 {
 }
 
 impl SerialLink {
-    fn with(kind: Kind, conn: String, port: TTYPort) -> Self {
+    fn with(port: Port, budget: Option<u32>) -> Self {
         SerialLink {
-            kind,
-            conn,
-            port: Some(port),
-            writer: None,
+            port,
+            budget,
             framer: Framer::new(),
             stats: LinkStats::default(),
-            backoff: Backoff::new(),
-            pending: Vec::new(),
+            writer: PartialWriter::new(),
             holdoff_until: None,
-            tx: Vec::with_capacity(300),
             rx: vec![0u8; READ_CHUNK].into_boxed_slice(),
-            warn_fault: WarnGate::default(),
-            warn_reopen: WarnGate::default(),
             warn_stale: WarnGate::default(),
         }
     }
@@ -134,166 +65,59 @@ impl SerialLink {
     /// Opens `path` at `baud`, 8N1, no flow control, non-exclusive. Fails if it cannot be opened
     /// now; later losses are recovered automatically.
     pub fn open_device(path: &str, baud: u32) -> Result<Self, LinkError> {
-        let conn = format!("serial:{path}:{baud}");
-        let port = open_tty(path, baud).map_err(|e| LinkError::Open {
-            conn: conn.clone(),
+        let port = Port::open_device(path, baud).map_err(|e| LinkError::Open {
+            conn: format!("serial:{path}:{baud}"),
             source: e.into(),
         })?;
-        let kind = Kind::Device {
-            path: path.to_string(),
-            baud,
-        };
-        let mut link = Self::with(kind, conn, port);
-        link.writer = open_nonblocking_writer(path);
-        Ok(link)
+        Ok(Self::with(port, Some(queue_budget(baud))))
     }
 
     /// Creates a pty pair; peers (autopilot, MAVProxy, the harness) open [`Self::pty_path`].
     pub fn open_pty() -> Result<Self, LinkError> {
-        let conn = "pty".to_string();
-        let open_err = |e: serialport::Error| LinkError::Open {
+        let port = Port::open_pty().map_err(|e| LinkError::Open {
             conn: "pty".to_string(),
             source: e.into(),
-        };
-        let (mut master, mut slave) = TTYPort::pair().map_err(open_err)?;
-        master.set_timeout(Duration::ZERO).map_err(open_err)?;
-        slave.set_timeout(Duration::ZERO).map_err(open_err)?;
-        let Some(slave_path) = slave.name() else {
-            return Err(LinkError::Open {
-                conn,
-                source: io::Error::other("the pty slave has no path"),
-            });
-        };
-        Ok(Self::with(Kind::Pty { slave_path, slave }, conn, master))
+        })?;
+        Ok(Self::with(port, None))
     }
 
     /// The slave path of a pty link (what a peer opens), `None` for a serial device.
     pub fn pty_path(&self) -> Option<&str> {
-        match &self.kind {
-            Kind::Pty { slave_path, .. } => Some(slave_path),
-            Kind::Device { .. } => None,
-        }
+        self.port.pty_path()
     }
 
-    /// A transport fault: a device is closed and re-opened later; a pty master cannot be
-    /// re-created (its path would change), so I/O on it just pauses for the backoff.
-    fn fault(&mut self, what: &str, e: &io::Error) {
-        if let Some(n) = self.warn_fault.ready() {
-            tracing::warn!(link = %self.describe(), suppressed = n, "{what} failed: {e}; retrying");
+    /// After a transport error: a closed device takes its stream state with it (a partial frame
+    /// either way can never be completed on the reopened port).
+    fn after_fault(&mut self) {
+        if !self.port.is_open() {
+            self.writer.clear();
+            self.framer.reset();
         }
-        if let Kind::Device { .. } = self.kind {
-            self.port = None;
-            self.writer = None;
-            self.pending.clear();
-        }
-        self.backoff.fail();
-    }
-
-    /// Makes sure the port is usable: re-opens a lost device when the backoff allows.
-    fn ready(&mut self) -> bool {
-        if !self.backoff.ready() {
-            return false;
-        }
-        if self.port.is_some() {
-            return true;
-        }
-        let Kind::Device { path, baud } = &self.kind else {
-            return false;
-        };
-        match open_tty(path, *baud) {
-            Ok(p) => {
-                tracing::info!(link = %self.conn, "serial port re-opened");
-                self.port = Some(p);
-                self.writer = open_nonblocking_writer(path);
-                self.framer.reset();
-                self.stats.reconnects += 1;
-                self.backoff.reset();
-                self.warn_fault.reset();
-                self.warn_reopen.reset();
-                true
-            }
-            Err(e) => {
-                if let Some(n) = self.warn_reopen.ready() {
-                    tracing::warn!(link = %self.conn, suppressed = n, "cannot re-open: {e}");
-                }
-                self.backoff.fail();
-                false
-            }
-        }
-    }
-
-    /// One write: through the non-blocking device handle when there is one, else through the
-    /// port (poll bounded by `WRITE_TIMEOUT`, then a blocking write of at most one frame).
-    fn raw_write(&mut self, data: &[u8]) -> io::Result<usize> {
-        if let Some(w) = self.writer.as_mut() {
-            return w.write(data);
-        }
-        let port = self
-            .port
-            .as_mut()
-            .ok_or_else(|| io::Error::from(io::ErrorKind::NotConnected))?;
-        port.set_timeout(WRITE_TIMEOUT)?;
-        port.write(data)
-    }
-
-    /// Writes what remains of a partial frame. Ok(true) when nothing is pending any more.
-    fn write_pending(&mut self) -> Result<bool, io::Error> {
-        while !self.pending.is_empty() {
-            let pending = std::mem::take(&mut self.pending);
-            let res = self.raw_write(&pending);
-            self.pending = pending;
-            match res {
-                Ok(0) => return Ok(false),
-                Ok(n) => {
-                    self.pending.drain(..n);
-                }
-                Err(e) if is_transient(&e) => {
-                    self.holdoff_until = Some(Instant::now() + HOLDOFF);
-                    return Ok(false);
-                }
-                Err(e) => return Err(e),
-            }
-        }
-        Ok(true)
     }
 
     /// True when the frame must be dropped for backpressure (checked before writing it).
     fn congested(&mut self, frame_len: usize) -> bool {
-        match &self.kind {
-            Kind::Pty { slave, .. } => {
-                // Nobody reading the slave: flush the stale queue rather than let a later peer
-                // receive old frames (and rather than block once the queue is full).
-                if let Ok(unread) = slave.bytes_to_read()
-                    && unread > PTY_STALE_BYTES
-                {
-                    let _ = slave.clear(ClearBuffer::Input);
-                    if let Some(n) = self.warn_stale.ready() {
-                        tracing::warn!(
-                            link = %self.describe(), suppressed = n,
-                            "nobody reads the pty; discarding {unread} stale bytes"
-                        );
-                    }
-                }
-                false
+        // Nobody reading the pty slave: flush the stale queue rather than let a later peer
+        // receive old frames (and rather than block once the queue is full).
+        if let Some(unread) = self.port.discard_stale_input(PTY_STALE_BYTES)
+            && let Some(n) = self.warn_stale.ready()
+        {
+            tracing::warn!(
+                link = %self.describe(), suppressed = n,
+                "nobody reads the pty; discarding {unread} stale bytes"
+            );
+        }
+        match (self.budget, self.port.queued_out()) {
+            (Some(budget), Some(queued)) => {
+                u64::from(queued) + frame_len as u64 > u64::from(budget)
             }
-            Kind::Device { baud, .. } => {
-                let budget = queue_budget(*baud);
-                match self.port.as_ref().map(|p| p.bytes_to_write()) {
-                    Some(Ok(queued)) => u64::from(queued) + frame_len as u64 > u64::from(budget),
-                    _ => false,
-                }
-            }
+            _ => false,
         }
     }
 
     fn try_read(&mut self) -> Option<(MavHeader, MavMessage)> {
         for _ in 0..READS_PER_POLL {
-            let port = self.port.as_mut()?;
-            if let Err(e) = port.set_timeout(Duration::ZERO) {
-                self.fault("configuring the read", &io::Error::from(e));
-                return None;
-            }
-            match port.read(&mut self.rx) {
+            match self.port.read(&mut self.rx, Duration::ZERO) {
                 Ok(0) => return None,
                 Ok(n) => {
                     self.framer.push(&self.rx[..n]);
@@ -301,21 +125,42 @@ impl SerialLink {
                         return Some(m);
                     }
                 }
-                Err(e) if is_transient(&e) => return None,
-                Err(e) => {
-                    self.fault("read", &e);
+                Err(_) => {
+                    // Logged by the port, which reopens it.
+                    self.after_fault();
                     return None;
                 }
             }
         }
         None
     }
+
+    /// Counts the outcome of a write; true when the frame went out.
+    fn count(&mut self, outcome: WriteOutcome, frame_len: usize) -> bool {
+        match outcome {
+            WriteOutcome::Sent => {
+                self.stats.frames_sent += 1;
+                self.stats.bytes_sent += frame_len as u64;
+                true
+            }
+            WriteOutcome::Backpressure => {
+                self.holdoff_until = Some(Instant::now() + HOLDOFF);
+                self.stats.frames_dropped += 1;
+                false
+            }
+            WriteOutcome::Failed(_) => {
+                // Logged by the port, which reopens a device.
+                self.stats.send_errors += 1;
+                self.after_fault();
+                false
+            }
+        }
+    }
 }
 
 impl Link for SerialLink {
-    fn send(&mut self, _t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError> {
-        encode_v2(&mut self.tx, header, msg, &self.conn)?;
-        if !self.ready() {
+    fn send(&mut self, _t_us: u64, frame: &[u8]) -> Result<bool, LinkError> {
+        if !self.port.ready() {
             self.stats.frames_dropped += 1;
             return Ok(false);
         }
@@ -326,57 +171,23 @@ impl Link for SerialLink {
             }
             self.holdoff_until = None;
         }
-        match self.write_pending() {
-            Ok(true) => {}
-            Ok(false) => {
-                self.stats.frames_dropped += 1;
-                return Ok(false);
-            }
-            Err(e) => {
-                self.stats.send_errors += 1;
-                self.fault("write", &e);
-                return Ok(false);
-            }
+        // The rest of an earlier frame first; the congestion check then sees it queued.
+        match self.writer.finish(&mut self.port) {
+            WriteOutcome::Sent => {}
+            other => return Ok(self.count(other, 0)),
         }
-        if self.congested(self.tx.len()) {
+        if self.congested(frame.len()) {
             self.stats.frames_dropped += 1;
             return Ok(false);
         }
-        if self.port.is_none() {
-            self.stats.frames_dropped += 1;
-            return Ok(false);
-        }
-        let tx = std::mem::take(&mut self.tx);
-        let res = self.raw_write(&tx);
-        self.tx = tx;
-        match res {
-            Ok(n) => {
-                if n < self.tx.len() {
-                    self.pending.extend_from_slice(&self.tx[n..]);
-                }
-                self.stats.frames_sent += 1;
-                self.stats.bytes_sent += self.tx.len() as u64;
-                self.backoff.reset();
-                Ok(true)
-            }
-            Err(e) if is_transient(&e) => {
-                self.holdoff_until = Some(Instant::now() + HOLDOFF);
-                self.stats.frames_dropped += 1;
-                Ok(false)
-            }
-            Err(e) => {
-                self.stats.send_errors += 1;
-                self.fault("write", &e);
-                Ok(false)
-            }
-        }
+        let outcome = self.writer.write_frame(&mut self.port, frame);
+        Ok(self.count(outcome, frame.len()))
     }
 
     fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
         let m = match self.framer.next_message() {
             Some(m) => Some(m),
-            None if self.ready() => self.try_read(),
-            None => None,
+            None => self.try_read(),
         };
         if m.is_some() {
             self.stats.frames_received += 1;
@@ -385,25 +196,15 @@ impl Link for SerialLink {
     }
 
     fn describe(&self) -> String {
-        match &self.kind {
-            Kind::Pty { slave_path, .. } => format!("pty {slave_path}"),
-            Kind::Device { .. } => self.conn.clone(),
-        }
+        self.port.describe()
     }
 
     fn stats(&self) -> LinkStats {
         LinkStats {
             bad_frames: self.framer.bad_frames(),
+            reconnects: self.port.reconnects(),
             ..self.stats
         }
-    }
-
-    fn last_frame(&self) -> Option<&[u8]> {
-        Some(self.framer.last_frame()).filter(|f| !f.is_empty())
-    }
-
-    fn pty_path(&self) -> Option<&str> {
-        SerialLink::pty_path(self)
     }
 }
 
@@ -411,8 +212,9 @@ impl Link for SerialLink {
 mod tests {
     use super::*;
     use crate::link::test_util::*;
-    use crate::link::{ConnSpec, open};
-    use std::time::Instant;
+    use crate::link::{ConnSpec, Opened, open};
+    use serialport::{SerialPort, TTYPort};
+    use std::io::{Read, Write};
 
     fn open_peer(path: &str) -> TTYPort {
         match serialport::new(path, 115200)
@@ -432,7 +234,7 @@ mod tests {
         let deadline = Instant::now() + Duration::from_secs(2);
         let mut seq = 0u8;
         while Instant::now() < deadline {
-            let _ = link.send(0, ours(seq), &heartbeat());
+            let _ = link.send(0, &frame(ours(seq), &heartbeat()));
             seq = seq.wrapping_add(1);
             if let Ok(n) = peer.read(&mut buf) {
                 framer.push(&buf[..n]);
@@ -466,18 +268,18 @@ mod tests {
 
     #[test]
     fn pty_peer_round_trip_close_and_reopen() {
-        let mut link = match open(&ConnSpec::Pty) {
-            Ok(l) => l,
+        let Opened { mut link, pty_path } = match open(&ConnSpec::Pty) {
+            Ok(o) => o,
             Err(e) => panic!("{e}"),
         };
         let desc = link.describe();
         let path = desc.strip_prefix("pty ").unwrap_or("").to_string();
         assert!(path.starts_with("/dev/"), "{desc}");
-        assert_eq!(link.pty_path(), Some(path.as_str()));
+        assert_eq!(pty_path.as_deref(), Some(path.as_str()));
 
         // Frames sent before anybody opened the slave must not error.
         for i in 0..50u8 {
-            assert!(link.send(0, ours(i), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(i), &heartbeat())).is_ok());
         }
 
         let mut peer = open_peer(&path);
@@ -487,7 +289,7 @@ mod tests {
         // The peer goes away; sending goes on without errors; the peer comes back.
         drop(peer);
         for i in 0..200u8 {
-            assert!(link.send(0, ours(i), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(i), &heartbeat())).is_ok());
             assert!(link.try_recv().is_none());
         }
         let mut peer = open_peer(&path);
@@ -517,7 +319,7 @@ mod tests {
         };
         let t0 = Instant::now();
         for i in 0..3000u32 {
-            assert!(link.send(0, ours(i as u8), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(i as u8), &heartbeat())).is_ok());
         }
         assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
         let path = link.pty_path().unwrap_or("").to_string();
@@ -542,7 +344,6 @@ mod tests {
             Err(e) => panic!("{e}"),
         };
         assert_eq!(link.describe(), format!("serial:{path}:921600"));
-        assert!(link.writer.is_some(), "non-blocking write handle");
         // Garbage, a corrupted frame, then a good one.
         let mut bytes = vec![0x11, 0xFD, 0x05, 0x22, 0x33];
         let mut bad = frame(gcs(3), &command_long());
@@ -556,9 +357,10 @@ mod tests {
             got = link.try_recv();
         }
         assert!(matches!(got, Some((h, MavMessage::COMMAND_LONG(_))) if h == gcs(4)));
+        // The message is the good frame, byte for byte: re-encoded it gives the same bytes.
         let want = frame(gcs(4), &command_long());
-        assert_eq!(Link::last_frame(&link), Some(want.as_slice()));
-        assert_eq!(Link::pty_path(&link), None);
+        assert_eq!(got.map(|(h, m)| frame(h, &m)), Some(want));
+        assert_eq!(link.pty_path(), None);
         assert!(link.stats().bad_frames >= 2, "{:?}", link.stats());
 
         // Frames reach the master.
@@ -568,13 +370,18 @@ mod tests {
         let mut seen = false;
         let deadline = Instant::now() + Duration::from_secs(2);
         while !seen && Instant::now() < deadline {
-            let _ = link.send(0, ours(0), &heartbeat());
+            let _ = link.send(0, &frame(ours(0), &heartbeat()));
             if let Ok(n) = master.read(&mut buf) {
                 rd.push(&buf[..n]);
                 seen = rd.next_message().is_some();
             }
         }
         assert!(seen);
+        // Opened on the first write.
+        assert!(
+            link.port.has_nonblocking_writer(),
+            "non-blocking write handle"
+        );
     }
 
     #[test]
@@ -599,7 +406,7 @@ mod tests {
         // ~280 KB, far more than the pty buffers hold: must neither block nor error.
         let t0 = Instant::now();
         for i in 0..5000u32 {
-            assert!(link.send(0, ours(i as u8), &flow).is_ok());
+            assert!(link.send(0, &frame(ours(i as u8), &flow)).is_ok());
         }
         let dt = t0.elapsed();
         let s = link.stats();
@@ -613,7 +420,7 @@ mod tests {
         let mut n_frames = 0u64;
         let deadline = Instant::now() + Duration::from_secs(3);
         while Instant::now() < deadline {
-            let _ = link.send(0, ours(0), &heartbeat());
+            let _ = link.send(0, &frame(ours(0), &heartbeat()));
             match master.read(&mut buf) {
                 Ok(n) => {
                     rd.push(&buf[..n]);
@@ -636,7 +443,7 @@ mod tests {
         let mut buf = [0u8; 512];
         let deadline = Instant::now() + Duration::from_secs(3);
         while Instant::now() < deadline {
-            let _ = link.send(0, ours(0), &heartbeat());
+            let _ = link.send(0, &frame(ours(0), &heartbeat()));
             let _ = link.try_recv();
             if let Ok(n) = master.read(&mut buf) {
                 rd.push(&buf[..n]);
@@ -682,7 +489,7 @@ mod tests {
         let _ = std::fs::remove_file(&link_path);
         let t0 = Instant::now();
         for _ in 0..300 {
-            assert!(link.send(0, ours(1), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(1), &heartbeat())).is_ok());
             assert!(link.try_recv().is_none());
         }
         assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());

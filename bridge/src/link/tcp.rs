@@ -5,7 +5,7 @@
 //! before the next one (so the byte stream stays well framed); while such a rest is pending,
 //! new frames for that peer are dropped (backpressure). A client with an error or EOF is dropped.
 
-use std::io::{self, Read, Write};
+use std::io::{self, Read};
 use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::time::Duration;
@@ -13,7 +13,8 @@ use std::time::Duration;
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
 
-use super::{Backoff, Framer, Link, LinkError, LinkStats, WarnGate, encode_v2};
+use super::writer::{PartialWriter, WriteOutcome};
+use super::{Backoff, Framer, Link, LinkError, LinkStats, WarnGate};
 
 /// Clients served at once by tcpin; more are refused.
 const MAX_CLIENTS: usize = 16;
@@ -26,13 +27,7 @@ struct Conn {
     stream: TcpStream,
     peer: SocketAddr,
     framer: Framer,
-    pending: Vec<u8>,
-}
-
-enum WriteOutcome {
-    Sent,
-    Backpressure,
-    Failed(io::Error),
+    writer: PartialWriter,
 }
 
 impl Conn {
@@ -43,44 +38,12 @@ impl Conn {
             stream,
             peer,
             framer: Framer::new(),
-            pending: Vec::new(),
+            writer: PartialWriter::new(),
         })
     }
 
-    /// Writes as much of `data` as fits; returns how much was written.
-    fn write_some(&mut self, data: &[u8]) -> io::Result<usize> {
-        let mut done = 0;
-        while done < data.len() {
-            match self.stream.write(&data[done..]) {
-                Ok(0) => return Err(io::Error::new(io::ErrorKind::WriteZero, "wrote 0 bytes")),
-                Ok(n) => done += n,
-                Err(e) if e.kind() == io::ErrorKind::WouldBlock => break,
-                Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                Err(e) => return Err(e),
-            }
-        }
-        Ok(done)
-    }
-
     fn write_frame(&mut self, frame: &[u8]) -> WriteOutcome {
-        if !self.pending.is_empty() {
-            let pending = std::mem::take(&mut self.pending);
-            match self.write_some(&pending) {
-                Ok(n) => self.pending = pending[n..].to_vec(),
-                Err(e) => return WriteOutcome::Failed(e),
-            }
-            if !self.pending.is_empty() {
-                return WriteOutcome::Backpressure;
-            }
-        }
-        match self.write_some(frame) {
-            Ok(0) => WriteOutcome::Backpressure,
-            Ok(n) => {
-                self.pending.extend_from_slice(&frame[n..]);
-                WriteOutcome::Sent
-            }
-            Err(e) => WriteOutcome::Failed(e),
-        }
+        self.writer.write_frame(&mut self.stream, frame)
     }
 
     /// Next inbound message: from the buffer, else after a few non-blocking reads.
@@ -121,9 +84,7 @@ pub struct TcpInLink {
     stats: LinkStats,
     /// bad_frames of clients already dropped.
     bad_gone: u64,
-    tx: Vec<u8>,
     rx: Box<[u8]>,
-    last: Vec<u8>,
     warn_accept: WarnGate,
 }
 
@@ -143,9 +104,7 @@ impl TcpInLink {
             next_rx: 0,
             stats: LinkStats::default(),
             bad_gone: 0,
-            tx: Vec::with_capacity(300),
             rx: vec![0u8; 4096].into_boxed_slice(),
-            last: Vec::new(),
             warn_accept: WarnGate::default(),
         })
     }
@@ -198,13 +157,12 @@ impl TcpInLink {
 }
 
 impl Link for TcpInLink {
-    fn send(&mut self, _t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError> {
-        encode_v2(&mut self.tx, header, msg, &self.conn)?;
+    fn send(&mut self, _t_us: u64, frame: &[u8]) -> Result<bool, LinkError> {
         self.accept_all();
         let mut sent_to = 0u64;
         let mut i = 0;
         while i < self.clients.len() {
-            match self.clients[i].write_frame(&self.tx) {
+            match self.clients[i].write_frame(frame) {
                 WriteOutcome::Sent => {
                     sent_to += 1;
                     i += 1;
@@ -218,7 +176,7 @@ impl Link for TcpInLink {
         }
         if sent_to > 0 {
             self.stats.frames_sent += 1;
-            self.stats.bytes_sent += sent_to * self.tx.len() as u64;
+            self.stats.bytes_sent += sent_to * frame.len() as u64;
             Ok(true)
         } else {
             self.stats.frames_dropped += 1;
@@ -239,9 +197,6 @@ impl Link for TcpInLink {
                 Ok(Some(m)) => {
                     self.next_rx = i + 1;
                     self.stats.frames_received += 1;
-                    self.last.clear();
-                    self.last
-                        .extend_from_slice(self.clients[i].framer.last_frame());
                     return Some(m);
                 }
                 Ok(None) => {}
@@ -256,10 +211,6 @@ impl Link for TcpInLink {
 
     fn describe(&self) -> String {
         self.conn.clone()
-    }
-
-    fn last_frame(&self) -> Option<&[u8]> {
-        Some(self.last.as_slice()).filter(|f| !f.is_empty())
     }
 
     fn stats(&self) -> LinkStats {
@@ -286,9 +237,7 @@ pub struct TcpOutLink {
     ever_connected: bool,
     stats: LinkStats,
     bad_gone: u64,
-    tx: Vec<u8>,
     rx: Box<[u8]>,
-    last: Vec<u8>,
     warn_connect: WarnGate,
 }
 
@@ -317,9 +266,7 @@ impl TcpOutLink {
             ever_connected: false,
             stats: LinkStats::default(),
             bad_gone: 0,
-            tx: Vec::with_capacity(300),
             rx: vec![0u8; 4096].into_boxed_slice(),
-            last: Vec::new(),
             warn_connect: WarnGate::default(),
         };
         link.poll_state();
@@ -403,17 +350,16 @@ impl TcpOutLink {
 }
 
 impl Link for TcpOutLink {
-    fn send(&mut self, _t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError> {
-        encode_v2(&mut self.tx, header, msg, &self.conn)?;
+    fn send(&mut self, _t_us: u64, frame: &[u8]) -> Result<bool, LinkError> {
         self.poll_state();
         let OutState::Connected(c) = &mut self.state else {
             self.stats.frames_dropped += 1;
             return Ok(false);
         };
-        match c.write_frame(&self.tx) {
+        match c.write_frame(frame) {
             WriteOutcome::Sent => {
                 self.stats.frames_sent += 1;
-                self.stats.bytes_sent += self.tx.len() as u64;
+                self.stats.bytes_sent += frame.len() as u64;
                 Ok(true)
             }
             WriteOutcome::Backpressure => {
@@ -436,8 +382,6 @@ impl Link for TcpOutLink {
         match c.poll_recv(&mut self.rx) {
             Ok(Some(m)) => {
                 self.stats.frames_received += 1;
-                self.last.clear();
-                self.last.extend_from_slice(c.framer.last_frame());
                 Some(m)
             }
             Ok(None) => None,
@@ -450,10 +394,6 @@ impl Link for TcpOutLink {
 
     fn describe(&self) -> String {
         self.conn.clone()
-    }
-
-    fn last_frame(&self) -> Option<&[u8]> {
-        Some(self.last.as_slice()).filter(|f| !f.is_empty())
     }
 
     fn stats(&self) -> LinkStats {
@@ -472,6 +412,7 @@ impl Link for TcpOutLink {
 mod tests {
     use super::*;
     use crate::link::test_util::*;
+    use std::io::Write;
     use std::time::Instant;
 
     fn client(addr: SocketAddr) -> TcpStream {
@@ -490,7 +431,7 @@ mod tests {
         let mut buf = [0u8; 1024];
         let deadline = Instant::now() + Duration::from_secs(2);
         while Instant::now() < deadline {
-            let _ = link.send(0, ours(0), &heartbeat());
+            let _ = link.send(0, &frame(ours(0), &heartbeat()));
             let _ = link.try_recv();
             if let Ok(n) = peer.read(&mut buf) {
                 f.push(&buf[..n]);
@@ -527,7 +468,10 @@ mod tests {
             panic!("no addr")
         };
         // No client: dropped, no error.
-        assert_eq!(link.send(0, ours(0), &heartbeat()).ok(), Some(false));
+        assert_eq!(
+            link.send(0, &frame(ours(0), &heartbeat())).ok(),
+            Some(false)
+        );
         let mut a = client(addr);
         let mut b = client(addr);
         assert!(flows(&mut link, &mut a));
@@ -550,7 +494,7 @@ mod tests {
         drop(a);
         let deadline = Instant::now() + Duration::from_secs(2);
         while link.clients() > 1 && Instant::now() < deadline {
-            let _ = link.send(0, ours(0), &heartbeat());
+            let _ = link.send(0, &frame(ours(0), &heartbeat()));
             let _ = link.try_recv();
         }
         assert_eq!(link.clients(), 1);
@@ -586,7 +530,7 @@ mod tests {
         drop(server);
         let deadline = Instant::now() + Duration::from_millis(500);
         while link.is_connected() && Instant::now() < deadline {
-            assert!(link.send(0, ours(1), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(1), &heartbeat())).is_ok());
             let _ = link.try_recv();
             std::thread::sleep(Duration::from_millis(1));
         }
@@ -600,7 +544,7 @@ mod tests {
         let deadline = Instant::now() + Duration::from_secs(5);
         let mut s2 = None;
         while s2.is_none() && Instant::now() < deadline {
-            let _ = link.send(0, ours(2), &heartbeat());
+            let _ = link.send(0, &frame(ours(2), &heartbeat()));
             if let Ok((s, _)) = server.accept() {
                 let _ = s.set_nonblocking(false);
                 let _ = s.set_read_timeout(Some(Duration::from_millis(20)));
@@ -627,7 +571,10 @@ mod tests {
         };
         let t0 = Instant::now();
         for _ in 0..1000 {
-            assert_eq!(link.send(0, ours(0), &heartbeat()).ok(), Some(false));
+            assert_eq!(
+                link.send(0, &frame(ours(0), &heartbeat())).ok(),
+                Some(false)
+            );
             assert!(link.try_recv().is_none());
         }
         assert!(t0.elapsed() < Duration::from_secs(1));

@@ -12,7 +12,7 @@ use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, ToSocketAddrs, UdpSocket}
 use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
 
-use super::{Framer, Link, LinkError, LinkStats, WarnGate, encode_v2};
+use super::{Framer, Link, LinkError, LinkStats, WarnGate};
 
 /// Inbound messages kept when nobody calls `try_recv` (older ones are dropped).
 const MAX_QUEUED: usize = 256;
@@ -30,10 +30,8 @@ pub struct UdpLink {
     conn: String,
     sock: UdpSocket,
     framer: Framer,
-    queue: VecDeque<(MavHeader, MavMessage, Vec<u8>)>,
-    last: Vec<u8>,
+    queue: VecDeque<(MavHeader, MavMessage)>,
     stats: LinkStats,
-    tx: Vec<u8>,
     rx: Box<[u8]>,
     warn_send: WarnGate,
     warn_recv: WarnGate,
@@ -66,9 +64,7 @@ impl UdpLink {
             sock,
             framer: Framer::new(),
             queue: VecDeque::new(),
-            last: Vec::new(),
             stats: LinkStats::default(),
-            tx: Vec::with_capacity(300),
             rx: vec![0u8; 65536].into_boxed_slice(),
             warn_send: WarnGate::default(),
             warn_recv: WarnGate::default(),
@@ -134,8 +130,7 @@ impl UdpLink {
                         if self.queue.len() >= MAX_QUEUED {
                             self.queue.pop_front();
                         }
-                        self.queue
-                            .push_back((m.0, m.1, self.framer.last_frame().to_vec()));
+                        self.queue.push_back(m);
                     }
                     self.framer.end_datagram();
                 }
@@ -155,8 +150,7 @@ impl UdpLink {
 }
 
 impl Link for UdpLink {
-    fn send(&mut self, _t_us: u64, header: MavHeader, msg: &MavMessage) -> Result<bool, LinkError> {
-        encode_v2(&mut self.tx, header, msg, &self.conn)?;
+    fn send(&mut self, _t_us: u64, frame: &[u8]) -> Result<bool, LinkError> {
         if matches!(self.mode, Mode::In { peer: None }) {
             self.poll_socket();
         }
@@ -164,10 +158,10 @@ impl Link for UdpLink {
             self.stats.frames_dropped += 1;
             return Ok(false);
         };
-        match self.sock.send_to(&self.tx, to) {
+        match self.sock.send_to(frame, to) {
             Ok(_) => {
                 self.stats.frames_sent += 1;
-                self.stats.bytes_sent += self.tx.len() as u64;
+                self.stats.bytes_sent += frame.len() as u64;
                 self.warn_send.reset();
                 Ok(true)
             }
@@ -192,14 +186,9 @@ impl Link for UdpLink {
         if self.queue.is_empty() {
             self.poll_socket();
         }
-        let (h, m, raw) = self.queue.pop_front()?;
+        let m = self.queue.pop_front()?;
         self.stats.frames_received += 1;
-        self.last = raw;
-        Some((h, m))
-    }
-
-    fn last_frame(&self) -> Option<&[u8]> {
-        Some(self.last.as_slice()).filter(|f| !f.is_empty())
+        Some(m)
     }
 
     fn describe(&self) -> String {
@@ -250,11 +239,11 @@ mod tests {
             .parse()
             .unwrap_or(ConnSpec::Pty);
         let mut link = match open(&spec) {
-            Ok(l) => l,
+            Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };
         assert_eq!(link.describe(), format!("udpout:127.0.0.1:{port}"));
-        assert_eq!(link.send(0, ours(5), &heartbeat()).ok(), Some(true));
+        assert_eq!(link.send(0, &frame(ours(5), &heartbeat())).ok(), Some(true));
         let mut buf = [0u8; 600];
         let (n, from) = match gcs_sock.recv_from(&mut buf) {
             Ok(x) => x,
@@ -268,8 +257,9 @@ mod tests {
         let _ = gcs_sock.send_to(&frame(gcs(9), &command_long()), from);
         let m = wait_recv(link.as_mut());
         assert!(matches!(m, Some((h, MavMessage::COMMAND_LONG(_))) if h == gcs(9)));
+        // The message is the GCS's frame, byte for byte: re-encoded it gives the same bytes.
         let want = frame(gcs(9), &command_long());
-        assert_eq!(link.last_frame(), Some(want.as_slice()));
+        assert_eq!(m.map(|(h, msg)| frame(h, &msg)), Some(want));
         let s = link.stats();
         assert_eq!((s.frames_sent, s.frames_received, s.bad_frames), (1, 1, 0));
     }
@@ -284,7 +274,10 @@ mod tests {
             panic!("no local addr")
         };
         // Nobody heard yet: dropped, not an error.
-        assert_eq!(link.send(0, ours(0), &heartbeat()).ok(), Some(false));
+        assert_eq!(
+            link.send(0, &frame(ours(0), &heartbeat())).ok(),
+            Some(false)
+        );
         assert_eq!(link.stats().frames_dropped, 1);
         let peer = local_udp();
         // Garbage datagram, then a command.
@@ -293,7 +286,7 @@ mod tests {
         let m = wait_recv(&mut link);
         assert!(matches!(m, Some((h, MavMessage::COMMAND_LONG(_))) if h == gcs(1)));
         assert_eq!(link.peer(), peer.local_addr().ok());
-        assert_eq!(link.send(0, ours(1), &heartbeat()).ok(), Some(true));
+        assert_eq!(link.send(0, &frame(ours(1), &heartbeat())).ok(), Some(true));
         let mut buf = [0u8; 600];
         let n = peer.recv(&mut buf).unwrap_or(0);
         let got = decode_all(&buf[..n]);
@@ -311,7 +304,7 @@ mod tests {
         };
         let t0 = Instant::now();
         for i in 0..1000u32 {
-            assert!(link.send(0, ours(i as u8), &heartbeat()).is_ok());
+            assert!(link.send(0, &frame(ours(i as u8), &heartbeat())).is_ok());
             assert!(link.try_recv().is_none());
         }
         assert!(t0.elapsed() < Duration::from_secs(2));

@@ -1,0 +1,1490 @@
+//! The MAVLink peripheral: a sans-I/O state machine (time, body flow and inbound messages in,
+//! encoded frames out). It owns the output schedule (each flow message at its own rate, steady
+//! in sample time, whatever the measurement rate), the command protocol (`SET_MESSAGE_INTERVAL`,
+//! `REQUEST_MESSAGE`, `COMMAND_ACK`) and the autopilot's inputs we use (body rates, rangefinder),
+//! each checked before it is stored.
+//!
+//! Driving it: call [`Peripheral::next_due`] to learn when it next wants to send; at that time
+//! `t`, pass the body flow for `t` to [`Peripheral::handle_timeout`]; pass inbound messages to
+//! [`Peripheral::handle_message`]; drain [`Peripheral::poll_transmit`] after each call and write
+//! each frame's bytes to its destination, and [`Peripheral::poll_notice`] to log rejections. Both
+//! `handle_*` calls return what they queued ([`Emitted`]). Nothing here reads a clock or touches a
+//! port. Every frame is encoded once, here, with the one sequence counter of the component.
+//!
+//! `OPTICAL_FLOW_RAD` intervals are contiguous per destination: a `REQUEST_MESSAGE(106)` answered
+//! on one link ends that link's interval only; the next scheduled message then carries, for that
+//! link, the interval since the answer and, for every other link, the interval since the previous
+//! scheduled message — after which all links are aligned again.
+//!
+//! Inbound values are validated before use: body rates finite and within a gyro's range
+//! ([`MAX_BODY_RATE_RAD_S`]), rails of integer fields refused, distances within the message's own
+//! min/max and [`MAX_DISTANCE_M`], time fields increasing per source. A rejected message is
+//! ignored, counted per kind ([`PeripheralStats::rejected`]) and reported once per peer and kind
+//! ([`Peripheral::poll_notice`]). Whatever arrives, every outgoing field is finite and within the
+//! ranges documented on the constants below.
+
+use std::collections::VecDeque;
+
+use mavlink::MavHeader;
+use mavlink::dialects::common::{
+    COMMAND_ACK_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult,
+    MavSensorOrientation, MavState, MavType, OPTICAL_FLOW_DATA, OPTICAL_FLOW_RAD_DATA,
+};
+use totflow_core::{BodyFlow, TimeUs};
+
+/// HEARTBEAT.
+pub const ID_HEARTBEAT: u32 = 0;
+/// OPTICAL_FLOW (ArduPilot).
+pub const ID_OPTICAL_FLOW: u32 = 100;
+/// OPTICAL_FLOW_RAD (PX4).
+pub const ID_OPTICAL_FLOW_RAD: u32 = 106;
+
+/// Body rates older than this are not used, µs.
+const RATES_MAX_AGE_US: i64 = 500_000;
+/// Rangefinder readings older than this are not used, µs.
+const DISTANCE_MAX_AGE_US: i64 = 1_000_000;
+/// Highest message rate accepted, Hz.
+pub const MAX_RATE_HZ: f64 = 1000.0;
+/// Lowest flow message rate accepted, Hz (PX4 rejects integration intervals ≥ 1 s).
+pub const MIN_RATE_HZ: f64 = 1.0;
+/// Largest body rate accepted from the autopilot, rad/s (a 2000 °/s gyro's range is 34.9 rad/s).
+pub const MAX_BODY_RATE_RAD_S: f64 = 35.0;
+/// Largest distance accepted from a rangefinder, m (flow is useless far beyond this).
+pub const MAX_DISTANCE_M: f64 = 100.0;
+/// Largest |flow| sent, rad/s: the estimator's grid ends at 1200 °/s (21 rad/s), plus a gyro's
+/// range for the unmeasured axis; anything beyond is clamped (and cannot occur from valid input).
+pub const MAX_FLOW_RAD_S: f64 = 60.0;
+/// Time fields going backwards this many times in a row are a new time base (autopilot reboot).
+const BACKWARDS_RESTART: u32 = 3;
+
+/// Which messages are sent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct MessageSet {
+    /// OPTICAL_FLOW (100), read by ArduPilot.
+    pub flow: bool,
+    /// OPTICAL_FLOW_RAD (106), read by PX4.
+    pub flow_rad: bool,
+    /// HEARTBEAT at 1 Hz.
+    pub heartbeat: bool,
+}
+
+/// Peripheral settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct PeripheralConfig {
+    /// System id (the vehicle's), 1..=255.
+    pub sysid: u8,
+    /// Component id, default 158 (MAV_COMP_ID_PERIPHERAL).
+    pub compid: u8,
+    /// Default rate of each flow message, Hz.
+    pub rate_hz: f64,
+    /// Messages enabled at start.
+    pub messages: MessageSet,
+}
+
+/// Where an outgoing frame goes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Dest {
+    /// Every output.
+    All,
+    /// Every output but these link indices (they get their own frame).
+    AllExcept(Vec<usize>),
+    /// Only this link (the one a command came from).
+    Link(usize),
+}
+
+impl Dest {
+    /// Whether link `i` gets the frame.
+    pub fn includes(&self, i: usize) -> bool {
+        match self {
+            Dest::All => true,
+            Dest::AllExcept(v) => !v.contains(&i),
+            Dest::Link(l) => *l == i,
+        }
+    }
+}
+
+/// One encoded MAVLink 2 frame and where it goes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Transmit {
+    /// Destination.
+    pub dest: Dest,
+    /// Message id (for counting).
+    pub msg_id: u32,
+    /// The frame, STX to CRC.
+    pub bytes: Vec<u8>,
+}
+
+/// What one `handle_*` call queued, by message type.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Emitted {
+    /// OPTICAL_FLOW frames.
+    pub flow: u32,
+    /// OPTICAL_FLOW_RAD frames.
+    pub flow_rad: u32,
+    /// HEARTBEAT frames.
+    pub heartbeat: u32,
+    /// COMMAND_ACK frames.
+    pub acks: u32,
+}
+
+impl Emitted {
+    /// Whether a flow message (either kind) went out on its schedule.
+    pub fn any_flow(&self) -> bool {
+        self.flow + self.flow_rad > 0
+    }
+}
+
+/// Inbound messages refused, by kind.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Rejected {
+    /// ATTITUDE with non-finite or out-of-range rates, or time going backwards.
+    pub attitude: u64,
+    /// HIGHRES_IMU likewise.
+    pub highres_imu: u64,
+    /// SCALED_IMU likewise (a rail value ±32767 mrad/s is refused).
+    pub scaled_imu: u64,
+    /// DISTANCE_SENSOR outside its own min/max or our ceiling, min ≥ max, or time backwards.
+    pub distance_sensor: u64,
+}
+
+impl Rejected {
+    /// All kinds together.
+    pub fn total(&self) -> u64 {
+        self.attitude + self.highres_imu + self.scaled_imu + self.distance_sensor
+    }
+}
+
+/// Counters.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct PeripheralStats {
+    /// OPTICAL_FLOW sent.
+    pub flow_sent: u64,
+    /// OPTICAL_FLOW_RAD sent.
+    pub flow_rad_sent: u64,
+    /// HEARTBEAT sent.
+    pub heartbeat_sent: u64,
+    /// Commands addressed to us that we answered.
+    pub commands: u64,
+    /// Commands answered UNSUPPORTED.
+    pub unsupported: u64,
+    /// Inbound messages ignored (not for us, not used, our own loopback).
+    pub ignored: u64,
+    /// Inbound values refused by validation.
+    pub rejected: Rejected,
+    /// Frames that could not be encoded (none expected; counted, not sent).
+    pub encode_errors: u64,
+}
+
+/// A rejection, reported once per peer and kind (for the log).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Notice {
+    /// The sender's system id.
+    pub sysid: u8,
+    /// The sender's component id.
+    pub compid: u8,
+    /// Message name.
+    pub message: &'static str,
+    /// Why it was refused.
+    pub reason: &'static str,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Rates {
+    p: f64,
+    q: f64,
+    t: TimeUs,
+}
+
+/// A periodic message schedule in sample time.
+#[derive(Clone, Copy, Debug)]
+struct Schedule {
+    period_us: Option<f64>,
+    next: Option<f64>,
+}
+
+impl Schedule {
+    fn new(rate_hz: Option<f64>) -> Schedule {
+        Schedule {
+            period_us: rate_hz.map(|r| 1e6 / r),
+            next: None,
+        }
+    }
+    fn rate_hz(&self) -> Option<f64> {
+        self.period_us.map(|p| 1e6 / p)
+    }
+    fn set_rate(&mut self, rate_hz: Option<f64>, now: TimeUs) {
+        self.period_us = rate_hz.map(|r| 1e6 / r);
+        self.next = self.period_us.map(|p| now.0 as f64 + p);
+    }
+    fn start(&mut self, now: TimeUs) {
+        if self.period_us.is_some() && self.next.is_none() {
+            self.next = Some(now.0 as f64);
+        }
+    }
+    fn due(&self) -> Option<TimeUs> {
+        self.next.map(|n| TimeUs(n.ceil() as i64))
+    }
+    /// Whether it fires at `now`; advances by whole periods (no drift, no bursts after a stall:
+    /// missed slots are skipped).
+    fn fire(&mut self, now: TimeUs) -> bool {
+        let Some(p) = self.period_us else {
+            return false;
+        };
+        let Some(next) = self.next else {
+            self.next = Some(now.0 as f64 + p);
+            return true;
+        };
+        if (now.0 as f64) < next.ceil() {
+            return false;
+        }
+        let mut n = next + p;
+        if (now.0 as f64) >= n {
+            n = next + p * ((now.0 as f64 - next) / p).floor().max(0.0) + p;
+        }
+        self.next = Some(n);
+        true
+    }
+}
+
+/// One OPTICAL_FLOW_RAD integration interval: its start and the angles so far.
+#[derive(Clone, Copy, Debug)]
+struct Interval {
+    start: TimeUs,
+    x: f64,
+    y: f64,
+}
+
+impl Interval {
+    fn new(start: TimeUs) -> Interval {
+        Interval {
+            start,
+            x: 0.0,
+            y: 0.0,
+        }
+    }
+}
+
+/// The last time field seen from one source for one message kind.
+#[derive(Clone, Copy, Debug)]
+struct SourceTime {
+    key: (u8, u8, u32),
+    last: u64,
+    backwards: u32,
+}
+
+/// The peripheral (see the module docs).
+pub struct Peripheral {
+    cfg: PeripheralConfig,
+    seq: u8,
+    heartbeat: Schedule,
+    flow_sched: Schedule,
+    flow_rad_sched: Schedule,
+    /// The interval every link shares (opened by the first tick).
+    rad: Option<Interval>,
+    /// Links whose interval was ended early by a REQUEST_MESSAGE(106), with their own interval.
+    rad_own: Vec<(usize, Interval)>,
+    last_tick: Option<TimeUs>,
+    flow: BodyFlow,
+    rates: Option<Rates>,
+    distance: Option<(f64, TimeUs)>,
+    times: Vec<SourceTime>,
+    noticed: Vec<(u8, u8, &'static str)>,
+    out: VecDeque<Transmit>,
+    notices: VecDeque<Notice>,
+    stats: PeripheralStats,
+}
+
+/// Why an inbound value was refused.
+type Refusal = &'static str;
+
+fn check_rates(p: f32, q: f32, r: f32) -> Result<(f64, f64), Refusal> {
+    if !(p.is_finite() && q.is_finite() && r.is_finite()) {
+        return Err("non-finite body rate");
+    }
+    let max = MAX_BODY_RATE_RAD_S as f32;
+    if p.abs() > max || q.abs() > max || r.abs() > max {
+        return Err("body rate beyond a gyro's range (35 rad/s)");
+    }
+    Ok((f64::from(p), f64::from(q)))
+}
+
+fn clamp_flow(f: f64) -> f64 {
+    if f.is_finite() {
+        f.clamp(-MAX_FLOW_RAD_S, MAX_FLOW_RAD_S)
+    } else {
+        0.0
+    }
+}
+
+impl Peripheral {
+    /// A peripheral with the given settings (validated by the configuration layer).
+    pub fn new(cfg: PeripheralConfig) -> Peripheral {
+        let m = cfg.messages;
+        Peripheral {
+            heartbeat: Schedule::new(m.heartbeat.then_some(1.0)),
+            flow_sched: Schedule::new(m.flow.then_some(cfg.rate_hz)),
+            flow_rad_sched: Schedule::new(m.flow_rad.then_some(cfg.rate_hz)),
+            cfg,
+            seq: 0,
+            rad: None,
+            rad_own: Vec::new(),
+            last_tick: None,
+            flow: BodyFlow::default(),
+            rates: None,
+            distance: None,
+            times: Vec::new(),
+            noticed: Vec::new(),
+            out: VecDeque::new(),
+            notices: VecDeque::new(),
+            stats: PeripheralStats::default(),
+        }
+    }
+
+    /// Counters.
+    pub fn stats(&self) -> PeripheralStats {
+        self.stats
+    }
+
+    fn schedule(&self, id: u32) -> Option<&Schedule> {
+        match id {
+            ID_HEARTBEAT => Some(&self.heartbeat),
+            ID_OPTICAL_FLOW => Some(&self.flow_sched),
+            ID_OPTICAL_FLOW_RAD => Some(&self.flow_rad_sched),
+            _ => None,
+        }
+    }
+
+    /// Current rate of message `id` (0, 100, 106), Hz, `None` when disabled or unknown.
+    pub fn rate_hz(&self, id: u32) -> Option<f64> {
+        self.schedule(id).and_then(Schedule::rate_hz)
+    }
+
+    /// The shortest period of the enabled schedules, µs (1 s when none is enabled).
+    pub fn shortest_period_us(&self) -> i64 {
+        [&self.heartbeat, &self.flow_sched, &self.flow_rad_sched]
+            .into_iter()
+            .filter_map(|s| s.period_us)
+            .fold(1e6, f64::min)
+            .ceil() as i64
+    }
+
+    /// Starts the schedule: every enabled message is first due at `now`.
+    pub fn start(&mut self, now: TimeUs) {
+        self.heartbeat.start(now);
+        self.flow_sched.start(now);
+        self.flow_rad_sched.start(now);
+    }
+
+    /// The earliest time a scheduled message is due (after [`Peripheral::start`]).
+    pub fn next_due(&self) -> Option<TimeUs> {
+        [&self.heartbeat, &self.flow_sched, &self.flow_rad_sched]
+            .into_iter()
+            .filter_map(Schedule::due)
+            .min()
+    }
+
+    /// The next frame to send, oldest first.
+    #[must_use]
+    pub fn poll_transmit(&mut self) -> Option<Transmit> {
+        self.out.pop_front()
+    }
+
+    /// The next rejection to log (each peer and kind once).
+    #[must_use]
+    pub fn poll_notice(&mut self) -> Option<Notice> {
+        self.notices.pop_front()
+    }
+
+    /// The autopilot's body rates `(p, q)`, rad/s, when fresh at `now`.
+    pub fn body_rates(&self, now: TimeUs) -> Option<(f64, f64)> {
+        self.rates
+            .filter(|r| now - r.t <= RATES_MAX_AGE_US && now >= r.t)
+            .map(|r| (r.p, r.q))
+    }
+
+    fn distance_m(&self, now: TimeUs) -> Option<(f64, i64)> {
+        self.distance
+            .filter(|d| now - d.1 <= DISTANCE_MAX_AGE_US && now >= d.1)
+            .map(|d| (d.0, now - d.1))
+    }
+
+    fn push(&mut self, dest: Dest, msg: &MavMessage, em: &mut Emitted) {
+        let header = MavHeader {
+            system_id: u32::from(self.cfg.sysid),
+            component_id: self.cfg.compid,
+            sequence: self.seq,
+        };
+        let mut bytes = Vec::with_capacity(64);
+        if mavlink::write_v2_msg(&mut bytes, header, msg).is_err() {
+            self.stats.encode_errors += 1;
+            return;
+        }
+        self.seq = self.seq.wrapping_add(1);
+        let msg_id = mavlink::Message::message_id(msg);
+        match msg_id {
+            ID_OPTICAL_FLOW => {
+                self.stats.flow_sent += 1;
+                em.flow += 1;
+            }
+            ID_OPTICAL_FLOW_RAD => {
+                self.stats.flow_rad_sent += 1;
+                em.flow_rad += 1;
+            }
+            ID_HEARTBEAT => {
+                self.stats.heartbeat_sent += 1;
+                em.heartbeat += 1;
+            }
+            _ => em.acks += 1,
+        }
+        self.out.push_back(Transmit {
+            dest,
+            msg_id,
+            bytes,
+        });
+    }
+
+    /// Advances time to `now` with the body flow for `now`, and queues every message due.
+    pub fn handle_timeout(&mut self, now: TimeUs, flow: &BodyFlow) -> Emitted {
+        let mut em = Emitted::default();
+        // Integrate the previous flow over the elapsed interval (rectangle rule on the estimate
+        // held since the previous tick), into every open interval.
+        if let Some(t0) = self.last_tick
+            && now > t0
+        {
+            let dt = (now - t0) as f64 * 1e-6;
+            let (fx, fy) = (self.flow.x_rad_s * dt, self.flow.y_rad_s * dt);
+            for i in self
+                .rad
+                .iter_mut()
+                .chain(self.rad_own.iter_mut().map(|o| &mut o.1))
+            {
+                i.x += fx;
+                i.y += fy;
+            }
+        }
+        if self.last_tick.is_none_or(|t| now > t) {
+            self.last_tick = Some(now);
+        }
+        self.flow = if flow.valid {
+            BodyFlow {
+                x_rad_s: clamp_flow(flow.x_rad_s),
+                y_rad_s: clamp_flow(flow.y_rad_s),
+                quality: flow.quality.max(1),
+                valid: true,
+            }
+        } else {
+            BodyFlow::default()
+        };
+        if self.rad.is_none() {
+            self.rad = Some(Interval::new(now));
+        }
+        if self.heartbeat.fire(now) {
+            self.send_heartbeat(Dest::All, &mut em);
+        }
+        if self.flow_sched.fire(now) {
+            self.send_flow(now, Dest::All, &mut em);
+        }
+        // The first tick only opens the integration interval.
+        if self.flow_rad_sched.fire(now) && self.rad.is_some_and(|i| now > i.start) {
+            let own = std::mem::take(&mut self.rad_own);
+            for (link, iv) in &own {
+                self.send_flow_rad(now, iv, Dest::Link(*link), &mut em);
+            }
+            if let Some(iv) = self.rad {
+                let dest = if own.is_empty() {
+                    Dest::All
+                } else {
+                    Dest::AllExcept(own.iter().map(|o| o.0).collect())
+                };
+                self.send_flow_rad(now, &iv, dest, &mut em);
+            }
+            self.rad = Some(Interval::new(now));
+        }
+        em
+    }
+
+    fn send_heartbeat(&mut self, dest: Dest, em: &mut Emitted) {
+        let status = if self.flow.valid {
+            MavState::MAV_STATE_ACTIVE
+        } else {
+            MavState::MAV_STATE_STANDBY
+        };
+        let msg = MavMessage::HEARTBEAT(HEARTBEAT_DATA {
+            custom_mode: 0,
+            mavtype: MavType::MAV_TYPE_ONBOARD_CONTROLLER,
+            autopilot: MavAutopilot::MAV_AUTOPILOT_INVALID,
+            base_mode: MavModeFlag::empty(),
+            system_status: status,
+            mavlink_version: 3,
+        });
+        self.push(dest, &msg, em);
+    }
+
+    fn send_flow(&mut self, now: TimeUs, dest: Dest, em: &mut Emitted) {
+        let rate = self.rate_hz(ID_OPTICAL_FLOW).unwrap_or(self.cfg.rate_hz);
+        let (fx, fy) = (self.flow.x_rad_s, self.flow.y_rad_s);
+        // Older ArduPilot reads only flow_x/y and computes rad/s = flow × message period (one
+        // message per 200 Hz update): so flow = rad/s × rate.
+        let legacy = |f: f64| (f * rate).round().clamp(i16::MIN as f64, i16::MAX as f64) as i16;
+        let dist = self.distance_m(now);
+        // Translational ground speed (m/s): flow minus the rotational part, times height.
+        let (cx, cy) = match (dist, self.body_rates(now)) {
+            (Some((h, _)), Some((p, q))) => ((fx - p) * h, (fy - q) * h),
+            (Some((h, _)), None) => (fx * h, fy * h),
+            _ => (0.0, 0.0),
+        };
+        let msg = MavMessage::OPTICAL_FLOW(OPTICAL_FLOW_DATA {
+            time_usec: now.0.max(0) as u64,
+            flow_comp_m_x: cx as f32,
+            flow_comp_m_y: cy as f32,
+            ground_distance: dist.map_or(-1.0, |d| d.0 as f32),
+            flow_x: legacy(fx),
+            flow_y: legacy(fy),
+            sensor_id: 0,
+            quality: self.flow.quality,
+            flow_rate_x: fx as f32,
+            flow_rate_y: fy as f32,
+        });
+        self.push(dest, &msg, em);
+    }
+
+    fn send_flow_rad(&mut self, now: TimeUs, iv: &Interval, dest: Dest, em: &mut Emitted) {
+        let dt_us = (now - iv.start).max(0);
+        let dist = self.distance_m(now);
+        let msg = MavMessage::OPTICAL_FLOW_RAD(OPTICAL_FLOW_RAD_DATA {
+            time_usec: now.0.max(0) as u64,
+            integration_time_us: dt_us.min(i64::from(u32::MAX)) as u32,
+            integrated_x: iv.x as f32,
+            integrated_y: iv.y as f32,
+            // We have no gyro of our own: NaN tells PX4 to use its own.
+            integrated_xgyro: f32::NAN,
+            integrated_ygyro: f32::NAN,
+            integrated_zgyro: f32::NAN,
+            time_delta_distance_us: dist.map_or(0, |d| d.1.clamp(0, i64::from(u32::MAX)) as u32),
+            distance: dist.map_or(-1.0, |d| d.0 as f32),
+            temperature: 0,
+            sensor_id: 0,
+            quality: if dt_us > 0 { self.flow.quality } else { 0 },
+        });
+        self.push(dest, &msg, em);
+    }
+
+    /// Accepts a time field from a source for one message kind when it increases (duplicates
+    /// and steps back are refused; [`BACKWARDS_RESTART`] steps back in a row are a new time base;
+    /// 0 means the sender does not fill it in).
+    fn fresh_time(&mut self, h: &MavHeader, id: u32, t: u64) -> Result<(), Refusal> {
+        if t == 0 {
+            return Ok(()); // not filled in by the sender: nothing to check
+        }
+        let key = (h.system_id.min(255) as u8, h.component_id, id);
+        let Some(e) = self.times.iter_mut().find(|e| e.key == key) else {
+            if self.times.len() < 64 {
+                self.times.push(SourceTime {
+                    key,
+                    last: t,
+                    backwards: 0,
+                });
+            }
+            return Ok(());
+        };
+        if t > e.last {
+            e.last = t;
+            e.backwards = 0;
+            return Ok(());
+        }
+        if t == e.last {
+            return Err("time field repeated (a duplicate)");
+        }
+        e.backwards += 1;
+        if e.backwards >= BACKWARDS_RESTART {
+            e.last = t;
+            e.backwards = 0;
+            return Ok(());
+        }
+        Err("time field going backwards")
+    }
+
+    fn refuse(&mut self, h: &MavHeader, message: &'static str, reason: Refusal) {
+        let r = &mut self.stats.rejected;
+        match message {
+            "ATTITUDE" => r.attitude += 1,
+            "HIGHRES_IMU" => r.highres_imu += 1,
+            "SCALED_IMU" => r.scaled_imu += 1,
+            _ => r.distance_sensor += 1,
+        }
+        let peer = (h.system_id.min(255) as u8, h.component_id, message);
+        if !self.noticed.contains(&peer) && self.noticed.len() < 256 {
+            self.noticed.push(peer);
+            self.notices.push_back(Notice {
+                sysid: peer.0,
+                compid: peer.1,
+                message,
+                reason,
+            });
+        }
+    }
+
+    fn take_rates(
+        &mut self,
+        now: TimeUs,
+        h: &MavHeader,
+        message: &'static str,
+        r: Result<(f64, f64), Refusal>,
+        t: u64,
+        id: u32,
+    ) {
+        match r.and_then(|pq| self.fresh_time(h, id, t).map(|_| pq)) {
+            Ok((p, q)) => self.rates = Some(Rates { p, q, t: now }),
+            Err(why) if why.starts_with("time field repeated") => self.stats.ignored += 1,
+            Err(why) => self.refuse(h, message, why),
+        }
+    }
+
+    /// Handles one inbound message that arrived on link `link` at `now`.
+    pub fn handle_message(
+        &mut self,
+        now: TimeUs,
+        link: usize,
+        h: &MavHeader,
+        msg: &MavMessage,
+    ) -> Emitted {
+        let mut em = Emitted::default();
+        if h.system_id == u32::from(self.cfg.sysid) && h.component_id == self.cfg.compid {
+            self.stats.ignored += 1; // our own messages echoed back
+            return em;
+        }
+        match msg {
+            MavMessage::COMMAND_LONG(c) => self.command(now, link, h, c, &mut em),
+            MavMessage::ATTITUDE(a) => {
+                let r = check_rates(a.rollspeed, a.pitchspeed, a.yawspeed);
+                let t = u64::from(a.time_boot_ms) * 1000;
+                self.take_rates(now, h, "ATTITUDE", r, t, 30);
+            }
+            MavMessage::HIGHRES_IMU(i) => {
+                let r = check_rates(i.xgyro, i.ygyro, i.zgyro);
+                self.take_rates(now, h, "HIGHRES_IMU", r, i.time_usec, 105);
+            }
+            MavMessage::SCALED_IMU(i) => {
+                let rail = |v: i16| v == i16::MAX || v <= -i16::MAX;
+                let r = if rail(i.xgyro) || rail(i.ygyro) || rail(i.zgyro) {
+                    Err("gyro at the rail of its field (±32767 mrad/s: saturated)")
+                } else {
+                    check_rates(
+                        f32::from(i.xgyro) * 1e-3,
+                        f32::from(i.ygyro) * 1e-3,
+                        f32::from(i.zgyro) * 1e-3,
+                    )
+                };
+                let t = u64::from(i.time_boot_ms) * 1000;
+                self.take_rates(now, h, "SCALED_IMU", r, t, 26);
+            }
+            MavMessage::DISTANCE_SENSOR(d) => {
+                if d.orientation != MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270 {
+                    self.stats.ignored += 1; // not facing down: not ours to use
+                    return em;
+                }
+                let ceiling_cm = (MAX_DISTANCE_M * 100.0) as u16;
+                let why = if d.min_distance >= d.max_distance {
+                    Some("min_distance ≥ max_distance")
+                } else if d.current_distance < d.min_distance || d.current_distance > d.max_distance
+                {
+                    Some("distance outside the sensor's own min/max")
+                } else if d.current_distance > ceiling_cm {
+                    Some("distance beyond 100 m")
+                } else {
+                    None
+                };
+                let t = u64::from(d.time_boot_ms) * 1000;
+                match why.map_or_else(|| self.fresh_time(h, 132, t), Err) {
+                    Ok(()) => {
+                        self.distance = Some((f64::from(d.current_distance) * 0.01, now));
+                    }
+                    Err(why) if why.starts_with("time field repeated") => self.stats.ignored += 1,
+                    Err(why) => self.refuse(h, "DISTANCE_SENSOR", why),
+                }
+            }
+            _ => self.stats.ignored += 1,
+        }
+        em
+    }
+
+    fn command(
+        &mut self,
+        now: TimeUs,
+        link: usize,
+        h: &MavHeader,
+        c: &mavlink::dialects::common::COMMAND_LONG_DATA,
+        em: &mut Emitted,
+    ) {
+        let for_us = (c.target_system == 0 || c.target_system == self.cfg.sysid)
+            && (c.target_component == 0 || c.target_component == self.cfg.compid);
+        if !for_us {
+            self.stats.ignored += 1;
+            return;
+        }
+        self.stats.commands += 1;
+        let result = match c.command {
+            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL => self.set_interval(now, c.param1, c.param2),
+            // ACK first, then the message (below).
+            MavCmd::MAV_CMD_REQUEST_MESSAGE => self
+                .request(c.param1)
+                .map_or(MavResult::MAV_RESULT_DENIED, |_| {
+                    MavResult::MAV_RESULT_ACCEPTED
+                }),
+            _ => {
+                self.stats.unsupported += 1;
+                MavResult::MAV_RESULT_UNSUPPORTED
+            }
+        };
+        let ack = MavMessage::COMMAND_ACK(COMMAND_ACK_DATA {
+            command: c.command,
+            result,
+            progress: 0,
+            result_param2: 0,
+            target_system: h.system_id.min(255) as u8,
+            target_component: h.component_id,
+        });
+        self.push(Dest::Link(link), &ack, em);
+        if c.command == MavCmd::MAV_CMD_REQUEST_MESSAGE
+            && let Some(id) = self.request(c.param1)
+        {
+            match id {
+                ID_HEARTBEAT => self.send_heartbeat(Dest::Link(link), em),
+                ID_OPTICAL_FLOW => self.send_flow(now, Dest::Link(link), em),
+                _ => self.answer_flow_rad(now, link, em),
+            }
+        }
+    }
+
+    /// A requested OPTICAL_FLOW_RAD ends the requesting link's interval only (see module docs).
+    fn answer_flow_rad(&mut self, now: TimeUs, link: usize, em: &mut Emitted) {
+        let iv = self
+            .rad_own
+            .iter()
+            .find(|o| o.0 == link)
+            .map(|o| o.1)
+            .or(self.rad)
+            .unwrap_or(Interval::new(now));
+        self.send_flow_rad(now, &iv, Dest::Link(link), em);
+        let fresh = Interval::new(now);
+        match self.rad_own.iter_mut().find(|o| o.0 == link) {
+            Some(o) => o.1 = fresh,
+            None => self.rad_own.push((link, fresh)),
+        }
+    }
+
+    /// The message id a REQUEST_MESSAGE asks for, if we can send it.
+    fn request(&self, p1: f32) -> Option<u32> {
+        let id = p1 as u32;
+        (p1.is_finite() && p1 >= 0.0 && self.schedule(id).is_some()).then_some(id)
+    }
+
+    fn set_interval(&mut self, now: TimeUs, p1: f32, p2: f32) -> MavResult {
+        if !(p1.is_finite() && p2.is_finite() && p1 >= 0.0) {
+            return MavResult::MAV_RESULT_DENIED;
+        }
+        let id = p1 as u32;
+        if self.schedule(id).is_none() {
+            return MavResult::MAV_RESULT_DENIED;
+        }
+        let default = if id == ID_HEARTBEAT {
+            1.0
+        } else {
+            self.cfg.rate_hz
+        };
+        let rate = if p2 == -1.0 {
+            None
+        } else if p2 == 0.0 {
+            Some(default)
+        } else if p2 > 0.0 {
+            let r = 1e6 / f64::from(p2);
+            let min = if id == ID_HEARTBEAT { 0.1 } else { MIN_RATE_HZ };
+            if !(min..=MAX_RATE_HZ).contains(&r) {
+                return MavResult::MAV_RESULT_DENIED;
+            }
+            Some(r)
+        } else {
+            return MavResult::MAV_RESULT_DENIED;
+        };
+        let sched = match id {
+            ID_HEARTBEAT => &mut self.heartbeat,
+            ID_OPTICAL_FLOW => &mut self.flow_sched,
+            _ => &mut self.flow_rad_sched,
+        };
+        let reenabled = sched.period_us.is_none() && rate.is_some();
+        sched.set_rate(rate, now);
+        if id == ID_OPTICAL_FLOW_RAD && reenabled {
+            // Re-enabled: a fresh, contiguous integration interval from now, on every link.
+            self.rad = Some(Interval::new(now));
+            self.rad_own.clear();
+        }
+        MavResult::MAV_RESULT_ACCEPTED
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mavlink::dialects::common::{
+        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA, SCALED_IMU_DATA,
+    };
+
+    fn cfg() -> PeripheralConfig {
+        PeripheralConfig {
+            sysid: 1,
+            compid: 158,
+            rate_hz: 100.0,
+            messages: MessageSet {
+                flow: true,
+                flow_rad: true,
+                heartbeat: true,
+            },
+        }
+    }
+
+    /// A valid body flow of `y` rad/s about body y.
+    fn flow_y(y: f64) -> BodyFlow {
+        BodyFlow {
+            x_rad_s: 0.0,
+            y_rad_s: y,
+            quality: 200,
+            valid: true,
+        }
+    }
+
+    fn decode(t: &Transmit) -> (MavHeader, MavMessage) {
+        let mut rd = mavlink::MavlinkReader::new(t.bytes.as_slice());
+        let m = rd
+            .read_message::<MavMessage>(mavlink::MavlinkVersion::V2)
+            .expect("our own frames decode");
+        assert_eq!(mavlink::Message::message_id(&m.1), t.msg_id);
+        m
+    }
+
+    fn drain(p: &mut Peripheral) -> Vec<(Dest, MavHeader, MavMessage)> {
+        std::iter::from_fn(|| p.poll_transmit())
+            .map(|t| {
+                let (h, m) = decode(&t);
+                (t.dest, h, m)
+            })
+            .collect()
+    }
+
+    /// Runs the schedule for `secs` of sample time at a constant flow.
+    fn run(
+        p: &mut Peripheral,
+        from_us: i64,
+        secs: f64,
+        f: BodyFlow,
+    ) -> Vec<(Dest, MavHeader, MavMessage)> {
+        let mut out = Vec::new();
+        let end = from_us + (secs * 1e6) as i64;
+        while let Some(t) = p.next_due().or(Some(TimeUs(from_us))) {
+            if t.0 > end {
+                break;
+            }
+            p.handle_timeout(t, &f);
+            out.extend(drain(p));
+        }
+        out
+    }
+
+    const GCS: MavHeader = MavHeader {
+        system_id: 255,
+        component_id: 190,
+        sequence: 0,
+    };
+    const AP: MavHeader = MavHeader {
+        system_id: 1,
+        component_id: 1,
+        sequence: 0,
+    };
+
+    fn cmd(command: MavCmd, p1: f32, p2: f32) -> MavMessage {
+        MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+            param1: p1,
+            param2: p2,
+            command,
+            target_system: 1,
+            target_component: 158,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn rates_are_exact_and_rad_intervals_contiguous() {
+        let mut p = Peripheral::new(cfg());
+        let out = run(&mut p, 0, 10.0, flow_y(1.0));
+        let count = |id| {
+            out.iter()
+                .filter(|o| mavlink::Message::message_id(&o.2) == id)
+                .count()
+        };
+        assert_eq!(count(ID_OPTICAL_FLOW), 1001);
+        assert_eq!(count(ID_HEARTBEAT), 11);
+        let mut last_end = None;
+        let mut total = 0u64;
+        for (dest, _, m) in &out {
+            assert_eq!(*dest, Dest::All);
+            if let MavMessage::OPTICAL_FLOW_RAD(r) = m {
+                if let Some(e) = last_end {
+                    assert_eq!(r.time_usec - r.integration_time_us as u64, e, "contiguous");
+                    assert_eq!(r.integration_time_us, 10_000);
+                    assert!((r.integrated_y - 0.01).abs() < 1e-6, "{}", r.integrated_y);
+                    assert!(r.integrated_x.abs() < 1e-9);
+                    assert!(r.integrated_xgyro.is_nan() && r.distance < 0.0 && r.quality == 200);
+                }
+                total += r.integration_time_us as u64;
+                last_end = Some(r.time_usec);
+            }
+            if let MavMessage::OPTICAL_FLOW(f) = m {
+                assert!((f.flow_rate_y - 1.0).abs() < 1e-5 && f.flow_rate_x.abs() < 1e-6);
+                // Older ArduPilot: flow_y × period = rad/s.
+                assert_eq!(f.flow_y, 100);
+                assert!(f.ground_distance < 0.0);
+            }
+        }
+        assert_eq!(total, 10_000_000);
+        // One sequence counter: +1 per frame.
+        for w in out.windows(2) {
+            assert_eq!(w[1].1.sequence, w[0].1.sequence.wrapping_add(1));
+        }
+        assert!(
+            out.iter()
+                .all(|o| o.1.system_id == 1 && o.1.component_id == 158)
+        );
+    }
+
+    #[test]
+    fn a_late_tick_skips_missed_slots_and_stretches_the_interval() {
+        let mut p = Peripheral::new(cfg());
+        p.start(TimeUs(0));
+        p.handle_timeout(TimeUs(0), &flow_y(1.0));
+        p.handle_timeout(TimeUs(10_000), &flow_y(1.0));
+        let _ = drain(&mut p);
+        // Descheduled for 45 ms: one tick at 55 ms instead of four bursts.
+        let em = p.handle_timeout(TimeUs(55_000), &flow_y(1.0));
+        assert_eq!((em.flow, em.flow_rad), (1, 1));
+        for (_, _, m) in drain(&mut p) {
+            if let MavMessage::OPTICAL_FLOW_RAD(r) = m {
+                assert_eq!((r.time_usec, r.integration_time_us), (55_000, 45_000));
+                assert!((r.integrated_y - 0.045).abs() < 1e-6);
+            }
+        }
+        // Back on the original grid, no drift.
+        assert_eq!(p.next_due(), Some(TimeUs(60_000)));
+        assert_eq!(p.shortest_period_us(), 10_000);
+    }
+
+    #[test]
+    fn handle_calls_report_what_they_queued() {
+        let mut p = Peripheral::new(cfg());
+        p.start(TimeUs(0));
+        let em = p.handle_timeout(TimeUs(0), &flow_y(0.0));
+        // The first tick opens the RAD interval: heartbeat and OPTICAL_FLOW only.
+        assert_eq!(
+            em,
+            Emitted {
+                flow: 1,
+                flow_rad: 0,
+                heartbeat: 1,
+                acks: 0
+            }
+        );
+        let em = p.handle_timeout(TimeUs(10_000), &flow_y(0.0));
+        assert_eq!(
+            em,
+            Emitted {
+                flow: 1,
+                flow_rad: 1,
+                heartbeat: 0,
+                acks: 0
+            }
+        );
+        let em = p.handle_message(
+            TimeUs(10_000),
+            0,
+            &GCS,
+            &cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, 100.0, 0.0),
+        );
+        assert_eq!(
+            em,
+            Emitted {
+                flow: 1,
+                flow_rad: 0,
+                heartbeat: 0,
+                acks: 1
+            }
+        );
+        assert_eq!(drain(&mut p).len(), 6);
+    }
+
+    #[test]
+    fn a_requested_flow_rad_keeps_every_links_intervals_contiguous() {
+        let mut p = Peripheral::new(cfg());
+        p.start(TimeUs(0));
+        // Links 0 and 1 are outputs; link 1 asks for OPTICAL_FLOW_RAD twice, 3 ms and 7 ms into
+        // a period.
+        let mut got: [Vec<(u64, u32, f32)>; 2] = [Vec::new(), Vec::new()];
+        let record = |out: Vec<(Dest, MavHeader, MavMessage)>,
+                      got: &mut [Vec<(u64, u32, f32)>; 2]| {
+            for (dest, _, m) in out {
+                if let MavMessage::OPTICAL_FLOW_RAD(r) = m {
+                    for (i, g) in got.iter_mut().enumerate() {
+                        if dest.includes(i) {
+                            g.push((r.time_usec, r.integration_time_us, r.integrated_y));
+                        }
+                    }
+                }
+            }
+        };
+        for k in 0..=100i64 {
+            let t = TimeUs(k * 10_000);
+            p.handle_timeout(t, &flow_y(2.0));
+            record(drain(&mut p), &mut got);
+            if k == 40 || k == 41 {
+                for dt in [3_000, 7_000] {
+                    p.handle_timeout(t + dt, &flow_y(2.0));
+                    p.handle_message(
+                        t + dt,
+                        1,
+                        &GCS,
+                        &cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, 106.0, 0.0),
+                    );
+                    record(drain(&mut p), &mut got);
+                }
+            }
+        }
+        for (i, g) in got.iter().enumerate() {
+            let mut total = 0u64;
+            for w in g.windows(2) {
+                let (end0, _, _) = w[0];
+                let (end1, dt1, y1) = w[1];
+                assert_eq!(end1 - u64::from(dt1), end0, "link {i}: contiguous");
+                // 2 rad/s over the interval, whatever its length.
+                assert!(
+                    (f64::from(y1) - 2.0 * f64::from(dt1) * 1e-6).abs() < 1e-6,
+                    "link {i}"
+                );
+                total += u64::from(dt1);
+            }
+            assert_eq!(total, 990_000, "link {i}: the intervals tile the run");
+        }
+        assert_eq!(got[0].len(), 100);
+        assert_eq!(got[1].len(), 104);
+    }
+
+    #[test]
+    fn commands_are_acked_and_change_rates() {
+        let mut p = Peripheral::new(cfg());
+        let _ = run(&mut p, 0, 1.0, flow_y(0.1));
+        p.handle_message(
+            TimeUs(1_000_000),
+            2,
+            &GCS,
+            &cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 100.0, 20_000.0),
+        );
+        let out = drain(&mut p);
+        assert_eq!(out[0].0, Dest::Link(2));
+        match &out[0].2 {
+            MavMessage::COMMAND_ACK(a) => {
+                assert_eq!(a.result, MavResult::MAV_RESULT_ACCEPTED);
+                assert_eq!((a.target_system, a.target_component), (255, 190));
+            }
+            m => panic!("{m:?}"),
+        }
+        assert_eq!(p.rate_hz(100), Some(50.0));
+        let out = run(&mut p, 1_000_000, 2.0, flow_y(0.1));
+        let flows = out
+            .iter()
+            .filter(|o| matches!(o.2, MavMessage::OPTICAL_FLOW(_)))
+            .count();
+        assert!((100..=101).contains(&flows), "{flows}");
+        let at = TimeUs(3_000_000);
+        // −1 disables, 0 restores the default; bad values and unknown ids are denied.
+        for (p1, p2) in [
+            (106.0, -1.0),
+            (100.0, 0.0),
+            (33.0, 0.0),
+            (100.0, f32::NAN),
+            (100.0, 1.0),
+            (100.0, 1e12),
+            (f32::INFINITY, 0.0),
+            (100.0, -5.0),
+        ] {
+            p.handle_message(
+                at,
+                0,
+                &GCS,
+                &cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, p1, p2),
+            );
+        }
+        p.handle_message(
+            at,
+            0,
+            &GCS,
+            &cmd(MavCmd::MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 0.0),
+        );
+        p.handle_message(
+            at,
+            0,
+            &GCS,
+            &cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, f32::NAN, 0.0),
+        );
+        assert_eq!(p.rate_hz(106), None);
+        assert_eq!(p.rate_hz(100), Some(100.0));
+        let results: Vec<MavResult> = drain(&mut p)
+            .into_iter()
+            .filter_map(|o| match o.2 {
+                MavMessage::COMMAND_ACK(a) => Some(a.result),
+                _ => None,
+            })
+            .collect();
+        use MavResult::*;
+        assert_eq!(
+            results,
+            vec![
+                MAV_RESULT_ACCEPTED,
+                MAV_RESULT_ACCEPTED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_DENIED,
+                MAV_RESULT_UNSUPPORTED,
+                MAV_RESULT_DENIED
+            ]
+        );
+        // REQUEST_MESSAGE: ACK then the message, on that link only.
+        p.handle_message(at, 1, &GCS, &cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, 0.0, 0.0));
+        let out = drain(&mut p);
+        assert!(matches!(out[0].2, MavMessage::COMMAND_ACK(_)));
+        assert!(matches!(out[1].2, MavMessage::HEARTBEAT(_)) && out[1].0 == Dest::Link(1));
+        // Not for us: ignored, no answer.
+        let mut other = cmd(MavCmd::MAV_CMD_REQUEST_MESSAGE, 0.0, 0.0);
+        if let MavMessage::COMMAND_LONG(c) = &mut other {
+            c.target_component = 1;
+        }
+        p.handle_message(at, 1, &GCS, &other);
+        assert!(p.poll_transmit().is_none());
+        assert_eq!(p.stats().unsupported, 1);
+    }
+
+    fn attitude(t_ms: u32, p: f32, q: f32, r: f32) -> MavMessage {
+        MavMessage::ATTITUDE(ATTITUDE_DATA {
+            time_boot_ms: t_ms,
+            rollspeed: p,
+            pitchspeed: q,
+            yawspeed: r,
+            ..Default::default()
+        })
+    }
+
+    #[test]
+    fn body_rates_are_used_while_fresh_and_only_when_sane() {
+        let mut p = Peripheral::new(cfg());
+        p.handle_message(TimeUs(0), 0, &AP, &attitude(10, 0.4, -0.2, 0.0));
+        assert_eq!(
+            p.body_rates(TimeUs(100_000)),
+            Some((0.4f32 as f64, -0.2f32 as f64))
+        );
+        assert_eq!(p.body_rates(TimeUs(700_000)), None, "stale after 0.5 s");
+        // Garbage is refused and does not replace the good value.
+        for (i, m) in [
+            attitude(20, f32::NAN, 0.0, 0.0),
+            attitude(21, 0.0, f32::INFINITY, 0.0),
+            attitude(22, 0.0, 0.0, 1e30),
+            attitude(23, -1e30, 0.0, 0.0),
+            attitude(5, 0.1, 0.1, 0.0), // time going backwards
+        ]
+        .iter()
+        .enumerate()
+        {
+            p.handle_message(TimeUs(1000 + i as i64), 0, &AP, m);
+        }
+        assert_eq!(
+            p.body_rates(TimeUs(10_000)),
+            Some((0.4f32 as f64, -0.2f32 as f64))
+        );
+        p.handle_message(
+            TimeUs(20_000),
+            0,
+            &AP,
+            &MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+                time_usec: 1,
+                xgyro: f32::NEG_INFINITY,
+                ..Default::default()
+            }),
+        );
+        p.handle_message(
+            TimeUs(20_000),
+            0,
+            &AP,
+            &MavMessage::SCALED_IMU(SCALED_IMU_DATA {
+                time_boot_ms: 1,
+                xgyro: 32767,
+                ygyro: -32768,
+                ..Default::default()
+            }),
+        );
+        let r = p.stats().rejected;
+        assert_eq!((r.attitude, r.highres_imu, r.scaled_imu), (5, 1, 1));
+        // Reported once per peer and kind, with the reason.
+        let notices: Vec<Notice> = std::iter::from_fn(|| p.poll_notice()).collect();
+        assert_eq!(notices.len(), 3);
+        assert_eq!(notices[0].message, "ATTITUDE");
+        assert!(notices[0].reason.contains("non-finite"));
+        // A reboot (time back three times in a row) is a new time base.
+        for t in [1, 2, 3] {
+            p.handle_message(TimeUs(30_000), 0, &AP, &attitude(t, 0.05, 0.0, 0.0));
+        }
+        assert_eq!(p.body_rates(TimeUs(30_000)), Some((0.05f32 as f64, 0.0)));
+    }
+
+    #[test]
+    fn a_downward_rangefinder_fills_distances_for_a_second() {
+        let mut p = Peripheral::new(cfg());
+        let d = |cm: u16, min: u16, max: u16, orientation| {
+            MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+                min_distance: min,
+                max_distance: max,
+                current_distance: cm,
+                orientation,
+                ..Default::default()
+            })
+        };
+        let down = MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270;
+        // Facing forward, out of range, min ≥ max, beyond 100 m: not used.
+        p.handle_message(
+            TimeUs(0),
+            0,
+            &AP,
+            &d(40, 10, 400, MavSensorOrientation::MAV_SENSOR_ROTATION_NONE),
+        );
+        p.handle_message(TimeUs(0), 0, &AP, &d(5, 10, 400, down));
+        p.handle_message(TimeUs(0), 0, &AP, &d(0, 0, 0, down));
+        p.handle_message(TimeUs(0), 0, &AP, &d(65535, 10, 65535, down));
+        p.handle_message(TimeUs(0), 0, &AP, &d(300, 400, 10, down));
+        assert_eq!(p.stats().rejected.distance_sensor, 4);
+        p.handle_message(TimeUs(0), 0, &AP, &d(40, 10, 400, down));
+        p.start(TimeUs(0));
+        p.handle_timeout(TimeUs(0), &flow_y(1.0));
+        let _ = drain(&mut p);
+        p.handle_timeout(TimeUs(10_000), &flow_y(1.0));
+        let out = drain(&mut p);
+        assert_eq!(out.len(), 2);
+        for (_, _, m) in &out {
+            match m {
+                MavMessage::OPTICAL_FLOW(f) => {
+                    assert!((f.ground_distance - 0.4).abs() < 1e-6);
+                    // 1 rad/s about Y at 0.4 m, no body rates known: 0.4 m/s forward.
+                    assert!((f.flow_comp_m_y - 0.4).abs() < 1e-5 && f.flow_comp_m_x == 0.0);
+                }
+                MavMessage::OPTICAL_FLOW_RAD(r) => {
+                    assert!((r.distance - 0.4).abs() < 1e-6 && r.time_delta_distance_us == 10_000);
+                }
+                m => panic!("{m:?}"),
+            }
+        }
+        // Stale after 1 s.
+        p.handle_timeout(TimeUs(1_200_000), &flow_y(1.0));
+        assert!(drain(&mut p).iter().all(|(_, _, m)| match m {
+            MavMessage::OPTICAL_FLOW(f) => f.ground_distance < 0.0,
+            MavMessage::OPTICAL_FLOW_RAD(r) => r.distance < 0.0,
+            _ => true,
+        }));
+    }
+
+    #[test]
+    fn invalid_flow_sends_quality_zero_and_standby() {
+        let mut p = Peripheral::new(cfg());
+        p.handle_timeout(TimeUs(0), &BodyFlow::default());
+        p.handle_timeout(TimeUs(10_000), &BodyFlow::default());
+        for (_, _, m) in drain(&mut p) {
+            match m {
+                MavMessage::OPTICAL_FLOW(f) => assert_eq!(f.quality, 0),
+                MavMessage::OPTICAL_FLOW_RAD(r) => assert_eq!(r.quality, 0),
+                MavMessage::HEARTBEAT(h) => {
+                    assert_eq!(h.system_status, MavState::MAV_STATE_STANDBY)
+                }
+                _ => {}
+            }
+        }
+    }
+}
+
+/// Whatever arrives from the autopilot side, every field we send is finite and in range.
+#[cfg(test)]
+mod inbound_properties {
+    use super::*;
+    use mavlink::dialects::common::{
+        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA, SCALED_IMU_DATA,
+    };
+    use proptest::prelude::*;
+
+    /// Floats with NaN, infinities and extremes well represented.
+    fn wild_f32() -> impl Strategy<Value = f32> {
+        prop_oneof![
+            Just(f32::NAN),
+            Just(f32::INFINITY),
+            Just(f32::NEG_INFINITY),
+            Just(f32::MAX),
+            Just(f32::MIN),
+            Just(1e30f32),
+            Just(-1e30f32),
+            Just(0.0f32),
+            -50.0f32..50.0,
+            any::<f32>(),
+        ]
+    }
+
+    fn inbound() -> impl Strategy<Value = MavMessage> {
+        prop_oneof![
+            (any::<u32>(), wild_f32(), wild_f32(), wild_f32()).prop_map(|(t, p, q, r)| {
+                MavMessage::ATTITUDE(ATTITUDE_DATA {
+                    time_boot_ms: t,
+                    rollspeed: p,
+                    pitchspeed: q,
+                    yawspeed: r,
+                    ..Default::default()
+                })
+            }),
+            (any::<u64>(), wild_f32(), wild_f32(), wild_f32()).prop_map(|(t, x, y, z)| {
+                MavMessage::HIGHRES_IMU(HIGHRES_IMU_DATA {
+                    time_usec: t,
+                    xgyro: x,
+                    ygyro: y,
+                    zgyro: z,
+                    ..Default::default()
+                })
+            }),
+            (any::<u32>(), any::<i16>(), any::<i16>(), any::<i16>()).prop_map(|(t, x, y, z)| {
+                MavMessage::SCALED_IMU(SCALED_IMU_DATA {
+                    time_boot_ms: t,
+                    xgyro: x,
+                    ygyro: y,
+                    zgyro: z,
+                    ..Default::default()
+                })
+            }),
+            (
+                any::<u32>(),
+                any::<u16>(),
+                any::<u16>(),
+                any::<u16>(),
+                any::<bool>()
+            )
+                .prop_map(|(t, min, max, cur, down)| {
+                    MavMessage::DISTANCE_SENSOR(DISTANCE_SENSOR_DATA {
+                        time_boot_ms: t,
+                        min_distance: min,
+                        max_distance: max,
+                        current_distance: cur,
+                        orientation: if down {
+                            MavSensorOrientation::MAV_SENSOR_ROTATION_PITCH_270
+                        } else {
+                            MavSensorOrientation::MAV_SENSOR_ROTATION_NONE
+                        },
+                        ..Default::default()
+                    })
+                }),
+            (
+                wild_f32(),
+                wild_f32(),
+                prop_oneof![Just(511u16), Just(512u16), any::<u16>()]
+            )
+                .prop_map(|(p1, p2, c)| {
+                    MavMessage::COMMAND_LONG(COMMAND_LONG_DATA {
+                        param1: p1,
+                        param2: p2,
+                        command: if c == 511 {
+                            MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL
+                        } else if c == 512 {
+                            MavCmd::MAV_CMD_REQUEST_MESSAGE
+                        } else {
+                            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM
+                        },
+                        target_system: 1,
+                        target_component: 158,
+                        ..Default::default()
+                    })
+                }),
+        ]
+    }
+
+    fn fine(x: f32, max: f64) -> bool {
+        x.is_finite() && f64::from(x).abs() <= max
+    }
+
+    fn check_out(m: &MavMessage) -> Result<(), TestCaseError> {
+        match m {
+            MavMessage::OPTICAL_FLOW(f) => {
+                prop_assert!(
+                    fine(f.flow_rate_x, MAX_FLOW_RAD_S) && fine(f.flow_rate_y, MAX_FLOW_RAD_S),
+                    "{f:?}"
+                );
+                let v = (MAX_FLOW_RAD_S + MAX_BODY_RATE_RAD_S) * MAX_DISTANCE_M;
+                prop_assert!(
+                    fine(f.flow_comp_m_x, v) && fine(f.flow_comp_m_y, v),
+                    "{f:?}"
+                );
+                prop_assert!(
+                    f.ground_distance == -1.0 || fine(f.ground_distance, MAX_DISTANCE_M),
+                    "{f:?}"
+                );
+            }
+            MavMessage::OPTICAL_FLOW_RAD(r) => {
+                prop_assert!(r.integration_time_us <= 1_000_000, "{r:?}");
+                let a = MAX_FLOW_RAD_S * f64::from(r.integration_time_us) * 1e-6 + 1e-6;
+                prop_assert!(fine(r.integrated_x, a) && fine(r.integrated_y, a), "{r:?}");
+                prop_assert!(
+                    r.distance == -1.0 || fine(r.distance, MAX_DISTANCE_M),
+                    "{r:?}"
+                );
+                prop_assert!(r.integrated_xgyro.is_nan(), "NaN = no gyro, by the spec");
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(256))]
+        #[test]
+        fn outgoing_fields_stay_finite_and_in_range(
+            msgs in proptest::collection::vec((inbound(), 0u8..3), 1..60),
+            flows in proptest::collection::vec((wild_f32(), wild_f32(), any::<bool>()), 1..20),
+        ) {
+            let mut p = Peripheral::new(PeripheralConfig {
+                sysid: 1,
+                compid: 158,
+                rate_hz: 100.0,
+                messages: MessageSet { flow: true, flow_rad: true, heartbeat: true },
+            });
+            p.start(TimeUs(0));
+            let ap = MavHeader { system_id: 1, component_id: 1, sequence: 0 };
+            let mut t = 0i64;
+            let mut n_flow = 0;
+            for (i, (m, link)) in msgs.iter().enumerate() {
+                p.handle_message(TimeUs(t), usize::from(*link), &ap, m);
+                let (x, y, valid) = flows[i % flows.len()];
+                let f = BodyFlow { x_rad_s: f64::from(x), y_rad_s: f64::from(y), quality: 100, valid };
+                while let Some(due) = p.next_due().filter(|d| d.0 <= t) {
+                    p.handle_timeout(due, &f);
+                }
+                while let Some(tx) = p.poll_transmit() {
+                    let (_, m) = mavlink::MavlinkReader::new(tx.bytes.as_slice())
+                        .read_message::<MavMessage>(mavlink::MavlinkVersion::V2)
+                        .map_err(|e| TestCaseError::fail(format!("{e:?}")))?;
+                    if matches!(m, MavMessage::OPTICAL_FLOW(_)) {
+                        n_flow += 1;
+                    }
+                    check_out(&m)?;
+                }
+                t += 7_000;
+            }
+            prop_assert!(n_flow > 0 || t < 10_000);
+        }
+    }
+}

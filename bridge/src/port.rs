@@ -1,0 +1,413 @@
+//! A serial port that survives its peer: either a device reopened after a loss, or a pty pair
+//! we created. The board source reads through it; the `serial:`/`pty` link reads and writes.
+//!
+//! - A device (`PATH` at `BAUD`, 8N1, no flow control, opened non-exclusively) that fails with
+//!   anything but a timeout (BrokenPipe/EIO: USB unplugged) is closed, logged once per loss and
+//!   reopened with [`Backoff`] (100 ms → 2 s); each successful reopen counts in
+//!   [`Port::reconnects`].
+//! - A pty keeps the master *and its own slave handle*: with the slave held open, a peer that
+//!   opens and closes the slave path never hangs the master up, and the slave's termios (raw)
+//!   survives between peers. A pty cannot be recreated (its path would change), so after a
+//!   fault its I/O only pauses for the backoff.
+//!
+//! Reads and writes never block for long: a read waits at most the `wait` it is given, a write
+//! at most [`WRITE_TIMEOUT`]. This type owns no policy about what goes through it (framing,
+//! queue budgets, stale data): that belongs to its owner.
+
+use std::fs::File;
+use std::io::{self, Read, Write};
+use std::time::Duration;
+
+use serialport::{ClearBuffer, SerialPort, TTYPort};
+
+use crate::link::{Backoff, is_transient};
+
+/// Poll timeout of a write through the port: bounds how long a write waits for room in the
+/// driver queue (the wait is bounded, not the write: keep writes to one frame).
+pub const WRITE_TIMEOUT: Duration = Duration::from_millis(2);
+/// Longest nap of a read while the port is unusable (lost, or pausing after a fault), so a
+/// caller polling with a long wait neither spins nor stalls.
+const IDLE_NAP: Duration = Duration::from_millis(20);
+
+/// How writes reach a device.
+enum Writer {
+    /// Not opened yet (opened on the first write, so a read-only owner never opens it).
+    Untried,
+    /// A second, non-blocking handle on the device: a frame that does not fit the driver queue
+    /// can never block (see [`open_nonblocking_writer`]).
+    Nonblocking(File),
+    /// No such handle on this platform: write through the port, bounded by [`WRITE_TIMEOUT`].
+    ThroughPort,
+}
+
+enum Kind {
+    Device {
+        path: String,
+        baud: u32,
+        /// `None` while lost.
+        port: Option<TTYPort>,
+        writer: Writer,
+    },
+    Pty {
+        master: TTYPort,
+        /// Never read: held so the master sees no hang-up when a peer closes the slave.
+        slave: TTYPort,
+        path: String,
+    },
+}
+
+/// A device reopened after a loss, or a pty pair of ours. See the module docs.
+pub struct Port {
+    kind: Kind,
+    backoff: Backoff,
+    /// The current loss is logged (reset on recovery, so each loss is logged once).
+    lost_logged: bool,
+    reconnects: u64,
+}
+
+fn open_tty(path: &str, baud: u32) -> serialport::Result<TTYPort> {
+    serialport::new(path, baud)
+        .timeout(Duration::ZERO)
+        .exclusive(false)
+        .open_native()
+}
+
+/// Opens `path` again with O_NONBLOCK for writing. The termios settings are the device's, set
+/// by the serialport handle that stays open. std has no O_NONBLOCK constant and libc is not a
+/// dependency, hence the per-architecture values; elsewhere writes go through the port.
+#[cfg(all(
+    target_os = "linux",
+    any(
+        target_arch = "x86_64",
+        target_arch = "x86",
+        target_arch = "aarch64",
+        target_arch = "arm",
+        target_arch = "riscv64"
+    )
+))]
+fn open_nonblocking_writer(path: &str) -> Option<File> {
+    use std::os::unix::fs::OpenOptionsExt;
+    const O_NOCTTY: i32 = 0o400;
+    const O_NONBLOCK: i32 = 0o4000;
+    std::fs::OpenOptions::new()
+        .write(true)
+        .custom_flags(O_NOCTTY | O_NONBLOCK)
+        .open(path)
+        .ok()
+}
+
+#[cfg(not(all(
+    target_os = "linux",
+    any(
+        target_arch = "x86_64",
+        target_arch = "x86",
+        target_arch = "aarch64",
+        target_arch = "arm",
+        target_arch = "riscv64"
+    )
+)))]
+fn open_nonblocking_writer(_path: &str) -> Option<File> {
+    None
+}
+
+/// The port timeout for a wait: zero stays zero (a non-blocking read of what is there),
+/// anything else is at least the port's 1 ms grain.
+fn port_timeout(wait: Duration) -> Duration {
+    if wait.is_zero() {
+        wait
+    } else {
+        wait.max(Duration::from_millis(1))
+    }
+}
+
+impl Port {
+    fn with(kind: Kind) -> Port {
+        Port {
+            kind,
+            backoff: Backoff::new(),
+            lost_logged: false,
+            reconnects: 0,
+        }
+    }
+
+    /// Opens the device `path` at `baud`. Fails if it cannot be opened now; later losses are
+    /// recovered by reopening.
+    pub fn open_device(path: &str, baud: u32) -> serialport::Result<Port> {
+        let port = open_tty(path, baud)?;
+        Ok(Self::with(Kind::Device {
+            path: path.to_string(),
+            baud,
+            port: Some(port),
+            writer: Writer::Untried,
+        }))
+    }
+
+    /// Creates a pty pair; the peer opens [`Self::pty_path`].
+    pub fn open_pty() -> serialport::Result<Port> {
+        let (mut master, mut slave) = TTYPort::pair()?;
+        master.set_timeout(Duration::ZERO)?;
+        slave.set_timeout(Duration::ZERO)?;
+        let Some(path) = slave.name() else {
+            return Err(serialport::Error::new(
+                serialport::ErrorKind::Unknown,
+                "the pty slave has no path",
+            ));
+        };
+        Ok(Self::with(Kind::Pty {
+            master,
+            slave,
+            path,
+        }))
+    }
+
+    /// For a pty: the slave path the peer opens. `None` for a device.
+    pub fn pty_path(&self) -> Option<&str> {
+        match &self.kind {
+            Kind::Pty { path, .. } => Some(path),
+            Kind::Device { .. } => None,
+        }
+    }
+
+    /// `serial:PATH:BAUD` for a device, `pty /dev/pts/N` for a pty.
+    pub fn describe(&self) -> String {
+        match &self.kind {
+            Kind::Device { path, baud, .. } => format!("serial:{path}:{baud}"),
+            Kind::Pty { path, .. } => format!("pty {path}"),
+        }
+    }
+
+    /// Successful reopens after a loss (the first open is not counted).
+    pub fn reconnects(&self) -> u64 {
+        self.reconnects
+    }
+
+    /// False while a device is lost (closed, waiting to be reopened). A pty is always open.
+    pub fn is_open(&self) -> bool {
+        match &self.kind {
+            Kind::Device { port, .. } => port.is_some(),
+            Kind::Pty { .. } => true,
+        }
+    }
+
+    /// True when I/O may be attempted now: not pausing after a fault, and open (a lost device
+    /// is reopened here once its backoff has passed). Check it before writing.
+    pub fn ready(&mut self) -> bool {
+        if !self.backoff.ready() {
+            return false;
+        }
+        let desc = self.describe();
+        let Kind::Device {
+            path,
+            baud,
+            port,
+            writer,
+        } = &mut self.kind
+        else {
+            return true;
+        };
+        if port.is_some() {
+            return true;
+        }
+        match open_tty(path, *baud) {
+            Ok(p) => {
+                tracing::info!(port = %desc, "serial port reopened");
+                *port = Some(p);
+                *writer = Writer::Untried;
+                self.reconnects += 1;
+                self.backoff.reset();
+                self.lost_logged = false;
+                true
+            }
+            Err(e) => {
+                tracing::debug!(port = %desc, "cannot reopen: {e}");
+                self.backoff.fail();
+                false
+            }
+        }
+    }
+
+    /// Reads what arrives within `wait` (zero: only what is there). `Ok(0)` means nothing yet,
+    /// including while the port is unusable (then it naps up to `wait`, at most 20 ms). `Err`
+    /// reports the loss just found (already logged, reopening scheduled): data of a partial
+    /// frame before it will never be completed.
+    pub fn read(&mut self, buf: &mut [u8], wait: Duration) -> io::Result<usize> {
+        if !self.ready() {
+            std::thread::sleep(wait.min(IDLE_NAP));
+            return Ok(0);
+        }
+        let res = match &mut self.kind {
+            Kind::Device { port: None, .. } => return Ok(0),
+            Kind::Device { port: Some(p), .. } | Kind::Pty { master: p, .. } => {
+                let _ = p.set_timeout(port_timeout(wait));
+                p.read(buf)
+            }
+        };
+        match res {
+            Ok(n) => {
+                if n > 0 {
+                    self.recovered();
+                }
+                Ok(n)
+            }
+            Err(e) if is_transient(&e) => Ok(0),
+            Err(e) => {
+                self.lose("read", &e);
+                Err(e)
+            }
+        }
+    }
+
+    /// Bytes waiting in a device's output queue (`None` for a pty or when unknown).
+    pub fn queued_out(&self) -> Option<u32> {
+        match &self.kind {
+            Kind::Device { port: Some(p), .. } => p.bytes_to_write().ok(),
+            _ => None,
+        }
+    }
+
+    /// For a pty: when more than `limit` bytes wait unread in the slave's input queue (nobody
+    /// reads it), discards them and returns how many there were. Always `None` for a device.
+    pub fn discard_stale_input(&mut self, limit: u32) -> Option<u32> {
+        let Kind::Pty { slave, .. } = &mut self.kind else {
+            return None;
+        };
+        match slave.bytes_to_read() {
+            Ok(unread) if unread > limit => {
+                let _ = slave.clear(ClearBuffer::Input);
+                Some(unread)
+            }
+            _ => None,
+        }
+    }
+
+    /// Whether writes to this device use the non-blocking handle (tests).
+    #[cfg(test)]
+    pub(crate) fn has_nonblocking_writer(&self) -> bool {
+        matches!(
+            self.kind,
+            Kind::Device {
+                writer: Writer::Nonblocking(_),
+                ..
+            }
+        )
+    }
+
+    /// Data went through: the port is healthy again.
+    fn recovered(&mut self) {
+        self.backoff.reset();
+        self.lost_logged = false;
+    }
+
+    /// A fault: a device is closed (reopened later by `ready`), a pty pauses for the backoff.
+    fn lose(&mut self, what: &str, e: &io::Error) {
+        if !self.lost_logged {
+            tracing::warn!(port = %self.describe(), "{what} failed: {e}; retrying");
+            self.lost_logged = true;
+        }
+        if let Kind::Device { port, writer, .. } = &mut self.kind {
+            *port = None;
+            *writer = Writer::Untried;
+        }
+        self.backoff.fail();
+    }
+}
+
+/// Writes through the non-blocking device handle when there is one, else through the port (poll
+/// bounded by [`WRITE_TIMEOUT`]). Timeouts and WouldBlock come back as errors (backpressure, see
+/// [`is_transient`]); any other error is a loss, handled as for reads. Callers check
+/// [`Port::ready`] first; a lost device gives `NotConnected`.
+impl Write for Port {
+    fn write(&mut self, data: &[u8]) -> io::Result<usize> {
+        let res = match &mut self.kind {
+            Kind::Device { port: None, .. } => {
+                return Err(io::Error::from(io::ErrorKind::NotConnected));
+            }
+            Kind::Device {
+                path,
+                port: Some(p),
+                writer,
+                ..
+            } => {
+                if let Writer::Untried = writer {
+                    *writer = match open_nonblocking_writer(path) {
+                        Some(f) => Writer::Nonblocking(f),
+                        None => Writer::ThroughPort,
+                    };
+                }
+                match writer {
+                    Writer::Nonblocking(f) => f.write(data),
+                    _ => write_bounded(p, data),
+                }
+            }
+            Kind::Pty { master, .. } => write_bounded(master, data),
+        };
+        match res {
+            Ok(n) => {
+                if n > 0 {
+                    self.recovered();
+                }
+                Ok(n)
+            }
+            Err(e) if is_transient(&e) => Err(e),
+            Err(e) => {
+                self.lose("write", &e);
+                Err(e)
+            }
+        }
+    }
+
+    /// Nothing is buffered here (and a tty flush, tcdrain, would block until sent).
+    fn flush(&mut self) -> io::Result<()> {
+        Ok(())
+    }
+}
+
+fn write_bounded(p: &mut TTYPort, data: &[u8]) -> io::Result<usize> {
+    p.set_timeout(WRITE_TIMEOUT)?;
+    p.write(data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Instant;
+
+    #[test]
+    fn pty_reads_honour_the_wait_and_survive_the_peer_closing() {
+        let mut port = match Port::open_pty() {
+            Ok(p) => p,
+            Err(e) => panic!("{e}"),
+        };
+        let path = port.pty_path().unwrap_or_default().to_string();
+        assert_eq!(port.describe(), format!("pty {path}"));
+        let mut buf = [0u8; 64];
+        // Nothing there: a zero wait returns at once, a wait is waited (about).
+        assert_eq!(port.read(&mut buf, Duration::ZERO).ok(), Some(0));
+        let t0 = Instant::now();
+        assert_eq!(port.read(&mut buf, Duration::from_millis(30)).ok(), Some(0));
+        assert!(
+            t0.elapsed() >= Duration::from_millis(25),
+            "{:?}",
+            t0.elapsed()
+        );
+        for round in 0..2 {
+            let mut peer = match serialport::new(&path, 115_200).exclusive(false).open() {
+                Ok(p) => p,
+                Err(e) => panic!("{e}"),
+            };
+            assert!(peer.write_all(b"hello").is_ok());
+            drop(peer);
+            // The peer is gone: its bytes are still read, and no hang-up is seen.
+            let mut got = Vec::new();
+            let deadline = Instant::now() + Duration::from_secs(2);
+            while got.len() < 5 && Instant::now() < deadline {
+                match port.read(&mut buf, Duration::from_millis(5)) {
+                    Ok(n) => got.extend_from_slice(&buf[..n]),
+                    Err(e) => panic!("round {round}: {e}"),
+                }
+            }
+            assert_eq!(got, b"hello");
+        }
+        assert_eq!(port.reconnects(), 0);
+    }
+}

@@ -1,0 +1,544 @@
+//! From retina optical flow to body flow: the mounting of each retina on the vehicle.
+//!
+//! Frames (`two-axis.md`, `mavlink.md`): body flow `f = (flow_x, flow_y)` in rad/s, positive for a
+//! right-hand rotation about the body x (forward) and y (right) axes, so a pure rotation reports
+//! the gyro rates `(p, q)`, forward motion gives `+flow_y`, rightward motion `−flow_x`. A retina
+//! facing down with its x axis at yaw ψ from forward (positive towards the right) measures the
+//! component of `f` along `u(ψ) = R(ψ)·(0, −1) = (sin ψ, −cos ψ)`: `OF = u·f`.
+//!
+//! With one retina the component along `u⊥ = R(ψ)·(1, 0) = (cos ψ, sin ψ)` is not measured; it is
+//! filled with the rotational flow the body rates predict, `u⊥·(p, q)` — i.e. the assumption of no
+//! translation along it — and with 0 when no rates are known.
+//!
+//! [`Rig`] combines several retinas (and any two-axis observation) into one 2-D body flow by
+//! weighted least squares on the normal equations: each observation `z_i = u_i·f + e_i`,
+//! `e_i ~ N(0, σ_i²)`, adds `u_i u_iᵀ/σ_i²` to the information matrix `Λ` and `u_i z_i/σ_i²` to
+//! `η`; `f = Λ⁻¹η`, its covariance `Λ⁻¹`. A direction along which `Λ` holds (almost) nothing is
+//! unmeasured and filled as above. With three or more observations spanning both axes, the one
+//! with the largest normalised residual beyond [`RigConfig::reject_sigma`] is dropped (one
+//! outlier retina cannot drag the flow) and the rest solved again.
+//!
+//! σ of a retina's fused estimate comes from its quality `q` (0–255), inverting the map
+//! `q = 255 / (1 + (σ/σ_ref)²)` with `σ_ref = cv_ref · max(|OF|, 10 °/s)` — the fusion's own
+//! relative-precision scale; the rig's quality applies the same map to its weaker measured axis.
+//! So one retina keeps its quality, and two orthogonal retinas report the weaker one's.
+
+use nalgebra::{Matrix2, Rotation2, Vector2};
+
+use crate::fusion::Estimate;
+
+/// How one retina is mounted: facing down, its x axis at `yaw_deg` from the body's forward axis.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Mount {
+    yaw_deg: f64,
+    rot: Rotation2<f64>,
+}
+
+/// Body flow for the MAVLink messages: what the rig hands to the peripheral.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BodyFlow {
+    /// Flow about the body x axis, rad/s.
+    pub x_rad_s: f64,
+    /// Flow about the body y axis, rad/s.
+    pub y_rad_s: f64,
+    /// 1…255 when valid, 0 otherwise.
+    pub quality: u8,
+    /// Whether there is an estimate at all (invalid: flow 0, quality 0).
+    pub valid: bool,
+}
+
+impl Mount {
+    /// A retina at yaw `yaw_deg` (degrees, towards the right for positive values).
+    pub fn new(yaw_deg: f64) -> Mount {
+        Mount {
+            yaw_deg,
+            rot: Rotation2::new(yaw_deg.to_radians()),
+        }
+    }
+
+    /// The yaw, degrees.
+    pub fn yaw_deg(&self) -> f64 {
+        self.yaw_deg
+    }
+
+    /// The body-flow direction the retina measures, `u = (sin ψ, −cos ψ)`.
+    pub fn axis(&self) -> Vector2<f64> {
+        self.rot * Vector2::new(0.0, -1.0)
+    }
+
+    /// The direction it does not measure, `u⊥ = (cos ψ, sin ψ)`.
+    pub fn perpendicular(&self) -> Vector2<f64> {
+        self.rot * Vector2::new(1.0, 0.0)
+    }
+
+    /// Body flow (rad/s) from this retina alone: `of_rad_s` along [`Mount::axis`], the
+    /// perpendicular component from the body rates `(p, q)` (rad/s) when known, else 0.
+    pub fn body_flow_single(&self, of_rad_s: f64, rates: Option<(f64, f64)>) -> Vector2<f64> {
+        let perp = rates.map_or(0.0, |(p, q)| self.perpendicular().dot(&Vector2::new(p, q)));
+        self.axis() * of_rad_s + self.perpendicular() * perp
+    }
+
+    /// The body flow of one retina's fused estimate (see [`Mount::body_flow_single`]); an invalid
+    /// estimate gives an invalid, zero flow.
+    pub fn body_flow(&self, e: &Estimate, rates: Option<(f64, f64)>) -> BodyFlow {
+        if !e.valid {
+            return BodyFlow::default();
+        }
+        let f = self.body_flow_single(f64::from(e.of_dps).to_radians(), rates);
+        BodyFlow {
+            x_rad_s: f.x,
+            y_rad_s: f.y,
+            quality: e.quality.max(1),
+            valid: true,
+        }
+    }
+}
+
+/// Parameters of the combination.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct RigConfig {
+    /// Relative precision at which quality is ½ (as the fusion's `cv_ref`). [P] CV 0.1.
+    pub cv_ref: f64,
+    /// Low end of the OF scale of that precision, °/s. [D] 10 °/s (as the fusion's).
+    pub of_ref_min_dps: f64,
+    /// Smallest σ of one observation, °/s (a quality-255 estimate is not exact). [D] 0.2 °/s.
+    pub min_sigma_dps: f64,
+    /// σ beyond which a direction counts as unmeasured, °/s. [D] 60 °/s.
+    pub unmeasured_sigma_dps: f64,
+    /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
+    pub reject_sigma: f64,
+}
+
+impl Default for RigConfig {
+    fn default() -> Self {
+        RigConfig {
+            cv_ref: 0.1,
+            of_ref_min_dps: 10.0,
+            min_sigma_dps: 0.2,
+            unmeasured_sigma_dps: 60.0,
+            reject_sigma: 3.0,
+        }
+    }
+}
+
+/// One observation of the body flow (rad/s).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Observation {
+    /// One component: `value ≈ u·f`, `u` a unit vector.
+    Along {
+        /// Direction in body (flow_x, flow_y) coordinates.
+        u: Vector2<f64>,
+        /// Measured component, rad/s.
+        value: f64,
+        /// Its σ, rad/s.
+        sigma: f64,
+    },
+    /// Both components with their covariance.
+    Full {
+        /// Measured flow, rad/s.
+        value: Vector2<f64>,
+        /// Its covariance, (rad/s)².
+        cov: Matrix2<f64>,
+    },
+}
+
+/// The rig's result.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RigEstimate {
+    /// The body flow for the MAVLink messages.
+    pub flow: BodyFlow,
+    /// Covariance of the measured part, (rad/s)² (an unmeasured direction shows its σ as 0).
+    pub cov: Matrix2<f64>,
+    /// Observations used.
+    pub used: u8,
+    /// Observations dropped as outliers.
+    pub rejected: u8,
+    /// Directions measured: 0, 1 (the other filled from the body rates) or 2.
+    pub axes: u8,
+}
+
+/// Several retinas mounted on one vehicle (see the module docs).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Rig {
+    cfg: RigConfig,
+    mounts: alloc::vec::Vec<Mount>,
+}
+
+const MAX_OBS: usize = 16;
+
+/// Eigen-decomposition of a symmetric 2×2 matrix: (λ_max, λ_min, unit eigenvector of λ_max).
+fn eig2(m: &Matrix2<f64>) -> (f64, f64, Vector2<f64>) {
+    let (a, b, d) = (m[(0, 0)], 0.5 * (m[(0, 1)] + m[(1, 0)]), m[(1, 1)]);
+    let mean = 0.5 * (a + d);
+    let r = libm::sqrt(0.25 * (a - d) * (a - d) + b * b);
+    let (l1, l2) = (mean + r, mean - r);
+    let v = if libm::fabs(b) > 1e-300 {
+        Vector2::new(l1 - d, b)
+    } else if a >= d {
+        Vector2::new(1.0, 0.0)
+    } else {
+        Vector2::new(0.0, 1.0)
+    };
+    let n = libm::sqrt(v.x * v.x + v.y * v.y);
+    (
+        l1,
+        l2,
+        if n > 0.0 {
+            v / n
+        } else {
+            Vector2::new(1.0, 0.0)
+        },
+    )
+}
+
+impl Rig {
+    /// A rig of retinas at these mount yaws (degrees), in the order of their estimates.
+    pub fn new(cfg: RigConfig, yaws_deg: &[f64]) -> Rig {
+        Rig {
+            cfg,
+            mounts: yaws_deg.iter().map(|&y| Mount::new(y)).collect(),
+        }
+    }
+
+    /// The mounts.
+    pub fn mounts(&self) -> &[Mount] {
+        &self.mounts
+    }
+
+    /// σ (°/s) of a fused estimate from its quality (see the module docs); `None` when invalid.
+    pub fn sigma_dps(&self, e: &Estimate) -> Option<f64> {
+        if !e.valid || e.quality == 0 {
+            return None;
+        }
+        let sref =
+            self.cfg.cv_ref * libm::fmax(libm::fabs(f64::from(e.of_dps)), self.cfg.of_ref_min_dps);
+        let k = libm::sqrt(libm::fmax(255.0 / f64::from(e.quality) - 1.0, 0.0));
+        Some(libm::fmax(sref * k, self.cfg.min_sigma_dps))
+    }
+
+    /// Quality (1…255) of a component of `value_dps` known to σ `sigma_dps`.
+    pub fn quality(&self, value_dps: f64, sigma_dps: f64) -> u8 {
+        let sref = self.cfg.cv_ref * libm::fmax(libm::fabs(value_dps), self.cfg.of_ref_min_dps);
+        let r = sigma_dps / sref;
+        libm::round(255.0 / (1.0 + r * r)).clamp(1.0, 255.0) as u8
+    }
+
+    /// The observation of retina `i`'s fused estimate, if valid.
+    pub fn observe(&self, i: usize, e: &Estimate) -> Option<Observation> {
+        let m = self.mounts.get(i)?;
+        let s = self.sigma_dps(e)?;
+        Some(Observation::Along {
+            u: m.axis(),
+            value: f64::from(e.of_dps).to_radians(),
+            sigma: s.to_radians(),
+        })
+    }
+
+    /// Combines the retinas' fused estimates (in mount order) with the body rates `(p, q)`
+    /// (rad/s) used for an unmeasured direction.
+    pub fn estimate(&self, estimates: &[Estimate], rates: Option<(f64, f64)>) -> RigEstimate {
+        let mut obs = [None; MAX_OBS];
+        for (i, e) in estimates.iter().enumerate().take(MAX_OBS) {
+            obs[i] = self.observe(i, e);
+        }
+        self.solve(&obs, rates)
+    }
+
+    /// Weighted least squares over `obs` (see the module docs).
+    pub fn solve(&self, obs: &[Option<Observation>], rates: Option<(f64, f64)>) -> RigEstimate {
+        let mut use_ = [false; MAX_OBS];
+        for (u, o) in use_.iter_mut().zip(obs) {
+            *u = o.is_some();
+        }
+        let mut rejected = 0u8;
+        loop {
+            let n_used = use_.iter().filter(|&&u| u).count();
+            let Some(sol) = self.solve_once(obs, &use_, rates) else {
+                return RigEstimate::default();
+            };
+            if sol.axes < 2 || n_used < 3 {
+                return RigEstimate { rejected, ..sol };
+            }
+            // The observation that fits worst, normalised by its own σ.
+            let f = Vector2::new(sol.flow.x_rad_s, sol.flow.y_rad_s);
+            let mut worst: Option<(usize, f64)> = None;
+            for (i, o) in obs.iter().enumerate().take(MAX_OBS) {
+                let (true, Some(o)) = (use_[i], o) else {
+                    continue;
+                };
+                let r = match *o {
+                    Observation::Along { u, value, sigma } => libm::fabs(value - u.dot(&f)) / sigma,
+                    Observation::Full { value, cov } => {
+                        let d = value - f;
+                        cov.try_inverse()
+                            .map_or(0.0, |ci| libm::sqrt(libm::fmax(d.dot(&(ci * d)), 0.0)))
+                    }
+                };
+                if worst.is_none_or(|w| r > w.1) {
+                    worst = Some((i, r));
+                }
+            }
+            match worst {
+                Some((i, r)) if r > self.cfg.reject_sigma => {
+                    use_[i] = false;
+                    // Dropping it must leave both axes measured, else keep what we had.
+                    let check = self.solve_once(obs, &use_, rates);
+                    if check.is_none_or(|c| c.axes < 2) {
+                        return RigEstimate { rejected, ..sol };
+                    }
+                    rejected += 1;
+                }
+                _ => return RigEstimate { rejected, ..sol },
+            }
+        }
+    }
+
+    fn solve_once(
+        &self,
+        obs: &[Option<Observation>],
+        use_: &[bool; MAX_OBS],
+        rates: Option<(f64, f64)>,
+    ) -> Option<RigEstimate> {
+        let mut info = Matrix2::<f64>::zeros();
+        let mut eta = Vector2::<f64>::zeros();
+        let mut used = 0u8;
+        for (i, o) in obs.iter().enumerate().take(MAX_OBS) {
+            let (true, Some(o)) = (use_[i], o) else {
+                continue;
+            };
+            match *o {
+                Observation::Along { u, value, sigma } => {
+                    let w = 1.0 / (sigma * sigma);
+                    info += u * u.transpose() * w;
+                    eta += u * (value * w);
+                }
+                Observation::Full { value, cov } => {
+                    let ci = cov.try_inverse()?;
+                    info += ci;
+                    eta += ci * value;
+                }
+            }
+            used += 1;
+        }
+        if used == 0 {
+            return None;
+        }
+        let (l1, l2, e1) = eig2(&info);
+        let s_un = self.cfg.unmeasured_sigma_dps.to_radians();
+        let l_min = 1.0 / (s_un * s_un);
+        if l1 < l_min {
+            return None;
+        }
+        if l2 >= l_min {
+            let cov = info.try_inverse()?;
+            let f = cov * eta;
+            // Quality of the weaker axis: its σ against the flow along it.
+            let (c1, _, ce) = eig2(&cov);
+            let weak = ce.dot(&f).to_degrees();
+            let q = self.quality(weak, libm::sqrt(c1).to_degrees());
+            return Some(RigEstimate {
+                flow: BodyFlow {
+                    x_rad_s: f.x,
+                    y_rad_s: f.y,
+                    quality: q,
+                    valid: true,
+                },
+                cov,
+                used,
+                rejected: 0,
+                axes: 2,
+            });
+        }
+        // One direction measured (e1): its component from the data, the other from the rates.
+        let e2 = Vector2::new(-e1.y, e1.x);
+        let along = e1.dot(&eta) / l1;
+        let perp = rates.map_or(0.0, |(p, q)| e2.dot(&Vector2::new(p, q)));
+        let f = e1 * along + e2 * perp;
+        let q = self.quality(along.to_degrees(), libm::sqrt(1.0 / l1).to_degrees());
+        Some(RigEstimate {
+            flow: BodyFlow {
+                x_rad_s: f.x,
+                y_rad_s: f.y,
+                quality: q,
+                valid: true,
+            },
+            cov: e1 * e1.transpose() / l1,
+            used,
+            rejected: 0,
+            axes: 1,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn close(a: Vector2<f64>, x: f64, y: f64) -> bool {
+        (a.x - x).abs() < 1e-12 && (a.y - y).abs() < 1e-12
+    }
+
+    #[test]
+    fn sign_rules_for_default_and_rotated_mounts() {
+        // Forward flight: ground features move towards −x in the sensor → +Y body flow.
+        let m = Mount::new(0.0);
+        let f = m.body_flow_single(-1.0, None);
+        assert!(close(f, 0.0, 1.0), "{f}");
+        // Pure pitch rotation q: the retina sees OF = −q; the body flow equals the gyro.
+        let q = 0.5;
+        assert!(close(m.body_flow_single(-q, Some((0.0, q))), 0.0, q));
+        // x along the body's right (yaw 90°): rightward motion moves features towards −x → −X.
+        let m = Mount::new(90.0);
+        let f = m.body_flow_single(-1.0, None);
+        assert!(close(f, -1.0, 0.0), "{f}");
+        // Pure roll p with that mounting: features move right, towards +x: OF = +p; gyro reported.
+        let (p, q) = (0.3, -0.2);
+        assert!(close(m.body_flow_single(p, Some((p, q))), p, q));
+        // 45°: a pure rotation still reports the gyro.
+        let m = Mount::new(45.0);
+        let of = m.axis().dot(&Vector2::new(p, q));
+        assert!(close(m.body_flow_single(of, Some((p, q))), p, q));
+        assert!((m.axis().dot(&m.perpendicular())).abs() < 1e-15);
+    }
+
+    #[test]
+    fn invalid_estimates_give_no_flow_and_valid_ones_quality_at_least_one() {
+        let m = Mount::new(0.0);
+        assert_eq!(
+            m.body_flow(&Estimate::default(), Some((1.0, 1.0))),
+            BodyFlow::default()
+        );
+        let e = Estimate {
+            of_dps: -57.29578,
+            valid: true,
+            quality: 0,
+            ..Default::default()
+        };
+        let b = m.body_flow(&e, None);
+        assert!(b.valid && b.quality == 1 && (b.y_rad_s - 1.0).abs() < 1e-6);
+    }
+
+    fn est(of_dps: f32, quality: u8) -> Estimate {
+        Estimate {
+            of_dps,
+            quality,
+            valid: true,
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn one_retina_is_the_single_axis_rule_with_its_own_quality() {
+        for yaw in [0.0, 90.0, 45.0, -30.0] {
+            let rig = Rig::new(RigConfig::default(), &[yaw]);
+            let m = Mount::new(yaw);
+            let rates = Some((0.3, -0.2));
+            for (of, q) in [(-80.0f32, 200u8), (15.0, 40), (300.0, 255)] {
+                let r = rig.estimate(&[est(of, q)], rates);
+                let want = m.body_flow_single(f64::from(of).to_radians(), rates);
+                assert!(
+                    (r.flow.x_rad_s - want.x).abs() < 1e-9
+                        && (r.flow.y_rad_s - want.y).abs() < 1e-9,
+                    "{yaw} {r:?}"
+                );
+                assert_eq!(r.axes, 1);
+                assert!(
+                    i32::from(r.flow.quality).abs_diff(i32::from(q)) <= 1,
+                    "{q} → {}",
+                    r.flow.quality
+                );
+            }
+        }
+        let rig = Rig::new(RigConfig::default(), &[0.0]);
+        assert!(!rig.estimate(&[Estimate::default()], None).flow.valid);
+    }
+
+    #[test]
+    fn two_orthogonal_retinas_give_both_axes_and_the_weaker_quality() {
+        // Forward 0.5 rad/s and rightward 0.2 rad/s of image motion: flow_y = 0.5·… let the
+        // truth be f = (−0.3, 0.8) rad/s; retina yaw 0 reads u0·f, yaw 90 reads u90·f.
+        let f = Vector2::new(-0.3, 0.8);
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let ofs: alloc::vec::Vec<f32> = rig
+            .mounts()
+            .iter()
+            .map(|m| m.axis().dot(&f).to_degrees() as f32)
+            .collect();
+        let r = rig.estimate(&[est(ofs[0], 230), est(ofs[1], 120)], Some((5.0, 5.0)));
+        assert!(
+            (r.flow.x_rad_s - f.x).abs() < 1e-6 && (r.flow.y_rad_s - f.y).abs() < 1e-6,
+            "{r:?}"
+        );
+        assert_eq!((r.axes, r.used), (2, 2));
+        assert!(r.flow.quality.abs_diff(120) <= 1, "{r:?}");
+        // Any two non-parallel axes work.
+        let rig = Rig::new(RigConfig::default(), &[10.0, 70.0]);
+        let e: alloc::vec::Vec<Estimate> = rig
+            .mounts()
+            .iter()
+            .map(|m| est(m.axis().dot(&f).to_degrees() as f32, 200))
+            .collect();
+        let r = rig.estimate(&e, None);
+        assert!(
+            (r.flow.x_rad_s - f.x).abs() < 1e-6 && (r.flow.y_rad_s - f.y).abs() < 1e-6,
+            "{r:?}"
+        );
+        // Parallel retinas measure one axis only: the other comes from the rates.
+        let rig = Rig::new(RigConfig::default(), &[0.0, 180.0]);
+        let r = rig.estimate(&[est(-20.0, 200), est(20.0, 200)], Some((0.1, 0.0)));
+        assert_eq!(r.axes, 1);
+        assert!(
+            (r.flow.x_rad_s - 0.1).abs() < 1e-9
+                && (r.flow.y_rad_s - 20f64.to_radians()).abs() < 1e-9
+        );
+    }
+
+    #[test]
+    fn three_retinas_reject_an_outlier_and_weights_follow_sigma() {
+        let f = Vector2::new(0.4, -0.6);
+        let yaws = [0.0, 60.0, 120.0, 90.0];
+        let rig = Rig::new(RigConfig::default(), &yaws);
+        let mut e: alloc::vec::Vec<Estimate> = rig
+            .mounts()
+            .iter()
+            .map(|m| est(m.axis().dot(&f).to_degrees() as f32, 220))
+            .collect();
+        e[2].of_dps = -e[2].of_dps + 40.0; // a wrong retina
+        let r = rig.estimate(&e, None);
+        assert_eq!((r.used, r.rejected), (3, 1), "{r:?}");
+        assert!(
+            (r.flow.x_rad_s - f.x).abs() < 1e-4 && (r.flow.y_rad_s - f.y).abs() < 1e-4,
+            "{r:?}"
+        );
+        // Known answer of the weighted normal equations: two consistent readings of the same
+        // axis with σ 1 and 2 average with weights 4:1.
+        let obs = [
+            Some(Observation::Along {
+                u: Vector2::new(0.0, 1.0),
+                value: 1.0,
+                sigma: 0.01,
+            }),
+            Some(Observation::Along {
+                u: Vector2::new(0.0, 1.0),
+                value: 1.02,
+                sigma: 0.02,
+            }),
+            Some(Observation::Along {
+                u: Vector2::new(1.0, 0.0),
+                value: 0.0,
+                sigma: 0.01,
+            }),
+        ];
+        let r = rig.solve(&obs, None);
+        assert!((r.flow.y_rad_s - 1.004).abs() < 1e-12, "{r:?}");
+        assert!((r.cov[(1, 1)] - 1.0 / (1.0 / 1e-4 + 1.0 / 4e-4)).abs() < 1e-12);
+        // A two-axis observation alone measures both axes.
+        let obs = [Some(Observation::Full {
+            value: Vector2::new(0.01, -0.02),
+            cov: Matrix2::new(1e-6, 0.0, 0.0, 4e-6),
+        })];
+        let r = rig.solve(&obs, None);
+        assert_eq!(r.axes, 2);
+        assert!((r.flow.x_rad_s - 0.01).abs() < 1e-12 && (r.flow.y_rad_s + 0.02).abs() < 1e-12);
+    }
+}

@@ -1,0 +1,465 @@
+//! The comparison of one decoded stream with the truth ([`StreamStats`]), the limits it breaks
+//! ([`failures`]), and the bridge's rate against the wall clock in real time ([`wall_clock`]).
+//!
+//! Rates and gaps are computed from the messages' wire times ([`Obs::wire_t`]), never from when a
+//! reader got them; only the wall-clock rate uses arrivals, through their lower envelope.
+
+use super::decode::Obs;
+use super::tolerances::{MIN_REL_DPS, OUTLIER_REL, RATE_HZ, Spec, Tolerances, WALL_MIN_SPAN_S};
+use super::truth::TruthSeries;
+
+/// Longest lag searched, s.
+const MAX_LAG_S: f64 = 0.5;
+/// Lag search step, s.
+const LAG_STEP_S: f64 = 0.001;
+/// Length of each end of a stream whose earliest arrival fixes the wall-clock span, s.
+const WALL_END_S: f64 = 1.0;
+
+/// The comparison of one stream with the truth.
+#[derive(Debug, Clone, Default)]
+pub struct StreamStats {
+    /// Messages compared (in the run, excluded phases left out).
+    pub n: usize,
+    /// Share with quality > 0 (see the module doc for the denominator).
+    pub valid: f64,
+    /// Mean error against the unlagged truth, °/s.
+    pub raw_bias_dps: Option<f64>,
+    /// Mean error against the truth lagged by the latency, °/s.
+    pub bias_dps: Option<f64>,
+    /// Mean |truth| over the same messages, °/s.
+    pub mean_truth_dps: Option<f64>,
+    /// σ of the error, °/s.
+    pub sigma_dps: Option<f64>,
+    /// σ of the relative error.
+    pub cv: Option<f64>,
+    /// Share of errors > 30 %.
+    pub outliers: Option<f64>,
+    /// Share of valid messages with the truth's sign.
+    pub sign: Option<f64>,
+    /// Achieved rate, Hz (from the messages' `time_usec`).
+    pub rate_hz: f64,
+    /// Longest interval between messages, ms (from the messages' `time_usec`).
+    pub max_gap_ms: f64,
+    /// Longest run of invalid messages while |truth| ≥ 25 °/s, ms.
+    pub invalid_run_ms: f64,
+    /// Lag minimising the error, ms (None when the truth does not vary enough).
+    pub latency_ms: Option<f64>,
+    /// Largest |rate| on the unmeasured axis, rad/s.
+    pub max_abs_x: f64,
+}
+
+fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
+    if v.is_empty() {
+        return None;
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    Some((m, var.sqrt()))
+}
+
+/// Compares `obs` with `truth`; the rate and gap counts cover the messages within the run.
+pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f64) -> StreamStats {
+    let included = |o: &Obs| -> Option<f64> {
+        let (of, phase) = truth.at(o.t)?;
+        (!spec.excluded_phases.contains(&phase)).then_some(of)
+    };
+    let in_run: Vec<&Obs> = obs.iter().filter(|o| truth.at(o.t).is_some()).collect();
+    let mut s = StreamStats::default();
+    // Rate and gaps over the whole run, on the wire's clock.
+    if in_run.len() >= 2 {
+        let span = in_run[in_run.len() - 1].wire_t - in_run[0].wire_t;
+        s.rate_hz = (in_run.len() - 1) as f64 / span.max(1e-9);
+        s.max_gap_ms = in_run
+            .windows(2)
+            .map(|w| (w[1].wire_t - w[0].wire_t) * 1e3)
+            .fold(0.0, f64::max);
+    }
+    s.max_abs_x = obs.iter().map(|o| o.x.abs()).fold(0.0, f64::max);
+    let cmp: Vec<(&Obs, f64)> = in_run
+        .iter()
+        .filter_map(|o| included(o).map(|of| (*o, of)))
+        .collect();
+    s.n = cmp.len();
+    // Valid share.
+    let moving: Vec<&(&Obs, f64)> = cmp
+        .iter()
+        .filter(|(_, of)| of.abs() >= MIN_REL_DPS)
+        .collect();
+    let denom: Vec<&(&Obs, f64)> = if moving.is_empty() {
+        cmp.iter().collect()
+    } else {
+        moving
+    };
+    if !denom.is_empty() {
+        s.valid = denom.iter().filter(|(o, _)| o.quality > 0).count() as f64 / denom.len() as f64;
+    }
+    // Longest invalid run while the truth moves.
+    let (mut run_start, mut longest) = (None::<f64>, 0.0f64);
+    for (o, of) in &cmp {
+        if o.quality == 0 && of.abs() >= MIN_REL_DPS {
+            let st = *run_start.get_or_insert(o.t);
+            longest = longest.max(o.t - st + 1.0 / RATE_HZ);
+        } else {
+            run_start = None;
+        }
+    }
+    s.invalid_run_ms = longest * 1e3;
+    let valid: Vec<&Obs> = cmp
+        .iter()
+        .filter(|(o, _)| o.quality > 0)
+        .map(|(o, _)| *o)
+        .collect();
+    if valid.is_empty() {
+        return s;
+    }
+    // Latency: the lag that minimises the mean absolute error (errors clipped at 200 °/s so a few
+    // wild values cannot pull it).
+    let truth_lagged = |o: &Obs, lag: f64| -> Option<f64> {
+        let (of, phase) = truth.at(o.t - lag)?;
+        (!spec.excluded_phases.contains(&phase)).then_some(of)
+    };
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for o in &valid {
+        if let Some(of) = truth_lagged(o, 0.0) {
+            lo = lo.min(of);
+            hi = hi.max(of);
+        }
+    }
+    let mut lag = 0.0;
+    if hi - lo >= 20.0 {
+        let mut best = (f64::INFINITY, 0.0);
+        let steps = (MAX_LAG_S / LAG_STEP_S).round() as usize;
+        for k in 0..=steps {
+            let l = k as f64 * LAG_STEP_S;
+            let (mut sum, mut n) = (0.0, 0usize);
+            for o in &valid {
+                if let Some(of) = truth_lagged(o, l) {
+                    sum += (o.of - of).abs().min(200.0);
+                    n += 1;
+                }
+            }
+            if n > valid.len() / 2 {
+                let mae = sum / n as f64;
+                if mae < best.0 {
+                    best = (mae, l);
+                }
+            }
+        }
+        if best.0.is_finite() {
+            lag = best.1;
+            s.latency_ms = Some(lag * 1e3);
+        }
+    }
+    // Errors against the truth lagged by `lag`, settling windows left out.
+    let raw: Vec<f64> = valid
+        .iter()
+        .filter_map(|o| truth_lagged(o, 0.0).map(|of| o.of - of))
+        .collect();
+    s.raw_bias_dps = mean_sd(&raw).map(|m| m.0);
+    let pairs: Vec<(f64, f64)> = valid
+        .iter()
+        .filter(|o| !truth.settling(o.t - lag))
+        .filter_map(|o| truth_lagged(o, lag).map(|of| (o.of, of)))
+        .collect();
+    let err: Vec<f64> = pairs.iter().map(|(e, t)| e - t).collect();
+    if let Some((m, sd)) = mean_sd(&err) {
+        s.bias_dps = Some(m);
+        s.sigma_dps = Some(sd);
+        s.mean_truth_dps = Some(pairs.iter().map(|p| p.1.abs()).sum::<f64>() / pairs.len() as f64);
+    }
+    let rel: Vec<f64> = pairs
+        .iter()
+        .filter(|(_, t)| t.abs() >= cv_min)
+        .map(|(e, t)| (e - t) / t.abs())
+        .collect();
+    s.cv = mean_sd(&rel).map(|m| m.1);
+    let moving: Vec<&(f64, f64)> = pairs
+        .iter()
+        .filter(|(_, t)| t.abs() >= MIN_REL_DPS)
+        .collect();
+    if !moving.is_empty() {
+        let n = moving.len() as f64;
+        s.outliers = Some(
+            moving
+                .iter()
+                .filter(|(e, t)| (e - t).abs() > OUTLIER_REL * t.abs())
+                .count() as f64
+                / n,
+        );
+        s.sign = Some(
+            moving
+                .iter()
+                .filter(|(e, t)| e.signum() == t.signum())
+                .count() as f64
+                / n,
+        );
+    }
+    s
+}
+
+/// The limits `s` breaks, as text.
+pub(super) fn failures(s: &StreamStats, t: &Tolerances, what: &str) -> Vec<String> {
+    let mut f = Vec::new();
+    let pct = |x: f64| x * 100.0;
+    if s.n == 0 {
+        f.push(format!("{what}: no messages decoded"));
+        return f;
+    }
+    if let Some(m) = t.min_valid
+        && s.valid < m
+    {
+        f.push(format!(
+            "{what}: valid {:.1} % < {:.1} %",
+            pct(s.valid),
+            pct(m)
+        ));
+    }
+    if let Some(m) = t.max_valid
+        && s.valid > m
+    {
+        f.push(format!(
+            "{what}: valid {:.1} % > {:.1} % (invented flow)",
+            pct(s.valid),
+            pct(m)
+        ));
+    }
+    if let (Some(m), Some(b), Some(mt)) = (t.max_rel_bias, s.bias_dps, s.mean_truth_dps)
+        && mt > 0.0
+        && b.abs() / mt > m
+    {
+        f.push(format!(
+            "{what}: bias {b:+.1} °/s > {:.0} % of mean |truth| {mt:.0} °/s",
+            pct(m)
+        ));
+    }
+    let need = |f: &mut Vec<String>, name: &str, v: Option<f64>| {
+        if v.is_none() {
+            f.push(format!("{what}: no valid message to compute {name}"));
+        }
+    };
+    if let Some(m) = t.max_sigma_dps {
+        match s.sigma_dps {
+            Some(v) if v > m => f.push(format!("{what}: σ {v:.1} °/s > {m:.1} °/s")),
+            v => need(&mut f, "σ", v),
+        }
+    }
+    if let Some(m) = t.max_cv {
+        match s.cv {
+            Some(v) if v > m => f.push(format!("{what}: CV {v:.3} > {m:.3}")),
+            v => need(&mut f, "CV", v),
+        }
+    }
+    if let Some(m) = t.max_outliers {
+        match s.outliers {
+            Some(v) if v > m => f.push(format!(
+                "{what}: outliers {:.1} % > {:.1} %",
+                pct(v),
+                pct(m)
+            )),
+            v => need(&mut f, "outliers", v),
+        }
+    }
+    if let Some(m) = t.min_sign {
+        match s.sign {
+            Some(v) if v < m => f.push(format!("{what}: sign {:.1} % < {:.1} %", pct(v), pct(m))),
+            v => need(&mut f, "sign", v),
+        }
+    }
+    if (s.rate_hz / RATE_HZ - 1.0).abs() > t.max_rate_dev {
+        f.push(format!(
+            "{what}: rate {:.2} Hz not within {:.0} % of {RATE_HZ} Hz",
+            s.rate_hz,
+            pct(t.max_rate_dev)
+        ));
+    }
+    if s.max_gap_ms > t.max_gap_ms {
+        f.push(format!(
+            "{what}: gap {:.1} ms > {:.1} ms",
+            s.max_gap_ms, t.max_gap_ms
+        ));
+    }
+    if let (Some(m), Some(l)) = (t.max_latency_ms, s.latency_ms)
+        && l > m
+    {
+        f.push(format!("{what}: latency {l:.0} ms > {m:.0} ms"));
+    }
+    if s.max_abs_x > 1e-6 {
+        f.push(format!(
+            "{what}: flow on the unmeasured x axis ({:.3} rad/s) with no body rates",
+            s.max_abs_x
+        ));
+    }
+    f
+}
+
+/// The bridge's message rate against the wall clock (real time).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(super) struct WallClock {
+    /// Wall-clock time from the first message to the last, s.
+    pub span_s: f64,
+    /// Messages per wall-clock second, Hz.
+    pub rate_hz: f64,
+}
+
+/// The wall-clock rate of a stream of (`time_usec`, arrival) pairs, s, in stream order; `None`
+/// when it spans less than [`WALL_MIN_SPAN_S`] on the wire.
+///
+/// A message cannot arrive before it was due, so arrival − `time_usec` is the bridge's lateness
+/// plus the transport plus the reader's wake-up, all ≥ 0. The wall-clock span is the wire span
+/// corrected by that delay at its two ends, each taken as the smallest over [`WALL_END_S`] (about
+/// 100 messages): a reader descheduled now and then moves neither end, and each is within one
+/// scheduling granularity of the truth as long as one message of its second was read promptly.
+/// Hence the tolerance [`Tolerances::max_wall_rate_dev`].
+pub(super) fn wall_clock(stamped: &[(f64, f64)]) -> Option<WallClock> {
+    let (&(w0, _), &(w1, _)) = (stamped.first()?, stamped.last()?);
+    if w1 - w0 < WALL_MIN_SPAN_S {
+        return None;
+    }
+    let earliest = |lo: f64, hi: f64| {
+        stamped
+            .iter()
+            .filter(|(w, _)| (lo..=hi).contains(w))
+            .map(|(w, a)| a - w)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let (d0, d1) = (earliest(w0, w0 + WALL_END_S), earliest(w1 - WALL_END_S, w1));
+    let span_s = (w1 - w0) + (d1 - d0);
+    Some(WallClock {
+        span_s,
+        rate_hz: (stamped.len() - 1) as f64 / span_s.max(1e-9),
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::tolerances::{TolContext, spec, tolerances};
+    use super::super::truth::tests::series;
+    use super::super::{Mode, ScenarioResult};
+    use super::*;
+
+    #[test]
+    fn a_broken_limit_fails_unless_informational() {
+        let ctx = TolContext {
+            method: "xcorr",
+            fe_hz: 500.0,
+            duration_s: 11.0,
+            mode: Mode::Max,
+            light_steps: 0,
+            pixel_tau_s: 0.5,
+        };
+        let mut t = tolerances("reverse", &ctx);
+        let good = StreamStats {
+            n: 1000,
+            valid: 0.99,
+            bias_dps: Some(0.5),
+            mean_truth_dps: Some(120.0),
+            sigma_dps: Some(5.0),
+            cv: Some(0.05),
+            outliers: Some(0.0),
+            sign: Some(1.0),
+            rate_hz: 100.0,
+            max_gap_ms: 10.0,
+            latency_ms: Some(120.0),
+            ..StreamStats::default()
+        };
+        assert!(failures(&good, &t, "x").is_empty());
+        let bad = StreamStats {
+            cv: Some(0.2),
+            max_gap_ms: 30.0,
+            ..good.clone()
+        };
+        let f = failures(&bad, &t, "x");
+        assert_eq!(f.len(), 2, "{f:?}");
+        let mut r = ScenarioResult {
+            name: "reverse",
+            method: "xcorr".into(),
+            fe_hz: 500.0,
+            flow: bad.clone(),
+            rad: bad,
+            tol: t.clone(),
+            failures: f,
+            notes: vec![],
+            series: vec![],
+        };
+        assert!(!r.ok() && r.verdict() == "FAIL");
+        t.informational = true;
+        r.tol = t;
+        assert!(r.ok() && r.verdict() == "INFO");
+    }
+
+    fn obs(t: f64, of: f64) -> Obs {
+        Obs {
+            t,
+            wire_t: t,
+            of,
+            quality: 100,
+            x: 0.0,
+        }
+    }
+
+    #[test]
+    fn a_delayed_copy_of_the_truth_gives_its_lag_and_no_error() {
+        let tr = series(6000, |t| 100.0 + 50.0 * (t * 2.0).sin());
+        let obs: Vec<Obs> = (0..600)
+            .map(|k| {
+                let t = k as f64 * 0.01;
+                obs(t, 100.0 + 50.0 * ((t - 0.08) * 2.0).sin())
+            })
+            .collect();
+        let sp = spec("reverse");
+        let s = evaluate(&obs, &tr, &sp, 25.0);
+        assert!((s.latency_ms.unwrap_or(0.0) - 80.0).abs() < 0.5, "{s:?}");
+        assert!(s.sigma_dps.unwrap_or(1.0) < 0.5, "{s:?}");
+        assert!((s.rate_hz - 100.0).abs() < 1e-6 && s.valid == 1.0);
+        assert_eq!(s.sign, Some(1.0));
+    }
+
+    #[test]
+    fn rate_and_gaps_come_from_the_wire_not_the_placement() {
+        // Placed with a reader's jitter (one message 109 ms late), steady 10 ms on the wire.
+        let tr = series(6000, |_| 100.0);
+        let o: Vec<Obs> = (0..500)
+            .map(|k| {
+                let w = 0.5 + k as f64 * 0.01;
+                let late = if k == 200 { 0.109 } else { 0.001 };
+                Obs {
+                    t: w + late,
+                    ..obs(w, 100.0)
+                }
+            })
+            .collect();
+        let s = evaluate(&o, &tr, &spec("reverse"), 25.0);
+        assert!((s.max_gap_ms - 10.0).abs() < 1e-6, "{s:?}");
+        assert!((s.rate_hz - 100.0).abs() < 1e-6, "{s:?}");
+    }
+
+    #[test]
+    fn the_wall_clock_rate_ignores_late_reads_and_needs_ten_seconds() {
+        // 12 s at 100 Hz, arrivals 0.3 ms after due, every 7th read 40 ms late, and the first and
+        // last ones very late: the envelope still gives the wall-clock span.
+        let n = 1201;
+        let s: Vec<(f64, f64)> = (0..n)
+            .map(|k| {
+                let w = 2.0 + k as f64 * 0.01;
+                let late = if k == 0 || k == n - 1 {
+                    0.2
+                } else if k % 7 == 0 {
+                    0.04
+                } else {
+                    0.0003
+                };
+                (w, w - 1.5 + late)
+            })
+            .collect();
+        let c = wall_clock(&s).unwrap();
+        assert!((c.span_s - 12.0).abs() < 1e-9, "{c:?}");
+        assert!((c.rate_hz - 100.0).abs() < 1e-6, "{c:?}");
+        // A bridge whose clock runs 2 % slow against the wall.
+        let slow: Vec<(f64, f64)> = s.iter().map(|&(w, _)| (w, w * 1.02)).collect();
+        // (the envelope of the last second sits at its start: off by 1 s × 2 % of drift)
+        let c = wall_clock(&slow).unwrap();
+        assert!((c.rate_hz / 100.0 - 1.0 / 1.02).abs() < 3e-3, "{c:?}");
+        assert!(wall_clock(&s[..900]).is_none(), "9 s is not enough");
+    }
+}

@@ -1,0 +1,388 @@
+//! The limits each scenario is held to, each with its source, and the per-scenario settings of the
+//! comparison.
+//!
+//! The estimator and fusion constants the limits are built from (Tw, Δφ, the grid's slowest OF,
+//! the low-pass corner, the lock length, the fusion window and age) are read from
+//! [`EstimatorConfig::default`] and [`FusionConfig::default`]: `check` runs the bridge with its
+//! defaults (it passes only `--method` and `--rate`), so these are the values the chain runs with.
+//! Nothing here may come from our own output: a scenario that misses is a finding.
+
+use totflow_core::{EstimatorConfig, FusionConfig};
+
+use super::Mode;
+
+/// Message rate asked of the bridge, Hz (passed as `--rate`; also its default).
+pub(super) const RATE_HZ: f64 = 100.0;
+/// Lowest |truth| for relative errors and the valid share, °/s (the paper's lowest OF, §4).
+pub(super) const MIN_REL_DPS: f64 = 25.0;
+/// An error above this share of |truth| is an outlier (issue 5).
+pub(super) const OUTLIER_REL: f64 = 0.3;
+/// A change of the truth larger than this between two samples is a step, °/s.
+pub(super) const JUMP_DPS: f64 = 10.0;
+/// Shortest stream over which the wall-clock rate is measured, s: over a shorter one the
+/// uncertainty of its two ends ([`SCHED_GRANULARITY_S`] each) is too large a share.
+pub(super) const WALL_MIN_SPAN_S: f64 = 10.0;
+/// How late a runnable reader may get the CPU on a busy 2-core machine, s: a 4 ms timer tick (HZ
+/// = 250) or a few scheduler slices (EEVDF: 0.75 ms × (1 + log₂ 2) per competing task), rounded up
+/// to 10 ms for a handful of runnable tasks per core. The wall-clock rate's tolerance is derived from
+/// it (one at each end of the measured span).
+pub(super) const SCHED_GRANULARITY_S: f64 = 0.010;
+
+/// The estimator and fusion settings the bridge runs with (the core's defaults; see the module doc).
+#[derive(Debug, Clone, Copy)]
+pub(super) struct Chain {
+    /// The estimator's.
+    pub est: EstimatorConfig,
+    /// The fusion's.
+    pub fusion: FusionConfig,
+}
+
+impl Chain {
+    /// What `totflow` runs when given only `--method` and `--rate`.
+    pub fn bridge_defaults() -> Self {
+        Chain {
+            est: EstimatorConfig::default(),
+            fusion: FusionConfig::default(),
+        }
+    }
+
+    /// Time of travel Δt = Δφ / OF, s.
+    pub fn travel_s(&self, of_dps: f64) -> f64 {
+        self.est.delta_phi_deg / of_dps.abs().max(1e-9)
+    }
+
+    /// Cross-correlation window Tw, s (paper §3.2).
+    pub fn tw_s(&self) -> f64 {
+        self.est.xcorr.window_s
+    }
+
+    /// Group delay of the second-order Butterworth low-pass at low frequency, √2 / (2π·f_c), s
+    /// (paper §3.1 band-pass; 7.5 ms at 30 Hz).
+    pub fn lowpass_delay_s(&self) -> f64 {
+        std::f64::consts::SQRT_2 / (2.0 * std::f64::consts::PI * self.est.lowpass_hz)
+    }
+
+    /// Time from the first sample to the first possible output, s: the cross-correlation needs a
+    /// full history of Tw plus the longest delay of its grid (Δφ / its slowest OF: 4.3° / 10 °/s =
+    /// 0.43 s) before it evaluates, after the sample clock has locked on its first intervals (README,
+    /// pipeline 1 and 5).
+    pub fn startup_s(&self, fe_hz: f64) -> f64 {
+        self.tw_s()
+            + self.est.delta_phi_deg / self.est.xcorr.of_min_dps
+            + f64::from(self.est.lock_intervals) / fe_hz
+    }
+
+    /// The window around a step of the truth from `from_dps` to `to_dps` left out of the error
+    /// statistics, s: Tw + 2 Δt + the fusion window, the time the cross-correlation window or a
+    /// thresholding pair needs to see only the new speed (paper §3), Δt at the slower side floored
+    /// at the paper's lowest OF.
+    pub fn settling_s(&self, from_dps: f64, to_dps: f64) -> f64 {
+        let slow = from_dps.abs().min(to_dps.abs()).max(MIN_REL_DPS);
+        self.tw_s() + 2.0 * self.travel_s(slow) + self.fusion.window_s
+    }
+}
+
+/// Limits a scenario must hold. `None`: not checked (the reason is in [`tolerances`]).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Tolerances {
+    /// Printed, never failing.
+    pub informational: bool,
+    /// Why it is informational.
+    pub note: &'static str,
+    /// Least share of valid (quality > 0) messages.
+    pub min_valid: Option<f64>,
+    /// Largest share of valid messages (for `still`: a valid message there is invented flow).
+    pub max_valid: Option<f64>,
+    /// Largest |bias| / mean |truth|.
+    pub max_rel_bias: Option<f64>,
+    /// Largest σ of the error, °/s.
+    pub max_sigma_dps: Option<f64>,
+    /// Largest CV (σ of error / |truth|).
+    pub max_cv: Option<f64>,
+    /// Least |truth| for the CV, °/s.
+    pub cv_min_dps: f64,
+    /// Largest share of outliers (> 30 % error).
+    pub max_outliers: Option<f64>,
+    /// Least share of valid messages with the truth's sign.
+    pub min_sign: Option<f64>,
+    /// Largest relative deviation of the achieved rate from the 100 Hz asked.
+    pub max_rate_dev: f64,
+    /// Largest interval between two messages, ms.
+    pub max_gap_ms: f64,
+    /// Largest latency, ms (checked when it could be measured).
+    pub max_latency_ms: Option<f64>,
+}
+
+impl Tolerances {
+    /// Largest relative deviation from the asked rate of the rate measured against the wall clock
+    /// over `span_s` (real time): the rate contract plus the uncertainty of the span's two ends,
+    /// one scheduling granularity each ([`SCHED_GRANULARITY_S`]).
+    pub fn max_wall_rate_dev(&self, span_s: f64) -> f64 {
+        self.max_rate_dev + 2.0 * SCHED_GRANULARITY_S / span_s.max(1e-9)
+    }
+}
+
+/// What a scenario's tolerances may depend on.
+#[derive(Debug, Clone, Copy)]
+pub struct TolContext<'a> {
+    /// Method.
+    pub method: &'a str,
+    /// Sampling rate, Hz.
+    pub fe_hz: f64,
+    /// Simulated duration, s.
+    pub duration_s: f64,
+    /// Fast or real time.
+    pub mode: Mode,
+    /// Irradiance steps (> ×3 between two samples) within the run.
+    pub light_steps: usize,
+    /// Adaptation time constant τ of the simulated pixels, s (paper §2: 0.5 s).
+    pub pixel_tau_s: f64,
+}
+
+/// Physical upper bound on the latency for a scenario whose slowest relevant OF is `of_ref`:
+/// - cross-correlation: a measurement covers the last Tw + Δt (paper §3.2); after a step it needs
+///   that whole window of the new motion to pass ρ ≥ 0.99, so the bound is the full window (a ramp
+///   lags by only half of it);
+/// - thresholding: a pair is confirmed once its own gap Δt has elapsed after the second crossing
+///   (README, pipeline 4): 2 Δt after the first;
+/// - plus the low-pass group delay (7.5 ms), half the fusion window (20 ms), one message period
+///   (OPTICAL_FLOW_RAD integrates the estimate held over the previous period), and in real time
+///   20 ms of transport (PX4's default `EKF2_OF_DELAY`, what an autopilot assumes unconfigured).
+fn latency_bound_ms(chain: &Chain, ctx: &TolContext, of_ref: f64) -> f64 {
+    let dt = chain.travel_s(of_ref);
+    let xcorr = chain.tw_s() + dt;
+    let thr = 2.0 * dt;
+    let est = match ctx.method {
+        "threshold" => thr,
+        "hybrid" => xcorr.max(thr),
+        _ => xcorr,
+    };
+    let transport = if ctx.mode == Mode::Realtime {
+        0.02
+    } else {
+        0.0
+    };
+    (est + chain.lowpass_delay_s() + chain.fusion.window_s / 2.0 + 1.0 / RATE_HZ + transport) * 1e3
+}
+
+/// Table 1 precision σ of the flight, °/s, by method and the nearest tabulated Fe. For xcorr at
+/// 1 kHz the paper has no number (CPU overload), so the 500 Hz value is used; hybrid runs its
+/// cross-correlation at ≥ 250 Hz (`hybrid_min_rate_hz`, README, Methods), so it gets the xcorr value
+/// at that rate.
+fn table1_sigma(chain: &Chain, method: &str, fe_hz: f64) -> f64 {
+    let col = [1000.0, 500.0, 250.0, 100.0]
+        .iter()
+        .enumerate()
+        .min_by(|a, b| (a.1 - fe_hz).abs().total_cmp(&(b.1 - fe_hz).abs()))
+        .map_or(0, |(i, _)| i);
+    match method {
+        "threshold" => [43.0, 44.0, 49.0, 47.0][col],
+        "hybrid" => table1_sigma(chain, "xcorr", chain.est.xcorr.hybrid_min_rate_hz),
+        _ => [16.0, 16.0, 17.0, 20.0][col],
+    }
+}
+
+/// The tolerance table: one entry per scenario, each limit with its source. None of these numbers
+/// comes from our own output.
+///
+/// Common to all (unless the entry says otherwise):
+/// - rate within 1 % of the 100 Hz asked: the contract says the rate is the rate asked for, steady
+///   (`spec/cli.md`); in max mode nothing can even be late. The rate and the gaps are taken from
+///   the messages' own `time_usec` (what is on the wire), in both modes; in real time the rate
+///   against the wall clock is checked too, over ≥ 10 s ([`Tolerances::max_wall_rate_dev`]);
+/// - gaps: fast mode ≤ 10.5 ms (one period: in max mode the schedule follows sample time and missed
+///   slots cannot happen); real time ≤ 100 ms, a fifth of the 500 ms after which ArduPilot zeroes
+///   the flow and marks the sensor unhealthy (`spec/mavlink.md`);
+/// - relative bias ≤ 5 %: §4.2 / Fig. 6 say μ is "very close to the ground truth" for both methods;
+///   we read that as well inside the 10 % precision mark, i.e. half of it;
+/// - a wrong sign at |truth| ≥ 25 °/s is an error > 100 %, so it is an outlier: the sign share must
+///   be at least 1 − the outlier budget unless an entry derives its own.
+/// - cross-correlation on the bench: CV < 0.1 (Fig. 6b, §4.2, §6) except at 25 °/s; with CV 0.1 a
+///   30 % error is 3σ (0.3 % of a Gaussian); the outlier budget is 5 % to leave room for the
+///   non-Gaussian tail at the lowest speeds where the paper's CV rises (Fig. 6b, 25 °/s).
+pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
+    let chain = Chain::bridge_defaults();
+    let dur = ctx.duration_s.max(1e-3);
+    let threshold = ctx.method == "threshold";
+    let mut t = Tolerances {
+        cv_min_dps: MIN_REL_DPS,
+        max_rate_dev: 0.01,
+        max_gap_ms: if ctx.mode == Mode::Max { 10.5 } else { 100.0 },
+        max_rel_bias: Some(0.05),
+        ..Tolerances::default()
+    };
+    // Bench defaults by method (see above); thresholding: the paper gives only CV > 0.1 (Fig. 6a)
+    // and σ = 43 °/s in flight (Table 1) — so on the bench we hold it to the flight σ, which the
+    // bench (no vibration, steady light) should not exceed, and no CV or outlier limit (with σ 43
+    // at 72–150 °/s a 30 % error is within 1σ: the paper's own numbers predict many "outliers").
+    let bench = |t: &mut Tolerances, outliers: f64| {
+        if threshold {
+            t.max_sigma_dps = Some(table1_sigma(&chain, "threshold", ctx.fe_hz));
+        } else {
+            t.max_cv = Some(0.1);
+            t.max_outliers = Some(outliers);
+            t.min_sign = Some(1.0 - outliers);
+        }
+    };
+    match name {
+        "paper-sine" => {
+            // Fig. 5: 25…175 °/s at five irradiances. Informational: the run includes the
+            // 6e-7 W·cm⁻² level where the paper says both methods are strongly deteriorated
+            // (§4.2) and the sensor no longer delivers visual signals (§6, limit ≈ 1e-6). The
+            // limits below are those the four brighter levels should hold; they are printed as
+            // what the paper leads one to expect, not enforced.
+            t.informational = true;
+            t.note = "includes 6e-7 W/cm², where the paper says the sensor stops working";
+            bench(&mut t, 0.05);
+            // One level of five (the darkest) may give nothing.
+            t.min_valid = Some(0.8);
+            t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 25.0));
+        }
+        "paper-steps" => {
+            // Fig. 6: CV < 0.1 (xcorr) at every step but 25 °/s, where both methods "strongly lack
+            // precision" (§6) and ρ ≥ 0.99 may not be reached (§4.2): the 25 °/s step (the first
+            // 2 s, which also hold the start-up) may be invalid or all outliers.
+            let lost = 2.0_f64.max(chain.startup_s(ctx.fe_hz)) / dur;
+            bench(&mut t, 0.05 + 2.0 / dur);
+            t.cv_min_dps = 50.0;
+            t.min_valid = Some((1.0 - lost).max(0.0));
+            t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 25.0));
+        }
+        "paper-flight" => {
+            // §5.2 / Table 1: σ = 16 °/s (xcorr, 500 Hz; 17 at 250, 20 at 100) and 43 °/s
+            // (thresholding, 1 kHz; 44, 49, 47), per LMS measurement over the forward phases; our
+            // fused output should be no worse than one LMS.
+            let sigma = table1_sigma(&chain, ctx.method, ctx.fe_hz);
+            t.max_sigma_dps = Some(sigma);
+            // Outliers: with Gaussian errors of that σ at the arc's 72 °/s (0.5 m/s at 0.4 m), a
+            // 30 % (21.6 °/s) error is exceeded with probability 2·(1 − Φ(21.6/σ)): 18 % for
+            // σ = 16. For thresholding (σ 43: 62 %) the check says nothing: not checked.
+            if !threshold {
+                t.max_outliers = Some(2.0 * (1.0 - phi(21.6 / sigma)));
+            }
+            // A wrong sign at the 25 °/s floor needs an error beyond 25 °/s, one-sided:
+            // 1 − Φ(25/σ) (6 % for σ 16, 28 % for σ 43); far less at the arc's 72 °/s.
+            t.min_sign = Some(phi(25.0 / sigma));
+            // Thresholding gave "a virtually uninterrupted stream" (§5.2): 95 %; xcorr
+            // "occasionally gave rise to measurement gaps" (§5.2): we allow 10 %.
+            t.min_valid = Some(if threshold { 0.95 } else { 0.9 });
+            // The slowest forward OF is the arc's 72 °/s (§5.2: 72…215 °/s).
+            t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 72.0));
+        }
+        "light-step" => {
+            // Constant 100 °/s under ±2…3-decade light steps: the pixels adapt with τ (0.5 s, §2):
+            // each step may cost up to τ of valid output, and one cross-correlation window Tw
+            // of disturbed signal may give outliers.
+            let steps = ctx.light_steps as f64;
+            t.min_valid =
+                Some((1.0 - (chain.startup_s(ctx.fe_hz) + steps * ctx.pixel_tau_s) / dur).max(0.0));
+            bench(&mut t, 0.003 + steps * chain.tw_s() / dur);
+            // Constant truth: no latency to measure.
+        }
+        "reverse" => {
+            // ±150 °/s with a ramp through zero and an instant flip: a bench scenario at the
+            // paper-steps irradiance (7e-4 W·cm⁻²), so Fig. 6b's CV < 0.1 applies. Valid: the
+            // start-up and the passage of the ramp through 25 ≤ |OF| < 50 °/s (0.33 s at
+            // 150 °/s², the speeds where the paper's CV rises) may be invalid.
+            let lost = (chain.startup_s(ctx.fe_hz) + 50.0 / 150.0) / dur;
+            t.min_valid = Some((1.0 - lost).max(0.0));
+            bench(&mut t, 0.05);
+            t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 150.0));
+        }
+        "accel" => {
+            // Ramps at 300…1000 °/s², above the 260 °/s² beyond which the paper saw brief
+            // cross-correlation gaps at Fe = 250 Hz (§6, Fig. 10b1): if every one of the 3.1 s of
+            // such ramps were a gap, 71 % would still be valid (less the start-up).
+            let fast_ramps = 3.1_f64.min(dur);
+            t.min_valid = Some((1.0 - (fast_ramps + chain.startup_s(ctx.fe_hz)) / dur).max(0.0));
+            bench(&mut t, 0.05);
+            t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 100.0));
+        }
+        "still" => {
+            // No motion, flickering light: physics gives no time of travel at all. We allow at most
+            // one spurious measurement's worth of valid messages: the fusion holds an estimate
+            // `max_age_s` (0.25 s, README, fusion ageing) — that much of the run.
+            t.max_valid = Some(chain.fusion.max_age_s / dur);
+            t.max_rel_bias = None;
+        }
+        _ => {
+            t.informational = true;
+            t.note = "no tolerances declared for this scenario";
+        }
+    }
+    t
+}
+
+/// Standard normal CDF (Abramowitz–Stegun 7.1.26 erf, |error| < 1.5e-7).
+pub(super) fn phi(z: f64) -> f64 {
+    let x = z.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x);
+    let y = 1.0
+        - (((((1.061_405_429 * t - 1.453_152_027) * t) + 1.421_413_741) * t - 0.284_496_736) * t
+            + 0.254_829_592)
+            * t
+            * (-x * x).exp();
+    let erf = if z >= 0.0 { y } else { -y };
+    0.5 * (1.0 + erf)
+}
+
+/// Per-scenario settings of the comparison (not tolerances).
+pub(super) struct Spec {
+    /// Phases left out (the paper's gray zones).
+    pub excluded_phases: &'static [&'static str],
+    /// Also send and check UDP in real time.
+    pub udp: bool,
+}
+
+pub(super) fn spec(name: &str) -> Spec {
+    match name {
+        // §5.2, Fig. 9: statistics over the forward movement, the pure-yaw hovers excluded.
+        "paper-flight" => Spec {
+            excluded_phases: &["hover-yaw"],
+            udp: false,
+        },
+        "reverse" => Spec {
+            excluded_phases: &[],
+            udp: true,
+        },
+        _ => Spec {
+            excluded_phases: &[],
+            udp: false,
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn phi_matches_known_values() {
+        assert!((phi(0.0) - 0.5).abs() < 1e-7);
+        assert!((phi(1.96) - 0.975).abs() < 1e-4);
+        assert!((phi(-1.0) - 0.158_655).abs() < 1e-5);
+    }
+
+    #[test]
+    fn the_chain_constants_are_the_papers() {
+        // The limits are derived from these; a change of a core default must be a conscious one.
+        let c = Chain::bridge_defaults();
+        assert_eq!(c.tw_s(), 0.14);
+        assert_eq!(c.est.delta_phi_deg, 4.3);
+        assert!((c.lowpass_delay_s() - 0.0075).abs() < 1e-4);
+        assert!((c.startup_s(1000.0) - (0.14 + 0.43 + 0.016)).abs() < 1e-12);
+        assert_eq!(table1_sigma(&c, "hybrid", 1000.0), 17.0);
+        assert_eq!(table1_sigma(&c, "xcorr", 1000.0), 16.0);
+        assert_eq!(table1_sigma(&c, "threshold", 240.0), 49.0);
+    }
+
+    #[test]
+    fn the_wall_clock_tolerance_shrinks_with_the_span() {
+        let t = Tolerances {
+            max_rate_dev: 0.01,
+            ..Tolerances::default()
+        };
+        assert!((t.max_wall_rate_dev(10.0) - 0.012).abs() < 1e-12);
+        assert!(t.max_wall_rate_dev(100.0) < t.max_wall_rate_dev(10.0));
+    }
+}

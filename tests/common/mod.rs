@@ -1,0 +1,161 @@
+//! Peers the end-to-end tests need, found or set up by the tests themselves, so that the README's
+//! test command passes on a fresh machine with nothing installed by hand.
+//!
+//! - [`python`]: a Python with pymavlink — `$TOTFLOW_PYTHON` if set, else `.venv/bin/python`,
+//!   created on first use with `python3 -m venv .venv` and `pip install -r
+//!   tests/py/requirements.txt` (said on stderr). Safe when several test processes start at once:
+//!   one creates the venv under a lock file, the others wait for it.
+//!
+//! Only when that is impossible (no `python3`, no package registry) does a test fail, with a
+//! message naming the command that fixes it.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::fs::OpenOptions;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+/// The project's root (the root package's manifest directory).
+pub fn root() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+}
+
+fn has_pymavlink(py: &Path) -> bool {
+    py.exists()
+        && Command::new(py)
+            .args(["-c", "import pymavlink.dialects.v20.common"])
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+}
+
+fn pid_alive(pid: &str) -> bool {
+    Path::new("/proc").join(pid.trim()).exists()
+}
+
+/// Holds `.venv.lock` while it lives; a lock left by a dead process is taken over.
+struct Lock(PathBuf);
+
+impl Lock {
+    fn take(path: PathBuf) -> Result<Lock, String> {
+        let t0 = Instant::now();
+        loop {
+            match OpenOptions::new().write(true).create_new(true).open(&path) {
+                Ok(mut f) => {
+                    let _ = write!(f, "{}", std::process::id());
+                    return Ok(Lock(path));
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let holder = std::fs::read_to_string(&path).unwrap_or_default();
+                    if !holder.trim().is_empty() && !pid_alive(&holder) {
+                        let _ = std::fs::remove_file(&path);
+                        continue;
+                    }
+                    if t0.elapsed() > Duration::from_secs(600) {
+                        return Err(format!(
+                            "{} held for 10 min by pid {holder}: remove it if that process is gone",
+                            path.display()
+                        ));
+                    }
+                    std::thread::sleep(Duration::from_millis(200));
+                }
+                Err(e) => return Err(format!("cannot create {}: {e}", path.display())),
+            }
+        }
+    }
+}
+
+impl Drop for Lock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
+fn run(cmd: &mut Command, what: &str) -> Result<(), String> {
+    let out = cmd
+        .output()
+        .map_err(|e| format!("{what}: cannot start: {e}"))?;
+    if out.status.success() {
+        Ok(())
+    } else {
+        Err(format!(
+            "{what} failed ({}):\n{}{}",
+            out.status,
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ))
+    }
+}
+
+fn setup_python() -> Result<PathBuf, String> {
+    if let Ok(p) = std::env::var("TOTFLOW_PYTHON") {
+        let p = PathBuf::from(p);
+        return if has_pymavlink(&p) {
+            Ok(p)
+        } else {
+            Err(format!(
+                "$TOTFLOW_PYTHON = {} has no pymavlink: `{} -m pip install -r tests/py/requirements.txt`",
+                p.display(),
+                p.display()
+            ))
+        };
+    }
+    let root = root();
+    let venv = root.join(".venv");
+    let py = venv.join("bin/python");
+    if has_pymavlink(&py) {
+        return Ok(py);
+    }
+    let _lock = Lock::take(root.join(".venv.lock"))?;
+    if has_pymavlink(&py) {
+        return Ok(py); // another test process made it while we waited
+    }
+    let fix = "python3 -m venv .venv && .venv/bin/pip install -r tests/py/requirements.txt";
+    eprintln!(
+        "totflow tests: no pymavlink found; creating {} with tests/py/requirements.txt (once)",
+        venv.display()
+    );
+    if !py.exists() {
+        run(
+            Command::new("python3").arg("-m").arg("venv").arg(&venv),
+            "python3 -m venv .venv",
+        )
+        .map_err(|e| format!("{e}\nfix: install python3 (with venv), then `{fix}`"))?;
+    }
+    run(
+        Command::new(&py)
+            .args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "--disable-pip-version-check",
+                "-r",
+            ])
+            .arg(root.join("tests/py/requirements.txt")),
+        "pip install -r tests/py/requirements.txt",
+    )
+    .map_err(|e| format!("{e}\nfix (needs access to PyPI): `{fix}`"))?;
+    if has_pymavlink(&py) {
+        eprintln!("totflow tests: {} ready", venv.display());
+        Ok(py)
+    } else {
+        Err(format!(
+            "pymavlink still not importable from {}; fix: `{fix}`",
+            py.display()
+        ))
+    }
+}
+
+/// A Python interpreter with pymavlink (see the module docs). Panics, naming the fix, only when
+/// none can be found or made.
+pub fn python() -> PathBuf {
+    static PY: OnceLock<Result<PathBuf, String>> = OnceLock::new();
+    match PY.get_or_init(setup_python) {
+        Ok(p) => p.clone(),
+        Err(e) => panic!("a Python with pymavlink is needed: {e}"),
+    }
+}
