@@ -10,6 +10,13 @@ udp_peer.py listen PORT SECONDS [COMMANDS_AT]
     each message's arrival time (s after the first frame, this host's
     monotonic clock), per type, in the same order as those field lists.
 
+udp_peer.py hostile PORT SECONDS
+    Binds 127.0.0.1:PORT and, as the autopilot (sysid 1, compid 1), answers the first frame with a
+    hostile or broken peer's inputs, over and over: ATTITUDE with NaN / +inf / 1e30 rates,
+    HIGHRES_IMU with NaN / -inf gyros, SCALED_IMU at +-32767 mrad/s, ATTITUDE with +-1e30 rates,
+    DISTANCE_SENSOR at 0 cm, 65535 cm and with min > max. Prints every OPTICAL_FLOW /
+    OPTICAL_FLOW_RAD field it received as JSON (non-finite values as strings).
+
 udp_peer.py decode FILE [tlog]
     Decodes a raw MAVLink file (or a .tlog with 8-byte timestamps) and prints
     per-type counts, header ids and a few fields as JSON.
@@ -115,8 +122,56 @@ def listen(port, seconds, commands_at):
     print(json.dumps(res))
 
 
+def hostile(port, seconds):
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", port))
+    s.settimeout(0.02)
+    p = mav2.MAVLink(None)
+    p.robust_parsing = True
+    ap = mav2.MAVLink(None, srcSystem=1, srcComponent=1)
+    nan, inf = float("nan"), float("inf")
+    t_ms = [0]
+
+    def bad_inputs():
+        t_ms[0] += 10
+        t = t_ms[0]
+        down = mav2.MAV_SENSOR_ROTATION_PITCH_270
+        return [
+            ap.attitude_encode(t, 0, 0, 0, nan, inf, 1e30),
+            ap.highres_imu_encode(t * 1000, 0, 0, 0, nan, -inf, nan, 0, 0, 0, 0, 0, 0, 0, 0),
+            ap.scaled_imu_encode(t, 0, 0, 0, 32767, -32767, 32767, 0, 0, 0),
+            ap.attitude_encode(t + 1, 0, 0, 0, 1e30, -1e30, 1e30),
+            ap.distance_sensor_encode(t, 10, 400, 0, 0, 0, down, 0),
+            ap.distance_sensor_encode(t, 10, 65535, 65535, 0, 0, down, 0),
+            ap.distance_sensor_encode(t, 400, 10, 150, 0, 0, down, 0),
+        ]
+
+    fields = {"OPTICAL_FLOW": ["flow_rate_x", "flow_rate_y", "flow_comp_m_x", "flow_comp_m_y", "ground_distance", "flow_x", "flow_y", "quality"],
+              "OPTICAL_FLOW_RAD": ["integrated_x", "integrated_y", "distance", "integration_time_us", "quality"]}
+    got = {k: [] for k in fields}
+    peer = None
+    sent = 0
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            data, peer = s.recvfrom(4096)
+        except socket.timeout:
+            data = b""
+        for m in p.parse_buffer(data) or []:
+            t = m.get_type()
+            if t in fields:
+                got[t].append({f: (v if v == v and abs(v) != inf else repr(v)) for f in fields[t] for v in [getattr(m, f)]})
+        if peer is not None:
+            for msg in bad_inputs():
+                s.sendto(msg.pack(ap), peer)
+                sent += 1
+    print(json.dumps({"sent": sent, "errors": p.total_receive_errors, "messages": got}))
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "decode":
         decode(sys.argv[2], len(sys.argv) > 3 and sys.argv[3] == "tlog")
+    elif sys.argv[1] == "hostile":
+        hostile(int(sys.argv[2]), float(sys.argv[3]))
     else:
         listen(int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4]) if len(sys.argv) > 4 else None)
