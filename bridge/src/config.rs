@@ -18,9 +18,10 @@ pub const DEFAULT_OUT: &str = "udpout:127.0.0.1:14550";
 #[derive(Parser, Debug, Default, Clone)]
 #[command(name = "totflow")]
 pub struct Args {
-    /// Sample source: sim[:SCENARIO] | replay:PATH.csv | serial:PATH:BAUD | pty [default: sim:paper-flight]
-    #[arg(long, value_name = "SRC")]
-    pub source: Option<String>,
+    /// Sample source, one per retina (repeatable): sim[:SCENARIO] | replay:PATH.csv | serial:PATH:BAUD |
+    /// pty [default: sim:paper-flight]. Several `sim:` sources are retinas of one simulated vehicle
+    #[arg(long = "source", value_name = "SRC")]
+    pub source: Vec<String>,
     /// Output, repeatable; each gets the same stream: serial:PATH:BAUD, udpout:HOST:PORT, udpin:HOST:PORT,
     /// tcpout:HOST:PORT, tcpin:HOST:PORT, pty, file:PATH, tlog:PATH [default: udpout:127.0.0.1:14550]
     #[arg(long = "out", value_name = "CONN")]
@@ -41,9 +42,14 @@ pub struct Args {
     /// MAVLink component id, 1…255 [default: 158 = MAV_COMP_ID_PERIPHERAL]
     #[arg(long, value_name = "N")]
     pub compid: Option<u32>,
-    /// Yaw of the sensor's x axis from the vehicle's forward axis, degrees, sensor facing down [default: 0]
-    #[arg(long = "mount-yaw", value_name = "DEG", allow_hyphen_values = true)]
-    pub mount_yaw: Option<f64>,
+    /// Yaw of each retina's x axis from the vehicle's forward axis, degrees, facing down: one angle per
+    /// --source, comma-separated, in order (e.g. 0,90) [default: 0]
+    #[arg(
+        long = "mount-yaw",
+        value_name = "DEG[,DEG…]",
+        allow_hyphen_values = true
+    )]
+    pub mount_yaw: Option<String>,
     /// realtime | max | FACTOR (e.g. 4 = four times real time). In max, message times and rates follow
     /// sample time [default: realtime]
     #[arg(long, value_name = "SPEED")]
@@ -68,18 +74,35 @@ pub struct Args {
     pub config: Option<PathBuf>,
 }
 
+/// A TOML value given as one item or a list (`source = "sim"` or `source = ["a", "b"]`).
+#[derive(Deserialize, Debug, Clone)]
+#[serde(untagged)]
+enum OneOrMany<T> {
+    One(T),
+    Many(Vec<T>),
+}
+
+impl<T> OneOrMany<T> {
+    fn into_vec(self) -> Vec<T> {
+        match self {
+            OneOrMany::One(x) => vec![x],
+            OneOrMany::Many(v) => v,
+        }
+    }
+}
+
 /// The TOML file: the same keys as the flags.
 #[derive(Deserialize, Debug, Default)]
 #[serde(deny_unknown_fields)]
 pub struct FileConfig {
-    source: Option<String>,
+    source: Option<OneOrMany<String>>,
     out: Option<Vec<String>>,
     rate: Option<f64>,
     method: Option<String>,
     messages: Option<String>,
     sysid: Option<u32>,
     compid: Option<u32>,
-    mount_yaw: Option<f64>,
+    mount_yaw: Option<OneOrMany<f64>>,
     speed: Option<String>,
     duration: Option<f64>,
     measurements: Option<PathBuf>,
@@ -103,8 +126,8 @@ pub enum Speed {
 /// A validated configuration.
 #[derive(Clone, Debug)]
 pub struct RunConfig {
-    /// Where samples come from.
-    pub source: SourceSpec,
+    /// Where samples come from: one source per retina.
+    pub sources: Vec<SourceSpec>,
     /// Outputs.
     pub outputs: Vec<ConnSpec>,
     /// Estimator settings.
@@ -113,8 +136,9 @@ pub struct RunConfig {
     pub fusion: FusionConfig,
     /// MAVLink peripheral settings.
     pub peripheral: PeripheralConfig,
-    /// Yaw of the retina's x axis from the vehicle's forward axis, degrees, facing down.
-    pub mount_yaw_deg: f64,
+    /// Yaw of each retina's x axis from the vehicle's forward axis, degrees, facing down (one per
+    /// source, in order).
+    pub mount_yaws_deg: Vec<f64>,
     /// Pacing.
     pub speed: Speed,
     /// Sample-time limit, s.
@@ -203,14 +227,44 @@ impl RunConfig {
             }
             None => FileConfig::default(),
         };
-        let source = args
-            .source
-            .clone()
-            .or(file.source)
-            .unwrap_or_else(|| "sim".into());
-        let source: SourceSpec = source
-            .parse()
-            .map_err(|e: crate::source::SourceError| invalid(e.to_string()))?;
+        let sources: Vec<String> = if !args.source.is_empty() {
+            args.source.clone()
+        } else {
+            file.source.map(OneOrMany::into_vec).unwrap_or_default()
+        };
+        let sources = if sources.is_empty() {
+            vec!["sim".to_string()]
+        } else {
+            sources
+        };
+        let sources: Vec<SourceSpec> = sources
+            .iter()
+            .map(|s| {
+                s.parse()
+                    .map_err(|e: crate::source::SourceError| invalid(e.to_string()))
+            })
+            .collect::<Result<_, _>>()?;
+        if sources.len() > crate::MAX_RETINAS {
+            return Err(invalid(format!(
+                "--source given {} times: at most {} retinas",
+                sources.len(),
+                crate::MAX_RETINAS
+            )));
+        }
+        let sims: Vec<&str> = sources
+            .iter()
+            .filter_map(|s| match s {
+                SourceSpec::Sim { scenario } => Some(scenario.as_str()),
+                _ => None,
+            })
+            .collect();
+        if sims.windows(2).any(|w| w[0] != w[1]) {
+            return Err(invalid(format!(
+                "--source sim:… given with different scenarios ({}): the sim retinas are one vehicle, \
+                 so they share one scenario",
+                sims.join(", ")
+            )));
+        }
         let outs = if !args.out.is_empty() {
             args.out.clone()
         } else {
@@ -272,11 +326,39 @@ impl RunConfig {
                     .into(),
             ));
         }
-        let mount_yaw_deg = args.mount_yaw.or(file.mount_yaw).unwrap_or(0.0);
-        if !(mount_yaw_deg.is_finite() && (-360.0..=360.0).contains(&mount_yaw_deg)) {
+        let mount_yaws_deg: Vec<f64> = match (&args.mount_yaw, file.mount_yaw) {
+            (Some(list), _) => list
+                .split(',')
+                .map(|x| {
+                    x.trim().parse::<f64>().map_err(|_| {
+                        invalid(format!(
+                            "--mount-yaw '{list}': expected degrees, comma-separated (e.g. 0,90)"
+                        ))
+                    })
+                })
+                .collect::<Result<_, _>>()?,
+            (None, Some(v)) => v.into_vec(),
+            (None, None) if sources.len() == 1 => vec![0.0],
+            (None, None) => {
+                return Err(invalid(format!(
+                    "{} sources but no --mount-yaw: give one angle per source, e.g. --mount-yaw 0,90",
+                    sources.len()
+                )));
+            }
+        };
+        if mount_yaws_deg.len() != sources.len() {
             return Err(invalid(format!(
-                "--mount-yaw {mount_yaw_deg}: expected degrees in −360…360"
+                "--mount-yaw has {} angle(s) for {} source(s): give one angle per --source, in order",
+                mount_yaws_deg.len(),
+                sources.len()
             )));
+        }
+        for &y in &mount_yaws_deg {
+            if !(y.is_finite() && (-360.0..=360.0).contains(&y)) {
+                return Err(invalid(format!(
+                    "--mount-yaw {y}: expected degrees in −360…360"
+                )));
+            }
         }
         let speed = parse_speed(
             args.speed
@@ -300,7 +382,7 @@ impl RunConfig {
         };
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
         Ok(RunConfig {
-            source,
+            sources,
             outputs,
             estimator,
             fusion: FusionConfig {
@@ -313,7 +395,7 @@ impl RunConfig {
                 rate_hz: rate,
                 messages,
             },
-            mount_yaw_deg,
+            mount_yaws_deg,
             speed,
             duration_s,
             measurements: args.measurements.clone().or(file.measurements),
@@ -336,7 +418,9 @@ mod tests {
     #[test]
     fn defaults() {
         let c = parse(&[]).unwrap();
-        assert_eq!(c.source.to_string(), "sim:paper-flight");
+        assert_eq!(c.sources.len(), 1);
+        assert_eq!(c.sources[0].to_string(), "sim:paper-flight");
+        assert_eq!(c.mount_yaws_deg, [0.0]);
         assert_eq!(c.outputs[0].to_string(), DEFAULT_OUT);
         assert_eq!(c.peripheral.rate_hz, 100.0);
         assert_eq!((c.peripheral.sysid, c.peripheral.compid), (1, 158));
@@ -363,6 +447,34 @@ mod tests {
             (&["--source", "usb"], "--source"),
             (&["--out", "carrier-pigeon:1"], "--out"),
             (&["--mount-yaw", "nan"], "--mount-yaw"),
+            (&["--mount-yaw", "0,x"], "--mount-yaw"),
+            (
+                &["--source", "replay:a.csv", "--source", "replay:b.csv"],
+                "no --mount-yaw",
+            ),
+            (
+                &[
+                    "--source",
+                    "replay:a.csv",
+                    "--source",
+                    "replay:b.csv",
+                    "--mount-yaw",
+                    "90",
+                ],
+                "1 angle(s) for 2 source(s)",
+            ),
+            (&["--mount-yaw", "0,90"], "2 angle(s) for 1 source(s)"),
+            (
+                &[
+                    "--source",
+                    "sim:square",
+                    "--source",
+                    "sim:circle",
+                    "--mount-yaw",
+                    "0,90",
+                ],
+                "one vehicle",
+            ),
             (&["--min-quality", "300"], "--min-quality"),
         ] {
             let e = parse(args).unwrap_err().to_string();
@@ -381,11 +493,22 @@ mod tests {
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
-        assert_eq!(c.source.to_string(), "sim:reverse");
+        assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);
         assert_eq!(c.peripheral.rate_hz, 200.0);
-        assert_eq!(c.mount_yaw_deg, 90.0);
+        assert_eq!(c.mount_yaws_deg, [90.0]);
         assert_eq!(c.speed, Speed::Max);
+        // Several retinas: lists in TOML, the command line still wins.
+        std::fs::write(
+            &p,
+            "source = [\"replay:f.csv\", \"replay:r.csv\"]\nmount_yaw = [0, 90.5]\n",
+        )
+        .unwrap();
+        let c = parse(&["--config", p.to_str().unwrap()]).unwrap();
+        assert_eq!(c.sources.len(), 2);
+        assert_eq!(c.mount_yaws_deg, [0.0, 90.5]);
+        let c = parse(&["--config", p.to_str().unwrap(), "--mount-yaw", "-10,80"]).unwrap();
+        assert_eq!(c.mount_yaws_deg, [-10.0, 80.0]);
         std::fs::write(&p, "rat = 5\n").unwrap();
         let e = parse(&["--config", p.to_str().unwrap()])
             .unwrap_err()

@@ -13,6 +13,9 @@
 
 pub use totflow_core as core;
 
+/// Most retinas (sources) one bridge combines.
+pub const MAX_RETINAS: usize = 8;
+
 pub mod cli;
 pub mod config;
 pub mod link;

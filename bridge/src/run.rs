@@ -16,7 +16,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
-use totflow_core::{Estimate, Estimator, Fusion, Measurement, MethodKind, Mount, Sample, TimeUs};
+use totflow_core::rig::{Rig, RigConfig, RigEstimate};
+use totflow_core::{Estimate, Estimator, Fusion, Measurement, MethodKind, Sample, TimeUs};
 
 use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
@@ -99,8 +100,8 @@ pub struct Summary {
     pub peripheral: PeripheralStats,
     /// Per output: description and counters.
     pub links: Vec<(String, LinkStats)>,
-    /// Source counters.
-    pub source: SourceStats,
+    /// Per source: description and counters.
+    pub sources: Vec<(String, SourceStats)>,
     /// Duration in the schedule's time base, s.
     pub duration_s: f64,
     /// Wall-clock timing (paced and live runs only).
@@ -179,11 +180,10 @@ fn create_log(path: &std::path::Path, header: &str) -> anyhow::Result<BufWriter<
     Ok(w)
 }
 
-/// One retina: its estimator, fusion and mounting.
+/// One retina: its estimator and fusion (its mounting is in the rig).
 struct Retina {
     est: Estimator,
     fusion: Fusion,
-    mount: Mount,
 }
 
 struct Status {
@@ -197,6 +197,10 @@ struct Status {
 /// Everything the pump owns.
 struct Pump {
     retinas: Vec<Retina>,
+    rig: Rig,
+    /// Each retina's latest fused estimate (scratch, one per retina).
+    estimates: Vec<Estimate>,
+    last_rig: RigEstimate,
     periph: Peripheral,
     links: Vec<Box<dyn Link>>,
     meas_log: Option<BufWriter<File>>,
@@ -242,16 +246,18 @@ impl Pump {
         }
     }
 
-    fn log_measurement(&mut self, m: &Measurement) -> anyhow::Result<()> {
+    fn log_measurement(&mut self, retina: usize, m: &Measurement) -> anyhow::Result<()> {
         if let Some(w) = &mut self.meas_log {
             writeln!(
                 w,
-                "{:.6},{},{},{},{}",
+                "{:.6},{},{},{},{},{},{:.6}",
                 m.t.as_secs_f64(),
                 m.lms,
                 m.method.as_str(),
                 m.of_dps,
-                m.score
+                m.score,
+                retina,
+                m.described.as_secs_f64()
             )?;
         }
         Ok(())
@@ -267,7 +273,7 @@ impl Pump {
                 MethodKind::Threshold => self.sum.threshold_measurements += 1,
                 MethodKind::Xcorr => self.sum.xcorr_measurements += 1,
             }
-            self.log_measurement(&m)?;
+            self.log_measurement(i, &m)?;
             let mut fm = m;
             if let Some(h) = host {
                 // Board time → host time, keeping how far back the measurement looks.
@@ -298,12 +304,14 @@ impl Pump {
                 due = now;
             }
             let rates = self.periph.body_rates(due);
-            let r = &mut self.retinas[0];
-            let e = r.fusion.estimate(due);
-            let flow = r.mount.body_flow(&e, rates);
-            let em = self.periph.handle_timeout(due, &flow);
-            self.last_est = e;
-            self.account(due, &em, &e)?;
+            for (e, r) in self.estimates.iter_mut().zip(&mut self.retinas) {
+                *e = r.fusion.estimate(due);
+            }
+            let rig = self.rig.estimate(&self.estimates, rates);
+            let em = self.periph.handle_timeout(due, &rig.flow);
+            self.last_est = self.estimates[0];
+            self.last_rig = rig;
+            self.account(due, &em)?;
             self.transmit(due);
             if let (Some(m), Some(t)) = (self.map, &mut self.timing) {
                 let wall = Instant::now();
@@ -326,7 +334,7 @@ impl Pump {
     }
 
     /// Counts a scheduled tick's messages and logs the fused estimate it carried.
-    fn account(&mut self, due: TimeUs, em: &Emitted, e: &Estimate) -> anyhow::Result<()> {
+    fn account(&mut self, due: TimeUs, em: &Emitted) -> anyhow::Result<()> {
         let m = self.periph.stats();
         // The flow span follows OPTICAL_FLOW, or OPTICAL_FLOW_RAD when OPTICAL_FLOW is off.
         let ticked = if m.flow_sent > 0 {
@@ -342,16 +350,23 @@ impl Pump {
         if em.any_flow()
             && let Some(w) = &mut self.fused_log
         {
+            // Retina 0's fused estimate (the columns of files.md), then what was sent.
+            let e = &self.estimates[0];
+            let f = &self.last_rig.flow;
             writeln!(
                 w,
-                "{:.6},{},{},{},{},{},{}",
+                "{:.6},{},{},{},{},{},{},{:.6},{:.6},{},{}",
                 due.as_secs_f64(),
                 e.of_dps,
                 if e.valid { e.quality } else { 0 },
                 e.n_used,
                 e.spread_dps,
                 e.age_s,
-                u8::from(e.valid)
+                u8::from(e.valid),
+                f.x_rad_s,
+                f.y_rad_s,
+                f.quality,
+                self.last_rig.axes
             )?;
         }
         Ok(())
@@ -414,6 +429,7 @@ impl Pump {
         let ps = self.periph.stats();
         let flows = ps.flow_sent + ps.flow_rad_sent;
         let e = &self.last_est;
+        let f = &self.last_rig.flow;
         let bad: u64 = self.sum.bad_input
             + self
                 .retinas
@@ -421,10 +437,12 @@ impl Pump {
                 .map(|r| r.est.stats().bad_values + r.est.stats().clock.rejected)
                 .sum::<u64>();
         eprint!(
-            "\r\x1b[2Kt {:8.2} s | OF {:+8.1} °/s | q {:3} | {:6.0} meas/s | {:5.0} msg/s | bad {} | refused {}",
+            "\r\x1b[2Kt {:8.2} s | OF {:+8.1} °/s | flow {:+6.2} {:+6.2} rad/s | q {:3} | {:6.0} meas/s | {:5.0} msg/s | bad {} | refused {}",
             now.as_secs_f64(),
             e.of_dps,
-            if e.valid { e.quality } else { 0 },
+            f.x_rad_s,
+            f.y_rad_s,
+            f.quality,
             (meas - st.meas_at_last) as f64 / dt,
             (flows - st.flow_at_last) as f64 / dt,
             bad,
@@ -440,13 +458,16 @@ impl Pump {
 
 /// Runs the bridge until the sources end, `--duration` passes or `stop` is set.
 pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
-    let opened = source::open(&cfg.source, cfg.strict)?;
-    if let Some(p) = &opened.pty_path {
-        println!("SOURCE PTY {p}");
+    let mut feeds = Vec::new();
+    let mut live = false;
+    for src in source::open_all(&cfg.sources, &cfg.mount_yaws_deg, cfg.strict)? {
+        if let Some(p) = &src.pty_path {
+            println!("SOURCE PTY {p}");
+        }
+        live |= src.source.is_live();
+        tracing::info!("source {}", src.source.describe());
+        feeds.push(Feed::new(src.source));
     }
-    let live = opened.source.is_live();
-    tracing::info!("source {}", opened.source.describe());
-    let mut feeds = vec![Feed::new(opened.source)];
     let mut links = Vec::new();
     for spec in &cfg.outputs {
         let o = link::open(spec).map_err(|e| anyhow::anyhow!("--out {spec}: {e}"))?;
@@ -466,22 +487,33 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64);
     let mut p = Pump {
-        retinas: vec![Retina {
-            est: Estimator::new(cfg.estimator)?,
-            fusion: Fusion::new(cfg.fusion)?,
-            mount: Mount::new(cfg.mount_yaw_deg),
-        }],
+        retinas: (0..feeds.len())
+            .map(|_| {
+                Ok(Retina {
+                    est: Estimator::new(cfg.estimator)?,
+                    fusion: Fusion::new(cfg.fusion)?,
+                })
+            })
+            .collect::<anyhow::Result<_>>()?,
+        rig: Rig::new(RigConfig::default(), &cfg.mount_yaws_deg),
+        estimates: vec![Estimate::default(); feeds.len()],
+        last_rig: RigEstimate::default(),
         periph: Peripheral::new(cfg.peripheral),
         links,
         meas_log: cfg
             .measurements
             .as_deref()
-            .map(|p| create_log(p, "t_s,lms,method,of_dps,score"))
+            .map(|p| create_log(p, "t_s,lms,method,of_dps,score,retina,described_s"))
             .transpose()?,
         fused_log: cfg
             .fused
             .as_deref()
-            .map(|p| create_log(p, "t_s,of_dps,quality,n_meas,spread_dps,age_s,valid"))
+            .map(|p| {
+                create_log(
+                    p,
+                    "t_s,of_dps,quality,n_meas,spread_dps,age_s,valid,flow_rate_x,flow_rate_y,flow_quality,axes",
+                )
+            })
             .transpose()?,
         live_clock: if live { pacer.mapping() } else { None },
         wall_tlog: (live || factor.is_some_and(|f| f <= 1.0)).then(|| (Instant::now(), epoch_us)),
@@ -569,7 +601,10 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     }
     sum.peripheral = p.periph.stats();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();
-    sum.source = feeds[0].source.stats();
+    sum.sources = feeds
+        .iter()
+        .map(|f| (f.source.describe(), f.source.stats()))
+        .collect();
     sum.duration_s = (now - t0.unwrap_or(now)) as f64 * 1e-6;
     sum.timing = p.timing.clone();
     Ok(sum)

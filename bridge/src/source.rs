@@ -181,6 +181,26 @@ pub struct OpenedSource {
     pub pty_path: Option<String>,
 }
 
+/// Opens one source per retina: `specs[i]` mounted at `yaws_deg[i]`. Several `sim:` sources are
+/// retinas of one simulated vehicle (see [`SimSource`]).
+pub fn open_all(
+    specs: &[SourceSpec],
+    yaws_deg: &[f64],
+    strict: bool,
+) -> Result<Vec<OpenedSource>, SourceError> {
+    let n_sim = specs
+        .iter()
+        .filter(|s| matches!(s, SourceSpec::Sim { .. }))
+        .count();
+    if n_sim > 1 {
+        return Err(SourceError::Syntax(
+            "several sim sources (a simulated rig) are not available yet".into(),
+        ));
+    }
+    let _ = yaws_deg;
+    specs.iter().map(|s| open(s, strict)).collect()
+}
+
 /// Opens the source for `spec`. `strict` makes a replay stop at its first bad row.
 pub fn open(spec: &SourceSpec, strict: bool) -> Result<OpenedSource, SourceError> {
     let source: Box<dyn Source> = match spec {

@@ -103,8 +103,10 @@ pub struct RigConfig {
     pub of_ref_min_dps: f64,
     /// Smallest σ of one observation, °/s (a quality-255 estimate is not exact). [D] 0.2 °/s.
     pub min_sigma_dps: f64,
-    /// σ beyond which a direction counts as unmeasured, °/s. [D] 60 °/s.
-    pub unmeasured_sigma_dps: f64,
+    /// A direction holding less than this fraction of the best-measured direction's information
+    /// (1/σ²) counts as unmeasured (parallel retinas, or one retina alone). [D] 1e-4 (σ 100×
+    /// worse).
+    pub min_info_ratio: f64,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,
 }
@@ -115,7 +117,7 @@ impl Default for RigConfig {
             cv_ref: 0.1,
             of_ref_min_dps: 10.0,
             min_sigma_dps: 0.2,
-            unmeasured_sigma_dps: 60.0,
+            min_info_ratio: 1e-4,
             reject_sigma: 3.0,
         }
     }
@@ -324,12 +326,10 @@ impl Rig {
             return None;
         }
         let (l1, l2, e1) = eig2(&info);
-        let s_un = self.cfg.unmeasured_sigma_dps.to_radians();
-        let l_min = 1.0 / (s_un * s_un);
-        if l1 < l_min {
+        if !(l1 > 0.0 && l1.is_finite()) {
             return None;
         }
-        if l2 >= l_min {
+        if l2 >= self.cfg.min_info_ratio * l1 {
             let cov = info.try_inverse()?;
             let f = cov * eta;
             // Quality of the weaker axis: its σ against the flow along it.

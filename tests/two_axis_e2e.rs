@@ -1,0 +1,141 @@
+//! Two retinas, two axes, end to end: one replay file per retina on the same clock, mounted at
+//! 0° and 90°, through the real `totflow` binary; both body axes come out measured, with the
+//! signs of `mavlink.md` / `two-axis.md` (yaw-0 retina: flow_y = −OF; yaw-90 retina:
+//! flow_x = +OF), decoded by the harness's decoder and by pymavlink alike.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use mavlink::dialects::common::MavMessage;
+
+mod common;
+
+fn tmp(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("totflow-2axis-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir.join(name)
+}
+
+fn sim(scenario: &str, out: &Path) {
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args([
+            "sim",
+            "--scenario",
+            scenario,
+            "--fe",
+            "1000",
+            "--duration",
+            "6",
+            "--out",
+        ])
+        .arg(out)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    assert!(!v.is_empty());
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}
+
+#[test]
+fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
+    // Retina 0 (yaw 0) sees `reverse` (+150 °/s, ramp, −150 °/s), retina 1 (yaw 90) `accel`
+    // (100 °/s, ramp to 400 °/s, back to 100 °/s), both at 1 kHz from t = 0.
+    let (a, b, out) = (tmp("fwd.csv"), tmp("right.csv"), tmp("out.bin"));
+    sim("reverse", &a);
+    sim("accel", &b);
+    let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
+        .arg("--source")
+        .arg(format!("replay:{}", a.display()))
+        .arg("--source")
+        .arg(format!("replay:{}", b.display()))
+        .args(["--mount-yaw", "0,90", "--speed", "max", "--out"])
+        .arg(format!("file:{}", out.display()))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let bytes = std::fs::read(&out).unwrap();
+    let frames = totflow_hil::check::read_v2_frames(&bytes);
+    assert_eq!(frames.undecodable, 0);
+    let flows: Vec<(f64, f64, f64, u8)> = frames
+        .frames
+        .iter()
+        .filter_map(|f| match &f.msg {
+            MavMessage::OPTICAL_FLOW(m) => Some((
+                m.time_usec as f64 * 1e-6,
+                f64::from(m.flow_rate_x),
+                f64::from(m.flow_rate_y),
+                m.quality,
+            )),
+            _ => None,
+        })
+        .collect();
+    assert!(flows.len() > 590, "{} OPTICAL_FLOW", flows.len());
+    let window = |t0: f64, t1: f64| -> (f64, f64, f64) {
+        let w: Vec<_> = flows.iter().filter(|f| f.0 >= t0 && f.0 < t1).collect();
+        let valid = w.iter().filter(|f| f.3 > 0).count() as f64 / w.len() as f64;
+        let ok: Vec<_> = w.iter().filter(|f| f.3 > 0).collect();
+        (
+            median(ok.iter().map(|f| f.1.to_degrees()).collect()),
+            median(ok.iter().map(|f| f.2.to_degrees()).collect()),
+            valid,
+        )
+    };
+    // (t0, t1, flow_x = +OF of the yaw-90 retina, flow_y = −OF of the yaw-0 retina), °/s.
+    for (t0, t1, fx, fy) in [
+        (1.0, 2.0, 100.0, -150.0),
+        (3.6, 4.4, 400.0, f64::NAN),
+        (5.5, 5.9, 100.0, 150.0),
+    ] {
+        let (x, y, valid) = window(t0, t1);
+        assert!(valid > 0.95, "{t0}…{t1}: valid {valid}");
+        assert!(
+            (x / fx - 1.0).abs() < 0.05,
+            "{t0}…{t1}: flow_x {x} °/s, truth {fx}"
+        );
+        if fy.is_finite() {
+            assert!(
+                (y / fy - 1.0).abs() < 0.05,
+                "{t0}…{t1}: flow_y {y} °/s, truth {fy}"
+            );
+        }
+    }
+    // pymavlink decodes the same stream with the same values.
+    let py = Command::new(common::python())
+        .arg(common::root().join("tests/py/udp_peer.py"))
+        .arg("decode")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(
+        py.status.success(),
+        "{}",
+        String::from_utf8_lossy(&py.stderr)
+    );
+    let js = String::from_utf8_lossy(&py.stdout).to_string();
+    assert!(js.contains("\"errors\": 0"), "{js}");
+    let list = |key: &str| -> Vec<f64> {
+        let k = format!("\"{key}\": [");
+        let i = js
+            .find(&k)
+            .unwrap_or_else(|| panic!("{key} missing in {js}"))
+            + k.len();
+        let end = js[i..].find(']').unwrap() + i;
+        js[i..end]
+            .split(',')
+            .filter_map(|x| x.trim().parse().ok())
+            .collect()
+    };
+    let (px, py_) = (list("flow_rate_x"), list("flow_rate_y"));
+    assert_eq!(px.len(), flows.len());
+    for (i, f) in flows.iter().enumerate() {
+        assert!(
+            (px[i] - f.1).abs() < 1e-6 && (py_[i] - f.2).abs() < 1e-6,
+            "message {i}"
+        );
+    }
+}
