@@ -383,10 +383,19 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
         .collect();
     assert!(flows.len() > 900, "{}", flows.len());
     assert!(median(flows.iter().map(|f| f.flow_rate_y as f64).collect()) > 0.5);
+    // X is measured too (by the slow method, at low speeds); its truth is 0 in this one-axis
+    // flight: small, never invented.
+    assert!(flows.iter().all(|f| f.ground_distance < 0.0));
+    let mut xs: Vec<f64> = flows
+        .iter()
+        .map(|f| f64::from(f.flow_rate_x).abs().to_degrees())
+        .collect();
+    xs.sort_by(f64::total_cmp);
     assert!(
-        flows
-            .iter()
-            .all(|f| f.flow_rate_x == 0.0 && f.ground_distance < 0.0)
+        xs[xs.len() / 2] < 1.0 && xs[xs.len() * 95 / 100] < 5.0,
+        "|flow_x| median {} p95 {} °/s",
+        xs[xs.len() / 2],
+        xs[xs.len() * 95 / 100]
     );
     // Older ArduPilot's rule: flow_y × period = rad/s at 100 Hz.
     assert!(
@@ -436,7 +445,7 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
     );
 
     // Sensor x along the body's right: the same (negative) retina flow is rightward
-    // motion → −X body flow, and nothing on Y.
+    // motion → −X body flow, and (almost) nothing on Y.
     let raw90 = tmp("flight90.bin");
     run_ok(totflow().args([
         "--source",
@@ -459,7 +468,18 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
         .collect();
     assert!(flows.len() > 300);
     assert!(median(flows.iter().map(|f| f.flow_rate_x as f64).collect()) < -0.5);
-    assert!(flows.iter().all(|f| f.flow_rate_y.abs() < 1e-6));
+    // Y (the slow method's, truth 0 here): small, never invented.
+    let mut ys: Vec<f64> = flows
+        .iter()
+        .map(|f| f64::from(f.flow_rate_y).abs().to_degrees())
+        .collect();
+    ys.sort_by(f64::total_cmp);
+    assert!(
+        ys[ys.len() / 2] < 1.0 && ys[ys.len() * 95 / 100] < 5.0,
+        "|flow_y| median {} p95 {} °/s",
+        ys[ys.len() / 2],
+        ys[ys.len() * 95 / 100]
+    );
     assert!(
         frames
             .iter()
@@ -855,13 +875,14 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
         .find(|f| t(f) > t_off && f.2 > 0)
         .map(t)
         .expect("quality never came back");
-    // Of its 3 s the board spends ≈ 0.6 s refilling the band-pass and the cross-correlation
-    // history, and the estimate ages out 0.25 s after it left: it falls ≈ 2.65 s after it first
-    // became valid (2.66 s on an idle machine). ±0.4 s: either moment can be late by a board or a
+    // The board streams `paper-steps` (25 °/s first) for 3 s: the slow method (raw pixels)
+    // answers ≈ 0.06 s after it starts, long before time of travel has filled its history, and
+    // the estimate ages out 0.25 s after the board left: it falls ≈ 3.2 s after it first became
+    // valid (3.19 s on an idle machine). ±0.4 s: either moment can be late by a board or a
     // bridge descheduled for a few 0.1 s on a loaded machine (stalls of 0.3 s and more seen under
     // stress-ng).
     assert!(
-        (2.25..3.05).contains(&(t_off - t_valid)),
+        (2.8..3.6).contains(&(t_off - t_valid)),
         "valid at {t_valid} s, fell at {t_off} s"
     );
     // Away 1 s, then the band-pass and the cross-correlation history refill (≈0.6 s).

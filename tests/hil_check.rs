@@ -58,8 +58,9 @@ fn fast_subset_holds_its_tolerances() {
             assert!(num(c[10]) >= 95.0, "sign agreement: {stdout}");
         }
     }
-    // No motion: (almost) no valid message, so no sign to agree with.
-    assert!(num(row(&stdout, "still")[4]) <= 2.5, "{stdout}");
+    // No motion: the slow method reads ≈ 0 with a quality > 0 (hover), and no motion at all is
+    // invented (the PASS above: ≤ 2.5 % valid messages reading more than 2 °/s).
+    assert!(num(row(&stdout, "still")[4]) >= 90.0, "{stdout}");
     // reverse goes through zero and flips: a latency must have been measured.
     assert_ne!(row(&stdout, "reverse")[14], "-", "{stdout}");
     assert!(took < Duration::from_secs(40), "took {took:?}");

@@ -17,7 +17,9 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
 use totflow_core::rig::{Rig, RigConfig, RigEstimate};
-use totflow_core::{Estimate, Estimator, Fusion, Measurement, MethodKind, Sample, TimeUs};
+use totflow_core::{
+    Estimate, Estimator, Fusion, Measurement, MethodKind, Sample, SlowEstimate, TimeUs,
+};
 
 use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
@@ -110,6 +112,9 @@ pub struct Summary {
     pub flow_span: Option<(TimeUs, TimeUs)>,
     /// Scheduled flow messages (OPTICAL_FLOW, or OPTICAL_FLOW_RAD when only that is on).
     pub flow_ticks: u64,
+    /// Per retina: the slow method's gain, whether calibrated against time of travel, and its
+    /// consistency (R²) once calibrated.
+    pub slow_gains: Vec<(f64, bool, Option<f64>)>,
 }
 
 impl Summary {
@@ -161,6 +166,18 @@ impl std::fmt::Display for Summary {
                 t.sample_to_wire.show()
             )?;
         }
+        for (i, (g, cal, c)) in self.slow_gains.iter().enumerate() {
+            writeln!(
+                f,
+                "  retina {i}: slow method gain {g:.2} ({}){}",
+                if *cal {
+                    "calibrated by time of travel"
+                } else {
+                    "prior"
+                },
+                c.map_or(String::new(), |c| format!(", consistency {c:.2}"))
+            )?;
+        }
         for (name, s) in &self.links {
             writeln!(
                 f,
@@ -180,11 +197,16 @@ fn create_log(path: &std::path::Path, header: &str) -> anyhow::Result<BufWriter<
     Ok(w)
 }
 
-/// One retina: its estimator and fusion (its mounting is in the rig).
+/// One retina: its estimator and fusion (its mounting is in the rig), and its newest
+/// slow-method estimate.
 struct Retina {
     est: Estimator,
     fusion: Fusion,
+    slow: Option<SlowEstimate>,
 }
+
+/// A slow-method estimate older than this is not used, µs (its output period is 20 ms).
+const SLOW_MAX_AGE_US: i64 = 100_000;
 
 struct Status {
     printed: bool,
@@ -198,8 +220,9 @@ struct Status {
 struct Pump {
     retinas: Vec<Retina>,
     rig: Rig,
-    /// Each retina's latest fused estimate (scratch, one per retina).
+    /// Each retina's latest fused estimate and fresh slow estimate (scratch, one per retina).
     estimates: Vec<Estimate>,
+    slows: Vec<Option<SlowEstimate>>,
     last_rig: RigEstimate,
     periph: Peripheral,
     links: Vec<Box<dyn Link>>,
@@ -282,6 +305,13 @@ impl Pump {
             }
             self.retinas[i].fusion.push(&fm);
         }
+        if let Some(mut e) = self.retinas[i].est.poll_slow() {
+            if let Some(h) = host {
+                e.described = h + -(e.t - e.described);
+                e.t = h;
+            }
+            self.retinas[i].slow = Some(e);
+        }
         if let (Some(t_in), Some(t)) = (t_in, &mut self.timing) {
             t.processing.add(t_in.elapsed().as_micros() as i64);
             self.last_sample_wall = Some(t_in);
@@ -304,10 +334,21 @@ impl Pump {
                 due = now;
             }
             let rates = self.periph.body_rates(due);
-            for (e, r) in self.estimates.iter_mut().zip(&mut self.retinas) {
+            for ((e, s), r) in self
+                .estimates
+                .iter_mut()
+                .zip(&mut self.slows)
+                .zip(&mut self.retinas)
+            {
                 *e = r.fusion.estimate(due);
+                *s = r
+                    .slow
+                    .filter(|s| due >= s.t && due - s.t <= SLOW_MAX_AGE_US);
             }
-            let rig = self.rig.estimate(&self.estimates, rates);
+            self.rig.calibrate(&self.estimates, &self.slows);
+            let rig = self
+                .rig
+                .estimate_with_slow(&self.estimates, &self.slows, rates);
             let em = self.periph.handle_timeout(due, &rig.flow);
             self.last_est = self.estimates[0];
             self.last_rig = rig;
@@ -492,11 +533,13 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 Ok(Retina {
                     est: Estimator::new(cfg.estimator)?,
                     fusion: Fusion::new(cfg.fusion)?,
+                    slow: None,
                 })
             })
             .collect::<anyhow::Result<_>>()?,
         rig: Rig::new(RigConfig::default(), &cfg.mount_yaws_deg),
         estimates: vec![Estimate::default(); feeds.len()],
+        slows: vec![None; feeds.len()],
         last_rig: RigEstimate::default(),
         periph: Peripheral::new(cfg.peripheral),
         links,
@@ -607,5 +650,11 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         .collect();
     sum.duration_s = (now - t0.unwrap_or(now)) as f64 * 1e-6;
     sum.timing = p.timing.clone();
+    sum.slow_gains = (0..p.retinas.len())
+        .map(|i| {
+            let (g, cal) = p.rig.slow_gain(i);
+            (g, cal, p.rig.slow_consistency(i))
+        })
+        .collect();
     Ok(sum)
 }

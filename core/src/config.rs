@@ -130,6 +130,8 @@ pub struct EstimatorConfig {
     pub threshold: ThresholdConfig,
     /// Cross-correlation parameters.
     pub xcorr: XcorrConfig,
+    /// The slow-motion method on the raw pixels (hover, 0…30 °/s; [`crate::slow`]).
+    pub slow: crate::slow::SlowConfig,
     /// Nominal sampling rate, Hz. `None` [D]: derived from the timestamps
     /// (locked on the first [`EstimatorConfig::lock_intervals`] intervals and
     /// refined while running). `Some` fixes it (and sizes buffers for it).
@@ -165,6 +167,7 @@ impl Default for EstimatorConfig {
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),
+            slow: crate::slow::SlowConfig::default(),
             fe_hz: None,
             min_fe_hz: 100.0,
             max_fe_hz: 2000.0,
@@ -202,6 +205,7 @@ fn check(ok: bool, field: &'static str, value: f64, why: &'static str) -> Result
 impl EstimatorConfig {
     /// Checks every field; the [`crate::Estimator`] only accepts a valid config.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        self.slow.validate()?;
         check(
             (0.0..=0.5).contains(&self.filter_delay_s),
             "filter_delay_s",

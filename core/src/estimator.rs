@@ -19,6 +19,7 @@ use crate::bandpass::{Bandpass, BandpassCoeffs};
 use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
 use crate::retina::{N_LMS, N_PIXELS, lms_pixels};
+use crate::slow::{SlowEstimate, SlowLk};
 use crate::threshold::{Hysteresis, PixelEvents, ThresholdLms};
 use crate::time::TimeUs;
 use crate::xcorr::{DirectXcorr, Grid, GridSpec, Hit, Miss, RunningXcorr, quantise};
@@ -141,6 +142,10 @@ pub struct Estimator {
     started: bool,
     last_px: [f32; N_PIXELS],
     queue: VecDeque<Measurement>,
+    slow: Option<SlowLk>,
+    slow_queue: Option<SlowEstimate>,
+    /// The next processed sample is the first of a segment.
+    fresh: bool,
     stats: EstimatorStats,
 }
 
@@ -216,6 +221,13 @@ impl Estimator {
             started: false,
             last_px: [0.0; N_PIXELS],
             queue: VecDeque::with_capacity(QUEUE),
+            slow: if cfg.slow.enabled {
+                Some(SlowLk::new(cfg.slow, cfg.delta_phi_deg)?)
+            } else {
+                None
+            },
+            slow_queue: None,
+            fresh: false,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -287,6 +299,13 @@ impl Estimator {
         self.active = false;
     }
 
+    /// The newest slow-method estimate not yet taken ([`crate::slow`]; at most one is kept: a
+    /// newer one replaces it).
+    #[must_use]
+    pub fn poll_slow(&mut self) -> Option<SlowEstimate> {
+        self.slow_queue.take()
+    }
+
     /// The oldest queued measurement. Each call removes it from the queue;
     /// the queue holds the measurements of the last 64 samples at least.
     #[must_use]
@@ -315,6 +334,10 @@ impl Estimator {
         }
         self.idx = 0.0;
         self.dec_phase = 0;
+        self.fresh = true;
+        if let Some(sl) = &mut self.slow {
+            sl.restart(fe);
+        }
     }
 
     fn rebuild(&mut self, fe: f64) {
@@ -352,6 +375,12 @@ impl Estimator {
         let Some(coeffs) = self.coeffs else { return };
         self.stats.processed += 1;
         self.last_px = *px;
+        if let Some(sl) = &mut self.slow {
+            let fresh = core::mem::replace(&mut self.fresh, false);
+            if let Some(e) = sl.handle(t, px, fresh) {
+                self.slow_queue = Some(e);
+            }
+        }
         let mut y = [0.0f64; N_PIXELS];
         for k in 0..N_PIXELS {
             y[k] = self.bp[k].step(&coeffs, px[k] as f64);

@@ -41,6 +41,7 @@ pub mod fusion;
 pub mod median;
 pub mod retina;
 pub mod rig;
+pub mod slow;
 pub mod threshold;
 pub mod time;
 pub mod wire;
@@ -52,4 +53,5 @@ pub use config::{
 pub use estimator::{Estimator, EstimatorStats, Measurement, MethodKind, Sample};
 pub use fusion::{Estimate, Fusion, FusionConfig};
 pub use rig::{BodyFlow, Mount};
+pub use slow::{SlowConfig, SlowEstimate};
 pub use time::TimeUs;

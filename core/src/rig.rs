@@ -26,6 +26,8 @@
 use nalgebra::{Matrix2, Rotation2, Vector2};
 
 use crate::fusion::Estimate;
+use crate::slow::SlowEstimate;
+use crate::time::TimeUs;
 
 /// How one retina is mounted: facing down, its x axis at `yaw_deg` from the body's forward axis.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -109,6 +111,24 @@ pub struct RigConfig {
     pub min_info_ratio: f64,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,
+    /// A retina's slow-method estimate is left out while its time of travel measures at least
+    /// this |OF|, °/s. [D] 40 °/s: the slow method is for 0…30 °/s; between 25 and 40 both are
+    /// fused by σ (the hand-over), above it time of travel alone.
+    pub slow_handover_dps: f64,
+    /// Gain of the slow method before it is calibrated (estimate ÷ truth). [D] 1.
+    pub slow_gain_prior: f64,
+    /// Below this calibrated gain the slow method is not used (its texture aliases on the
+    /// lattice). [D] 0.3.
+    pub slow_gain_min: f64,
+    /// Memory of the calibration, s. [D] 10 s.
+    pub slow_gain_memory_s: f64,
+    /// Below this consistency ([`SlowGain::consistency`]) the slow method is not used: its gain
+    /// changes from one view of the floor to the next. [D] 0.7 (measured: the procedural floor at
+    /// 0.4 m ≈ 0.9, the photographed grass at 0.4 m ≈ 0.5).
+    pub slow_min_consistency: f64,
+    /// Time of travel calibrates the slow method's gain while its |OF| is within this band, °/s,
+    /// with quality ≥ 100. [D] 25…120 °/s: above it the slow method's linearisation fails.
+    pub slow_calibration_dps: (f64, f64),
 }
 
 impl Default for RigConfig {
@@ -119,6 +139,12 @@ impl Default for RigConfig {
             min_sigma_dps: 0.2,
             min_info_ratio: 1e-4,
             reject_sigma: 3.0,
+            slow_handover_dps: 40.0,
+            slow_gain_prior: 1.0,
+            slow_gain_min: 0.3,
+            slow_gain_memory_s: 10.0,
+            slow_min_consistency: 0.85,
+            slow_calibration_dps: (25.0, 120.0),
         }
     }
 }
@@ -159,11 +185,53 @@ pub struct RigEstimate {
     pub axes: u8,
 }
 
+/// The slow method's gain on one retina, calibrated against time of travel: forgetful sums of
+/// `v_slow·v_tot` and `v_tot²` along the retina's x axis (the one time of travel measures).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SlowGain {
+    sxy: f64,
+    sxx: f64,
+    syy: f64,
+    last: Option<TimeUs>,
+}
+
+impl SlowGain {
+    /// Enough calibration (the equivalent of ≥ 1 s of samples at 30 °/s, at 100 updates/s).
+    const MIN_SXX: f64 = 100.0 * 900.0;
+
+    /// The calibrated gain, if there is enough calibration.
+    pub fn gain(&self) -> Option<f64> {
+        (self.sxx >= Self::MIN_SXX).then(|| self.sxy / self.sxx)
+    }
+
+    /// How consistently the slow method follows time of travel: the regression's R²
+    /// (`S_xy² / (S_xx·S_yy)`), 1 for a constant gain.
+    pub fn consistency(&self) -> Option<f64> {
+        (self.sxx >= Self::MIN_SXX && self.syy > 0.0)
+            .then(|| self.sxy * self.sxy / (self.sxx * self.syy))
+    }
+
+    fn update(&mut self, t: TimeUs, v_slow: f64, v_tot: f64, memory_s: f64) {
+        if let Some(l) = self.last {
+            let dt = ((t - l) as f64 * 1e-6).max(0.0);
+            let k = libm::exp(-dt / memory_s);
+            self.sxy *= k;
+            self.sxx *= k;
+            self.syy *= k;
+        }
+        self.last = Some(t);
+        self.sxy += v_slow * v_tot;
+        self.sxx += v_tot * v_tot;
+        self.syy += v_slow * v_slow;
+    }
+}
+
 /// Several retinas mounted on one vehicle (see the module docs).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rig {
     cfg: RigConfig,
     mounts: alloc::vec::Vec<Mount>,
+    gains: alloc::vec::Vec<SlowGain>,
 }
 
 const MAX_OBS: usize = 16;
@@ -199,12 +267,26 @@ impl Rig {
         Rig {
             cfg,
             mounts: yaws_deg.iter().map(|&y| Mount::new(y)).collect(),
+            gains: alloc::vec![SlowGain::default(); yaws_deg.len()],
         }
     }
 
     /// The mounts.
     pub fn mounts(&self) -> &[Mount] {
         &self.mounts
+    }
+
+    /// The slow method's consistency on retina `i`, once calibrated ([`SlowGain::consistency`]).
+    pub fn slow_consistency(&self, i: usize) -> Option<f64> {
+        self.gains.get(i).and_then(SlowGain::consistency)
+    }
+
+    /// The slow method's gain on retina `i` (calibrated, or the prior), and whether calibrated.
+    pub fn slow_gain(&self, i: usize) -> (f64, bool) {
+        match self.gains.get(i).and_then(SlowGain::gain) {
+            Some(g) => (g, true),
+            None => (self.cfg.slow_gain_prior, false),
+        }
     }
 
     /// σ (°/s) of a fused estimate from its quality (see the module docs); `None` when invalid.
@@ -236,12 +318,78 @@ impl Rig {
         })
     }
 
+    /// The observation of retina `i`'s slow-method estimate (retina-frame image velocity, °/s),
+    /// in body flow: `f = u·v_x + u⊥·v_y` (`u` = [`Mount::axis`], `u⊥` = [`Mount::perpendicular`]).
+    /// The estimate is divided by the retina's calibrated gain ([`Rig::slow_gain`]), its σ too.
+    pub fn observe_slow(&self, i: usize, e: &SlowEstimate) -> Option<Observation> {
+        let m = self.mounts.get(i)?;
+        let (g, _) = self.slow_gain(i);
+        let consistent = self
+            .gains
+            .get(i)
+            .and_then(SlowGain::consistency)
+            .is_none_or(|c| c >= self.cfg.slow_min_consistency);
+        if !e.valid || g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
+            return None;
+        }
+        let rot = Matrix2::from_columns(&[m.axis(), m.perpendicular()]);
+        let k = core::f64::consts::PI / 180.0 / g;
+        Some(Observation::Full {
+            value: rot * e.v() * k,
+            cov: rot * e.cov() * rot.transpose() * (k * k),
+        })
+    }
+
+    /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]).
+    pub fn calibrate(&mut self, estimates: &[Estimate], slow: &[Option<SlowEstimate>]) {
+        let (lo, hi) = self.cfg.slow_calibration_dps;
+        for (i, (t, s)) in estimates.iter().zip(slow).enumerate() {
+            let (Some(s), Some(g)) = (s, self.gains.get_mut(i)) else {
+                continue;
+            };
+            let v_tot = f64::from(t.of_dps);
+            if t.valid && t.quality >= 100 && (lo..=hi).contains(&libm::fabs(v_tot)) && s.measured {
+                g.update(s.t, s.v_dps[0], v_tot, self.cfg.slow_gain_memory_s);
+            }
+        }
+    }
+
     /// Combines the retinas' fused estimates (in mount order) with the body rates `(p, q)`
     /// (rad/s) used for an unmeasured direction.
     pub fn estimate(&self, estimates: &[Estimate], rates: Option<(f64, f64)>) -> RigEstimate {
+        self.estimate_with_slow(estimates, &[], rates)
+    }
+
+    /// As [`Rig::estimate`], with each retina's slow-method estimate too (`slow[i]` for retina
+    /// `i`, `None` when it has none fresh): both are observations of the same body flow, weighted
+    /// by their σ, so the hand-over between them is smooth.
+    pub fn estimate_with_slow(
+        &self,
+        estimates: &[Estimate],
+        slow: &[Option<SlowEstimate>],
+        rates: Option<(f64, f64)>,
+    ) -> RigEstimate {
         let mut obs = [None; MAX_OBS];
-        for (i, e) in estimates.iter().enumerate().take(MAX_OBS) {
-            obs[i] = self.observe(i, e);
+        let mut n = 0;
+        for (i, e) in estimates.iter().enumerate() {
+            if n < MAX_OBS
+                && let Some(o) = self.observe(i, e)
+            {
+                obs[n] = Some(o);
+                n += 1;
+            }
+        }
+        for (i, e) in slow.iter().enumerate() {
+            let fast = estimates.get(i).is_some_and(|t| {
+                t.valid && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+            });
+            if n < MAX_OBS
+                && !fast
+                && let Some(o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
+            {
+                obs[n] = Some(o);
+                n += 1;
+            }
         }
         self.solve(&obs, rates)
     }
@@ -540,5 +688,73 @@ mod tests {
         let r = rig.solve(&obs, None);
         assert_eq!(r.axes, 2);
         assert!((r.flow.x_rad_s - 0.01).abs() < 1e-12 && (r.flow.y_rad_s + 0.02).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_slow_estimate_maps_the_retina_frame_onto_the_body_and_blends_by_sigma() {
+        // Yaw 0: v_x (the OF) is −flow_y, v_y is +flow_x. Hover with a little drift.
+        let slow = |vx: f64, vy: f64, s: f64| SlowEstimate {
+            v_dps: [vx, vy],
+            cov_dps2: [[s * s, 0.0], [0.0, s * s]],
+            valid: true,
+            ..Default::default()
+        };
+        let rig = Rig::new(RigConfig::default(), &[0.0]);
+        let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(-3.0, 2.0, 1.0))], None);
+        assert_eq!(r.axes, 2, "one retina measures both axes in hover");
+        assert!((r.flow.x_rad_s - 2f64.to_radians()).abs() < 1e-12);
+        assert!((r.flow.y_rad_s - 3f64.to_radians()).abs() < 1e-12);
+        // Yaw 90: v_x is +flow_x, v_y is +flow_y.
+        let rig = Rig::new(RigConfig::default(), &[90.0]);
+        let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(-3.0, 2.0, 1.0))], None);
+        assert!((r.flow.x_rad_s + 3f64.to_radians()).abs() < 1e-12, "{r:?}");
+        assert!((r.flow.y_rad_s - 2f64.to_radians()).abs() < 1e-12, "{r:?}");
+        // With time of travel along x at 30 °/s (σ from quality 200 ≈ 1.6 °/s) and a slow reading
+        // of 24 °/s (σ 9 °/s), the blend sits near the time of travel: no jump at the hand-over.
+        let rig = Rig::new(RigConfig::default(), &[0.0]);
+        let tot = Estimate {
+            of_dps: 30.0,
+            quality: 200,
+            valid: true,
+            ..Default::default()
+        };
+        let r = rig.estimate_with_slow(&[tot], &[Some(slow(24.0, 0.0, 9.0))], None);
+        let of = -r.flow.y_rad_s.to_degrees();
+        assert!(of > 29.0 && of < 30.0, "{of}");
+        // Calibration: time of travel at 60 °/s while the slow method reads 36 (gain 0.6): after a
+        // few seconds the slow readings are divided by 0.6.
+        let mut rig = Rig::new(RigConfig::default(), &[0.0]);
+        assert_eq!(rig.slow_gain(0), (1.0, false));
+        let tot = Estimate {
+            of_dps: 60.0,
+            quality: 200,
+            valid: true,
+            ..Default::default()
+        };
+        for k in 0..300 {
+            let mut s = slow(36.0, 0.0, 5.0);
+            s.measured = true;
+            s.t = TimeUs(k * 10_000);
+            rig.calibrate(&[tot], &[Some(s)]);
+        }
+        let (g, calibrated) = rig.slow_gain(0);
+        assert!(calibrated && (g - 0.6).abs() < 1e-9, "{g}");
+        let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(3.0, 0.0, 0.5))], None);
+        assert!((-r.flow.y_rad_s.to_degrees() - 5.0).abs() < 1e-9, "{r:?}");
+        // A texture that aliases (gain 0.12): the slow method says nothing.
+        let mut rig = Rig::new(RigConfig::default(), &[0.0]);
+        for k in 0..300 {
+            let mut s = slow(7.2, 0.0, 5.0);
+            s.measured = true;
+            s.t = TimeUs(k * 10_000);
+            rig.calibrate(&[tot], &[Some(s)]);
+        }
+        let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(3.0, 0.0, 0.5))], None);
+        assert!(!r.flow.valid, "{r:?}");
+        // An invalid slow estimate is no observation.
+        let mut bad = slow(1.0, 1.0, 1.0);
+        bad.valid = false;
+        let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(bad)], None);
+        assert!(!r.flow.valid);
     }
 }

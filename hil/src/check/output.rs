@@ -74,7 +74,7 @@ fn limits(t: &Tolerances) -> String {
         add("valid ≥", format!("{:.1} %", v * 100.0));
     }
     if let Some(v) = t.max_valid {
-        add("valid ≤", format!("{:.1} %", v * 100.0));
+        add("valid reading > 2 °/s ≤", format!("{:.1} %", v * 100.0));
     }
     if let Some(v) = t.max_rel_bias {
         add("|bias| ≤", format!("{:.0} % of |truth|", v * 100.0));

@@ -44,9 +44,17 @@ pub struct StreamStats {
     pub invalid_run_ms: f64,
     /// Lag minimising the error, ms (None when the truth does not vary enough).
     pub latency_ms: Option<f64>,
-    /// Largest |rate| on the unmeasured axis, rad/s.
+    /// Largest |rate| on the other axis, rad/s (its truth is 0 in these one-axis scenarios).
     pub max_abs_x: f64,
+    /// 95th percentile of |rate| on the other axis over valid messages, rad/s.
+    pub p95_abs_x: f64,
+    /// Share of the messages that are valid and read more than 2 °/s on either axis.
+    pub valid_moving: f64,
 }
+
+/// Largest 95th percentile of |flow| on the axis the one-axis scenarios do not move, rad/s: 5 °/s,
+/// the slow method's cross-axis error at its top speed (≈ 12 % of 30 °/s plus noise).
+const OTHER_AXIS_P95_RAD_S: f64 = 5.0 * core::f64::consts::PI / 180.0;
 
 fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
     if v.is_empty() {
@@ -76,6 +84,13 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
             .fold(0.0, f64::max);
     }
     s.max_abs_x = obs.iter().map(|o| o.x.abs()).fold(0.0, f64::max);
+    let mut xs: Vec<f64> = obs
+        .iter()
+        .filter(|o| o.quality > 0)
+        .map(|o| o.x.abs())
+        .collect();
+    xs.sort_by(f64::total_cmp);
+    s.p95_abs_x = xs.get((xs.len() * 95) / 100).copied().unwrap_or(0.0);
     let cmp: Vec<(&Obs, f64)> = in_run
         .iter()
         .filter_map(|o| included(o).map(|of| (*o, of)))
@@ -216,11 +231,11 @@ pub(super) fn failures(s: &StreamStats, t: &Tolerances, what: &str) -> Vec<Strin
         ));
     }
     if let Some(m) = t.max_valid
-        && s.valid > m
+        && s.valid_moving > m
     {
         f.push(format!(
-            "{what}: valid {:.1} % > {:.1} % (invented flow)",
-            pct(s.valid),
+            "{what}: {:.1} % of the messages valid and reading > 2 °/s > {:.1} % (invented flow)",
+            pct(s.valid_moving),
             pct(m)
         ));
     }
@@ -284,10 +299,15 @@ pub(super) fn failures(s: &StreamStats, t: &Tolerances, what: &str) -> Vec<Strin
     {
         f.push(format!("{what}: latency {l:.0} ms > {m:.0} ms"));
     }
-    if s.max_abs_x > 1e-6 {
+    // The other axis: the truth is 0 there. Time of travel does not measure it (it must stay
+    // exactly 0 without body rates); the slow method does, at low speeds, with the errors of a
+    // 12-pixel lattice: 95 % of the valid messages within 5 °/s.
+    if s.p95_abs_x > OTHER_AXIS_P95_RAD_S {
         f.push(format!(
-            "{what}: flow on the unmeasured x axis ({:.3} rad/s) with no body rates",
-            s.max_abs_x
+            "{what}: the other (x) axis reads {:.1} °/s at the 95th percentile (> {:.0} °/s; max {:.1})",
+            s.p95_abs_x.to_degrees(),
+            OTHER_AXIS_P95_RAD_S.to_degrees(),
+            s.max_abs_x.to_degrees()
         ));
     }
     f

@@ -91,7 +91,8 @@ pub struct Tolerances {
     pub note: &'static str,
     /// Least share of valid (quality > 0) messages.
     pub min_valid: Option<f64>,
-    /// Largest share of valid messages (for `still`: a valid message there is invented flow).
+    /// Largest share of valid messages that read motion, > 2 °/s on either axis (for `still`:
+    /// such a message is invented flow).
     pub max_valid: Option<f64>,
     /// Largest |bias| / mean |truth|.
     pub max_rel_bias: Option<f64>,
@@ -299,10 +300,13 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 100.0));
         }
         "still" => {
-            // No motion, flickering light: physics gives no time of travel at all. We allow at most
-            // one spurious measurement's worth of valid messages: the fusion holds an estimate
-            // `max_age_s` (0.25 s, README, fusion ageing) — that much of the run.
+            // No motion, flickering light: physics gives no time of travel at all, and the slow
+            // method (raw pixels, hover) must read ≈ 0 with a quality > 0 — the hover
+            // target, valid ≥ 90 %. What must not appear is motion: we allow at most one spurious
+            // measurement's worth of valid messages reading > 2 °/s — the fusion holds an
+            // estimate `max_age_s` (0.25 s, README, fusion ageing) — that much of the run.
             t.max_valid = Some(chain.fusion.max_age_s / dur);
+            t.min_valid = Some(0.9);
             t.max_rel_bias = None;
         }
         _ => {
