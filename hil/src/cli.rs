@@ -13,7 +13,8 @@ use clap::{Args, Parser, Subcommand};
 use crate::board::{self, Board, BoardFaults, BoardPort};
 use crate::check;
 use crate::replay::{ReplayWriter, TruthWriter};
-use crate::scenario::{SCENARIOS, Scenario, SimOptions};
+use crate::rig::RigTruthWriter;
+use crate::scenario::{RIG_SCENARIOS, RigScenario, SCENARIOS, Scenario, SimOptions};
 use crate::scene::SceneKind;
 use crate::sim::FaultConfig;
 
@@ -30,9 +31,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// List the scenarios: name, default sampling rate, duration, description.
+    /// List the scenarios: name, default sampling rate, duration, description; then the rig scenarios
+    /// (a vehicle over a textured ground, one retina per mount yaw) with their default rig.
     Scenarios,
-    /// Simulate a scenario into a replay file (spec/files.md, replay v1), as fast as possible.
+    /// Simulate a scenario into a replay file (spec/files.md, replay v1), as fast as possible; a rig
+    /// scenario into one replay file per retina.
     Sim(SimArgs),
     /// Stream a scenario in real time as sensor-board frames on a serial port (a virtual board).
     Board(BoardArgs),
@@ -64,22 +67,23 @@ struct ScenarioArgs {
 impl ScenarioArgs {
     fn options(&self, faults: FaultConfig) -> Result<(&'static Scenario, SimOptions)> {
         let scenario = Scenario::by_name(&self.scenario)?;
+        Ok((scenario, self.sim_options(faults)?))
+    }
+
+    fn sim_options(&self, faults: FaultConfig) -> Result<SimOptions> {
         let scene = match &self.scene {
             None => None,
             Some(name) => Some(SceneKind::from_name(name).with_context(|| {
                 format!("unknown scene {name:?}: use natural, grass, gravel or brick")
             })?),
         };
-        Ok((
-            scenario,
-            SimOptions {
-                fe_hz: self.fe,
-                seed: self.seed,
-                duration_s: self.duration,
-                scene,
-                faults,
-            },
-        ))
+        Ok(SimOptions {
+            fe_hz: self.fe,
+            seed: self.seed,
+            duration_s: self.duration,
+            scene,
+            faults,
+        })
     }
 }
 
@@ -87,13 +91,22 @@ impl ScenarioArgs {
 struct SimArgs {
     #[command(flatten)]
     scenario: ScenarioArgs,
-    /// Replay file to write (CSV, replay v1).
-    #[arg(long)]
-    out: PathBuf,
-    /// Also write the ground truth (CSV: t_s, of_dps, displacement, irradiance, distance, phase, flight).
+    /// Replay file to write (CSV, replay v1). A rig scenario writes one per retina: repeat `--out`,
+    /// in the order of `--mount-yaw`.
+    #[arg(long, required = true, value_name = "PATH")]
+    out: Vec<PathBuf>,
+    /// Rig scenarios only: the retinas' mount yaws in degrees, comma-separated, one per retina
+    /// (positive turns the retina's x axis from forward towards the right, facing down), e.g.
+    /// `0,90` [default: the scenario's rig, see `scenarios`].
+    #[arg(long, value_name = "LIST", allow_hyphen_values = true)]
+    mount_yaw: Option<String>,
+    /// Also write the ground truth (CSV: t_s, of_dps, displacement, irradiance, distance, phase,
+    /// flight). For a rig scenario: t_s, flow_rate_x, flow_rate_y (rad/s, MAVLink body flow),
+    /// of_dps_0… (each retina's OF, °/s), height_m, phase, range_m, irradiance_w_cm2 and the pose.
     #[arg(long)]
     truth: Option<PathBuf>,
-    /// Add of_true_dps, gyro_y_dps (body pitch rate) and irradiance_w_cm2 columns to the replay file.
+    /// Add of_true_dps, gyro_y_dps (body pitch rate) and irradiance_w_cm2 columns to the replay file
+    /// (rig scenarios: of_true_dps, gyro_x_dps, gyro_y_dps, gyro_z_dps, irradiance_w_cm2).
     #[arg(long)]
     truth_columns: bool,
     /// Sampling-time jitter, standard deviation in µs.
@@ -203,6 +216,16 @@ pub fn main() -> ExitCode {
     }
 }
 
+/// The command line from `args` (the program name first), for tests: like [`main`], but the error is
+/// returned instead of printed, and a command line that does not parse is an error too.
+pub fn run_args<I, T>(args: I) -> Result<ExitCode>
+where
+    I: IntoIterator<Item = T>,
+    T: Into<std::ffi::OsString> + Clone,
+{
+    run(Cli::try_parse_from(args)?)
+}
+
 fn run(cli: Cli) -> Result<ExitCode> {
     match cli.command {
         Command::Scenarios => {
@@ -222,6 +245,21 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     s.description
                 )?;
             }
+            writeln!(
+                out,
+                "rig scenarios: a vehicle over a textured ground, one retina per --mount-yaw (default rig in brackets)"
+            )?;
+            for s in RIG_SCENARIOS {
+                writeln!(
+                    out,
+                    "{:<13} {:>7} {:>8.1}  [{}] {}",
+                    s.name,
+                    s.default_fe_hz,
+                    s.duration_s()?,
+                    yaw_list(s.default_mount_yaws_deg),
+                    s.description
+                )?;
+            }
             Ok(ExitCode::SUCCESS)
         }
         Command::Sim(a) => sim(a),
@@ -232,6 +270,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 fn sim(a: SimArgs) -> Result<ExitCode> {
+    if let Some(rig) = RigScenario::find(&a.scenario.scenario) {
+        return rig_sim(rig, a);
+    }
+    if a.mount_yaw.is_some() {
+        bail!(
+            "--mount-yaw is for rig scenarios (see `totflow-hil scenarios`); {} has a single retina",
+            a.scenario.scenario
+        );
+    }
+    let [out_path] = a.out.as_slice() else {
+        bail!(
+            "{} has a single retina: give one --out, not {}",
+            a.scenario.scenario,
+            a.out.len()
+        );
+    };
     if !(a.jitter_us >= 0.0 && a.jitter_us.is_finite()) {
         bail!("--jitter-us must be ≥ 0");
     }
@@ -265,7 +319,7 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
     } else {
         &[]
     };
-    let mut out = ReplayWriter::create(&a.out, &comments, extra)?;
+    let mut out = ReplayWriter::create(out_path, &comments, extra)?;
     let mut truth = match &a.truth {
         Some(p) => {
             let f = File::create(p).with_context(|| format!("creating {}", p.display()))?;
@@ -282,7 +336,7 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
             s.truth.irradiance_w_cm2,
         ];
         out.write(&s.sample, &x)
-            .with_context(|| format!("writing {}", a.out.display()))?;
+            .with_context(|| format!("writing {}", out_path.display()))?;
         if let Some(t) = truth.as_mut() {
             t.write(&s.truth).context("writing the truth file")?;
         }
@@ -290,7 +344,7 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
         last_t = s.sample.t.as_secs_f64();
     }
     out.finish()
-        .with_context(|| format!("writing {}", a.out.display()))?;
+        .with_context(|| format!("writing {}", out_path.display()))?;
     if let Some(t) = truth {
         t.finish().context("writing the truth file")?;
     }
@@ -301,7 +355,134 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
         scenario.name,
         cfg.fe_hz,
         simulated / secs.max(1e-9),
-        a.out.display()
+        out_path.display()
+    );
+    Ok(ExitCode::SUCCESS)
+}
+
+/// `0,90` from a list of yaws.
+fn yaw_list(yaws: &[f64]) -> String {
+    yaws.iter()
+        .map(|y| y.to_string())
+        .collect::<Vec<_>>()
+        .join(",")
+}
+
+/// Parse `--mount-yaw LIST`: comma-separated degrees, each a number within ±360°.
+fn parse_mount_yaws(list: &str) -> Result<Vec<f64>> {
+    list.split(',')
+        .map(|item| {
+            let item = item.trim();
+            match item.parse::<f64>() {
+                Ok(y) if y.is_finite() && y.abs() <= 360.0 => Ok(y),
+                _ => bail!("--mount-yaw {list:?}: {item:?} is not an angle in degrees within ±360"),
+            }
+        })
+        .collect()
+}
+
+/// `sim` for a rig scenario: one replay file per retina, the 2-D truth.
+fn rig_sim(rig: &'static RigScenario, a: SimArgs) -> Result<ExitCode> {
+    if a.jitter_us != 0.0 || a.drop_rate != 0.0 || a.glitch_rate != 0.0 {
+        bail!(
+            "--jitter-us, --drop-rate and --glitch-rate are for single-retina scenarios; {} is a rig scenario",
+            rig.name
+        );
+    }
+    let yaws = match &a.mount_yaw {
+        Some(list) => parse_mount_yaws(list)?,
+        None => rig.default_mount_yaws_deg.to_vec(),
+    };
+    if a.out.len() != yaws.len() {
+        bail!(
+            "{} retina(s) (mount yaws {}) but {} --out file(s): give one --out per retina, in order",
+            yaws.len(),
+            yaw_list(&yaws),
+            a.out.len()
+        );
+    }
+    let opts = a.scenario.sim_options(FaultConfig::default())?;
+    let wall = Instant::now();
+    let mut sim = rig.simulator(&opts, &yaws)?;
+    let cfg = sim.config().clone();
+    let duration_s = cfg.duration_s.unwrap_or(0.0);
+    let scene = opts.scene.map(SceneKind::name).unwrap_or("default");
+    let common = vec![
+        format!("totflow-hil {} sim", env!("CARGO_PKG_VERSION")),
+        format!(
+            "scenario={} fe_hz={} seed={} duration_s={duration_s} scene={scene} mount_yaw_deg={}",
+            rig.name,
+            cfg.fe_hz,
+            cfg.seed,
+            yaw_list(&yaws)
+        ),
+        rig.description.to_string(),
+    ];
+    let extra: &[&str] = if a.truth_columns {
+        &[
+            "of_true_dps",
+            "gyro_x_dps",
+            "gyro_y_dps",
+            "gyro_z_dps",
+            "irradiance_w_cm2",
+        ]
+    } else {
+        &[]
+    };
+    let mut outs = Vec::with_capacity(yaws.len());
+    for (i, (path, yaw)) in a.out.iter().zip(&yaws).enumerate() {
+        let mut comments = common.clone();
+        comments.push(format!("retina {i} of {}: mount_yaw_deg={yaw}", yaws.len()));
+        outs.push((path, ReplayWriter::create(path, &comments, extra)?));
+    }
+    let mut truth = match &a.truth {
+        Some(p) => {
+            let f = File::create(p).with_context(|| format!("creating {}", p.display()))?;
+            Some(RigTruthWriter::new(BufWriter::new(f), &common, yaws.len())?)
+        }
+        None => None,
+    };
+    let mut n = 0u64;
+    let mut last_t = 0.0;
+    while let Some(s) = sim.next_instant() {
+        let p = &s.truth.pose;
+        for ((path, w), r) in outs.iter_mut().zip(&s.retinas) {
+            let x = [
+                r.of_dps,
+                p.p.to_degrees(),
+                p.q.to_degrees(),
+                p.r.to_degrees(),
+                s.truth.irradiance_w_cm2,
+            ];
+            w.write(&r.sample, &x)
+                .with_context(|| format!("writing {}", path.display()))?;
+        }
+        if let Some(t) = truth.as_mut() {
+            t.write(&s).context("writing the truth file")?;
+        }
+        n += 1;
+        last_t = s.truth.t_s;
+    }
+    for (path, w) in outs {
+        w.finish()
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(t) = truth {
+        t.finish().context("writing the truth file")?;
+    }
+    let secs = wall.elapsed().as_secs_f64();
+    let simulated = duration_s.min(last_t + 1.0 / cfg.fe_hz);
+    eprintln!(
+        "{}: {n} instants × {} retinas, {simulated:.3} s simulated at {} Hz in {secs:.3} s wall ({:.0}× real time) -> {}",
+        rig.name,
+        yaws.len(),
+        cfg.fe_hz,
+        simulated / secs.max(1e-9),
+        a.out
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", ")
     );
     Ok(ExitCode::SUCCESS)
 }

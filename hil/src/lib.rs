@@ -9,6 +9,12 @@
 //! - The model, module by module: [`optics`] (pixel directions, Gaussian acceptance integrated over a
 //!   2-D [`scene`]), [`motion`] (OF profiles and flights, sign conventions derived there), [`lighting`]
 //!   (levels, steps, bands, flicker), [`pixel`] (Michaelis–Menten adaptation, dark current, noise, ADC).
+//! - Rig scenarios (several retinas on one vehicle, `spec/two-axis.md`): [`scenario::RigScenario`] /
+//!   [`rig::RigSimulator`] yield per sampling instant one [`Sample`] per retina and the 2-D truth
+//!   ([`rig::RigTruth`]: MAVLink body flow in rad/s, each retina's OF, the pose). The vehicle's
+//!   [`pose::Pose`] comes from a scripted [`trajectory::Trajectory`] or from a [`pose::PoseTrack`] fed
+//!   from outside (a SITL); [`render`] casts each pixel's ray onto the flat [`ground`] (photographs +
+//!   1/f noise, pre-blurred Gaussian pyramids, 0.3–40 m) and gives the true flow.
 //! - [`replay`]: replay v1 CSV files, writer and reader, over the row codec of
 //!   [`totflow_core::wire::replay`] (`spec/files.md`).
 //! - The sensor board's frame is [`totflow_core::wire::frame`] (shared with the bridge and firmware).
@@ -27,19 +33,26 @@ pub mod board;
 pub mod check;
 #[cfg(feature = "harness")]
 pub mod cli;
+pub mod ground;
 pub mod lighting;
 pub mod motion;
 pub mod optics;
 pub mod pixel;
+pub mod pose;
+pub mod render;
 pub mod replay;
 #[cfg(feature = "harness")]
 pub mod report;
+pub mod rig;
 pub mod rng;
 pub mod sample;
 pub mod scenario;
 pub mod scene;
 pub mod sim;
+pub mod trajectory;
 
+pub use pose::{Pose, PoseTrack};
+pub use rig::{RigError, RigSample, RigSimulator, RigStep, RigTruth};
 pub use sample::{N_PIXELS, Sample, Truth};
-pub use scenario::{SCENARIOS, Scenario, SimOptions};
+pub use scenario::{RIG_SCENARIOS, RigScenario, SCENARIOS, Scenario, SimOptions};
 pub use sim::{SimSample, Simulator};

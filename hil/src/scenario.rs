@@ -8,13 +8,31 @@
 //! }
 //! # Ok::<(), totflow_hil::sim::SimError>(())
 //! ```
+//!
+//! The rig scenarios ([`RIG_SCENARIOS`], [`RigScenario`]) fly a vehicle with one or more downward
+//! retinas over a flat textured ground ([`crate::ground`]), rendered from its pose ([`crate::render`]):
+//!
+//! ```no_run
+//! use totflow_hil::scenario::{RigScenario, SimOptions};
+//! let mut rig = RigScenario::by_name("square")?.simulator(&SimOptions::default(), &[0.0, 90.0])?;
+//! while let Some(s) = rig.next_instant() {
+//!     // s.retinas[i].sample (one per mount yaw), s.truth.flow_rate_x / flow_rate_y (rad/s) …
+//! }
+//! # Ok::<(), totflow_hil::rig::RigError>(())
+//! ```
 
 use crate::lighting::{LightBand, Lighting};
 use crate::motion::{
     Flight, FlightConfig, FlightPhase, Manoeuvre, Motion, OfProfile, OfSegment, OfShape,
 };
+use std::sync::Arc;
+
+use crate::ground::{Ground, GroundConfig, GroundError, PhotoLayer};
+use crate::pose::PoseTrack;
+use crate::rig::{PoseSource, RigConfig, RigError, RigSimulator, ground_seed};
 use crate::scene::{NaturalConfig, SceneKind};
 use crate::sim::{FaultConfig, SimConfig, SimError, Simulator, World};
+use crate::trajectory::{Path, Trajectory, Wobble};
 
 /// A named scenario.
 #[derive(Debug, Clone, Copy)]
@@ -92,6 +110,13 @@ pub struct SimOptions {
 impl Scenario {
     /// Look a scenario up by name.
     pub fn by_name(name: &str) -> Result<&'static Scenario, SimError> {
+        if let Some(rig) = RigScenario::find(name) {
+            return Err(SimError::Config(format!(
+                "{:?} is a rig scenario (a vehicle with {} retina(s) over a ground, see `RigScenario`), not a single-retina one",
+                rig.name,
+                rig.default_mount_yaws_deg.len()
+            )));
+        }
         SCENARIOS
             .iter()
             .find(|s| s.name == name)
@@ -330,4 +355,344 @@ fn still() -> Result<World, String> {
         },
         SceneKind::Natural,
     ))
+}
+
+/// What a rig scenario's retinas look at.
+#[derive(Debug, Clone, PartialEq)]
+pub enum GroundSpec {
+    /// The textured ground ([`Ground::textured`]).
+    Textured(GroundConfig),
+    /// A featureless ground of uniform reflectance.
+    Uniform {
+        /// Its reflectance.
+        reflectance: f64,
+    },
+}
+
+impl GroundSpec {
+    /// Build the ground, its texture drawn from `seed`.
+    pub fn build(&self, seed: u64) -> Result<Ground, GroundError> {
+        match self {
+            GroundSpec::Textured(cfg) => Ground::textured(cfg, seed),
+            GroundSpec::Uniform { reflectance } => Ground::uniform(*reflectance),
+        }
+    }
+}
+
+/// A rig scenario's world: the flight, the ground and the light.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RigWorld {
+    /// The scripted flight.
+    pub trajectory: Trajectory,
+    /// The ground.
+    pub ground: GroundSpec,
+    /// The light (base levels and flicker; no bands).
+    pub lighting: Lighting,
+}
+
+/// A named rig scenario: a vehicle carrying retinas at mount yaws (`spec/two-axis.md`).
+#[derive(Debug, Clone, Copy)]
+pub struct RigScenario {
+    /// Name used on the command line.
+    pub name: &'static str,
+    /// One-line description.
+    pub description: &'static str,
+    /// Default sampling rate, Hz.
+    pub default_fe_hz: u32,
+    /// The default rig: one mount yaw per retina, degrees.
+    pub default_mount_yaws_deg: &'static [f64],
+    build: fn() -> Result<RigWorld, String>,
+}
+
+/// The two-retina rig (`0,90`): one retina along the body's forward axis, one along its right.
+const RIG_TWO: &[f64] = &[0.0, 90.0];
+/// One retina (`0`), for retinas with diagonal LMSs (`--lms hex`).
+const RIG_ONE: &[f64] = &[0.0];
+
+/// Every rig scenario, in listing order.
+pub const RIG_SCENARIOS: &[RigScenario] = &[
+    RigScenario {
+        name: "hover",
+        description: "hover at 1.5 m over the textured floor: slow drift (≤ 4.5 °/s of flow) and attitude wobble of a few °/s (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: hover,
+    },
+    RigScenario {
+        name: "hover-blank",
+        description: "the hover over a featureless floor (uniform reflectance): there is nothing to measure (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: hover_blank,
+    },
+    RigScenario {
+        name: "square",
+        description: "two laps of a 2 m square at 1.5 m, heading north, 1.0 m/s (38 °/s) stopping at each corner (25 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: square,
+    },
+    RigScenario {
+        name: "circle",
+        description: "two laps of a 1.5 m-radius circle at 0.8 m/s (31 °/s) and 1.5 m, heading fixed: motion in every body direction (26.6 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: circle,
+    },
+    RigScenario {
+        name: "diagonal",
+        description: "3 m legs at 45° to the body axes (NE, SW, NW, SE) at 1.2 m/s and 1.5 m: 46 °/s of flow, 32 °/s on each retina of 0,90 (29 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: diagonal,
+    },
+    RigScenario {
+        name: "hex-hover",
+        description: "`hover` for one retina with diagonal LMSs (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_ONE,
+        build: hover,
+    },
+    RigScenario {
+        name: "hex-square",
+        description: "`square` for one retina with diagonal LMSs (25 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_ONE,
+        build: square,
+    },
+    RigScenario {
+        name: "hex-circle",
+        description: "`circle` for one retina with diagonal LMSs (26.6 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_ONE,
+        build: circle,
+    },
+    RigScenario {
+        name: "hex-diagonal",
+        description: "`diagonal` for one retina with diagonal LMSs (29 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_ONE,
+        build: diagonal,
+    },
+];
+
+impl RigScenario {
+    /// The rig scenario called `name`, if any.
+    pub fn find(name: &str) -> Option<&'static RigScenario> {
+        RIG_SCENARIOS.iter().find(|s| s.name == name)
+    }
+
+    /// Look a rig scenario up by name.
+    pub fn by_name(name: &str) -> Result<&'static RigScenario, RigError> {
+        Self::find(name).ok_or_else(|| {
+            if SCENARIOS.iter().any(|s| s.name == name) {
+                RigError::Config(format!(
+                    "{name:?} is a single-retina scenario (see `Scenario`), not a rig one"
+                ))
+            } else {
+                RigError::UnknownScenario(name.to_string())
+            }
+        })
+    }
+
+    /// The scenario's world (flight, ground, light).
+    pub fn world(&self) -> Result<RigWorld, RigError> {
+        (self.build)().map_err(RigError::Config)
+    }
+
+    /// The scenario's natural duration, s.
+    pub fn duration_s(&self) -> Result<f64, RigError> {
+        Ok(self.world()?.trajectory.duration_s())
+    }
+
+    /// The world with the options' scene applied: `natural` keeps only the procedural texture, a
+    /// photograph replaces the default pair with itself over 2 m (weight 0.5).
+    pub fn world_with(&self, opts: &SimOptions) -> Result<RigWorld, RigError> {
+        if opts.faults != FaultConfig::default() {
+            return Err(RigError::Config(
+                "fault injection (jitter, drops, glitches) is for single-retina scenarios only"
+                    .into(),
+            ));
+        }
+        let mut world = self.world()?;
+        if let Some(scene) = opts.scene {
+            let GroundSpec::Textured(cfg) = &mut world.ground else {
+                return Err(RigError::Config(format!(
+                    "{}: the ground is featureless, a scene cannot be chosen",
+                    self.name
+                )));
+            };
+            cfg.photos = match scene {
+                SceneKind::Natural => Vec::new(),
+                kind => vec![PhotoLayer {
+                    kind,
+                    width_m: 2.0,
+                    weight: 0.5,
+                    angle_deg: 0.0,
+                }],
+            };
+        }
+        Ok(world)
+    }
+
+    /// The settings a run with `opts` uses (`duration_s`: the options', else the flight's).
+    pub fn config(&self, world: &RigWorld, opts: &SimOptions) -> RigConfig {
+        RigConfig::new(
+            opts.fe_hz.unwrap_or(f64::from(self.default_fe_hz)),
+            opts.seed,
+            Some(opts.duration_s.unwrap_or(world.trajectory.duration_s())),
+        )
+    }
+
+    /// A ready simulator flying the scenario with retinas at `mount_yaws_deg` (empty: the default
+    /// rig).
+    pub fn simulator(
+        &self,
+        opts: &SimOptions,
+        mount_yaws_deg: &[f64],
+    ) -> Result<RigSimulator, RigError> {
+        let world = self.world_with(opts)?;
+        let cfg = self.config(&world, opts);
+        let ground = Arc::new(world.ground.build(ground_seed(opts.seed))?);
+        RigSimulator::with_pose_source(
+            cfg,
+            ground,
+            world.lighting,
+            self.yaws_or_default(mount_yaws_deg),
+            PoseSource::Scripted(world.trajectory),
+        )
+    }
+
+    /// A simulator over the scenario's ground and light whose poses come from outside
+    /// ([`RigSimulator::push_pose`]; the closed loop with a SITL). It runs for `opts.duration_s` from
+    /// the first pose, or without end.
+    pub fn track_simulator(
+        &self,
+        opts: &SimOptions,
+        mount_yaws_deg: &[f64],
+    ) -> Result<RigSimulator, RigError> {
+        let world = self.world_with(opts)?;
+        let mut cfg = self.config(&world, opts);
+        cfg.duration_s = opts.duration_s;
+        let ground = Arc::new(world.ground.build(ground_seed(opts.seed))?);
+        RigSimulator::with_pose_source(
+            cfg,
+            ground,
+            world.lighting,
+            self.yaws_or_default(mount_yaws_deg),
+            PoseSource::Track(PoseTrack::new()),
+        )
+    }
+
+    fn yaws_or_default<'a>(&self, mount_yaws_deg: &'a [f64]) -> &'a [f64] {
+        if mount_yaws_deg.is_empty() {
+            self.default_mount_yaws_deg
+        } else {
+            mount_yaws_deg
+        }
+    }
+}
+
+/// \[D\] Indoor light for the rig scenarios: 1e-3 W/cm² (the paper's arena) with 5 % 100 Hz flicker.
+fn rig_light() -> Lighting {
+    Lighting {
+        flicker_depth: 0.05,
+        ..Lighting::constant(1e-3)
+    }
+}
+
+/// \[D\] The height of every rig scenario, m.
+const RIG_HEIGHT_M: f64 = 1.5;
+
+fn hover_trajectory() -> Result<Trajectory, String> {
+    // Drift 0.25 m at 0.05 Hz north and 0.2 m at 0.07 Hz east: ≤ 0.079 and 0.088 m/s, together
+    // ≤ 0.118 m/s = 4.5 °/s of flow at 1.5 m.
+    Trajectory::new(
+        Path::Hover {
+            amplitude_m: (0.25, 0.2),
+            freq_hz: (0.05, 0.07),
+            duration_s: 20.0,
+        },
+        RIG_HEIGHT_M,
+        0.0,
+        0.0,
+        Wobble::small(),
+    )
+}
+
+fn hover() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: hover_trajectory()?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
+}
+
+fn hover_blank() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: hover_trajectory()?,
+        ground: GroundSpec::Uniform {
+            reflectance: GroundConfig::default().mean_reflectance,
+        },
+        lighting: rig_light(),
+    })
+}
+
+/// Two laps of waypoints at 1.5 m, heading north, 1-s hover first; speed blends of 1 s (peak
+/// acceleration 1.9 m/s² at 1 m/s, an 11° tilt; peak tilt rate 34 °/s), no stop at the waypoints
+/// (the speed passes through zero there).
+fn legs(waypoints: &[(f64, f64)], cruise_m_s: f64) -> Result<Trajectory, String> {
+    let lap: Vec<(f64, f64)> = waypoints.iter().chain(waypoints).copied().collect();
+    Trajectory::new(
+        Path::Legs {
+            waypoints: lap,
+            cruise_m_s,
+            blend_s: 1.0,
+            dwell_s: 0.0,
+        },
+        RIG_HEIGHT_M,
+        0.0,
+        1.0,
+        Wobble::small(),
+    )
+}
+
+/// 2 m square, north first. 1.0 m/s, not 0.5: at 1.5 m, 0.5 m/s is only 19 °/s, below the 25 °/s
+/// the checks use.
+fn square() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: legs(&[(2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (0.0, 0.0)], 1.0)?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
+}
+
+/// r = 1.5 m at 0.8 m/s (centripetal 0.43 m/s², 2.5° of tilt), 2-s speed blends, 1-s hover first.
+fn circle() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: Trajectory::new(
+            Path::Circle {
+                radius_m: 1.5,
+                speed_m_s: 0.8,
+                laps: 2.0,
+                blend_s: 2.0,
+            },
+            RIG_HEIGHT_M,
+            0.0,
+            1.0,
+            Wobble::small(),
+        )?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
+}
+
+/// Out and back along both diagonals, 3 m each way.
+fn diagonal() -> Result<RigWorld, String> {
+    let d = 3.0 / 2f64.sqrt();
+    Ok(RigWorld {
+        trajectory: legs(&[(d, d), (0.0, 0.0), (d, -d), (0.0, 0.0)], 1.2)?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
 }
