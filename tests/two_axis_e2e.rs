@@ -139,3 +139,75 @@ fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
         );
     }
 }
+
+#[test]
+fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
+    // `sim:square` twice at 0°/90°: the built-in rig simulator renders both retinas from the
+    // same pose; compare the stream with the truth `totflow-hil sim` writes for the same seed.
+    let (out, truth) = (tmp("sq.bin"), tmp("sq-truth.csv"));
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["sim", "--scenario", "square", "--duration", "12", "--out"])
+        .arg(tmp("sq0.csv"))
+        .arg("--out")
+        .arg(tmp("sq1.csv"))
+        .arg("--truth")
+        .arg(&truth)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
+        .args([
+            "--source",
+            "sim:square",
+            "--source",
+            "sim:square",
+            "--mount-yaw",
+            "0,90",
+        ])
+        .args(["--speed", "max", "--duration", "12", "--out"])
+        .arg(format!("file:{}", out.display()))
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let text = std::fs::read_to_string(&truth).unwrap();
+    let mut lines = text.lines().filter(|l| !l.starts_with('#'));
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(&header[..3], ["t_s", "flow_rate_x", "flow_rate_y"]);
+    let truth: Vec<(f64, f64, f64)> = lines
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').take(3).map(|x| x.parse().unwrap()).collect();
+            (f[0], f[1], f[2])
+        })
+        .collect();
+    let at = |t: f64| truth[((t * 1000.0).round() as usize).min(truth.len() - 1)];
+    let frames = totflow_hil::check::read_v2_frames(&std::fs::read(&out).unwrap());
+    let (mut n, mut valid, mut ex, mut ey) = (0, 0, Vec::new(), Vec::new());
+    for f in &frames.frames {
+        let MavMessage::OPTICAL_FLOW(m) = &f.msg else {
+            continue;
+        };
+        // The truth ~0.12 s earlier: the measurements' own lag.
+        let (_, tx, ty) = at(m.time_usec as f64 * 1e-6 - 0.12);
+        if tx.hypot(ty).to_degrees() < 25.0 {
+            continue;
+        }
+        n += 1;
+        if m.quality > 0 {
+            valid += 1;
+            ex.push((f64::from(m.flow_rate_x) - tx).abs() / tx.hypot(ty));
+            ey.push((f64::from(m.flow_rate_y) - ty).abs() / tx.hypot(ty));
+        }
+    }
+    assert!(n > 500, "{n} messages above 25 °/s");
+    let share = valid as f64 / n as f64;
+    assert!(share > 0.8, "valid {share}");
+    // Both axes follow the truth (loosely: `totflow-hil check --scenario square` holds the
+    // real tolerances).
+    assert!(
+        median(ex.clone()) < 0.2 && median(ey.clone()) < 0.2,
+        "x {} y {}",
+        median(ex),
+        median(ey)
+    );
+}

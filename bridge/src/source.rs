@@ -182,23 +182,142 @@ pub struct OpenedSource {
 }
 
 /// Opens one source per retina: `specs[i]` mounted at `yaws_deg[i]`. Several `sim:` sources are
-/// retinas of one simulated vehicle (see [`SimSource`]).
+/// retinas of one simulated vehicle: a rig scenario (`totflow-hil scenarios`) renders each at its
+/// own mount yaw from the same pose; a one-axis scenario has one retina only.
 pub fn open_all(
     specs: &[SourceSpec],
     yaws_deg: &[f64],
     strict: bool,
 ) -> Result<Vec<OpenedSource>, SourceError> {
-    let n_sim = specs
+    let sims: Vec<(usize, &str)> = specs
         .iter()
-        .filter(|s| matches!(s, SourceSpec::Sim { .. }))
-        .count();
-    if n_sim > 1 {
-        return Err(SourceError::Syntax(
-            "several sim sources (a simulated rig) are not available yet".into(),
-        ));
+        .enumerate()
+        .filter_map(|(i, s)| match s {
+            SourceSpec::Sim { scenario } => Some((i, scenario.as_str())),
+            _ => None,
+        })
+        .collect();
+    let rig = match sims.first() {
+        Some(&(_, name)) if totflow_hil::scenario::RigScenario::find(name).is_some() => {
+            let yaws: Vec<f64> = sims
+                .iter()
+                .map(|&(i, _)| yaws_deg.get(i).copied().unwrap_or(0.0))
+                .collect();
+            Some(SharedRig::open(name, &yaws)?)
+        }
+        Some(&(_, name)) if sims.len() > 1 => {
+            return Err(SourceError::Syntax(format!(
+                "sim:{name} given {} times: a one-axis scenario has one retina; several sim retinas need a rig scenario (e.g. sim:square)",
+                sims.len()
+            )));
+        }
+        _ => None,
+    };
+    let mut out = Vec::with_capacity(specs.len());
+    let mut k = 0;
+    for s in specs {
+        match (s, &rig) {
+            (SourceSpec::Sim { .. }, Some(r)) => {
+                out.push(OpenedSource {
+                    source: Box::new(RigSimSource::new(r.clone(), k)),
+                    pty_path: None,
+                });
+                k += 1;
+            }
+            _ => out.push(open(s, strict)?),
+        }
     }
-    let _ = yaws_deg;
-    specs.iter().map(|s| open(s, strict)).collect()
+    Ok(out)
+}
+
+/// One simulated vehicle carrying several retinas, shared by their sources: each instant is
+/// simulated once and its retinas' samples queued for their sources.
+#[derive(Clone)]
+pub struct SharedRig {
+    inner: std::rc::Rc<std::cell::RefCell<RigFeed>>,
+    name: String,
+}
+
+struct RigFeed {
+    sim: totflow_hil::rig::RigSimulator,
+    queues: Vec<VecDeque<Sample>>,
+    ended: bool,
+}
+
+impl SharedRig {
+    /// Rig scenario `name` with retinas at `yaws_deg`.
+    pub fn open(name: &str, yaws_deg: &[f64]) -> Result<SharedRig, SourceError> {
+        let sc = totflow_hil::scenario::RigScenario::by_name(name)
+            .map_err(|e| SourceError::Syntax(format!("sim:{name}: {e}")))?;
+        let sim = sc
+            .simulator(
+                &totflow_hil::SimOptions {
+                    seed: 1,
+                    ..Default::default()
+                },
+                yaws_deg,
+            )
+            .map_err(|e| SourceError::Syntax(format!("sim:{name}: {e}")))?;
+        Ok(SharedRig {
+            inner: std::rc::Rc::new(std::cell::RefCell::new(RigFeed {
+                sim,
+                queues: vec![VecDeque::new(); yaws_deg.len()],
+                ended: false,
+            })),
+            name: name.to_string(),
+        })
+    }
+
+    fn next(&self, k: usize) -> Option<Sample> {
+        let mut f = self.inner.borrow_mut();
+        if f.queues.get(k).is_some_and(VecDeque::is_empty) && !f.ended {
+            match f.sim.next_instant() {
+                Some(s) => {
+                    for (q, r) in f.queues.iter_mut().zip(s.retinas) {
+                        q.push_back(r.sample);
+                    }
+                }
+                None => f.ended = true,
+            }
+        }
+        f.queues.get_mut(k).and_then(VecDeque::pop_front)
+    }
+}
+
+/// One retina of a [`SharedRig`].
+pub struct RigSimSource {
+    rig: SharedRig,
+    index: usize,
+    stats: SourceStats,
+}
+
+impl RigSimSource {
+    /// Retina `index` of `rig`.
+    pub fn new(rig: SharedRig, index: usize) -> RigSimSource {
+        RigSimSource {
+            rig,
+            index,
+            stats: SourceStats::default(),
+        }
+    }
+}
+
+impl Source for RigSimSource {
+    fn poll(&mut self, _wait: Duration) -> SourceEvent {
+        match self.rig.next(self.index) {
+            Some(s) => {
+                self.stats.samples += 1;
+                SourceEvent::Sample(s)
+            }
+            None => SourceEvent::End,
+        }
+    }
+    fn describe(&self) -> String {
+        format!("sim:{} retina {}", self.rig.name, self.index)
+    }
+    fn stats(&self) -> SourceStats {
+        self.stats
+    }
 }
 
 /// Opens the source for `spec`. `strict` makes a replay stop at its first bad row.
