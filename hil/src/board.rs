@@ -350,7 +350,7 @@ impl BoardPort {
     }
 
     /// Write one frame; a timeout (nobody reading, buffer full) drops it and returns Ok(false).
-    fn write_frame(&mut self, bytes: &[u8]) -> Result<bool, BoardError> {
+    pub fn write_frame(&mut self, bytes: &[u8]) -> Result<bool, BoardError> {
         let name = self.name();
         let w: &mut dyn Write = match self {
             BoardPort::Pty { master, .. } => master,

@@ -43,6 +43,52 @@ enum Command {
     Check(CheckArgs),
     /// Replicate the paper's experiments: PNG plots, CSV data and summary.md with the paper's numbers beside ours.
     Report(ReportArgs),
+    /// Close the loop with an ArduCopter SITL: render the rig's retinas from the SITL's true state,
+    /// feed them as virtual boards to `totflow` (a separate process) whose flow goes to the SITL,
+    /// and fly a mission on it (spec/cli.md). Needs root (a private network namespace) unless
+    /// --no-netns or --mission none.
+    Fly(FlyArgs),
+}
+
+#[derive(Args)]
+struct FlyArgs {
+    /// hold | limits | box | baseline (hold and box on SITL's ideal flow sensor) | all | none, or a
+    /// comma-separated list.
+    #[arg(long, default_value = "hold")]
+    mission: String,
+    /// The ArduCopter SITL binary [default: $ARDUPILOT_SITL, else ../shared/tools/ardupilot/arducopter].
+    #[arg(long, value_name = "PATH")]
+    ardupilot: Option<PathBuf>,
+    /// The rig: one mount yaw per retina, degrees, comma-separated.
+    #[arg(
+        long = "mount-yaw",
+        value_name = "LIST",
+        default_value = "0,90",
+        allow_hyphen_values = true
+    )]
+    mount_yaw: String,
+    /// `none`: the SITL link carrying its true state (e.g. tcpout:127.0.0.1:5763; SIM_STATE is asked for).
+    #[arg(long, value_name = "CONN")]
+    state: Option<String>,
+    /// `none`: where totflow sends the flow (e.g. tcpout:127.0.0.1:5762, a SITL serial port with FLOW_TYPE 5).
+    #[arg(long, value_name = "CONN")]
+    flow: Option<String>,
+    /// `hold`: seconds of position hold [default: 60]; `none`: stop after this many seconds [default: never].
+    #[arg(long, value_name = "S")]
+    duration: Option<f64>,
+    /// Write the top view and flow plots (PNG), the tracks (CSV) and table.md here.
+    #[arg(long, value_name = "DIR")]
+    report: Option<PathBuf>,
+    /// The rig scenario whose ground and light the retinas see.
+    #[arg(long, default_value = "hover")]
+    ground: String,
+    /// EK3_FLOW_DELAY given to the SITL, ms (totflow's latency).
+    #[arg(long = "flow-delay-ms", default_value_t = 150.0)]
+    flow_delay_ms: f64,
+    /// Run the SITL on the host's loopback instead of a private network namespace (it binds ports
+    /// on every interface).
+    #[arg(long)]
+    no_netns: bool,
 }
 
 #[derive(Args)]
@@ -266,6 +312,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Board(a) => board_cmd(a),
         Command::Check(a) => check_cmd(a),
         Command::Report(a) => report_cmd(a),
+        Command::Fly(a) => fly_cmd(a),
     }
 }
 
@@ -552,4 +599,104 @@ fn board_cmd(a: BoardArgs) -> Result<ExitCode> {
         report.tx_timeouts
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn fly_missions(list: &str) -> Result<Vec<(crate::fly::Mission, crate::fly::Sensor)>> {
+    use crate::fly::{Mission as M, Sensor as S};
+    let mut v = Vec::new();
+    for m in list.split(',').map(str::trim) {
+        match m {
+            "hold" => v.push((M::Hold, S::Totflow)),
+            "limits" => v.push((M::Limits, S::Totflow)),
+            "box" => v.push((M::Box, S::Totflow)),
+            "baseline" => v.extend([(M::Hold, S::Ideal), (M::Box, S::Ideal)]),
+            "all" => v.extend([
+                (M::Hold, S::Totflow),
+                (M::Limits, S::Totflow),
+                (M::Box, S::Totflow),
+                (M::Hold, S::Ideal),
+                (M::Box, S::Ideal),
+            ]),
+            "none" => v.push((M::None, S::Totflow)),
+            other => {
+                bail!("--mission '{other}': expected hold, limits, box, baseline, all or none")
+            }
+        }
+    }
+    if v.iter().any(|m| m.0 == M::None) && v.len() > 1 {
+        bail!("--mission none cannot be combined with other missions");
+    }
+    Ok(v)
+}
+
+fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
+    use crate::fly::{self, Mission};
+    let missions = fly_missions(&a.mission)?;
+    let mount_yaws_deg: Vec<f64> = a
+        .mount_yaw
+        .split(',')
+        .map(|y| y.trim().parse::<f64>())
+        .collect::<Result<_, _>>()
+        .with_context(|| {
+            format!(
+                "--mount-yaw '{}': expected degrees, comma-separated",
+                a.mount_yaw
+            )
+        })?;
+    if mount_yaws_deg.is_empty() || mount_yaws_deg.len() > 8 {
+        bail!("--mount-yaw: 1…8 retinas");
+    }
+    if !(a.flow_delay_ms.is_finite() && (0.0..=250.0).contains(&a.flow_delay_ms)) {
+        bail!(
+            "--flow-delay-ms {}: EK3_FLOW_DELAY takes 0…250 ms",
+            a.flow_delay_ms
+        );
+    }
+    if let Some(d) = a.duration
+        && !(d.is_finite() && d > 0.0)
+    {
+        bail!("--duration {d}: expected seconds > 0");
+    }
+    let none = missions.iter().any(|m| m.0 == Mission::None);
+    if none && (a.state.is_none() || a.flow.is_none()) {
+        bail!("--mission none needs --state CONN and --flow CONN (the SITL runs elsewhere)");
+    }
+    crate::scenario::RigScenario::by_name(&a.ground)?;
+    // Everything the SITL binds stays in a private namespace: re-run there.
+    if !none && !a.no_netns && std::env::var_os(fly::NETNS_ENV).is_none() {
+        let args: Vec<std::ffi::OsString> = std::env::args_os().skip(1).collect();
+        let status = fly::reexec_in_netns(&args)?;
+        return Ok(ExitCode::from(
+            status.code().unwrap_or(1).clamp(0, 255) as u8
+        ));
+    }
+    let opts = fly::FlyOptions {
+        missions,
+        ardupilot: a.ardupilot,
+        mount_yaws_deg,
+        state: a.state,
+        flow: a.flow,
+        duration_s: a.duration,
+        report: a.report.clone(),
+        totflow_bin: check::CheckOptions::default_totflow_bin()?,
+        ground: a.ground,
+        flow_delay_ms: a.flow_delay_ms,
+    };
+    ctrlc::set_handler(|| fly::STOP.store(true, std::sync::atomic::Ordering::Relaxed))?;
+    let results = if none {
+        vec![fly::attach_only(&opts, &fly::STOP)?]
+    } else {
+        fly::run(&opts)?
+    };
+    let table = fly::table(&results);
+    print!("{table}");
+    if let Some(dir) = &a.report {
+        std::fs::create_dir_all(dir)?;
+        std::fs::write(dir.join("table.md"), format!("```\n{table}```\n"))?;
+    }
+    Ok(if results.iter().all(|r| r.passed()) {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }

@@ -33,6 +33,8 @@ pub mod board;
 pub mod check;
 #[cfg(feature = "harness")]
 pub mod cli;
+#[cfg(feature = "harness")]
+pub mod fly;
 pub mod ground;
 pub mod lighting;
 pub mod motion;

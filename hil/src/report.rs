@@ -202,7 +202,7 @@ fn plot_err(path: &Path) -> impl Fn(String) -> ReportError + '_ {
 }
 
 /// Registers the vendored font (plotters' bitmap text needs one).
-fn register_font() {
+pub(crate) fn register_font() {
     // Registering twice is harmless; an invalid font only means no text.
     let _ = plotters::style::register_font(
         "sans-serif",

@@ -1,0 +1,520 @@
+//! The missions: ArduPilot's optical-flow autotest sequences (`OpticalFlowLimits`, and hold /
+//! box flights in LOITER), flown on our sensor or on SITL's ideal one, and their tolerances.
+
+use std::time::Duration;
+
+use super::gcs::mode;
+use super::sitl::{self, FLOW_PORT, GCS_PORT, Sitl, TempDir};
+use super::{FlyError, FlyOptions, World, attach, cpu_s, start_sensor};
+
+/// A flight.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mission {
+    /// Take off in ALT_HOLD, LOITER, hold position (`--duration`, default 60 s), land.
+    Hold,
+    /// LOITER at 5 m, full forward pitch for 30 s (speed ≤ alt·1.5 + 2 m/s), then climb 30 s.
+    Limits,
+    /// LOITER at 3 m, a 4 m × 4 m box flown with the sticks, back to the start.
+    Box,
+    /// Render only, for someone else's flight.
+    None,
+}
+
+impl Mission {
+    /// Its name on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mission::Hold => "hold",
+            Mission::Limits => "limits",
+            Mission::Box => "box",
+            Mission::None => "none",
+        }
+    }
+}
+
+/// Which flow sensor the SITL flies on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Sensor {
+    /// totflow (`FLOW_TYPE 5`, our retinas and bridge).
+    Totflow,
+    /// SITL's ideal flow sensor (`FLOW_TYPE 10`, `SIM_FLOW_ENABLE 1`): the baseline.
+    Ideal,
+}
+
+impl Sensor {
+    /// Its name in the table.
+    pub fn name(self) -> &'static str {
+        match self {
+            Sensor::Totflow => "totflow",
+            Sensor::Ideal => "ideal",
+        }
+    }
+}
+
+/// What a mission measured.
+#[derive(Debug, Clone)]
+pub struct MissionResult {
+    /// The mission.
+    pub mission: Mission,
+    /// The sensor.
+    pub sensor: Sensor,
+    /// Hold: largest distance of the true position from where LOITER settled, m.
+    pub hold_drift_max_m: Option<f64>,
+    /// Hold: that distance at the end, m.
+    pub hold_drift_end_m: Option<f64>,
+    /// Box: distance between the true start and end, m.
+    pub box_closure_m: Option<f64>,
+    /// The EKF's displacement against the true one over the mission, m.
+    pub ekf_error_end_m: Option<f64>,
+    /// True path length over the mission, m.
+    pub distance_flown_m: Option<f64>,
+    /// Limits: the largest horizontal speed, m/s.
+    pub max_speed_ms: Option<f64>,
+    /// Limits: the EKF's flow speed limit at that moment (alt·1.5 + 2), m/s.
+    pub speed_limit_ms: Option<f64>,
+    /// Limits: speed samples above their limit.
+    pub speed_violations: usize,
+    /// Largest true height, m.
+    pub max_height_m: Option<f64>,
+    /// "fusing optical flow" seen.
+    pub fusing: bool,
+    /// Share of SYS_STATUS with the flow sensor healthy, from LOITER on.
+    pub flow_healthy_share: f64,
+    /// Largest EKF velocity innovation test ratio from LOITER on.
+    pub ekf_velocity_ratio_max: Option<f64>,
+    /// Failsafe / EKF messages.
+    pub failsafes: Vec<String>,
+    /// CPU, % of one core: SITL, totflow, harness.
+    pub cpu_pct: (f64, f64, f64),
+    /// What went wrong or is worth knowing.
+    pub notes: Vec<String>,
+    /// Whether every tolerance held (set by [`MissionResult::judge`]).
+    pub pass: bool,
+}
+
+impl MissionResult {
+    /// Whether it passed.
+    pub fn passed(&self) -> bool {
+        self.pass
+    }
+
+    /// Applies the tolerances (the targets): hold drift ≤ 0.5 m; limits speed ≤
+    /// alt·1.5 + 2 m/s; box closure ≤ 1 m and EKF error ≤ 10 % of the distance flown; no failsafe;
+    /// flow fused and healthy ≥ 99 % of the time.
+    pub fn judge(&mut self) {
+        let mut ok = true;
+        let mut fail = |cond: bool, why: String, notes: &mut Vec<String>| {
+            if !cond {
+                ok = false;
+                notes.push(why);
+            }
+        };
+        let mut notes = std::mem::take(&mut self.notes);
+        if self.mission == Mission::None {
+            self.notes = notes;
+            self.pass = true;
+            return;
+        }
+        fail(
+            self.fusing,
+            "never saw \"fusing optical flow\"".into(),
+            &mut notes,
+        );
+        fail(
+            self.flow_healthy_share >= 0.99,
+            format!(
+                "flow healthy {:.1} % < 99 %",
+                100.0 * self.flow_healthy_share
+            ),
+            &mut notes,
+        );
+        fail(
+            self.failsafes.is_empty(),
+            format!("failsafe / EKF messages: {:?}", self.failsafes),
+            &mut notes,
+        );
+        match self.mission {
+            Mission::Hold => fail(
+                self.hold_drift_max_m.is_some_and(|d| d <= 0.5),
+                format!("hold drift max {:?} m > 0.5 m", self.hold_drift_max_m),
+                &mut notes,
+            ),
+            Mission::Limits => fail(
+                self.max_speed_ms.is_some() && self.speed_violations == 0,
+                format!(
+                    "{} speed samples above alt·1.5 + 2 m/s",
+                    self.speed_violations
+                ),
+                &mut notes,
+            ),
+            Mission::Box => {
+                fail(
+                    self.box_closure_m.is_some_and(|c| c <= 1.0),
+                    format!("box closure {:?} m > 1 m", self.box_closure_m),
+                    &mut notes,
+                );
+                let lim = self.distance_flown_m.map(|d| 0.1 * d);
+                fail(
+                    matches!((self.ekf_error_end_m, lim), (Some(e), Some(l)) if e <= l),
+                    format!(
+                        "EKF error {:?} m > 10 % of {:?} m flown",
+                        self.ekf_error_end_m, self.distance_flown_m
+                    ),
+                    &mut notes,
+                );
+            }
+            Mission::None => {}
+        }
+        self.notes = notes;
+        self.pass = ok;
+    }
+}
+
+/// The result skeleton from what the world recorded.
+pub fn summarise(mission: Mission, sensor: Sensor, w: &World, _m: Option<()>) -> MissionResult {
+    MissionResult {
+        mission,
+        sensor,
+        hold_drift_max_m: None,
+        hold_drift_end_m: None,
+        box_closure_m: None,
+        ekf_error_end_m: None,
+        distance_flown_m: None,
+        max_speed_ms: None,
+        speed_limit_ms: None,
+        speed_violations: 0,
+        max_height_m: w.track.iter().map(|p| p.height_m).reduce(f64::max),
+        fusing: w.fusing,
+        flow_healthy_share: if w.flow_health.0 > 0 {
+            w.flow_health.1 as f64 / w.flow_health.0 as f64
+        } else {
+            0.0
+        },
+        ekf_velocity_ratio_max: w
+            .ekf_status
+            .iter()
+            .map(|e| f64::from(e.velocity))
+            .reduce(f64::max),
+        failsafes: w.failsafes.clone(),
+        cpu_pct: (0.0, 0.0, 0.0),
+        notes: Vec::new(),
+        pass: false,
+    }
+}
+
+/// SITL parameters common to every mission: no GPS, flow-only EKF3 sources, SITL's analog
+/// rangefinder (ArduPilot's `configure_EKFs_to_use_optical_flow_instead_of_GPS` and
+/// `set_analog_rangefinder_parameters`).
+fn params(sensor: Sensor, flow_delay_ms: f64) -> Vec<(&'static str, f64)> {
+    let mut p = vec![
+        ("SIM_GPS1_ENABLE", 0.0),
+        ("SIM_TERRAIN", 0.0),
+        ("EK3_SRC1_POSXY", 0.0),
+        ("EK3_SRC1_VELXY", 5.0),
+        ("EK3_SRC1_VELZ", 0.0),
+        ("RNGFND1_TYPE", 1.0),
+        ("RNGFND1_PIN", 0.0),
+        ("RNGFND1_SCALING", 12.12),
+        ("RNGFND1_MIN", 0.0),
+        ("RNGFND1_MAX", 40.0),
+        ("ARMING_CHECK", 0.0),
+        ("LOG_DISARMED", 0.0),
+    ];
+    match sensor {
+        Sensor::Totflow => {
+            p.push(("FLOW_TYPE", 5.0));
+            p.push(("SERIAL1_PROTOCOL", 2.0));
+            p.push(("FLOW_ORIENT_YAW", 0.0));
+            p.push(("EK3_FLOW_DELAY", flow_delay_ms));
+        }
+        Sensor::Ideal => {
+            p.push(("FLOW_TYPE", 10.0));
+            p.push(("SIM_FLOW_ENABLE", 1.0));
+        }
+    }
+    p
+}
+
+fn horiz(w: &World) -> Option<(f64, f64)> {
+    w.truth.map(|p| (p.north_m, p.east_m))
+}
+
+fn ekf_ne(w: &World) -> Option<(f64, f64)> {
+    w.ekf.map(|e| (e.0, e.1))
+}
+
+fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
+    (a.0 - b.0).hypot(a.1 - b.1)
+}
+
+/// ALT_HOLD, arm, climb to `height_m`, hold the throttle.
+fn takeoff(w: &mut World, height_m: f64, notes: &mut Vec<String>) -> Result<bool, FlyError> {
+    w.sticks(1500, 1500, 1000, 1500);
+    w.wait(1.0)?;
+    for _ in 0..5 {
+        w.gcs().set_mode(mode::ALT_HOLD)?;
+        if w.until(2.0, |w| w.mode == mode::ALT_HOLD)? {
+            break;
+        }
+    }
+    for _ in 0..5 {
+        w.gcs().arm()?;
+        if w.until(2.0, |w| w.armed)? {
+            break;
+        }
+    }
+    if !w.armed {
+        notes.push("did not arm".into());
+        return Ok(false);
+    }
+    w.sticks(1500, 1500, 1750, 1500);
+    let up = w.until(40.0, |w| {
+        w.truth.is_some_and(|p| p.height_m >= height_m - 0.2)
+    })?;
+    w.sticks(1500, 1500, 1500, 1500);
+    if !up {
+        notes.push(format!("did not climb to {height_m} m"));
+        return Ok(false);
+    }
+    w.wait(2.0)?;
+    Ok(true)
+}
+
+/// Switches to LOITER (after the EKF fuses flow) and lets it settle.
+fn loiter(w: &mut World, notes: &mut Vec<String>) -> Result<bool, FlyError> {
+    let _ = w.until(15.0, |w| w.fusing)?;
+    for _ in 0..5 {
+        w.gcs().set_mode(mode::LOITER)?;
+        if w.until(2.0, |w| w.mode == mode::LOITER)? {
+            w.wait(3.0)?;
+            // Health and failsafes are judged from here on.
+            w.flow_health = (0, 0);
+            w.ekf_status.clear();
+            return Ok(true);
+        }
+    }
+    notes.push("LOITER refused (flow not healthy?)".into());
+    Ok(false)
+}
+
+fn land(w: &mut World) -> Result<(), FlyError> {
+    w.sticks(1500, 1500, 1500, 1500);
+    w.gcs().set_mode(mode::LAND)?;
+    let _ = w.until(20.0, |w| w.truth.is_some_and(|p| p.height_m < 0.3))?;
+    Ok(())
+}
+
+/// Flies `mission` on `sensor` with a fresh SITL; everything it started is stopped on return.
+pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<MissionResult, FlyError> {
+    let bin = sitl::find_sitl(opts.ardupilot.as_deref()).ok_or_else(|| {
+        FlyError::Option(
+            "no ArduCopter SITL binary: give --ardupilot PATH or set $ARDUPILOT_SITL".into(),
+        )
+    })?;
+    let tmp = TempDir::new("fly")?;
+    let mut sitl = Sitl::start(&bin, &params(sensor, opts.flow_delay_ms))?;
+    let mut w = match attach(&format!("127.0.0.1:{GCS_PORT}")) {
+        Ok(w) => w,
+        Err(e) => {
+            return Err(FlyError::Link(format!(
+                "{e}; SITL log:\n{}",
+                sitl.log_tail(20)
+            )));
+        }
+    };
+    if sensor == Sensor::Totflow {
+        start_sensor(
+            &mut w,
+            opts,
+            &format!("tcpout:127.0.0.1:{FLOW_PORT}"),
+            tmp.path(),
+        )?;
+    }
+    // The EKF aligns on the ground; the sensor gets a few seconds to stream.
+    w.wait(6.0)?;
+    let pids = (
+        sitl_pid(&sitl),
+        w.sensor.as_ref().map(|s| s.totflow.id()),
+        std::process::id(),
+    );
+    let cpu0 = (
+        pids.0.and_then(cpu_s),
+        pids.1.and_then(cpu_s),
+        cpu_s(pids.2),
+    );
+    let t_cpu0 = std::time::Instant::now();
+    let mut notes = Vec::new();
+    let mut r = match mission {
+        Mission::Hold => hold(&mut w, opts.duration_s.unwrap_or(60.0), &mut notes)?,
+        Mission::Limits => limits(&mut w, &mut notes)?,
+        Mission::Box => fly_box(&mut w, &mut notes)?,
+        Mission::None => Metrics::default(),
+    };
+    let el = t_cpu0.elapsed().as_secs_f64().max(1e-3);
+    let cpu1 = (
+        pids.0.and_then(cpu_s),
+        pids.1.and_then(cpu_s),
+        cpu_s(pids.2),
+    );
+    let pct = |a: Option<f64>, b: Option<f64>| match (a, b) {
+        (Some(a), Some(b)) => 100.0 * (b - a) / el,
+        _ => 0.0,
+    };
+    if !sitl.alive() {
+        notes.push(format!("the SITL died; its log:\n{}", sitl.log_tail(20)));
+    }
+    if !w.sensor_alive() {
+        notes.push(format!("totflow died; its log:\n{}", w.sensor_log()));
+    }
+    let mut res = summarise(mission, sensor, &w, None);
+    res.hold_drift_max_m = r.drift_max.take();
+    res.hold_drift_end_m = r.drift_end.take();
+    res.box_closure_m = r.closure.take();
+    res.ekf_error_end_m = r.ekf_err.take();
+    res.distance_flown_m = r.flown.take();
+    res.max_speed_ms = r.max_speed.take();
+    res.speed_limit_ms = r.speed_limit.take();
+    res.speed_violations = r.violations;
+    res.cpu_pct = (
+        pct(cpu0.0, cpu1.0),
+        pct(cpu0.1, cpu1.1),
+        pct(cpu0.2, cpu1.2),
+    );
+    res.notes = notes;
+    if let Some(dir) = &opts.report {
+        let name = format!("{}-{}", mission.name(), sensor.name());
+        super::plot::write(dir, &name, &w)?;
+    }
+    drop(w);
+    drop(sitl);
+    res.judge();
+    Ok(res)
+}
+
+fn sitl_pid(s: &Sitl) -> Option<u32> {
+    s.pid()
+}
+
+#[derive(Debug, Default)]
+struct Metrics {
+    drift_max: Option<f64>,
+    drift_end: Option<f64>,
+    closure: Option<f64>,
+    ekf_err: Option<f64>,
+    flown: Option<f64>,
+    max_speed: Option<f64>,
+    speed_limit: Option<f64>,
+    violations: usize,
+}
+
+fn ekf_error(w: &World, t0: (f64, f64), e0: Option<(f64, f64)>) -> Option<f64> {
+    let (t1, e1) = (horiz(w)?, ekf_ne(w)?);
+    let e0 = e0?;
+    Some(dist((e1.0 - e0.0, e1.1 - e0.1), (t1.0 - t0.0, t1.1 - t0.1)))
+}
+
+fn path_length(w: &World, from_s: f64) -> f64 {
+    let pts: Vec<(f64, f64)> = w
+        .track
+        .iter()
+        .filter(|p| p.t_s >= from_s)
+        .map(|p| (p.north_m, p.east_m))
+        .collect();
+    pts.windows(2).map(|v| dist(v[0], v[1])).sum()
+}
+
+fn hold(w: &mut World, secs: f64, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
+    if !takeoff(w, 3.0, notes)? || !loiter(w, notes)? {
+        return Ok(m);
+    }
+    let (Some(start), e0) = (horiz(w), ekf_ne(w)) else {
+        return Ok(m);
+    };
+    let t0 = w.now_s();
+    let mut max_d: f64 = 0.0;
+    let end = std::time::Instant::now() + Duration::from_secs_f64(secs);
+    while std::time::Instant::now() < end {
+        w.step()?;
+        if let Some(p) = horiz(w) {
+            max_d = max_d.max(dist(p, start));
+        }
+    }
+    m.drift_max = Some(max_d);
+    m.drift_end = horiz(w).map(|p| dist(p, start));
+    m.ekf_err = ekf_error(w, start, e0);
+    m.flown = Some(path_length(w, t0));
+    land(w)?;
+    Ok(m)
+}
+
+fn limits(w: &mut World, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
+    if !takeoff(w, 5.0, notes)? || !loiter(w, notes)? {
+        return Ok(m);
+    }
+    w.sticks(1500, 1000, 1500, 1500);
+    let mut best: Option<(f64, f64)> = None;
+    let t_end = std::time::Instant::now() + Duration::from_secs(60);
+    let t_climb = std::time::Instant::now() + Duration::from_secs(30);
+    while std::time::Instant::now() < t_end {
+        if std::time::Instant::now() >= t_climb {
+            w.sticks(1500, 1000, 1900, 1500);
+        }
+        w.step()?;
+        if let Some(p) = w.truth {
+            let v = p.vel_n.hypot(p.vel_e);
+            let lim = p.height_m * 1.5 + 2.0;
+            if v > lim {
+                m.violations += 1;
+            }
+            if best.is_none_or(|b| v > b.0) {
+                best = Some((v, lim));
+            }
+        }
+    }
+    m.max_speed = best.map(|b| b.0);
+    m.speed_limit = best.map(|b| b.1);
+    land(w)?;
+    Ok(m)
+}
+
+fn fly_box(w: &mut World, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
+    if !takeoff(w, 3.0, notes)? || !loiter(w, notes)? {
+        return Ok(m);
+    }
+    w.wait(2.0)?;
+    let (Some(start), e0, Some(pose)) = (horiz(w), ekf_ne(w), w.truth) else {
+        return Ok(m);
+    };
+    let t0 = w.now_s();
+    let (s, c) = pose.yaw.sin_cos();
+    // Legs in the body frame at the start: forward, right, back, left (4 m each); RC2 below
+    // 1500 pitches forward, RC1 above 1500 rolls right.
+    let legs: [((f64, f64), (u16, u16)); 4] = [
+        ((c, s), (1500, 1400)),
+        ((-s, c), (1600, 1500)),
+        ((-c, -s), (1500, 1600)),
+        ((s, -c), (1400, 1500)),
+    ];
+    for (dir, (roll, pitch)) in legs {
+        let Some(from) = horiz(w) else { break };
+        w.sticks(roll, pitch, 1500, 1500);
+        // Let go ~0.6 m early: LOITER brakes over about that distance at these speeds.
+        let done = w.until(25.0, |w| {
+            horiz(w).is_some_and(|p| (p.0 - from.0) * dir.0 + (p.1 - from.1) * dir.1 >= 3.4)
+        })?;
+        w.sticks(1500, 1500, 1500, 1500);
+        if !done {
+            notes.push("a box leg did not reach 4 m in 25 s".into());
+        }
+        w.wait(4.0)?;
+    }
+    w.wait(3.0)?;
+    m.closure = horiz(w).map(|p| dist(p, start));
+    m.ekf_err = ekf_error(w, start, e0);
+    m.flown = Some(path_length(w, t0));
+    land(w)?;
+    Ok(m)
+}

@@ -1,0 +1,620 @@
+//! `totflow-hil fly`: the closed loop with an ArduCopter SITL (`spec/cli.md`).
+//!
+//! ```text
+//! SITL ──SIM_STATE (100 Hz, GCS link)──▶ pose track ─▶ rig simulator (1 kHz, every retina)
+//!   ▲                                                        │ sensor-board frames, one pty per retina
+//!   │ OPTICAL_FLOW (FLOW_TYPE 5, SITL serial 1)               ▼
+//!   └─────────────────────────────────────────── `totflow` (a separate process) ◀┘
+//! ```
+//! The harness is also the pilot: over the GCS link it sets modes, arms, keeps
+//! `RC_CHANNELS_OVERRIDE` alive and flies a mission, while it records the truth (`SIM_STATE`),
+//! the EKF's view (`LOCAL_POSITION_NED`, `EKF_STATUS_REPORT`), the autopilot's flow health
+//! (`SYS_STATUS`), its STATUSTEXTs and the flow messages it forwards. Pose times are the arrival
+//! times of `SIM_STATE` on the harness's monotonic clock (the SITL runs at speed-up 1); the
+//! retina samples and board frames carry that clock, as a real sensor board's would carry its own.
+//!
+//! Missions ([`Mission`]): `hold`, `limits`, `box` (ArduPilot's optical-flow autotests' sequence,
+//! flown on our sensor, `FLOW_TYPE 5`), `baseline` (the same `hold` and `box` on SITL's ideal flow
+//! sensor, `FLOW_TYPE 10`), and `none` (only close the sensor loop for someone else's flight).
+
+mod gcs;
+mod mission;
+mod plot;
+mod sitl;
+
+pub use gcs::{EkfStatus, Gcs, Inbound};
+pub use mission::{Mission, MissionResult, Sensor};
+pub use sitl::{NETNS_ENV, Netns, PeerError, Sitl, find_sitl, reexec_in_netns};
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use mavlink::dialects::common::MavMessage;
+use totflow_core::wire::frame::{FLAG_RESTART, Frame};
+
+use crate::board::BoardPort;
+use crate::pose::Pose;
+use crate::render::body_flow;
+use crate::rig::{RigSimulator, RigStep};
+use crate::scenario::{RigScenario, SimOptions};
+
+/// Errors of `fly`.
+#[derive(Debug, thiserror::Error)]
+pub enum FlyError {
+    /// A peer could not be started or talked to.
+    #[error(transparent)]
+    Peer(#[from] PeerError),
+    /// The rig simulator refused something.
+    #[error("rig simulator: {0}")]
+    Rig(#[from] crate::rig::RigError),
+    /// A board port.
+    #[error("sensor board: {0}")]
+    Board(#[from] crate::board::BoardError),
+    /// The MAVLink link.
+    #[error("MAVLink link to the SITL: {0}")]
+    Link(String),
+    /// A bad option.
+    #[error("{0}")]
+    Option(String),
+    /// A plot.
+    #[error("report: {0}")]
+    Plot(String),
+}
+
+impl From<std::io::Error> for FlyError {
+    fn from(e: std::io::Error) -> Self {
+        FlyError::Link(e.to_string())
+    }
+}
+
+/// What `fly` is asked to do.
+#[derive(Debug, Clone)]
+pub struct FlyOptions {
+    /// Missions and the sensor each flies on, in order.
+    pub missions: Vec<(Mission, Sensor)>,
+    /// The SITL binary (None: [`find_sitl`]).
+    pub ardupilot: Option<PathBuf>,
+    /// The rig: one mount yaw per retina, degrees.
+    pub mount_yaws_deg: Vec<f64>,
+    /// `none`: the SITL link to read the true state from (`tcpout:HOST:PORT`).
+    pub state: Option<String>,
+    /// `none`: where `totflow` sends the flow (`tcpout:HOST:PORT`, a SITL serial port).
+    pub flow: Option<String>,
+    /// Length of `hold` (and of `none`), s.
+    pub duration_s: Option<f64>,
+    /// Where to write plots and CSVs.
+    pub report: Option<PathBuf>,
+    /// The `totflow` binary.
+    pub totflow_bin: PathBuf,
+    /// The rig scenario whose ground and light the retinas see.
+    pub ground: String,
+    /// `EK3_FLOW_DELAY` given to the SITL, ms (our measured latency).
+    pub flow_delay_ms: f64,
+}
+
+/// Everything the harness knows during a flight.
+pub struct World {
+    gcs: Gcs,
+    t0: Instant,
+    /// First SIM_STATE (lat_int, lon_int, alt): the origin of the true north/east and of height.
+    origin: Option<(i32, i32, f64)>,
+    /// The newest true pose.
+    pub truth: Option<Pose>,
+    /// The newest EKF position (LOCAL_POSITION_NED north, east, down).
+    pub ekf: Option<(f64, f64, f64)>,
+    /// SYS_STATUS samples and how many had the optical-flow sensor healthy.
+    pub flow_health: (u64, u64),
+    /// "fusing optical flow" seen.
+    pub fusing: bool,
+    /// Failsafe and EKF error messages.
+    pub failsafes: Vec<String>,
+    /// Every STATUSTEXT (time, text).
+    pub texts: Vec<(f64, String)>,
+    /// EKF test ratios seen.
+    pub ekf_status: Vec<EkfStatus>,
+    /// Armed, and the flight mode (custom_mode).
+    pub armed: bool,
+    /// Current custom mode.
+    pub mode: u32,
+    /// Time series for the report.
+    pub track: Vec<TrackPoint>,
+    sensor: Option<SensorRig>,
+    rc: (u16, u16, u16, u16),
+    last_rc: Instant,
+    last_hb: Instant,
+    link_closed: Option<String>,
+}
+
+/// One row of the recorded flight.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct TrackPoint {
+    /// Time since the start, s.
+    pub t_s: f64,
+    /// True north, east, height, m.
+    pub north_m: f64,
+    /// True east, m.
+    pub east_m: f64,
+    /// True height, m.
+    pub height_m: f64,
+    /// EKF north, east, m (NaN when unknown).
+    pub ekf_north_m: f64,
+    /// EKF east, m.
+    pub ekf_east_m: f64,
+    /// True body flow (the ideal sensor's), rad/s.
+    pub true_flow: (f64, f64),
+    /// Our newest OPTICAL_FLOW as forwarded by the autopilot, rad/s (NaN before any).
+    pub our_flow: (f64, f64),
+    /// Its quality.
+    pub our_quality: u8,
+}
+
+/// The simulated retinas, their boards and the `totflow` process reading them.
+struct SensorRig {
+    sim: RigSimulator,
+    ports: Vec<BoardPort>,
+    seq: u32,
+    totflow: Child,
+    log: PathBuf,
+    frames: u64,
+}
+
+impl SensorRig {
+    fn start(opts: &FlyOptions, out: &str, tmp: &std::path::Path) -> Result<SensorRig, FlyError> {
+        let sc = RigScenario::by_name(&opts.ground)?;
+        let sim = sc.track_simulator(
+            &SimOptions {
+                seed: 1,
+                fe_hz: Some(1000.0),
+                ..Default::default()
+            },
+            &opts.mount_yaws_deg,
+        )?;
+        let mut ports = Vec::new();
+        let mut cmd = Command::new(&opts.totflow_bin);
+        for _ in &opts.mount_yaws_deg {
+            let p = BoardPort::pty()?;
+            cmd.arg("--source")
+                .arg(format!("serial:{}:921600", p.name()));
+            ports.push(p);
+        }
+        let yaws: Vec<String> = opts.mount_yaws_deg.iter().map(|y| format!("{y}")).collect();
+        let log = tmp.join("totflow.log");
+        let logf = std::fs::File::create(&log).map_err(|source| PeerError::Io {
+            path: log.display().to_string(),
+            source,
+        })?;
+        let child = cmd
+            .args([
+                "--mount-yaw",
+                &yaws.join(","),
+                "--rate",
+                "100",
+                "--out",
+                out,
+            ])
+            .env("RUST_LOG", "warn")
+            .stdin(Stdio::null())
+            .stdout(
+                logf.try_clone()
+                    .map_err(|e| FlyError::Link(e.to_string()))?,
+            )
+            .stderr(logf)
+            .spawn()
+            .map_err(|e| PeerError::Command {
+                what: format!("starting {}", opts.totflow_bin.display()),
+                why: e.to_string(),
+            })?;
+        Ok(SensorRig {
+            sim,
+            ports,
+            seq: 0,
+            totflow: child,
+            log,
+            frames: 0,
+        })
+    }
+
+    /// Takes a pose and streams every retina sample it makes due, as board frames.
+    fn feed(&mut self, pose: Pose) -> Result<(), FlyError> {
+        if self.sim.push_pose(pose).is_err() {
+            return Ok(()); // out of order (a duplicate arrival time): skipped
+        }
+        while let RigStep::Sample(s) = self.sim.step() {
+            let flags = if self.seq == 0 { FLAG_RESTART } else { 0 };
+            for (port, r) in self.ports.iter_mut().zip(&s.retinas) {
+                let f = Frame {
+                    flags,
+                    seq: self.seq,
+                    t_us: r.sample.t.0.max(0) as u64,
+                    codes: r.codes,
+                };
+                // A full pty (nobody reading yet) drops the frame, as a real UART would.
+                let _ = port.write_frame(&f.encode())?;
+            }
+            self.seq = self.seq.wrapping_add(1);
+            self.frames += 1;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for SensorRig {
+    fn drop(&mut self) {
+        let _ = sitl::stop(&mut self.totflow, Duration::from_secs(2));
+    }
+}
+
+/// Set by SIGTERM / Ctrl-C: every flight ends at its next step, stopping what it started.
+pub static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Equatorial radius, m (the SITL's own flat-earth conversion uses it too).
+const EARTH_R_M: f64 = 6_378_137.0;
+
+impl World {
+    fn new(gcs: Gcs) -> World {
+        World {
+            gcs,
+            t0: Instant::now(),
+            origin: None,
+            truth: None,
+            ekf: None,
+            flow_health: (0, 0),
+            fusing: false,
+            failsafes: Vec::new(),
+            texts: Vec::new(),
+            ekf_status: Vec::new(),
+            armed: false,
+            mode: 0,
+            track: Vec::new(),
+            sensor: None,
+            rc: (1500, 1500, 1000, 1500),
+            last_rc: Instant::now(),
+            last_hb: Instant::now(),
+            link_closed: None,
+        }
+    }
+
+    /// Seconds since the start.
+    pub fn now_s(&self) -> f64 {
+        self.t0.elapsed().as_secs_f64()
+    }
+
+    /// Sets the RC sticks kept alive by [`World::step`].
+    pub fn sticks(&mut self, roll: u16, pitch: u16, throttle: u16, yaw: u16) {
+        self.rc = (roll, pitch, throttle, yaw);
+    }
+
+    /// The GCS link.
+    pub fn gcs(&mut self) -> &mut Gcs {
+        &mut self.gcs
+    }
+
+    fn pose_from(&mut self, at: Instant, s: &mavlink::dialects::common::SIM_STATE_DATA) -> Pose {
+        let origin = *self
+            .origin
+            .get_or_insert((s.lat_int, s.lon_int, f64::from(s.alt)));
+        let lat0 = f64::from(origin.0) * 1e-7;
+        let dlat = f64::from(s.lat_int.wrapping_sub(origin.0)) * 1e-7;
+        let dlon = f64::from(s.lon_int.wrapping_sub(origin.1)) * 1e-7;
+        // The vehicle's origin sits ≈ 0.1 m above the ground on its landing gear.
+        let height = (f64::from(s.alt) - origin.2 + 0.1).max(0.05);
+        Pose {
+            t_s: at.saturating_duration_since(self.t0).as_secs_f64(),
+            north_m: dlat.to_radians() * EARTH_R_M,
+            east_m: dlon.to_radians() * EARTH_R_M * lat0.to_radians().cos(),
+            height_m: height,
+            roll: f64::from(s.roll),
+            pitch: f64::from(s.pitch),
+            yaw: f64::from(s.yaw),
+            p: f64::from(s.xgyro),
+            q: f64::from(s.ygyro),
+            r: f64::from(s.zgyro),
+            vel_n: f64::from(s.vn),
+            vel_e: f64::from(s.ve),
+            vel_d: f64::from(s.vd),
+        }
+    }
+
+    /// Takes in everything that arrived, feeds the sensor, keeps RC and heartbeats alive.
+    pub fn step(&mut self) -> Result<(), FlyError> {
+        if STOP.load(std::sync::atomic::Ordering::Relaxed) {
+            return Err(FlyError::Option("stopped by a signal".into()));
+        }
+        if self.last_rc.elapsed() >= Duration::from_millis(100) {
+            let (r, p, t, y) = self.rc;
+            self.gcs.rc(r, p, t, y)?;
+            self.last_rc = Instant::now();
+        }
+        if self.last_hb.elapsed() >= Duration::from_secs(1) {
+            self.gcs.heartbeat()?;
+            self.last_hb = Instant::now();
+        }
+        let items = match self.gcs.recv_timeout(Duration::from_millis(5)) {
+            Some(first) => {
+                let mut v = vec![first];
+                v.extend(self.gcs.drain());
+                v
+            }
+            None => Vec::new(),
+        };
+        for (at, ev) in items {
+            match ev {
+                Inbound::Closed(why) => self.link_closed = Some(why),
+                Inbound::Ekf(e) => self.ekf_status.push(e),
+                Inbound::Msg(h, m) => self.take(at, h.component_id, *m)?,
+            }
+        }
+        if let Some(why) = &self.link_closed {
+            return Err(FlyError::Link(format!("closed: {why}")));
+        }
+        Ok(())
+    }
+
+    fn take(&mut self, at: Instant, compid: u8, m: MavMessage) -> Result<(), FlyError> {
+        match m {
+            MavMessage::SIM_STATE(s) => {
+                let pose = self.pose_from(at, &s);
+                self.truth = Some(pose);
+                if let Some(rig) = &mut self.sensor {
+                    rig.feed(pose)?;
+                }
+                let f = body_flow(&pose);
+                let (ours, q) = self
+                    .track
+                    .last()
+                    .map_or(((f64::NAN, f64::NAN), 0), |p| (p.our_flow, p.our_quality));
+                let (en, ee) = self.ekf.map_or((f64::NAN, f64::NAN), |e| (e.0, e.1));
+                self.track.push(TrackPoint {
+                    t_s: pose.t_s,
+                    north_m: pose.north_m,
+                    east_m: pose.east_m,
+                    height_m: pose.height_m,
+                    ekf_north_m: en,
+                    ekf_east_m: ee,
+                    true_flow: (f.flow_rate_x, f.flow_rate_y),
+                    our_flow: ours,
+                    our_quality: q,
+                });
+            }
+            MavMessage::LOCAL_POSITION_NED(l) => {
+                self.ekf = Some((f64::from(l.x), f64::from(l.y), f64::from(l.z)));
+            }
+            MavMessage::SYS_STATUS(s) => {
+                // MAV_SYS_STATUS_SENSOR_OPTICAL_FLOW = 1024.
+                self.flow_health.0 += 1;
+                if s.onboard_control_sensors_health.bits() & 1024 != 0 {
+                    self.flow_health.1 += 1;
+                }
+            }
+            MavMessage::HEARTBEAT(hb) if compid == 1 => {
+                self.armed = hb.base_mode.bits() & 128 != 0;
+                self.mode = hb.custom_mode;
+            }
+            MavMessage::STATUSTEXT(t) => {
+                let text = t
+                    .text
+                    .to_str()
+                    .unwrap_or("")
+                    .trim_end_matches('\0')
+                    .to_string();
+                let lower = text.to_lowercase();
+                if lower.contains("fusing optical flow") {
+                    self.fusing = true;
+                }
+                if lower.contains("failsafe")
+                    || lower.contains("ekf variance")
+                    || lower.contains("lane switch")
+                {
+                    self.failsafes.push(text.clone());
+                }
+                self.texts.push((self.now_s(), text));
+            }
+            MavMessage::OPTICAL_FLOW(f) if compid == 158 => {
+                if let Some(p) = self.track.last_mut() {
+                    p.our_flow = (f64::from(f.flow_rate_x), f64::from(f.flow_rate_y));
+                    p.our_quality = f.quality;
+                }
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    /// Runs [`World::step`] for `secs`.
+    pub fn wait(&mut self, secs: f64) -> Result<(), FlyError> {
+        let end = Instant::now() + Duration::from_secs_f64(secs.max(0.0));
+        while Instant::now() < end {
+            self.step()?;
+        }
+        Ok(())
+    }
+
+    /// Runs [`World::step`] until `done` or `timeout_s`; true when done.
+    pub fn until(
+        &mut self,
+        timeout_s: f64,
+        mut done: impl FnMut(&World) -> bool,
+    ) -> Result<bool, FlyError> {
+        let end = Instant::now() + Duration::from_secs_f64(timeout_s);
+        while Instant::now() < end {
+            self.step()?;
+            if done(self) {
+                return Ok(true);
+            }
+        }
+        Ok(false)
+    }
+
+    /// Whether `totflow` still runs (when it is in the loop).
+    pub fn sensor_alive(&mut self) -> bool {
+        self.sensor
+            .as_mut()
+            .is_none_or(|s| matches!(s.totflow.try_wait(), Ok(None)))
+    }
+
+    /// The tail of `totflow`'s log (for error messages).
+    pub fn sensor_log(&self) -> String {
+        self.sensor
+            .as_ref()
+            .and_then(|s| std::fs::read_to_string(&s.log).ok())
+            .map(|t| {
+                let v: Vec<&str> = t.lines().collect();
+                v[v.len().saturating_sub(20)..].join("\n")
+            })
+            .unwrap_or_default()
+    }
+}
+
+/// CPU time (user + system) of a process so far, s (Linux `/proc`).
+pub fn cpu_s(pid: u32) -> Option<f64> {
+    let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+    let rest = s.rsplit_once(')')?.1;
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
+}
+
+/// Connects the harness to a SITL's GCS link at `addr` and asks for the streams it records.
+pub fn attach(addr: &str) -> Result<World, FlyError> {
+    let mut gcs = Gcs::connect(addr, Duration::from_secs(30))?;
+    // The SITL starts its clock once a GCS is there; wait for its first heartbeat.
+    let t0 = Instant::now();
+    let mut got = false;
+    while t0.elapsed() < Duration::from_secs(30) && !got {
+        got = matches!(gcs.recv_timeout(Duration::from_millis(200)), Some((_, Inbound::Msg(_, m))) if matches!(*m, MavMessage::HEARTBEAT(_)));
+        gcs.heartbeat()?;
+    }
+    if !got {
+        return Err(FlyError::Link(format!(
+            "no heartbeat from {addr} within 30 s"
+        )));
+    }
+    for (id, us) in [
+        (108, 10_000.0),  // SIM_STATE at 100 Hz: the truth
+        (32, 50_000.0),   // LOCAL_POSITION_NED
+        (193, 100_000.0), // EKF_STATUS_REPORT
+        (1, 200_000.0),   // SYS_STATUS
+        (100, 50_000.0),  // its own OPTICAL_FLOW
+    ] {
+        gcs.interval(id, us)?;
+    }
+    Ok(World::new(gcs))
+}
+
+/// Parses `tcpout:HOST:PORT` (or `HOST:PORT`) into `HOST:PORT`.
+pub fn tcp_addr(conn: &str) -> Result<String, FlyError> {
+    let a = conn.strip_prefix("tcpout:").unwrap_or(conn);
+    if a.rsplit_once(':')
+        .is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok())
+    {
+        Ok(a.to_string())
+    } else {
+        Err(FlyError::Option(format!(
+            "'{conn}': expected tcpout:HOST:PORT (a SITL TCP port)"
+        )))
+    }
+}
+
+/// Starts the sensor loop on `world`: the retinas, their boards and `totflow` sending to `out`.
+pub fn start_sensor(
+    world: &mut World,
+    opts: &FlyOptions,
+    out: &str,
+    tmp: &std::path::Path,
+) -> Result<(), FlyError> {
+    world.sensor = Some(SensorRig::start(opts, out, tmp)?);
+    Ok(())
+}
+
+/// Runs every mission of `opts` (starting a SITL for each) and returns their results.
+pub fn run(opts: &FlyOptions) -> Result<Vec<MissionResult>, FlyError> {
+    let mut out = Vec::new();
+    for &(m, s) in &opts.missions {
+        out.push(mission::fly(m, s, opts)?);
+    }
+    Ok(out)
+}
+
+/// The results as a table (one row per mission).
+pub fn table(results: &[MissionResult]) -> String {
+    let mut s = String::from(
+        "mission  sensor   drift_max drift_end closure ekf_err  flown  max_v  v_lim  max_h fusing healthy% vel_ratio failsafes  cpu(sitl/totflow/hil)%  result\n",
+    );
+    let f = |v: Option<f64>, w: usize| v.map_or(format!("{:>w$}", "-"), |x| format!("{x:>w$.2}"));
+    for r in results {
+        s.push_str(&format!(
+            "{:<8} {:<8} {} {} {} {} {} {} {} {} {:>6} {:>8.1} {:>9} {:>9}  {:>22}  {}\n",
+            r.mission.name(),
+            r.sensor.name(),
+            f(r.hold_drift_max_m, 9),
+            f(r.hold_drift_end_m, 9),
+            f(r.box_closure_m, 7),
+            f(r.ekf_error_end_m, 7),
+            f(r.distance_flown_m, 6),
+            f(r.max_speed_ms, 6),
+            f(r.speed_limit_ms, 6),
+            f(r.max_height_m, 6),
+            if r.fusing { "yes" } else { "no" },
+            100.0 * r.flow_healthy_share,
+            r.ekf_velocity_ratio_max
+                .map_or("-".into(), |x| format!("{x:.2}")),
+            r.failsafes.len(),
+            format!("{:.0}/{:.0}/{:.0}", r.cpu_pct.0, r.cpu_pct.1, r.cpu_pct.2),
+            if r.passed() { "PASS" } else { "FAIL" },
+        ));
+        for n in &r.notes {
+            s.push_str(&format!("  {}: {n}\n", r.mission.name()));
+        }
+    }
+    s
+}
+
+/// `none`: render the retinas from someone else's SITL (`--state`) and feed `totflow` (`--flow`),
+/// flying nothing, until `duration_s` or `stop`.
+pub fn attach_only(
+    opts: &FlyOptions,
+    stop: &std::sync::atomic::AtomicBool,
+) -> Result<MissionResult, FlyError> {
+    let state = opts.state.as_deref().ok_or_else(|| {
+        FlyError::Option("--mission none needs --state CONN and --flow CONN".into())
+    })?;
+    let flow = opts
+        .flow
+        .as_deref()
+        .ok_or_else(|| FlyError::Option("--mission none needs --flow CONN".into()))?;
+    let tmp = sitl::TempDir::new("fly")?;
+    let mut w = attach(&tcp_addr(state)?)?;
+    // Someone else flies: no RC overrides from us.
+    start_sensor(
+        &mut w,
+        opts,
+        &format!("tcpout:{}", tcp_addr(flow)?),
+        tmp.path(),
+    )?;
+    let end = opts
+        .duration_s
+        .map(|d| Instant::now() + Duration::from_secs_f64(d));
+    while !stop.load(std::sync::atomic::Ordering::Relaxed) && end.is_none_or(|e| Instant::now() < e)
+    {
+        // Heartbeats only: step() would also send RC overrides, which a pilot must not get.
+        if w.last_hb.elapsed() >= Duration::from_secs(1) {
+            w.gcs.heartbeat()?;
+            w.last_hb = Instant::now();
+        }
+        if let Some((at, ev)) = w.gcs.recv_timeout(Duration::from_millis(5)) {
+            let mut items = vec![(at, ev)];
+            items.extend(w.gcs.drain());
+            for (at, ev) in items {
+                match ev {
+                    Inbound::Msg(h, m) => w.take(at, h.component_id, *m)?,
+                    Inbound::Ekf(e) => w.ekf_status.push(e),
+                    Inbound::Closed(why) => return Err(FlyError::Link(why)),
+                }
+            }
+        }
+    }
+    let mut r = mission::summarise(Mission::None, Sensor::Totflow, &w, None);
+    r.judge();
+    Ok(r)
+}
