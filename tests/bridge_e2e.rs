@@ -875,14 +875,15 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
         .find(|f| t(f) > t_off && f.2 > 0)
         .map(t)
         .expect("quality never came back");
-    // The board streams `paper-steps` (25 °/s first) for 3 s: the slow method (raw pixels)
-    // answers ≈ 0.06 s after it starts, long before time of travel has filled its history, and
-    // the estimate ages out 0.25 s after the board left: it falls ≈ 3.2 s after it first became
-    // valid (3.19 s on an idle machine). ±0.4 s: either moment can be late by a board or a
-    // bridge descheduled for a few 0.1 s on a loaded machine (stalls of 0.3 s and more seen under
-    // stress-ng).
+    // The board streams `paper-steps` (25 °/s first) for 3 s. Its first valid message comes from
+    // the slow method (raw pixels) ≈ 0.06 s after it starts when that reads the 25 °/s within its
+    // 30 °/s range, else from time of travel once its history is full (≈ 0.6 s); the estimate
+    // ages out 0.25 s after the board left: it falls 2.65–3.2 s after it first became valid
+    // (2.67 and 3.19 s seen on an idle machine). ±0.4 s: either moment can be late by a board or
+    // a bridge descheduled for a few 0.1 s on a loaded machine (stalls of 0.3 s and more seen
+    // under stress-ng).
     assert!(
-        (2.8..3.6).contains(&(t_off - t_valid)),
+        (2.25..3.6).contains(&(t_off - t_valid)),
         "valid at {t_valid} s, fell at {t_off} s"
     );
     // Away 1 s, then the band-pass and the cross-correlation history refill (≈0.6 s).

@@ -1,7 +1,8 @@
 //! `totflow-hil check` as CI runs it: a fast subset of scenarios through a separate `totflow`
-//! process (replay → `--speed max` → raw MAVLink file → decoder → truth), and one short real-time
-//! run through the whole board → pty → `totflow` → pty (and UDP) chain. A broken tolerance fails
-//! the build here.
+//! process (replay → `--speed max` → raw MAVLink file → decoder → truth), one short real-time
+//! run through the whole board → pty → `totflow` → pty (and UDP) chain, and three rig (two-axis)
+//! scenarios (one replay per retina → `totflow --mount-yaw 0,90`). A broken tolerance of an
+//! asserted scenario fails the build here.
 
 use std::process::{Command, Output};
 use std::time::{Duration, Instant};
@@ -66,6 +67,90 @@ fn fast_subset_holds_its_tolerances() {
     assert!(took < Duration::from_secs(40), "took {took:?}");
 }
 
+/// The rig (two-axis) table's row of `name`, split into its columns (see `check::rig_header`:
+/// 23 for a non-informational row).
+fn rig_row<'a>(stdout: &'a str, name: &str) -> Vec<&'a str> {
+    let line = stdout
+        .lines()
+        .find(|l| l.split_whitespace().next() == Some(name))
+        .unwrap_or_else(|| panic!("no row for {name} in\n{stdout}"));
+    let cols: Vec<&str> = line.split_whitespace().collect();
+    assert_eq!(cols.len(), 23, "{line}");
+    cols
+}
+
+/// The broken-limit lines (`✗ …`) under the details of `name`.
+fn failures<'a>(stdout: &'a str, name: &str) -> Vec<&'a str> {
+    let mut lines = stdout
+        .lines()
+        .skip_while(|l| !l.starts_with(&format!("{name} [")));
+    let Some(_) = lines.next() else {
+        panic!("no details for {name} in\n{stdout}")
+    };
+    lines
+        .take_while(|l| l.starts_with("  "))
+        .filter(|l| l.trim_start().starts_with('✗'))
+        .collect()
+}
+
+#[test]
+fn rig_scenarios_run_both_axes_through_the_bridge() {
+    // Two retinas at 0,90 (one --source replay: each) through the real bridge, both axes of
+    // OPTICAL_FLOW and OPTICAL_FLOW_RAD against the 2-D truth.
+    let (out, stdout, took) = check(&["--scenario", "hover,hover-blank,square", "--speed", "max"]);
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    // Exit code 1 is a broken tolerance (below), never a run that did not happen.
+    assert!(
+        matches!(out.status.code(), Some(0 | 1)),
+        "{stdout}\n{stderr}"
+    );
+    assert!(stdout.contains("scenario     rig"), "{stdout}");
+    for name in ["hover", "hover-blank", "square"] {
+        let c = rig_row(&stdout, name);
+        assert_eq!(c[1], "0,90", "{stdout}");
+        // In max mode the schedule follows sample time: exactly 100 Hz, 10 ms apart.
+        assert!((num(c[17]) - 100.0).abs() < 0.5, "{stdout}");
+        assert!(num(c[18]) <= 10.5, "{stdout}");
+        assert!(num(c[3]) > 1900.0, "messages: {stdout}");
+        // Whatever the estimator does, the stream itself is sound: no rate, gap, contiguity,
+        // heartbeat or framing failure.
+        for f in failures(&stdout, name) {
+            for bad in [
+                "rate",
+                "gap",
+                "contiguous",
+                "HEARTBEAT",
+                "undecodable",
+                "no messages",
+            ] {
+                assert!(!f.contains(bad), "{name}: {f}\n{stdout}");
+            }
+        }
+    }
+    // Featureless floor: nothing is measured, nothing invented (valid ≤ 2 % of all messages).
+    assert_eq!(rig_row(&stdout, "hover-blank")[22], "PASS", "{stdout}");
+    // `hover` and `square` are not asserted PASS yet: they miss the estimator targets
+    // (hover: |error| median ≈ 3 °/s against ≤ 2 °/s; square: valid ≈ 87 % against ≥ 95 %,
+    // per-axis median error 7–10 % against ≤ 5 %, direction 3.5° against ≤ 3°, with seed 1).
+    // Those failures are findings for the estimator; when they pass, assert PASS here.
+    for name in ["hover", "square"] {
+        assert!(
+            matches!(rig_row(&stdout, name)[22], "PASS" | "FAIL"),
+            "{stdout}"
+        );
+    }
+    // Hover: the slow method keeps the output valid (≥ 90 % of all messages, the target).
+    assert!(num(rig_row(&stdout, "hover")[5]) >= 90.0, "{stdout}");
+    // Square: both axes are measured, with the signs right (a flipped axis would be ≈ 200 %).
+    let sq = rig_row(&stdout, "square");
+    assert!(num(sq[6]) < 50.0 && num(sq[7]) < 50.0, "{stdout}");
+    let ok = ["hover", "hover-blank", "square"]
+        .iter()
+        .all(|n| rig_row(&stdout, n)[22] == "PASS");
+    assert_eq!(out.status.code(), Some(if ok { 0 } else { 1 }), "{stdout}");
+    assert!(took < Duration::from_secs(30), "took {took:?}");
+}
+
 #[test]
 fn a_bad_option_is_an_error_not_a_pass() {
     let (out, _, _) = check(&["--scenario", "no-such-scenario"]);
@@ -73,6 +158,10 @@ fn a_bad_option_is_an_error_not_a_pass() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("no-such-scenario"));
     let (out, _, _) = check(&["--scenario", "reverse", "--method", "magic"]);
     assert_eq!(out.status.code(), Some(1));
+    // Rig scenarios have no real-time run: naming one there is an error.
+    let (out, _, _) = check(&["--scenario", "square", "--speed", "realtime"]);
+    assert_eq!(out.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("fast mode only"));
 }
 
 #[test]

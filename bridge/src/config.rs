@@ -381,6 +381,9 @@ impl RunConfig {
             ..Default::default()
         };
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
+        let bidirectional = outputs
+            .iter()
+            .any(|o| !matches!(o, ConnSpec::File { .. } | ConnSpec::Tlog { .. }));
         Ok(RunConfig {
             sources,
             outputs,
@@ -390,6 +393,8 @@ impl RunConfig {
                 ..Default::default()
             },
             peripheral: PeripheralConfig {
+                // Only a link that carries traffic back can bring the rates.
+                request_rates_hz: bidirectional.then_some(50.0),
                 sysid,
                 compid,
                 rate_hz: rate,

@@ -79,6 +79,10 @@ pub struct PeripheralConfig {
     pub rate_hz: f64,
     /// Messages enabled at start.
     pub messages: MessageSet,
+    /// Ask the autopilot for ATTITUDE at this rate (SET_MESSAGE_INTERVAL to its component 1,
+    /// every 5 s while no body rates arrive): the unmeasured axis and the slow method's gyro
+    /// calibration use them. `None`: never ask.
+    pub request_rates_hz: Option<f64>,
 }
 
 /// Where an outgoing frame goes.
@@ -173,6 +177,10 @@ pub struct PeripheralStats {
     pub rejected: Rejected,
     /// Frames that could not be encoded (none expected; counted, not sent).
     pub encode_errors: u64,
+    /// Requests for the autopilot's ATTITUDE sent.
+    pub rate_requests: u64,
+    /// Body-rate messages (ATTITUDE, HIGHRES_IMU, SCALED_IMU) taken.
+    pub rates_taken: u64,
 }
 
 /// A rejection, reported once per peer and kind (for the log).
@@ -292,6 +300,7 @@ pub struct Peripheral {
     out: VecDeque<Transmit>,
     notices: VecDeque<Notice>,
     stats: PeripheralStats,
+    last_rate_request: Option<TimeUs>,
 }
 
 /// Why an inbound value was refused.
@@ -337,6 +346,7 @@ impl Peripheral {
             out: VecDeque::new(),
             notices: VecDeque::new(),
             stats: PeripheralStats::default(),
+            last_rate_request: None,
         }
     }
 
@@ -434,7 +444,8 @@ impl Peripheral {
                 self.stats.heartbeat_sent += 1;
                 em.heartbeat += 1;
             }
-            _ => em.acks += 1,
+            77 => em.acks += 1,
+            _ => {}
         }
         self.out.push_back(Transmit {
             dest,
@@ -480,6 +491,22 @@ impl Peripheral {
         }
         if self.heartbeat.fire(now) {
             self.send_heartbeat(Dest::All, &mut em);
+        }
+        if let Some(hz) = self.cfg.request_rates_hz
+            && self.rates.is_none_or(|r| now - r.t > 2_000_000)
+            && self.last_rate_request.is_none_or(|t| now - t >= 5_000_000)
+        {
+            self.last_rate_request = Some(now);
+            self.stats.rate_requests += 1;
+            let ask = MavMessage::COMMAND_LONG(mavlink::dialects::common::COMMAND_LONG_DATA {
+                param1: 30.0, // ATTITUDE
+                param2: (1e6 / hz) as f32,
+                command: MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                target_system: self.cfg.sysid,
+                target_component: 1,
+                ..Default::default()
+            });
+            self.push(Dest::All, &ask, &mut em);
         }
         if self.flow_sched.fire(now) {
             self.send_flow(now, Dest::All, &mut em);
@@ -634,7 +661,10 @@ impl Peripheral {
         id: u32,
     ) {
         match r.and_then(|pq| self.fresh_time(h, id, t).map(|_| pq)) {
-            Ok((p, q)) => self.rates = Some(Rates { p, q, t: now }),
+            Ok((p, q)) => {
+                self.rates = Some(Rates { p, q, t: now });
+                self.stats.rates_taken += 1;
+            }
             Err(why) if why.starts_with("time field repeated") => self.stats.ignored += 1,
             Err(why) => self.refuse(h, message, why),
         }
@@ -831,6 +861,7 @@ mod tests {
 
     fn cfg() -> PeripheralConfig {
         PeripheralConfig {
+            request_rates_hz: None,
             sysid: 1,
             compid: 158,
             rate_hz: 100.0,
@@ -974,6 +1005,29 @@ mod tests {
         // Back on the original grid, no drift.
         assert_eq!(p.next_due(), Some(TimeUs(60_000)));
         assert_eq!(p.shortest_period_us(), 10_000);
+    }
+
+    #[test]
+    fn asks_the_autopilot_for_body_rates_until_they_come() {
+        let mut p = Peripheral::new(PeripheralConfig {
+            request_rates_hz: Some(50.0),
+            ..cfg()
+        });
+        p.start(TimeUs(0));
+        let asks = |out: &[(Dest, MavHeader, MavMessage)]| {
+            out.iter()
+                .filter(|o| {
+                    matches!(&o.2, MavMessage::COMMAND_LONG(c)
+                    if c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL && c.param1 == 30.0
+                    && c.param2 == 20_000.0 && (c.target_system, c.target_component) == (1, 1))
+                })
+                .count()
+        };
+        let out = run(&mut p, 0, 12.0, flow_y(0.0));
+        assert_eq!(asks(&out), 3, "at 0, 5 and 10 s");
+        p.handle_message(TimeUs(12_000_000), 0, &AP, &attitude(100, 0.1, 0.0, 0.0));
+        let out = run(&mut p, 12_000_000, 1.5, flow_y(0.0));
+        assert_eq!(asks(&out), 0, "rates arrive: no more asking");
     }
 
     #[test]
@@ -1457,6 +1511,7 @@ mod inbound_properties {
             flows in proptest::collection::vec((wild_f32(), wild_f32(), any::<bool>()), 1..20),
         ) {
             let mut p = Peripheral::new(PeripheralConfig {
+                request_rates_hz: Some(50.0),
                 sysid: 1,
                 compid: 158,
                 rate_hz: 100.0,

@@ -112,8 +112,8 @@ pub struct Summary {
     pub flow_span: Option<(TimeUs, TimeUs)>,
     /// Scheduled flow messages (OPTICAL_FLOW, or OPTICAL_FLOW_RAD when only that is on).
     pub flow_ticks: u64,
-    /// Per retina: the slow method's gain, whether calibrated against time of travel, and its
-    /// consistency (R²) once calibrated.
+    /// Per retina: the slow method's gain in use, whether calibrated, and the time-of-travel
+    /// calibration's consistency (R²).
     pub slow_gains: Vec<(f64, bool, Option<f64>)>,
 }
 
@@ -151,6 +151,11 @@ impl std::fmt::Display for Summary {
             "  commands answered   {} ({} unsupported), inbound ignored {}",
             c.commands, c.unsupported, c.ignored
         )?;
+        writeln!(
+            f,
+            "  body rates taken    {} (asked the autopilot {} times)",
+            c.rates_taken, c.rate_requests
+        )?;
         let r = &c.rejected;
         writeln!(
             f,
@@ -175,7 +180,7 @@ impl std::fmt::Display for Summary {
                 } else {
                     "prior"
                 },
-                c.map_or(String::new(), |c| format!(", consistency {c:.2}"))
+                c.map_or(String::new(), |c| format!("; calibration R² {c:.2}"))
             )?;
         }
         for (name, s) in &self.links {

@@ -281,9 +281,16 @@ impl Rig {
         self.gains.get(i).and_then(SlowGain::consistency)
     }
 
-    /// The slow method's gain on retina `i` (calibrated, or the prior), and whether calibrated.
+    /// The slow method's gain on retina `i` and whether it is calibrated against time of travel
+    /// (when that calibration is consistent), else the prior.
     pub fn slow_gain(&self, i: usize) -> (f64, bool) {
-        match self.gains.get(i).and_then(SlowGain::gain) {
+        let tot = self.gains.get(i).and_then(|g| {
+            g.gain().filter(|_| {
+                g.consistency()
+                    .is_some_and(|c| c >= self.cfg.slow_min_consistency)
+            })
+        });
+        match tot {
             Some(g) => (g, true),
             None => (self.cfg.slow_gain_prior, false),
         }
@@ -340,7 +347,11 @@ impl Rig {
         })
     }
 
-    /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]).
+    /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]). A pair
+    /// counts only while the slow method itself sees motion (≥ 5 °/s) in roughly the same amount
+    /// (0.2…3× the time of travel): a flow field that is not one uniform motion — the expansion
+    /// of a climb or descent near the ground, a spin — gives time of travel measurements on some
+    /// rows while the slow method reads ≈ 0, and must not teach it a gain.
     pub fn calibrate(&mut self, estimates: &[Estimate], slow: &[Option<SlowEstimate>]) {
         let (lo, hi) = self.cfg.slow_calibration_dps;
         for (i, (t, s)) in estimates.iter().zip(slow).enumerate() {
@@ -348,7 +359,14 @@ impl Rig {
                 continue;
             };
             let v_tot = f64::from(t.of_dps);
-            if t.valid && t.quality >= 100 && (lo..=hi).contains(&libm::fabs(v_tot)) && s.measured {
+            let ratio = s.v_dps[0] / v_tot;
+            if t.valid
+                && t.quality >= 100
+                && (lo..=hi).contains(&libm::fabs(v_tot))
+                && s.measured
+                && libm::fabs(s.v_dps[0]) >= 5.0
+                && (0.2..=3.0).contains(&ratio)
+            {
                 g.update(s.t, s.v_dps[0], v_tot, self.cfg.slow_gain_memory_s);
             }
         }
@@ -741,16 +759,26 @@ mod tests {
         assert!(calibrated && (g - 0.6).abs() < 1e-9, "{g}");
         let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(3.0, 0.0, 0.5))], None);
         assert!((-r.flow.y_rad_s.to_degrees() - 5.0).abs() < 1e-9, "{r:?}");
-        // A texture that aliases (gain 0.12): the slow method says nothing.
+        // A texture that aliases (gain 0.25): the slow method says nothing.
         let mut rig = Rig::new(RigConfig::default(), &[0.0]);
         for k in 0..300 {
-            let mut s = slow(7.2, 0.0, 5.0);
+            let mut s = slow(15.0, 0.0, 5.0);
             s.measured = true;
             s.t = TimeUs(k * 10_000);
             rig.calibrate(&[tot], &[Some(s)]);
         }
         let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(3.0, 0.0, 0.5))], None);
         assert!(!r.flow.valid, "{r:?}");
+        // A climb near the ground: time of travel on some rows, the slow method ≈ 0 (not one
+        // uniform motion): no calibration from it.
+        let mut rig = Rig::new(RigConfig::default(), &[0.0]);
+        for k in 0..300 {
+            let mut s = slow(0.5, 0.0, 5.0);
+            s.measured = true;
+            s.t = TimeUs(k * 10_000);
+            rig.calibrate(&[tot], &[Some(s)]);
+        }
+        assert_eq!(rig.slow_gain(0), (1.0, false));
         // An invalid slow estimate is no observation.
         let mut bad = slow(1.0, 1.0, 1.0);
         bad.valid = false;

@@ -54,6 +54,10 @@ pub struct SlowConfig {
     /// Largest speed it answers for, °/s. [D] 30 °/s: beyond, the image moves more than the
     /// blur per step and the gradients' errors leak into the other axis (≈ 12 % measured).
     pub max_speed_dps: f64,
+    /// How the image gradient at the pixels is estimated. [D] [`Gradient::Kriging`].
+    pub gradient: Gradient,
+    /// Kriging's prior: σ of the optics' Gaussian blur, degrees. [P] Δρ = 3° FWHM → 1.274°.
+    pub blur_sigma_deg: f64,
     /// Smallest texture smoothness ([`SlowEstimate::smoothness`]) of a valid estimate. [D] 0
     /// (off). Measured on the simulator, the slow method reads 0.55–0.65 of the true flow on the
     /// procedural 1/f floor at 0.4 m (smoothness 1.2–2.0) but 0.12 on the photographed grass at
@@ -72,24 +76,29 @@ pub struct SlowConfig {
 
 impl Default for SlowConfig {
     fn default() -> Self {
-        SlowConfig {
-            enabled: true,
-            step_hz: 100.0,
-            lowpass_hz: 20.0,
-            window_s: 0.15,
-            output_hz: 50.0,
-            min_gradient_fs_per_deg: 0.002,
-            max_sigma_dps: 12.0,
-            min_smoothness: 0.0,
-            max_speed_dps: 30.0,
-            correlation_inflation: 8.0,
-            model_rel_sigma: 0.3,
-            saturation_margin: 0.01,
-        }
+        Self::DEFAULT
     }
 }
 
 impl SlowConfig {
+    /// The defaults (see each field).
+    pub const DEFAULT: SlowConfig = SlowConfig {
+        enabled: true,
+        step_hz: 100.0,
+        lowpass_hz: 20.0,
+        window_s: 0.15,
+        output_hz: 50.0,
+        min_gradient_fs_per_deg: 0.002,
+        max_sigma_dps: 12.0,
+        min_smoothness: 0.0,
+        gradient: Gradient::Kriging,
+        blur_sigma_deg: 3.0 / 2.354_820_045,
+        max_speed_dps: 30.0,
+        correlation_inflation: 8.0,
+        model_rel_sigma: 0.3,
+        saturation_margin: 0.01,
+    };
+
     /// Checks every field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let bad = |field, value, why| Err(ConfigError::Invalid { field, value, why });
@@ -131,6 +140,21 @@ impl SlowConfig {
         }
         Ok(())
     }
+}
+
+/// How the slow method estimates the image gradient at the pixels.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Gradient {
+    /// A plane through the three pixels of each of the 10 lattice triangles (finite
+    /// differences over Δφ). On textures with detail near the lattice's Nyquist period (2Δφ)
+    /// it reads the gradient low — measured on the simulator's floors, the speed came out 0.2–0.6
+    /// of the truth.
+    Triangles,
+    /// The best linear estimate of the gradient at each pixel from all 12 pixels (ordinary
+    /// kriging) under a prior of natural images: an isotropic 1/f amplitude spectrum through the
+    /// optics' Gaussian blur. The least squares on such gradients is unbiased when the prior
+    /// holds (the gradient's posterior mean is uncorrelated with its error).
+    Kriging,
 }
 
 /// One estimate of the slow method.
@@ -229,6 +253,71 @@ const TRIANGLES: [[usize; 3]; 10] = [
     [10, 11, 5],
 ];
 
+/// Covariance of the blurred natural image at distance `r` (°) and its derivative, up to a
+/// constant: power spectrum `k⁻²·exp(−σ²k²)` (1/f amplitude through a Gaussian blur σ), i.e.
+/// `C(r) = ∫ k⁻¹ e^{−σ²k²} J₀(kr) dk` and `C'(r) = −∫ e^{−σ²k²} J₁(kr) dk`, integrated in
+/// `ln k` from a 200° scale (ordinary kriging does not see the constant) to where the blur
+/// leaves nothing.
+fn image_covariance(r: f64, sigma: f64) -> (f64, f64) {
+    let (lo, hi) = (
+        libm::log(core::f64::consts::TAU / 200.0),
+        libm::log(6.0 / sigma),
+    );
+    let n = 1200;
+    let h = (hi - lo) / n as f64;
+    let (mut c, mut d) = (0.0, 0.0);
+    for i in 0..=n {
+        let w = if i == 0 || i == n { 0.5 } else { 1.0 };
+        let k = libm::exp(lo + i as f64 * h);
+        let g = libm::exp(-sigma * sigma * k * k);
+        c += w * g * libm::j0(k * r);
+        d -= w * g * libm::j1(k * r) * k;
+    }
+    (c * h, d * h)
+}
+
+/// Ordinary-kriging weights of the gradient at every pixel from all pixels (see
+/// [`Gradient::Kriging`]); a little nugget (1 % of the variance) stands for noise and the pixels'
+/// mismatch.
+fn kriging_weights(delta_phi_deg: f64, sigma: f64) -> [[[f64; N_PIXELS]; 2]; N_PIXELS] {
+    use nalgebra::{SMatrix, SVector};
+    let pos: [Vector2<f64>; N_PIXELS] = core::array::from_fn(|k| {
+        let (x, y) = pixel_position_deg(k, delta_phi_deg);
+        Vector2::new(x, y)
+    });
+    let c0 = image_covariance(0.0, sigma).0;
+    let mut m = SMatrix::<f64, 13, 13>::zeros();
+    for i in 0..N_PIXELS {
+        for j in 0..N_PIXELS {
+            m[(i, j)] = image_covariance((pos[i] - pos[j]).norm(), sigma).0
+                + if i == j { 0.01 * c0 } else { 0.0 };
+        }
+        m[(i, 12)] = 1.0;
+        m[(12, i)] = 1.0;
+    }
+    let mut out = [[[0.0; N_PIXELS]; 2]; N_PIXELS];
+    let Some(lu) = Some(m.lu()) else { return out };
+    for (k, w) in out.iter_mut().enumerate() {
+        for (comp, wc) in w.iter_mut().enumerate() {
+            let mut rhs = SVector::<f64, 13>::zeros();
+            for i in 0..N_PIXELS {
+                let d = pos[k] - pos[i];
+                let r = d.norm();
+                if r > 0.0 {
+                    // Cov(∂_c I(p_k), I(p_i)) = C'(r)·(p_k − p_i)_c / r.
+                    rhs[i] = image_covariance(r, sigma).1 * d[comp] / r;
+                }
+            }
+            if let Some(sol) = lu.solve(&rhs) {
+                for i in 0..N_PIXELS {
+                    wc[i] = sol[i];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// Pixel `k`'s position in the retina frame, degrees (`two-axis.md`).
 pub fn pixel_position_deg(k: usize, delta_phi_deg: f64) -> (f64, f64) {
     if k < 6 {
@@ -248,6 +337,8 @@ pub struct SlowLk {
     cfg: SlowConfig,
     /// Per triangle: the 2×2 matrix turning (f2 − f1, f3 − f1) into the gradient.
     grad: [Matrix2<f64>; 10],
+    /// Kriging weights: gradient (x, y) at pixel k = `krig[k][c] · f`.
+    krig: [[[f64; N_PIXELS]; 2]; N_PIXELS],
     lp: Lowpass2,
     lp_state: [Lp2State; N_PIXELS],
     fe_hz: f64,
@@ -291,9 +382,11 @@ impl SlowLk {
                 why: "> 0",
             })?;
         }
+        let krig = kriging_weights(delta_phi_deg, cfg.blur_sigma_deg);
         Ok(SlowLk {
             cfg,
             grad,
+            krig,
             lp: Lowpass2::default(),
             lp_state: [Lp2State::default(); N_PIXELS],
             fe_hz: 0.0,
@@ -415,17 +508,34 @@ impl SlowLk {
         for k in 0..N_PIXELS {
             mid[k] = 0.5 * (prev[k] + cur[k]);
         }
-        for (g, tri) in self.grad.iter().zip(TRIANGLES) {
-            let [i, j, k] = tri;
-            let grad = g * Vector2::new(mid[j] - mid[i], mid[k] - mid[i]);
-            let rate =
-                ((cur[i] - prev[i]) + (cur[j] - prev[j]) + (cur[k] - prev[k])) / 3.0 * inv_dt;
+        let mut eq = |grad: Vector2<f64>, rate: f64| {
             let phi = Vector3::new(-grad.x, -grad.y, 1.0);
             self.a += phi * phi.transpose();
             self.b += phi * rate;
             self.yy += rate * rate;
             self.n += 1.0;
             self.g2 += grad.norm_squared();
+        };
+        match self.cfg.gradient {
+            Gradient::Triangles => {
+                for (g, tri) in self.grad.iter().zip(TRIANGLES) {
+                    let [i, j, k] = tri;
+                    let grad = g * Vector2::new(mid[j] - mid[i], mid[k] - mid[i]);
+                    let rate = ((cur[i] - prev[i]) + (cur[j] - prev[j]) + (cur[k] - prev[k])) / 3.0
+                        * inv_dt;
+                    eq(grad, rate);
+                }
+            }
+            Gradient::Kriging => {
+                for (k, w) in self.krig.iter().enumerate() {
+                    let dot =
+                        |c: &[f64; N_PIXELS]| c.iter().zip(&mid).map(|(a, b)| a * b).sum::<f64>();
+                    eq(
+                        Vector2::new(dot(&w[0]), dot(&w[1])),
+                        (cur[k] - prev[k]) * inv_dt,
+                    );
+                }
+            }
         }
     }
 
@@ -510,8 +620,17 @@ mod tests {
         render_waves(t, v, &SMOOTH)
     }
 
+    const TRIANGLES_CFG: SlowConfig = SlowConfig {
+        gradient: Gradient::Triangles,
+        ..SlowConfig::DEFAULT
+    };
+
     fn run(v: (f64, f64), secs: f64, noise: f64) -> Vec<SlowEstimate> {
-        let mut s = SlowLk::new(SlowConfig::default(), 4.3).unwrap();
+        run_with(TRIANGLES_CFG, v, secs, noise)
+    }
+
+    fn run_with(cfg: SlowConfig, v: (f64, f64), secs: f64, noise: f64) -> Vec<SlowEstimate> {
+        let mut s = SlowLk::new(cfg, 4.3).unwrap();
         s.restart(1000.0);
         let mut rng = 0x2545_f491_4f6c_dd1du64;
         let mut out = Vec::new();
@@ -561,7 +680,7 @@ mod tests {
     #[test]
     fn fine_textures_read_low_but_keep_the_direction() {
         let fine = [(0.6, 0.1, 0.3), (-0.2, 0.55, 1.1), (0.45, -0.4, 2.0)];
-        let mut s = SlowLk::new(SlowConfig::default(), 4.3).unwrap();
+        let mut s = SlowLk::new(TRIANGLES_CFG, 4.3).unwrap();
         s.restart(1000.0);
         let mut last = None;
         for i in 0..2000i64 {
@@ -570,6 +689,71 @@ mod tests {
         }
         let e = last.unwrap();
         assert!(e.v_dps[0] > 0.5 && e.v_dps[0] < 4.5, "{e:?}");
+    }
+
+    /// A random natural texture: plane waves of every direction with a 1/f amplitude spectrum
+    /// through the optics' blur (the kriging prior), 2π/100° … 6/σ.
+    fn natural_waves(seed: u64) -> Vec<(f64, f64, f64, f64)> {
+        let mut r = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+        let mut u = move || {
+            r ^= r << 13;
+            r ^= r >> 7;
+            r ^= r << 17;
+            (r >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let sigma = SlowConfig::default().blur_sigma_deg;
+        let (lo, hi) = (
+            libm::log(core::f64::consts::TAU / 100.0),
+            libm::log(6.0 / sigma),
+        );
+        (0..300)
+            .map(|_| {
+                // Log-uniform wave numbers: equal amplitude per octave is a 1/f spectrum.
+                let k = libm::exp(lo + (hi - lo) * u());
+                let a = u() * core::f64::consts::TAU;
+                let amp = libm::exp(-0.5 * sigma * sigma * k * k);
+                (
+                    k * libm::cos(a),
+                    k * libm::sin(a),
+                    u() * core::f64::consts::TAU,
+                    amp,
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn kriging_reads_natural_textures_without_the_lattice_bias() {
+        let mut gains = Vec::new();
+        for seed in 1..=8u64 {
+            let waves = natural_waves(seed);
+            let norm: f64 = libm::sqrt(waves.iter().map(|w| w.3 * w.3).sum::<f64>() / 2.0);
+            for (cfg, out) in [(SlowConfig::default(), &mut gains)] {
+                let mut s = SlowLk::new(cfg, 4.3).unwrap();
+                s.restart(1000.0);
+                let v = (4.0, -3.0);
+                let mut last = None;
+                for i in 0..1500i64 {
+                    let t = i as f64 * 1e-3;
+                    let mut px = [0.0f32; N_PIXELS];
+                    for (k, p) in px.iter_mut().enumerate() {
+                        let (x, y) = pixel_position_deg(k, 4.3);
+                        let (xs, ys) = (x - v.0 * t, y - v.1 * t);
+                        let sum: f64 = waves
+                            .iter()
+                            .map(|&(kx, ky, ph, a)| a * libm::sin(kx * xs + ky * ys + ph))
+                            .sum();
+                        *p = (0.5 + 0.1 * sum / norm) as f32;
+                    }
+                    last = s.handle(TimeUs(i * 1000), &px, i == 0).or(last);
+                }
+                let e = last.unwrap();
+                out.push((e.v_dps[0] * v.0 + e.v_dps[1] * v.1) / (v.0 * v.0 + v.1 * v.1));
+            }
+        }
+        let mean = gains.iter().sum::<f64>() / gains.len() as f64;
+        // Unbiased on average over textures drawn from its prior (each one varies).
+        assert!(mean > 0.8 && mean < 1.25, "gains {gains:?}");
     }
 
     #[test]

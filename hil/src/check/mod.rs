@@ -47,24 +47,39 @@
 //!   paper §3) is left out of the error statistics, as the paper's per-step statistics (Fig. 6) are
 //!   of steady steps; it stays in the latency search, where it is the signal.
 //!
+//! **Rig (two-axis) scenarios** ([`CheckScenario::Rig`]: the [`crate::scenario::RIG_SCENARIOS`]
+//! and the check-only `hover-dark`), fast mode only: one replay file per retina of the scenario's
+//! default rig, `totflow` with one `--source replay:FILE` per retina and `--mount-yaw` the rig's
+//! yaws (`hex-*`: one retina, `--lms hex` when the bridge has the option), and both axes of
+//! OPTICAL_FLOW (`flow_rate_x/y`) and OPTICAL_FLOW_RAD (`integrated_x/y ÷ integration_time`)
+//! compared with the truth's body flow `flow_rate_x, flow_rate_y` (`spec/two-axis.md`). The
+//! statistics are defined in `rig_stats.rs`, the limits in [`rig_tolerances()`]; they get their
+//! own table ([`rig_header`], [`rig_row`]) after the one-axis one.
+//!
 //! The parts, one job each:
-//! - `tolerances.rs`: the limit table ([`tolerances()`]) with its sources, the per-scenario
-//!   comparison settings, and the estimator/fusion constants read from the core's defaults;
-//! - `truth.rs`: the simulated truth of a run (OF, phases, steps, light steps);
+//! - `scenarios.rs`: what can be checked ([`CheckScenario`]: one-axis scenarios and rig checks,
+//!   with the check-only light variants);
+//! - `tolerances.rs`: the limit tables ([`tolerances()`], [`rig_tolerances()`]) with their sources,
+//!   the per-scenario comparison settings, and the estimator/fusion constants read from the core's
+//!   defaults;
+//! - `truth.rs`: the simulated truth of a run (OF, phases, steps, light steps; the rig's body flow);
 //! - `decode.rs`: MAVLink frames from bytes with the `mavlink` crate's reader ([`read_v2_frames`],
 //!   also used by the end-to-end tests) and the flow messages with their wire and truth times;
 //! - `stats.rs`: one stream against the truth ([`StreamStats`]), broken limits, the
-//!   wall-clock rate;
+//!   wall-clock rate; `rig_stats.rs`: one two-axis stream against the rig truth ([`RigStats`]);
 //! - `process.rs`: spawning, reading and always reaping the `totflow` child;
-//! - `runners.rs`: the fast and the real-time runs of one scenario;
-//! - `output.rs`: the table ([`header`], [`row`]), the details below it and the `--report` files;
-//! - this file: options, errors, one scenario's verdict ([`check_scenario`]) and the whole run
-//!   ([`run`]).
+//! - `runners.rs`: the fast and the real-time runs of one scenario, the fast run of a rig one;
+//! - `output.rs`: the tables ([`header`], [`row`]; [`rig_header`], [`rig_row`]), the details below
+//!   them and the `--report` files;
+//! - this file: options, errors, one scenario's verdict ([`check_scenario`],
+//!   [`check_rig_scenario`]) and the whole run ([`run`]).
 
 mod decode;
 mod output;
 mod process;
+mod rig_stats;
 mod runners;
+mod scenarios;
 mod stats;
 mod tolerances;
 mod truth;
@@ -72,17 +87,22 @@ mod truth;
 use std::collections::HashMap;
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
+use std::time::Instant;
 
 use crate::board::BoardError;
-use crate::scenario::{SCENARIOS, Scenario, SimOptions};
+use crate::rig::RigError;
+use crate::scenario::{Scenario, SimOptions};
 use crate::sim::SimError;
 
 pub use decode::{V2Frame, V2Frames, read_v2_frames};
-pub use output::{header, row};
+pub use output::{header, rig_header, rig_row, row};
+pub use rig_stats::{AxisStats, RigStats};
+pub use scenarios::{CheckScenario, RigCheck, rig_checks};
 pub use stats::StreamStats;
-pub use tolerances::{TolContext, Tolerances, tolerances};
+pub use tolerances::{RigTolerances, TolContext, Tolerances, rig_tolerances, tolerances};
 
-use runners::{run_fast, run_realtime};
+use rig_stats::{evaluate_rig, rig_failures};
+use runners::{run_fast, run_realtime, run_rig_fast};
 use stats::{evaluate, failures, wall_clock};
 use tolerances::{RATE_HZ, WALL_MIN_SPAN_S, spec};
 
@@ -92,6 +112,9 @@ pub enum CheckError {
     /// Scenario or simulation problem.
     #[error(transparent)]
     Sim(#[from] SimError),
+    /// Rig scenario or rig simulation problem.
+    #[error(transparent)]
+    Rig(#[from] RigError),
     /// File or process I/O.
     #[error("{what}: {source}")]
     Io {
@@ -158,8 +181,8 @@ impl Mode {
 /// What to check.
 #[derive(Debug, Clone)]
 pub struct CheckOptions {
-    /// Scenarios to run.
-    pub scenarios: Vec<&'static Scenario>,
+    /// Scenarios to run (one-axis and rig; the rig ones only in fast mode).
+    pub scenarios: Vec<CheckScenario>,
     /// `threshold`, `xcorr` or `hybrid` (passed to `totflow --method`).
     pub method: String,
     /// Sampling rate, Hz (default: each scenario's).
@@ -177,13 +200,14 @@ pub struct CheckOptions {
 }
 
 impl CheckOptions {
-    /// Scenario list from `NAME` or `all`.
-    pub fn scenarios_from(name: &str) -> Result<Vec<&'static Scenario>, CheckError> {
+    /// Scenario list from `NAME`, `NAME,NAME…` or `all` (the one-axis scenarios, then the rig
+    /// checks: [`CheckScenario::all`]).
+    pub fn scenarios_from(name: &str) -> Result<Vec<CheckScenario>, CheckError> {
         if name == "all" {
-            Ok(SCENARIOS.iter().collect())
+            Ok(CheckScenario::all())
         } else {
             name.split(',')
-                .map(|n| Scenario::by_name(n.trim()).map_err(CheckError::from))
+                .map(|n| CheckScenario::by_name(n.trim()))
                 .collect()
         }
     }
@@ -234,6 +258,57 @@ impl ScenarioResult {
     pub fn ok(&self) -> bool {
         self.failures.is_empty() || self.tol.informational
     }
+}
+
+/// One rig scenario's result (both axes).
+#[derive(Debug, Clone)]
+pub struct RigResult {
+    /// Scenario name (the check's: a variant has its own).
+    pub name: &'static str,
+    /// Method.
+    pub method: String,
+    /// Sampling rate, Hz.
+    pub fe_hz: f64,
+    /// The rig: one mount yaw per retina, degrees.
+    pub mount_yaws_deg: Vec<f64>,
+    /// OPTICAL_FLOW (`flow_rate_x/y`).
+    pub flow: RigStats,
+    /// OPTICAL_FLOW_RAD (`integrated_x/y ÷ integration_time`).
+    pub rad: RigStats,
+    /// The limits.
+    pub tol: RigTolerances,
+    /// Limits broken (empty: pass).
+    pub failures: Vec<String>,
+    /// Other remarks (the bridge's summary, how long the run took).
+    pub notes: Vec<String>,
+    /// Simulation and bridge run, wall clock, s.
+    pub wall_s: f64,
+    /// Per OPTICAL_FLOW, for the report.
+    series: Vec<RigSeriesRow>,
+}
+
+impl RigResult {
+    /// PASS, FAIL or INFO (as [`ScenarioResult::verdict`]).
+    pub fn verdict(&self) -> &'static str {
+        match (self.failures.is_empty(), self.tol.informational) {
+            (true, _) => "PASS",
+            (false, true) => "INFO",
+            (false, false) => "FAIL",
+        }
+    }
+    /// True unless a non-informational limit broke.
+    pub fn ok(&self) -> bool {
+        self.failures.is_empty() || self.tol.informational
+    }
+}
+
+/// One OPTICAL_FLOW message of a rig scenario in the report, °/s.
+#[derive(Debug, Clone)]
+struct RigSeriesRow {
+    t: f64,
+    truth: Option<(f64, f64)>,
+    flow: (f64, f64),
+    quality: u8,
 }
 
 /// One OPTICAL_FLOW message in the report.
@@ -394,8 +469,101 @@ pub fn check_scenario(
     })
 }
 
-/// Runs every scenario, prints the table to `out`, writes the report; returns true when every
-/// non-informational scenario held its tolerances.
+/// Runs one rig scenario (fast mode) and compares both axes of both streams with the truth.
+pub fn check_rig_scenario(
+    rc: &RigCheck,
+    o: &CheckOptions,
+    work: &Path,
+) -> Result<RigResult, CheckError> {
+    if o.mode != Mode::Max {
+        return Err(CheckError::Usage(format!(
+            "{}: rig scenarios run in fast mode only (--speed max)",
+            rc.name
+        )));
+    }
+    let opts = SimOptions {
+        fe_hz: o.fe_hz,
+        seed: o.seed,
+        duration_s: o.duration_s,
+        ..SimOptions::default()
+    };
+    let wall = Instant::now();
+    let run = run_rig_fast(rc, &opts, o, work)?;
+    let wall_s = wall.elapsed().as_secs_f64();
+    let fe = 1.0 / run.truth.dt;
+    let duration = run.truth.duration_s();
+    let tol = rig_tolerances(
+        rc.name,
+        &TolContext {
+            method: &o.method,
+            fe_hz: fe,
+            duration_s: duration,
+            mode: o.mode,
+            light_steps: 0,
+            pixel_tau_s: crate::pixel::PixelConfig::default().tau_s,
+        },
+    );
+    let d = &run.decoded;
+    let flow = evaluate_rig(&d.flow, &run.truth);
+    let rad = evaluate_rig(&d.rad, &run.truth);
+    let mut fails = rig_failures(&flow, &tol, "OPTICAL_FLOW");
+    fails.extend(rig_failures(&rad, &tol, "OPTICAL_FLOW_RAD"));
+    if d.bad_frames > 0 {
+        fails.push(format!("file: {} undecodable frames", d.bad_frames));
+    }
+    if d.rad_not_contiguous > 0 {
+        fails.push(format!(
+            "OPTICAL_FLOW_RAD: {} integration intervals not contiguous",
+            d.rad_not_contiguous
+        ));
+    }
+    let hb_expected = duration.floor() as usize;
+    if d.heartbeats + 1 < hb_expected {
+        fails.push(format!(
+            "HEARTBEAT: {} in {duration:.1} s (1 Hz expected)",
+            d.heartbeats
+        ));
+    }
+    let mut notes = run.notes;
+    if let Some(level) = rc.irradiance_w_cm2 {
+        notes.push(format!(
+            "light: {level:e} W/cm² (the {} flight and flicker; check-only variant)",
+            rc.rig.name
+        ));
+    }
+    notes.push(format!(
+        "took {wall_s:.2} s wall (simulation of {duration:.1} s + totflow --speed max)"
+    ));
+    let series = d
+        .flow
+        .iter()
+        .map(|ob| RigSeriesRow {
+            t: ob.t,
+            truth: run.truth.at(ob.t),
+            flow: (ob.x.to_degrees(), -ob.of),
+            quality: ob.quality,
+        })
+        .collect();
+    Ok(RigResult {
+        name: rc.name,
+        method: o.method.clone(),
+        fe_hz: fe,
+        mount_yaws_deg: rc.mount_yaws_deg().to_vec(),
+        flow,
+        rad,
+        tol,
+        failures: fails,
+        notes,
+        wall_s,
+        series,
+    })
+}
+
+/// Runs every scenario, prints the tables to `out` (the one-axis table, then the rig table),
+/// writes the report; returns true when every non-informational scenario held its tolerances.
+///
+/// Rig scenarios run in fast mode only: with `--speed realtime`, `all` means the one-axis
+/// scenarios (a line says the rig ones were left out), and naming a rig scenario is an error.
 pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
     if !matches!(o.method.as_str(), "threshold" | "xcorr" | "hybrid") {
         return Err(CheckError::Usage(format!(
@@ -415,11 +583,43 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
         what: "writing the table".into(),
         source: e,
     };
-    writeln!(out, "{}", header()).map_err(pw)?;
+    let axis: Vec<&'static Scenario> = o
+        .scenarios
+        .iter()
+        .filter_map(|s| match s {
+            CheckScenario::Axis(a) => Some(*a),
+            CheckScenario::Rig(_) => None,
+        })
+        .collect();
+    let mut rigs: Vec<RigCheck> = o
+        .scenarios
+        .iter()
+        .filter_map(|s| match s {
+            CheckScenario::Rig(r) => Some(*r),
+            CheckScenario::Axis(_) => None,
+        })
+        .collect();
+    let mut left_out = None;
+    if o.mode != Mode::Max && !rigs.is_empty() {
+        let names = |v: &[CheckScenario]| v.iter().map(CheckScenario::name).collect::<Vec<_>>();
+        let is_all = names(&o.scenarios) == names(&CheckScenario::all());
+        if !is_all {
+            return Err(CheckError::Usage(format!(
+                "{}: rig scenarios run in fast mode only (--speed max)",
+                rigs.iter().map(|r| r.name).collect::<Vec<_>>().join(", ")
+            )));
+        }
+        left_out = Some(rigs.len());
+        rigs.clear();
+    }
     let mut results = Vec::new();
+    let mut rig_results = Vec::new();
     let mut all_ok = true;
     let mut outcome = Ok(());
-    for s in &o.scenarios {
+    if !axis.is_empty() {
+        writeln!(out, "{}", header()).map_err(pw)?;
+    }
+    for s in &axis {
         match check_scenario(s, o, &work) {
             Ok(r) => {
                 writeln!(out, "{}", row(&r)).map_err(pw)?;
@@ -433,12 +633,50 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
             }
         }
     }
+    if outcome.is_ok() && !rigs.is_empty() {
+        if !axis.is_empty() {
+            writeln!(out).map_err(pw)?;
+        }
+        writeln!(out, "{}", rig_header()).map_err(pw)?;
+        for rc in &rigs {
+            match check_rig_scenario(rc, o, &work) {
+                Ok(r) => {
+                    writeln!(out, "{}", rig_row(&r)).map_err(pw)?;
+                    out.flush().map_err(pw)?;
+                    all_ok &= r.ok();
+                    rig_results.push(r);
+                }
+                Err(e) => {
+                    outcome = Err(e);
+                    break;
+                }
+            }
+        }
+    }
     let _ = std::fs::remove_dir_all(&work);
     outcome?;
     writeln!(out).map_err(pw)?;
     output::write_details(out, &results).map_err(pw)?;
+    output::write_rig_details(out, &rig_results).map_err(pw)?;
+    if let Some(n) = left_out {
+        writeln!(
+            out,
+            "rig scenarios: {n} left out (they run in fast mode only, --speed max)"
+        )
+        .map_err(pw)?;
+    }
+    if !rig_results.is_empty() {
+        let total: f64 = rig_results.iter().map(|r| r.wall_s).sum();
+        writeln!(
+            out,
+            "rig scenarios: {} in {total:.1} s wall",
+            rig_results.len()
+        )
+        .map_err(pw)?;
+    }
     if let Some(dir) = &o.report_dir {
         output::write_report(dir, &results, o.mode)?;
+        output::write_rig_report(dir, &rig_results)?;
         writeln!(out, "report: {}", dir.display()).map_err(pw)?;
     }
     writeln!(

@@ -1,6 +1,8 @@
 //! The two ways of running the chain for one scenario, each giving the truth and the decoded
 //! outputs ([`Run`]):
 //! - [`run_fast`]: replay file → `totflow --speed max --out file:` → the file decoded;
+//! - [`run_rig_fast`]: the same for a rig scenario, one replay file and one `--source` per retina,
+//!   `--mount-yaw` the rig's yaws (rig scenarios have no real-time run);
 //! - [`run_realtime`]: the virtual board → the bridge's source pty → `totflow` → its output pty (and
 //!   UDP), read in threads with each chunk stamped on arrival.
 //!
@@ -18,8 +20,9 @@ use std::time::{Duration, Instant};
 
 use super::decode::{Decoded, collect, read_v2_frames};
 use super::process::{Reaper, line_reader, run_to_end, wait_prefix};
+use super::scenarios::RigCheck;
 use super::tolerances::{RATE_HZ, Spec};
-use super::truth::{TruthSeries, simulate_truth};
+use super::truth::{RigTruthSeries, TruthSeries, simulate_rig_truth, simulate_truth};
 use super::{CheckError, CheckOptions, io_err};
 use crate::board::{self, Board, BoardFaults, BoardPort};
 use crate::replay::ReplayWriter;
@@ -80,6 +83,116 @@ pub(super) fn run_fast(
     Ok(Run {
         truth,
         outputs: vec![("file".into(), decoded)],
+        notes,
+    })
+}
+
+/// What one fast run of a rig scenario gave.
+pub(super) struct RigRun {
+    pub truth: RigTruthSeries,
+    /// The `file:` output.
+    pub decoded: Decoded,
+    /// The bridge's summary lines worth keeping, and how the run was set up.
+    pub notes: Vec<String>,
+}
+
+/// True when `totflow --help` lists `--lms` (`spec/two-axis.md`: `--lms hex` adds the diagonal
+/// LMSs; a bridge without the option runs its rows only).
+fn bridge_has_lms_option(bin: &Path) -> bool {
+    Command::new(bin)
+        .arg("--help")
+        .stdin(Stdio::null())
+        .stderr(Stdio::null())
+        .output()
+        .is_ok_and(|o| String::from_utf8_lossy(&o.stdout).contains("--lms"))
+}
+
+/// Fast mode for a rig scenario: one replay file per retina of the scenario's default rig (the
+/// same files `totflow-hil sim --scenario NAME --out a.csv --out b.csv` writes), `totflow` with one
+/// `--source replay:FILE` per retina and `--mount-yaw` the rig's yaws, `--speed max` into a raw
+/// MAVLink file, the file decoded. `hex-*` scenarios get `--lms hex` when the bridge has it.
+pub(super) fn run_rig_fast(
+    rc: &RigCheck,
+    opts: &SimOptions,
+    o: &CheckOptions,
+    work: &Path,
+) -> Result<RigRun, CheckError> {
+    let yaws = rc.mount_yaws_deg();
+    let sim = rc.simulator(opts)?;
+    let mut files = Vec::with_capacity(yaws.len());
+    let mut writers = Vec::with_capacity(yaws.len());
+    for (i, yaw) in yaws.iter().enumerate() {
+        let path = work.join(format!("{}-{i}.csv", rc.name));
+        let comments = vec![format!(
+            "totflow-hil check: scenario={} seed={} retina {i} of {}: mount_yaw_deg={yaw}",
+            rc.name,
+            opts.seed,
+            yaws.len()
+        )];
+        let w = ReplayWriter::create(&path, &comments, &[]).map_err(|e| CheckError::Io {
+            what: format!("creating {}", path.display()),
+            source: io::Error::other(e.to_string()),
+        })?;
+        files.push(path);
+        writers.push(w);
+    }
+    let truth = simulate_rig_truth(sim, &mut writers)?;
+    for (w, path) in writers.into_iter().zip(&files) {
+        w.finish()
+            .map_err(io_err(format!("writing {}", path.display())))?;
+    }
+    let out = work.join(format!("{}.mavlink", rc.name));
+    let yaw_list = yaws
+        .iter()
+        .map(|y| format!("{y}"))
+        .collect::<Vec<_>>()
+        .join(",");
+    let bin = o.totflow_bin.display().to_string();
+    let mut cmd = Command::new(&o.totflow_bin);
+    for f in &files {
+        cmd.arg("--source").arg(format!("replay:{}", f.display()));
+    }
+    cmd.args(["--mount-yaw", &yaw_list])
+        .args(["--speed", "max", "--method", &o.method])
+        .args(["--rate", &format!("{RATE_HZ}")]);
+    let mut notes = vec![format!(
+        "run: {} retina(s) at mount yaw {yaw_list}, {:.1} s at {} Hz, base light {:e}…{:e} W/cm²",
+        yaws.len(),
+        truth.duration_s(),
+        1.0 / truth.dt,
+        truth.irradiance_w_cm2.0,
+        truth.irradiance_w_cm2.1
+    )];
+    if rc.is_hex() {
+        if bridge_has_lms_option(&o.totflow_bin) {
+            cmd.args(["--lms", "hex"]);
+            notes.push("bridge: --lms hex".into());
+        } else {
+            notes.push(
+                "bridge: no --lms option, run with its default LMS set (the rows only)".into(),
+            );
+        }
+    }
+    cmd.arg("--out")
+        .arg(format!("file:{}", out.display()))
+        .stdin(Stdio::null())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let stdout = run_to_end(&mut cmd, &bin, Duration::from_secs(300))?;
+    let bytes = std::fs::read(&out).map_err(io_err(format!("reading {}", out.display())))?;
+    let f = read_v2_frames(&bytes);
+    // A file the bridge wrote holds whole frames from its first byte to its last.
+    let bad = f.undecodable + usize::from(f.leading > 0) + usize::from(f.trailing > 0);
+    let decoded = collect(f.frames.into_iter().map(|x| (None, x.msg)), bad);
+    notes.extend(
+        stdout
+            .iter()
+            .filter(|l| l.contains("achieved flow rate") || l.contains("slow method"))
+            .map(|l| format!("bridge: {}", l.trim())),
+    );
+    Ok(RigRun {
+        truth,
+        decoded,
         notes,
     })
 }

@@ -317,6 +317,91 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
     t
 }
 
+/// Limits of a rig (two-axis) scenario, compared on both axes of OPTICAL_FLOW and
+/// OPTICAL_FLOW_RAD (definitions of the statistics in `rig_stats.rs`). `None`: not checked.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RigTolerances {
+    /// Printed, never failing.
+    pub informational: bool,
+    /// Why it is informational.
+    pub note: &'static str,
+    /// Least valid share over the messages with |flow| ≥ 25 °/s.
+    pub min_valid: Option<f64>,
+    /// Least valid share over all messages.
+    pub min_valid_all: Option<f64>,
+    /// Largest valid share over all messages (nothing can be measured).
+    pub max_valid_all: Option<f64>,
+    /// Largest median, on each axis, of |error| / |flow| (raw, |flow| ≥ 25 °/s).
+    pub max_axis_rel_err: Option<f64>,
+    /// Largest median direction error of the 2-D vector, degrees (raw, |flow| ≥ 25 °/s).
+    pub max_dir_err_deg: Option<f64>,
+    /// Largest median |error vector|, °/s (all valid messages).
+    pub max_err_median_dps: Option<f64>,
+    /// Largest relative deviation of the achieved rate from the 100 Hz asked.
+    pub max_rate_dev: f64,
+    /// Largest interval between two messages, ms.
+    pub max_gap_ms: f64,
+    /// The issue's latency target at |flow| ≥ 100 °/s, ms: reported, informational for now.
+    pub latency_target_ms: f64,
+}
+
+/// The rig (two-axis) tolerance table, keyed by the check's scenario name. The targets are the
+/// two-axis issue's (quoted below, not derived from our output and not loosened); the rate and gap
+/// limits are the one-axis ones ([`tolerances`]: the contract's steady 100 Hz, one period of gap in
+/// fast mode).
+///
+/// - `square`, `circle`, `diagonal` (two retinas, `0,90`), issue: "per-axis median |error| ≤ 5 % of
+///   |flow| where |flow| ≥ 25 °/s" — raw, no lag correction: the autopilot fuses the message when
+///   it arrives, and a delay it is not told about is an error it sees; "direction error median
+///   ≤ 3°"; "valid ≥ 95 %" where |flow| ≥ 25 °/s;
+/// - `hover`, issue: "|error| ≤ 2 °/s median, valid ≥ 90 % of messages" (the slow method's regime:
+///   ≤ 4.5 °/s of drift and a few °/s of wobble, nothing for time of travel to time);
+/// - `hover-blank` (featureless floor) and `hover-dark` (1e-6 W·cm⁻², where the paper's sensor no
+///   longer delivers visual signals, §6), issue: "valid ≤ 2 %": nothing can be measured, and a valid
+///   message would be invented flow;
+/// - `hex-*` (one retina, yaw 0, diagonal LMSs): informational — the issue calls the one-retina
+///   two-axis method a stretch goal. The limits of the two-retina counterpart are printed and
+///   measured as what the goal is, not enforced;
+/// - latency, issue: "≤ 40 ms at |flow| ≥ 100 °/s" — informational for now (reported per axis; the
+///   rig flights stay below 100 °/s, so it is measured only where a run reaches that speed).
+pub fn rig_tolerances(name: &str, ctx: &TolContext) -> RigTolerances {
+    let mut t = RigTolerances {
+        max_rate_dev: 0.01,
+        max_gap_ms: if ctx.mode == Mode::Max { 10.5 } else { 100.0 },
+        latency_target_ms: 40.0,
+        ..RigTolerances::default()
+    };
+    let flight = |t: &mut RigTolerances| {
+        t.max_axis_rel_err = Some(0.05);
+        t.max_dir_err_deg = Some(3.0);
+        t.min_valid = Some(0.95);
+    };
+    let hover = |t: &mut RigTolerances| {
+        t.max_err_median_dps = Some(2.0);
+        t.min_valid_all = Some(0.9);
+    };
+    match name {
+        "square" | "circle" | "diagonal" => flight(&mut t),
+        "hover" => hover(&mut t),
+        "hover-blank" | "hover-dark" => t.max_valid_all = Some(0.02),
+        "hex-square" | "hex-circle" | "hex-diagonal" => {
+            flight(&mut t);
+            t.informational = true;
+            t.note = "one retina for both axes: a stretch goal (the issue), measured, not enforced";
+        }
+        "hex-hover" => {
+            hover(&mut t);
+            t.informational = true;
+            t.note = "one retina for both axes: a stretch goal (the issue), measured, not enforced";
+        }
+        _ => {
+            t.informational = true;
+            t.note = "no tolerances declared for this scenario";
+        }
+    }
+    t
+}
+
 /// Standard normal CDF (Abramowitz–Stegun 7.1.26 erf, |error| < 1.5e-7).
 pub(super) fn phi(z: f64) -> f64 {
     let x = z.abs() / std::f64::consts::SQRT_2;
@@ -378,6 +463,35 @@ mod tests {
         assert_eq!(table1_sigma(&c, "hybrid", 1000.0), 17.0);
         assert_eq!(table1_sigma(&c, "xcorr", 1000.0), 16.0);
         assert_eq!(table1_sigma(&c, "threshold", 240.0), 49.0);
+    }
+
+    #[test]
+    fn the_rig_targets_are_the_issues_and_hex_is_informational() {
+        let ctx = TolContext {
+            method: "xcorr",
+            fe_hz: 1000.0,
+            duration_s: 25.0,
+            mode: Mode::Max,
+            light_steps: 0,
+            pixel_tau_s: 0.5,
+        };
+        let sq = rig_tolerances("square", &ctx);
+        assert_eq!(sq.max_axis_rel_err, Some(0.05));
+        assert_eq!(sq.max_dir_err_deg, Some(3.0));
+        assert_eq!(sq.min_valid, Some(0.95));
+        assert!(!sq.informational);
+        let h = rig_tolerances("hover", &ctx);
+        assert_eq!(
+            (h.max_err_median_dps, h.min_valid_all),
+            (Some(2.0), Some(0.9))
+        );
+        for n in ["hover-blank", "hover-dark"] {
+            assert_eq!(rig_tolerances(n, &ctx).max_valid_all, Some(0.02));
+        }
+        let hx = rig_tolerances("hex-square", &ctx);
+        assert!(hx.informational && hx.max_dir_err_deg == Some(3.0));
+        assert!(rig_tolerances("hex-hover", &ctx).informational);
+        assert_eq!(sq.latency_target_ms, 40.0);
     }
 
     #[test]

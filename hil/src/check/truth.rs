@@ -106,6 +106,79 @@ pub(super) fn simulate_truth(
     Ok(truth)
 }
 
+/// The truth of a rig run: the body flow at each sampling instant, in °/s (MAVLink convention,
+/// `spec/two-axis.md`: a pure rotation gives the gyro, forward motion +y, rightward motion −x).
+pub(super) struct RigTruthSeries {
+    pub t: Vec<f64>,
+    /// `flow_rate_x`, °/s.
+    fx: Vec<f64>,
+    /// `flow_rate_y`, °/s.
+    fy: Vec<f64>,
+    /// Sample period, s.
+    pub dt: f64,
+    /// Lowest and highest base irradiance of the run, W·cm⁻².
+    pub irradiance_w_cm2: (f64, f64),
+}
+
+impl RigTruthSeries {
+    pub fn new(dt: f64) -> Self {
+        RigTruthSeries {
+            t: Vec::new(),
+            fx: Vec::new(),
+            fy: Vec::new(),
+            dt,
+            irradiance_w_cm2: (f64::INFINITY, 0.0),
+        }
+    }
+
+    pub fn push(&mut self, t: &crate::rig::RigTruth) {
+        self.t.push(t.t_s);
+        self.fx.push(t.flow_rate_x.to_degrees());
+        self.fy.push(t.flow_rate_y.to_degrees());
+        let (lo, hi) = self.irradiance_w_cm2;
+        self.irradiance_w_cm2 = (lo.min(t.irradiance_w_cm2), hi.max(t.irradiance_w_cm2));
+    }
+
+    /// Simulated duration, s (the last instant's time plus one period).
+    pub fn duration_s(&self) -> f64 {
+        self.t.last().copied().unwrap_or(0.0) + self.dt
+    }
+
+    /// Body flow `(x, y)`, °/s, at the instant nearest to `t`; None outside the run.
+    pub fn at(&self, t: f64) -> Option<(f64, f64)> {
+        let (first, last) = (*self.t.first()?, *self.t.last()?);
+        if t < first - self.dt || t > last + self.dt {
+            return None;
+        }
+        let i = self.t.partition_point(|&x| x < t);
+        let j = if i == 0 {
+            0
+        } else if i >= self.t.len() || (t - self.t[i - 1]) <= (self.t[i] - t) {
+            i - 1
+        } else {
+            i
+        };
+        Some((self.fx[j], self.fy[j]))
+    }
+}
+
+/// Runs a rig simulation to its end, writing retina i's samples to `replays[i]`, and records the
+/// truth.
+pub(super) fn simulate_rig_truth(
+    mut sim: crate::rig::RigSimulator,
+    replays: &mut [ReplayWriter<BufWriter<File>>],
+) -> Result<RigTruthSeries, CheckError> {
+    let mut truth = RigTruthSeries::new(1.0 / sim.config().fe_hz);
+    while let Some(s) = sim.next_instant() {
+        for (w, r) in replays.iter_mut().zip(&s.retinas) {
+            w.write(&r.sample, &[])
+                .map_err(io_err("writing a replay file"))?;
+        }
+        truth.push(&s.truth);
+    }
+    Ok(truth)
+}
+
 #[cfg(test)]
 pub(super) mod tests {
     use super::*;

@@ -387,6 +387,15 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
     }
     drop(w);
     drop(sitl);
+    // totflow prints its summary (slow-method gains included) when it stops.
+    let log = std::fs::read_to_string(tmp.path().join("totflow.log")).unwrap_or_default();
+    for l in log.lines().filter(|l| l.contains("slow method gain")) {
+        res.notes.push(format!("totflow: {}", l.trim()));
+    }
+    if let Some(dir) = &opts.report {
+        let name = format!("{}-{}", mission.name(), sensor.name());
+        let _ = std::fs::write(dir.join(format!("{name}-totflow.log")), &log);
+    }
     res.judge();
     Ok(res)
 }
