@@ -288,11 +288,13 @@ impl Drop for Sitl {
 /// The SITL binary: `explicit`, else `$ARDUPILOT_SITL`, else `../shared/tools/ardupilot/arducopter`
 /// relative to the working directory or to the executable's workspace, when present.
 pub fn find_sitl(explicit: Option<&Path>) -> Option<PathBuf> {
+    // Absolute: the SITL runs in its own working directory.
+    let abs = |p: PathBuf| fs::canonicalize(&p).unwrap_or(p);
     if let Some(p) = explicit {
-        return Some(p.to_path_buf());
+        return Some(abs(p.to_path_buf()));
     }
     if let Some(p) = std::env::var_os("ARDUPILOT_SITL") {
-        return Some(PathBuf::from(p));
+        return Some(abs(PathBuf::from(p)));
     }
     let rel = Path::new("../shared/tools/ardupilot/arducopter");
     let mut candidates = vec![rel.to_path_buf()];
@@ -302,5 +304,5 @@ pub fn find_sitl(explicit: Option<&Path>) -> Option<PathBuf> {
             candidates.push(root.join(rel));
         }
     }
-    candidates.into_iter().find(|p| p.exists())
+    candidates.into_iter().find(|p| p.exists()).map(abs)
 }

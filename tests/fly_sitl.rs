@@ -1,0 +1,90 @@
+//! The closed loop against a real ArduCopter SITL (`totflow-hil fly --mission hold`): the SITL's
+//! vehicle moves, the simulated retinas see its ground move, `totflow` (a separate process) sends
+//! the flow to the SITL's flow port, and ArduCopter flies LOITER on it with GPS off.
+//!
+//! Needs the SITL binary (`$ARDUPILOT_SITL`, else `../shared/tools/ardupilot/arducopter` beside
+//! the checkout, as CI has it) and root for the private network namespace the SITL runs in;
+//! without them the test says so and skips.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn sitl() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("ARDUPILOT_SITL") {
+        return Some(PathBuf::from(p));
+    }
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/ardupilot/arducopter");
+    p.exists().then_some(p)
+}
+
+fn can_make_netns() -> bool {
+    let name = format!("tfprobe{}", std::process::id());
+    let ok = Command::new("ip")
+        .args(["netns", "add", &name])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        let _ = Command::new("ip").args(["netns", "del", &name]).status();
+    }
+    ok
+}
+
+#[test]
+fn arducopter_holds_position_on_totflow_flow() {
+    let Some(bin) = sitl() else {
+        eprintln!(
+            "SKIPPED: no ArduCopter SITL binary (set $ARDUPILOT_SITL, or put it at ../shared/tools/ardupilot/arducopter)"
+        );
+        return;
+    };
+    if !can_make_netns() {
+        eprintln!(
+            "SKIPPED: `ip netns add` failed (the SITL runs in a private network namespace: needs root and iproute2)"
+        );
+        return;
+    }
+    let report = std::env::temp_dir().join(format!("totflow-fly-{}", std::process::id()));
+    let out = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args([
+            "fly",
+            "--mission",
+            "hold",
+            "--duration",
+            "30",
+            "--ardupilot",
+        ])
+        .arg(&bin)
+        .arg("--report")
+        .arg(&report)
+        .env("TOTFLOW_BIN", env!("CARGO_BIN_EXE_totflow"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
+    eprintln!("{stdout}");
+    let row: Vec<&str> = stdout
+        .lines()
+        .find(|l| l.starts_with("hold "))
+        .unwrap_or_else(|| panic!("no hold row:\n{stdout}\n{stderr}"))
+        .split_whitespace()
+        .collect();
+    // mission sensor drift_max drift_end closure ekf_err flown max_v v_lim max_h fusing healthy%
+    // vel_ratio failsafes cpu result
+    assert_eq!(row[1], "totflow");
+    let num = |i: usize| {
+        row[i]
+            .parse::<f64>()
+            .unwrap_or_else(|_| panic!("column {i}: {row:?}"))
+    };
+    // The loop closes: ArduPilot fuses our flow, finds the sensor healthy, raises no failsafe.
+    assert_eq!(row[10], "yes", "EKF3 fusing optical flow: {stdout}");
+    assert!(num(11) >= 99.0, "flow healthy {}%: {stdout}", row[11]);
+    assert_eq!(row[13], "0", "failsafes: {stdout}");
+    // It held position in LOITER on our flow alone. The target is 0.5 m (SITL's ideal
+    // sensor: 0.2–0.35 m); we bound the drift at 5 m, which catches a sign or axis error (those
+    // diverge), while the README and the closing note give the measured figure.
+    let drift = num(2);
+    assert!(drift < 5.0, "hold drift {drift} m: {stdout}");
+    assert!(report.join("hold-totflow-top.png").exists());
+    let _ = std::fs::remove_dir_all(&report);
+}
