@@ -187,6 +187,18 @@ fn rad_intervals(r: &[(u64, u32)]) -> (Vec<(u64, u64)>, Vec<String>) {
     (lost, bad)
 }
 
+/// The OPTICAL_FLOW_RAD messages among frames read from a pty, in order: (time_usec,
+/// integration_time_us), as [`rad_intervals`] takes them.
+fn rad_times(frames: &[(f64, MavHeader, MavMessage)]) -> Vec<(u64, u32)> {
+    frames
+        .iter()
+        .filter_map(|(_, _, m)| match m {
+            MavMessage::OPTICAL_FLOW_RAD(r) => Some((r.time_usec, r.integration_time_us)),
+            _ => None,
+        })
+        .collect()
+}
+
 /// What one message type's `time_usec` (schedule time, µs, in order as received) says about its
 /// schedule at the expected period; `lost`: the stretches [`rad_intervals`] found lost on the way.
 /// A step of about 2 periods or more is slots missing: lost on the way where it overlaps such a
@@ -410,12 +422,7 @@ fn file_and_tlog_streams_decode_with_both_decoders_and_follow_the_sign_rules() {
         .args(["decode", raw.to_str().unwrap()])
         .output()
         .unwrap();
-    assert!(
-        py.status.success(),
-        "{}",
-        String::from_utf8_lossy(&py.stderr)
-    );
-    let js = String::from_utf8_lossy(&py.stdout);
+    let js = common::peer_json(&py);
     assert!(js.contains("\"errors\": 0"), "{js}");
     assert!(js.contains("\"ids\": [[7, 201]]"), "{js}");
     let n_flow = flows.len();
@@ -530,13 +537,7 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         .collect();
     // OPTICAL_FLOW_RAD intervals tile time across the whole run (50 Hz part included), but where
     // frames were lost on the way.
-    let rad: Vec<(u64, u32)> = frames
-        .iter()
-        .filter_map(|(_, _, m)| match m {
-            MavMessage::OPTICAL_FLOW_RAD(r) => Some((r.time_usec, r.integration_time_us)),
-            _ => None,
-        })
-        .collect();
+    let rad = rad_times(&frames);
     let (lost, broken) = rad_intervals(&rad);
     assert!(broken.is_empty(), "pty OPTICAL_FLOW_RAD: {broken:?}");
     // OPTICAL_FLOW on the pty in schedule time: within 1 % of 100 Hz over ≥ 10 s, at most 10
@@ -565,13 +566,7 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         late.iter().copied().fold(0.0, f64::max),
         median(late.clone())
     );
-    let out = py.wait_with_output().unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let js = String::from_utf8_lossy(&out.stdout).to_string();
+    let js = common::peer_json(&py.wait_with_output().unwrap());
     assert!(js.contains("\"errors\": 0"), "{js}");
     assert!(js.contains("\"ids\": [[1, 158]]"), "{js}");
     // ACKs: ACCEPTED for the interval, UNSUPPORTED for arming, ACCEPTED for the request.
@@ -826,13 +821,7 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
     // intervals tile time across the board's absence (but where frames were lost on the way), and
     // OPTICAL_FLOW is within 1 % of 100 Hz over the whole run, with at most 10 slots not sent and
     // little lost on the way (a bridge descheduled for > 10 ms is real but must be rare).
-    let rad: Vec<(u64, u32)> = frames
-        .iter()
-        .filter_map(|(_, _, m)| match m {
-            MavMessage::OPTICAL_FLOW_RAD(r) => Some((r.time_usec, r.integration_time_us)),
-            _ => None,
-        })
-        .collect();
+    let rad = rad_times(&frames);
     let (lost, broken) = rad_intervals(&rad);
     assert!(broken.is_empty(), "OPTICAL_FLOW_RAD: {broken:?}");
     let c = cadence(&usec(&sched), 10_000.0, &lost);

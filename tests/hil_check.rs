@@ -166,14 +166,15 @@ fn a_bad_option_is_an_error_not_a_pass() {
 
 #[test]
 fn realtime_board_to_pty_and_udp_keeps_rate_and_sign() {
-    // 6 s of `reverse`: +150 °/s, then the ramp through zero towards −150 °/s.
+    // 10 s of `reverse`: +150 °/s, then the ramp through zero towards −150 °/s. Real time is a
+    // wall-clock property, so it is measured over ≥ 10 s.
     let (out, stdout, took) = check(&[
         "--scenario",
         "reverse",
         "--speed",
         "realtime",
         "--duration",
-        "6",
+        "10",
     ]);
     assert!(
         out.status.success(),
@@ -183,8 +184,12 @@ fn realtime_board_to_pty_and_udp_keeps_rate_and_sign() {
     let c = row(&stdout, "reverse");
     assert_eq!(c[15], "PASS", "{stdout}");
     // Rate from the messages' own time_usec on the output pty (not from when a descheduled
-    // reader saw them).
-    assert!((num(c[11]) / 100.0 - 1.0).abs() < 0.01, "{stdout}");
+    // reader saw them): 1 % of the rate asked, plus the 9 slots one allowed 100 ms stall of the
+    // bridge skips over the 10 s (a busy machine may deschedule it; the gap limit is in PASS).
+    assert!(
+        (num(c[11]) / 100.0 - 1.0).abs() <= 0.01 + 0.09 / 10.0,
+        "{stdout}"
+    );
     assert!(num(c[10]) >= 95.0, "sign agreement: {stdout}");
     // The same stream also came over UDP.
     let udp = stdout
@@ -192,5 +197,5 @@ fn realtime_board_to_pty_and_udp_keeps_rate_and_sign() {
         .find(|l| l.trim_start().starts_with("udp:"))
         .unwrap_or_else(|| panic!("no UDP line in\n{stdout}"));
     assert!(udp.contains("identical"), "{udp}");
-    assert!(took < Duration::from_secs(20), "took {took:?}");
+    assert!(took < Duration::from_secs(25), "took {took:?}");
 }

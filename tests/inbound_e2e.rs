@@ -45,13 +45,7 @@ fn garbage_body_rates_and_distances_never_reach_the_wire() {
         "{summary}{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let pyo = py.wait_with_output().unwrap();
-    assert!(
-        pyo.status.success(),
-        "{}",
-        String::from_utf8_lossy(&pyo.stderr)
-    );
-    let js = String::from_utf8_lossy(&pyo.stdout).to_string();
+    let js = common::peer_json(&py.wait_with_output().unwrap());
     // Non-finite values are printed as strings ('nan', 'inf'): none may appear.
     for bad in ["nan", "inf"] {
         assert!(

@@ -111,12 +111,7 @@ fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(
-        py.status.success(),
-        "{}",
-        String::from_utf8_lossy(&py.stderr)
-    );
-    let js = String::from_utf8_lossy(&py.stdout).to_string();
+    let js = common::peer_json(&py);
     assert!(js.contains("\"errors\": 0"), "{js}");
     let list = |key: &str| -> Vec<f64> {
         let k = format!("\"{key}\": [");

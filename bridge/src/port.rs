@@ -72,10 +72,9 @@ fn open_tty(path: &str, baud: u32) -> serialport::Result<TTYPort> {
         .open_native()
 }
 
-/// Opens `path` again with O_NONBLOCK for writing. The termios settings are the device's, set
-/// by the serialport handle that stays open. std has no O_NONBLOCK constant and libc is not a
-/// dependency, hence the per-architecture values; elsewhere writes go through the port.
-#[cfg(all(
+/// `O_NOCTTY | O_NONBLOCK` where their values are known: std has no O_NONBLOCK constant and libc
+/// is not a dependency, hence the per-architecture values; `None` elsewhere.
+const NOCTTY_NONBLOCK: Option<i32> = if cfg!(all(
     target_os = "linux",
     any(
         target_arch = "x86_64",
@@ -84,30 +83,22 @@ fn open_tty(path: &str, baud: u32) -> serialport::Result<TTYPort> {
         target_arch = "arm",
         target_arch = "riscv64"
     )
-))]
+)) {
+    Some(0o400 | 0o4000)
+} else {
+    None
+};
+
+/// Opens `path` again with O_NONBLOCK for writing. The termios settings are the device's, set
+/// by the serialport handle that stays open. `None` where the flags are not known
+/// ([`NOCTTY_NONBLOCK`]): writes then go through the port.
 fn open_nonblocking_writer(path: &str) -> Option<File> {
     use std::os::unix::fs::OpenOptionsExt;
-    const O_NOCTTY: i32 = 0o400;
-    const O_NONBLOCK: i32 = 0o4000;
     std::fs::OpenOptions::new()
         .write(true)
-        .custom_flags(O_NOCTTY | O_NONBLOCK)
+        .custom_flags(NOCTTY_NONBLOCK?)
         .open(path)
         .ok()
-}
-
-#[cfg(not(all(
-    target_os = "linux",
-    any(
-        target_arch = "x86_64",
-        target_arch = "x86",
-        target_arch = "aarch64",
-        target_arch = "arm",
-        target_arch = "riscv64"
-    )
-)))]
-fn open_nonblocking_writer(_path: &str) -> Option<File> {
-    None
 }
 
 /// The port timeout for a wait: zero stays zero (a non-blocking read of what is there),

@@ -58,6 +58,11 @@ pub struct SlowConfig {
     pub gradient: Gradient,
     /// Kriging's prior: σ of the optics' Gaussian blur, degrees. [P] Δρ = 3° FWHM → 1.274°.
     pub blur_sigma_deg: f64,
+    /// Kriging's prior: the image's power spectrum falls as `k^−α`. [D] 2 (natural images:
+    /// amplitude 1/f). Measured (simulated rig floor, grass, the paper's scenes): α from 1 to 3
+    /// moves the slow method's gain on every texture together by −15…+25 %, and leaves the
+    /// spread between textures (the real problem, calibrated against time of travel) as it is.
+    pub prior_power_exponent: f64,
     /// Smallest texture smoothness ([`SlowEstimate::smoothness`]) of a valid estimate. [D] 0
     /// (off). Measured on the simulator, the slow method reads 0.55–0.65 of the true flow on the
     /// procedural 1/f floor at 0.4 m (smoothness 1.2–2.0) but 0.12 on the photographed grass at
@@ -93,6 +98,7 @@ impl SlowConfig {
         min_smoothness: 0.0,
         gradient: Gradient::Kriging,
         blur_sigma_deg: 3.0 / 2.354_820_045,
+        prior_power_exponent: 2.0,
         max_speed_dps: 30.0,
         correlation_inflation: 8.0,
         model_rel_sigma: 0.3,
@@ -130,6 +136,18 @@ impl SlowConfig {
         }
         if !(self.model_rel_sigma.is_finite() && self.model_rel_sigma >= 0.0) {
             return bad("slow.model_rel_sigma", self.model_rel_sigma, "≥ 0");
+        }
+        if !pos(self.blur_sigma_deg) || self.blur_sigma_deg > 20.0 {
+            return bad("slow.blur_sigma_deg", self.blur_sigma_deg, "0 < σ ≤ 20°");
+        }
+        if !(self.prior_power_exponent.is_finite()
+            && (0.5..=4.0).contains(&self.prior_power_exponent))
+        {
+            return bad(
+                "slow.prior_power_exponent",
+                self.prior_power_exponent,
+                "0.5 ≤ α ≤ 4",
+            );
         }
         if !(0.0..0.5).contains(&self.saturation_margin) {
             return bad(
@@ -258,7 +276,7 @@ const TRIANGLES: [[usize; 3]; 10] = [
 /// `C(r) = ∫ k⁻¹ e^{−σ²k²} J₀(kr) dk` and `C'(r) = −∫ e^{−σ²k²} J₁(kr) dk`, integrated in
 /// `ln k` from a 200° scale (ordinary kriging does not see the constant) to where the blur
 /// leaves nothing.
-fn image_covariance(r: f64, sigma: f64) -> (f64, f64) {
+fn image_covariance(r: f64, sigma: f64, alpha: f64) -> (f64, f64) {
     let (lo, hi) = (
         libm::log(core::f64::consts::TAU / 200.0),
         libm::log(6.0 / sigma),
@@ -269,7 +287,7 @@ fn image_covariance(r: f64, sigma: f64) -> (f64, f64) {
     for i in 0..=n {
         let w = if i == 0 || i == n { 0.5 } else { 1.0 };
         let k = libm::exp(lo + i as f64 * h);
-        let g = libm::exp(-sigma * sigma * k * k);
+        let g = libm::exp(-sigma * sigma * k * k) * libm::pow(k, 2.0 - alpha);
         c += w * g * libm::j0(k * r);
         d -= w * g * libm::j1(k * r) * k;
     }
@@ -279,17 +297,17 @@ fn image_covariance(r: f64, sigma: f64) -> (f64, f64) {
 /// Ordinary-kriging weights of the gradient at every pixel from all pixels (see
 /// [`Gradient::Kriging`]); a little nugget (1 % of the variance) stands for noise and the pixels'
 /// mismatch.
-fn kriging_weights(delta_phi_deg: f64, sigma: f64) -> [[[f64; N_PIXELS]; 2]; N_PIXELS] {
+fn kriging_weights(delta_phi_deg: f64, sigma: f64, alpha: f64) -> [[[f64; N_PIXELS]; 2]; N_PIXELS] {
     use nalgebra::{SMatrix, SVector};
     let pos: [Vector2<f64>; N_PIXELS] = core::array::from_fn(|k| {
         let (x, y) = pixel_position_deg(k, delta_phi_deg);
         Vector2::new(x, y)
     });
-    let c0 = image_covariance(0.0, sigma).0;
+    let c0 = image_covariance(0.0, sigma, alpha).0;
     let mut m = SMatrix::<f64, 13, 13>::zeros();
     for i in 0..N_PIXELS {
         for j in 0..N_PIXELS {
-            m[(i, j)] = image_covariance((pos[i] - pos[j]).norm(), sigma).0
+            m[(i, j)] = image_covariance((pos[i] - pos[j]).norm(), sigma, alpha).0
                 + if i == j { 0.01 * c0 } else { 0.0 };
         }
         m[(i, 12)] = 1.0;
@@ -305,7 +323,7 @@ fn kriging_weights(delta_phi_deg: f64, sigma: f64) -> [[[f64; N_PIXELS]; 2]; N_P
                 let r = d.norm();
                 if r > 0.0 {
                     // Cov(∂_c I(p_k), I(p_i)) = C'(r)·(p_k − p_i)_c / r.
-                    rhs[i] = image_covariance(r, sigma).1 * d[comp] / r;
+                    rhs[i] = image_covariance(r, sigma, alpha).1 * d[comp] / r;
                 }
             }
             if let Some(sol) = lu.solve(&rhs) {
@@ -382,7 +400,7 @@ impl SlowLk {
                 why: "> 0",
             })?;
         }
-        let krig = kriging_weights(delta_phi_deg, cfg.blur_sigma_deg);
+        let krig = kriging_weights(delta_phi_deg, cfg.blur_sigma_deg, cfg.prior_power_exponent);
         Ok(SlowLk {
             cfg,
             grad,

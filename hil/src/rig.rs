@@ -19,7 +19,6 @@ use std::io::{self, Write};
 use std::sync::Arc;
 
 use totflow_core::TimeUs;
-use totflow_core::wire::frame::Frame;
 
 use crate::ground::{Ground, GroundError};
 use crate::lighting::Lighting;
@@ -29,6 +28,7 @@ use crate::pose::{Pose, PoseError, PoseTrack};
 use crate::render::{BodyFlow, Renderer, RetinaGeometry, body_flow, retina_of_dps};
 use crate::rng::Rng;
 use crate::sample::{N_PIXELS, Sample};
+use crate::sim::{sample_of_codes, substep_end};
 use crate::trajectory::Trajectory;
 
 /// Errors building or feeding a rig simulation.
@@ -394,11 +394,7 @@ impl RigSimulator {
     /// Advance the physics to `t_s` (the pose source covers [t_phys, t_s]).
     fn advance(&mut self, t_s: f64) {
         while self.t_phys_s < t_s {
-            let t1 = if t_s - self.t_phys_s <= self.cfg.max_substep_s {
-                t_s
-            } else {
-                self.t_phys_s + self.cfg.max_substep_s
-            };
+            let t1 = substep_end(self.t_phys_s, t_s, self.cfg.max_substep_s);
             let dt = t1 - self.t_phys_s;
             if let Some(p) = self.source.pose_at(t1) {
                 self.pose = p;
@@ -450,14 +446,7 @@ impl RigSimulator {
             .iter_mut()
             .map(|r| {
                 let codes = r.pixels.sample(&r.currents, &mut r.noise);
-                let mut sample = Frame {
-                    flags: 0,
-                    seq: 0,
-                    t_us: 0,
-                    codes,
-                }
-                .sample();
-                sample.t = t_us;
+                let sample = sample_of_codes(codes, t_us);
                 RetinaSample {
                     mount_yaw_deg: r.geom.mount_yaw_deg(),
                     sample,

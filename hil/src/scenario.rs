@@ -551,16 +551,7 @@ impl RigScenario {
         opts: &SimOptions,
         mount_yaws_deg: &[f64],
     ) -> Result<RigSimulator, RigError> {
-        let world = self.world_with(opts)?;
-        let cfg = self.config(&world, opts);
-        let ground = Arc::new(world.ground.build(ground_seed(opts.seed))?);
-        RigSimulator::with_pose_source(
-            cfg,
-            ground,
-            world.lighting,
-            self.yaws_or_default(mount_yaws_deg),
-            PoseSource::Scripted(world.trajectory),
-        )
+        self.simulator_posed(opts, mount_yaws_deg, false)
     }
 
     /// A simulator over the scenario's ground and light whose poses come from outside
@@ -571,16 +562,34 @@ impl RigScenario {
         opts: &SimOptions,
         mount_yaws_deg: &[f64],
     ) -> Result<RigSimulator, RigError> {
+        self.simulator_posed(opts, mount_yaws_deg, true)
+    }
+
+    /// [`Self::simulator`] (`tracked` false: the scenario's flight) or [`Self::track_simulator`]
+    /// (`tracked`: poses from outside, for `opts.duration_s` or without end).
+    fn simulator_posed(
+        &self,
+        opts: &SimOptions,
+        mount_yaws_deg: &[f64],
+        tracked: bool,
+    ) -> Result<RigSimulator, RigError> {
         let world = self.world_with(opts)?;
         let mut cfg = self.config(&world, opts);
-        cfg.duration_s = opts.duration_s;
+        if tracked {
+            cfg.duration_s = opts.duration_s;
+        }
         let ground = Arc::new(world.ground.build(ground_seed(opts.seed))?);
+        let source = if tracked {
+            PoseSource::Track(PoseTrack::new())
+        } else {
+            PoseSource::Scripted(world.trajectory)
+        };
         RigSimulator::with_pose_source(
             cfg,
             ground,
             world.lighting,
             self.yaws_or_default(mount_yaws_deg),
-            PoseSource::Track(PoseTrack::new()),
+            source,
         )
     }
 

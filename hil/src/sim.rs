@@ -246,11 +246,7 @@ impl Simulator {
     /// Advance the physics to `t_s`.
     fn advance(&mut self, t_s: f64) {
         while self.t_phys_s < t_s {
-            let t1 = if t_s - self.t_phys_s <= self.cfg.max_substep_s {
-                t_s
-            } else {
-                self.t_phys_s + self.cfg.max_substep_s
-            };
+            let t1 = substep_end(self.t_phys_s, t_s, self.cfg.max_substep_s);
             let dt = t1 - self.t_phys_s;
             let st = self.world.motion.state(t1);
             self.s_deg += 0.5 * (self.of_dps + st.of_dps) * dt;
@@ -307,14 +303,7 @@ impl Simulator {
                 continue;
             }
             self.last_t_s = t_s;
-            let mut sample = Frame {
-                flags: 0,
-                seq: 0,
-                t_us: 0,
-                codes,
-            }
-            .sample();
-            sample.t = TimeUs::from_secs_f64(t_s);
+            let mut sample = sample_of_codes(codes, TimeUs::from_secs_f64(t_s));
             if self.faults.chance(self.cfg.faults.glitch_rate) {
                 let k = self.faults.below(N_PIXELS as u64) as usize;
                 let (v, c) = match self.faults.below(3) {
@@ -339,6 +328,29 @@ impl Iterator for Simulator {
     fn next(&mut self) -> Option<SimSample> {
         self.next_sample()
     }
+}
+
+/// The end of the next physics sub-step from `t_phys_s` towards `t_s`: `t_s` itself when it is at
+/// most `max_substep_s` away.
+pub(crate) fn substep_end(t_phys_s: f64, t_s: f64, max_substep_s: f64) -> f64 {
+    if t_s - t_phys_s <= max_substep_s {
+        t_s
+    } else {
+        t_phys_s + max_substep_s
+    }
+}
+
+/// The sample the 10-bit `codes` read at `t`: the values a board frame of them decodes to.
+pub(crate) fn sample_of_codes(codes: [u16; N_PIXELS], t: TimeUs) -> Sample {
+    let mut sample = Frame {
+        flags: 0,
+        seq: 0,
+        t_us: 0,
+        codes,
+    }
+    .sample();
+    sample.t = t;
+    sample
 }
 
 fn mean(x: &[f64; N_PIXELS]) -> f64 {

@@ -12,61 +12,8 @@ use totflow_hil::render::{RetinaGeometry, body_flow, retina_of_dps};
 use totflow_hil::rig::{PoseSource, RigConfig, RigSample, RigSimulator, RigStep, ground_seed};
 use totflow_hil::scenario::{RIG_SCENARIOS, RigScenario, Scenario, SimOptions};
 
-fn mean(x: &[f64]) -> f64 {
-    x.iter().sum::<f64>() / x.len() as f64
-}
-
-fn std(x: &[f64]) -> f64 {
-    let m = mean(x);
-    (x.iter().map(|v| (v - m).powi(2)).sum::<f64>() / x.len() as f64).sqrt()
-}
-
-/// Pearson correlation of x[t] with y[t + lag].
-fn corr_at(x: &[f64], y: &[f64], lag: usize) -> f64 {
-    let n = x.len() - lag;
-    let (a, b) = (&x[..n], &y[lag..lag + n]);
-    let (ma, mb) = (mean(a), mean(b));
-    let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
-    for i in 0..n {
-        let (da, db) = (a[i] - ma, b[i] - mb);
-        sab += da * db;
-        saa += da * da;
-        sbb += db * db;
-    }
-    sab / (saa * sbb).sqrt()
-}
-
-/// Lag (samples, parabola-refined) of y behind x with the best correlation in 0..=max_lag, and ρ.
-fn best_lag(x: &[f64], y: &[f64], max_lag: usize) -> (f64, f64) {
-    let rho: Vec<f64> = (0..=max_lag).map(|l| corr_at(x, y, l)).collect();
-    let (i, &peak) =
-        rho.iter().enumerate().fold(
-            (0, &f64::MIN),
-            |best, c| if c.1 > best.1 { c } else { best },
-        );
-    if i == 0 || i == max_lag {
-        return (i as f64, peak);
-    }
-    let (a, b, c) = (rho[i - 1], rho[i], rho[i + 1]);
-    let den = a - 2.0 * b + c;
-    let offset = if den < 0.0 { 0.5 * (a - c) / den } else { 0.0 };
-    (i as f64 + offset, peak)
-}
-
-/// First-order 3 Hz high-pass then first-order 30 Hz low-pass (the same on every signal: delays
-/// between signals unchanged).
-fn band_pass(x: &[f64], fe: f64) -> Vec<f64> {
-    let a_hp = (-2.0 * std::f64::consts::PI * 3.0 / fe).exp();
-    let a_lp = 1.0 - (-2.0 * std::f64::consts::PI * 30.0 / fe).exp();
-    let (mut slow, mut y) = (x[0], 0.0);
-    x.iter()
-        .map(|&v| {
-            slow = a_hp * slow + (1.0 - a_hp) * v;
-            y += a_lp * ((v - slow) - y);
-            y
-        })
-        .collect()
-}
+mod common;
+use common::{band_pass, best_lag, mean, std};
 
 fn ground(seed: u64) -> Arc<Ground> {
     Arc::new(Ground::textured(&GroundConfig::default(), ground_seed(seed)).unwrap())

@@ -4,7 +4,9 @@
 //! - [`python`]: a Python with pymavlink — `$TOTFLOW_PYTHON` if set, else `.venv/bin/python`,
 //!   created on first use with `python3 -m venv .venv` and `pip install -r
 //!   tests/py/requirements.txt` (said on stderr). Safe when several test processes start at once:
-//!   one creates the venv under a lock file, the others wait for it.
+//!   one creates the venv under a lock file, the others wait for it;
+//! - [`peer_json`]: the JSON a run of that Python's peer (`tests/py/udp_peer.py`) printed, once it
+//!   succeeded.
 //!
 //! Only when that is impossible (no `python3`, no package registry) does a test fail, with a
 //! message naming the command that fixes it.
@@ -13,7 +15,7 @@
 use std::fs::OpenOptions;
 use std::io::Write;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::{Command, Output, Stdio};
 use std::sync::OnceLock;
 use std::time::{Duration, Instant};
 
@@ -148,6 +150,18 @@ fn setup_python() -> Result<PathBuf, String> {
             py.display()
         ))
     }
+}
+
+/// What a run of the Python peer (`tests/py/udp_peer.py`) printed, its JSON; panics with its
+/// stderr unless it succeeded.
+#[track_caller]
+pub fn peer_json(out: &Output) -> String {
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).to_string()
 }
 
 /// A Python interpreter with pymavlink (see the module docs). Panics, naming the fix, only when

@@ -101,6 +101,7 @@ pub use scenarios::{CheckScenario, RigCheck, rig_checks};
 pub use stats::StreamStats;
 pub use tolerances::{RigTolerances, TolContext, Tolerances, rig_tolerances, tolerances};
 
+use decode::Decoded;
 use rig_stats::{evaluate_rig, rig_failures};
 use runners::{run_fast, run_realtime, run_rig_fast};
 use stats::{evaluate, failures, wall_clock};
@@ -212,6 +213,16 @@ impl CheckOptions {
         }
     }
 
+    /// The simulation's options: the rate, seed and duration asked for.
+    fn sim_options(&self) -> SimOptions {
+        SimOptions {
+            fe_hz: self.fe_hz,
+            seed: self.seed,
+            duration_s: self.duration_s,
+            ..SimOptions::default()
+        }
+    }
+
     /// `$TOTFLOW_BIN`, else `totflow` next to the running executable.
     pub fn default_totflow_bin() -> Result<PathBuf, CheckError> {
         if let Some(p) = std::env::var_os("TOTFLOW_BIN") {
@@ -245,18 +256,28 @@ pub struct ScenarioResult {
     series: Vec<SeriesRow>,
 }
 
+/// PASS when no limit broke, INFO when only an informational scenario's did, else FAIL.
+fn verdict(failures: &[String], informational: bool) -> &'static str {
+    match (failures.is_empty(), informational) {
+        (true, _) => "PASS",
+        (false, true) => "INFO",
+        (false, false) => "FAIL",
+    }
+}
+
+/// True unless a non-informational limit broke.
+fn held(failures: &[String], informational: bool) -> bool {
+    failures.is_empty() || informational
+}
+
 impl ScenarioResult {
     /// PASS, FAIL or INFO.
     pub fn verdict(&self) -> &'static str {
-        match (self.failures.is_empty(), self.tol.informational) {
-            (true, _) => "PASS",
-            (false, true) => "INFO",
-            (false, false) => "FAIL",
-        }
+        verdict(&self.failures, self.tol.informational)
     }
     /// True unless a non-informational limit broke.
     pub fn ok(&self) -> bool {
-        self.failures.is_empty() || self.tol.informational
+        held(&self.failures, self.tol.informational)
     }
 }
 
@@ -290,15 +311,11 @@ pub struct RigResult {
 impl RigResult {
     /// PASS, FAIL or INFO (as [`ScenarioResult::verdict`]).
     pub fn verdict(&self) -> &'static str {
-        match (self.failures.is_empty(), self.tol.informational) {
-            (true, _) => "PASS",
-            (false, true) => "INFO",
-            (false, false) => "FAIL",
-        }
+        verdict(&self.failures, self.tol.informational)
     }
     /// True unless a non-informational limit broke.
     pub fn ok(&self) -> bool {
-        self.failures.is_empty() || self.tol.informational
+        held(&self.failures, self.tol.informational)
     }
 }
 
@@ -324,18 +341,36 @@ struct SeriesRow {
     used: bool,
 }
 
+/// What an output `name` breaks as a stream over a run of `duration_s`: undecodable frames,
+/// OPTICAL_FLOW_RAD intervals that do not tile time, HEARTBEAT below 1 Hz.
+fn stream_failures(name: &str, d: &Decoded, duration_s: f64) -> Vec<String> {
+    let mut fails = Vec::new();
+    if d.bad_frames > 0 {
+        fails.push(format!("{name}: {} undecodable frames", d.bad_frames));
+    }
+    if d.rad_not_contiguous > 0 {
+        fails.push(format!(
+            "OPTICAL_FLOW_RAD: {} integration intervals not contiguous",
+            d.rad_not_contiguous
+        ));
+    }
+    let hb_expected = duration_s.floor() as usize;
+    if d.heartbeats + 1 < hb_expected {
+        fails.push(format!(
+            "HEARTBEAT: {} in {duration_s:.1} s (1 Hz expected)",
+            d.heartbeats
+        ));
+    }
+    fails
+}
+
 /// Runs one scenario and compares.
 pub fn check_scenario(
     scenario: &'static Scenario,
     o: &CheckOptions,
     work: &Path,
 ) -> Result<ScenarioResult, CheckError> {
-    let opts = SimOptions {
-        fe_hz: o.fe_hz,
-        seed: o.seed,
-        duration_s: o.duration_s,
-        ..SimOptions::default()
-    };
+    let opts = o.sim_options();
     let sp = spec(scenario.name);
     let run = match o.mode {
         Mode::Max => run_fast(scenario, &opts, o, work)?,
@@ -362,25 +397,7 @@ pub fn check_scenario(
     let rad = evaluate(&primary.rad, &run.truth, &sp, tol.cv_min_dps);
     let mut fails = failures(&flow, &tol, "OPTICAL_FLOW");
     fails.extend(failures(&rad, &tol, "OPTICAL_FLOW_RAD"));
-    if primary.bad_frames > 0 {
-        fails.push(format!(
-            "{primary_name}: {} undecodable frames",
-            primary.bad_frames
-        ));
-    }
-    if primary.rad_not_contiguous > 0 {
-        fails.push(format!(
-            "OPTICAL_FLOW_RAD: {} integration intervals not contiguous",
-            primary.rad_not_contiguous
-        ));
-    }
-    let hb_expected = duration.floor() as usize;
-    if primary.heartbeats + 1 < hb_expected {
-        fails.push(format!(
-            "HEARTBEAT: {} in {duration:.1} s (1 Hz expected)",
-            primary.heartbeats
-        ));
-    }
+    fails.extend(stream_failures(primary_name, primary, duration));
     // In real time the bridge must also keep the rate against the wall clock (the wire times are
     // its own clock). A wall-clock property needs a long span: see `stats::wall_clock`.
     if o.mode == Mode::Realtime {
@@ -481,12 +498,7 @@ pub fn check_rig_scenario(
             rc.name
         )));
     }
-    let opts = SimOptions {
-        fe_hz: o.fe_hz,
-        seed: o.seed,
-        duration_s: o.duration_s,
-        ..SimOptions::default()
-    };
+    let opts = o.sim_options();
     let wall = Instant::now();
     let run = run_rig_fast(rc, &opts, o, work)?;
     let wall_s = wall.elapsed().as_secs_f64();
@@ -508,22 +520,7 @@ pub fn check_rig_scenario(
     let rad = evaluate_rig(&d.rad, &run.truth);
     let mut fails = rig_failures(&flow, &tol, "OPTICAL_FLOW");
     fails.extend(rig_failures(&rad, &tol, "OPTICAL_FLOW_RAD"));
-    if d.bad_frames > 0 {
-        fails.push(format!("file: {} undecodable frames", d.bad_frames));
-    }
-    if d.rad_not_contiguous > 0 {
-        fails.push(format!(
-            "OPTICAL_FLOW_RAD: {} integration intervals not contiguous",
-            d.rad_not_contiguous
-        ));
-    }
-    let hb_expected = duration.floor() as usize;
-    if d.heartbeats + 1 < hb_expected {
-        fails.push(format!(
-            "HEARTBEAT: {} in {duration:.1} s (1 Hz expected)",
-            d.heartbeats
-        ));
-    }
+    fails.extend(stream_failures("file", d, duration));
     let mut notes = run.notes;
     if let Some(level) = rc.irradiance_w_cm2 {
         notes.push(format!(
@@ -559,6 +556,43 @@ pub fn check_rig_scenario(
     })
 }
 
+fn table_err(source: io::Error) -> CheckError {
+    CheckError::Io {
+        what: "writing the table".into(),
+        source,
+    }
+}
+
+/// Checks `items` in turn, printing each one's row as soon as it is known, and returns their
+/// results; `all_ok` keeps whether each held. The first check that fails stops the table and is
+/// left in `outcome` (the caller cleans up before returning it); a failed write returns at once.
+fn check_each<S, R>(
+    out: &mut dyn Write,
+    items: &[S],
+    check: impl Fn(&S) -> Result<R, CheckError>,
+    row: fn(&R) -> String,
+    ok: fn(&R) -> bool,
+    all_ok: &mut bool,
+    outcome: &mut Result<(), CheckError>,
+) -> Result<Vec<R>, CheckError> {
+    let mut results = Vec::new();
+    for s in items {
+        match check(s) {
+            Ok(r) => {
+                writeln!(out, "{}", row(&r)).map_err(table_err)?;
+                out.flush().map_err(table_err)?;
+                *all_ok &= ok(&r);
+                results.push(r);
+            }
+            Err(e) => {
+                *outcome = Err(e);
+                break;
+            }
+        }
+    }
+    Ok(results)
+}
+
 /// Runs every scenario, prints the tables to `out` (the one-axis table, then the rig table),
 /// writes the report; returns true when every non-informational scenario held its tolerances.
 ///
@@ -579,10 +613,6 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
     }
     let work = std::env::temp_dir().join(format!("totflow-check-{}", std::process::id()));
     std::fs::create_dir_all(&work).map_err(io_err(format!("creating {}", work.display())))?;
-    let pw = |e| CheckError::Io {
-        what: "writing the table".into(),
-        source: e,
-    };
     let axis: Vec<&'static Scenario> = o
         .scenarios
         .iter()
@@ -612,58 +642,48 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
         left_out = Some(rigs.len());
         rigs.clear();
     }
-    let mut results = Vec::new();
-    let mut rig_results = Vec::new();
     let mut all_ok = true;
     let mut outcome = Ok(());
     if !axis.is_empty() {
-        writeln!(out, "{}", header()).map_err(pw)?;
+        writeln!(out, "{}", header()).map_err(table_err)?;
     }
-    for s in &axis {
-        match check_scenario(s, o, &work) {
-            Ok(r) => {
-                writeln!(out, "{}", row(&r)).map_err(pw)?;
-                out.flush().map_err(pw)?;
-                all_ok &= r.ok();
-                results.push(r);
-            }
-            Err(e) => {
-                outcome = Err(e);
-                break;
-            }
-        }
-    }
-    if outcome.is_ok() && !rigs.is_empty() {
+    let results = check_each(
+        out,
+        &axis,
+        |s| check_scenario(s, o, &work),
+        row,
+        ScenarioResult::ok,
+        &mut all_ok,
+        &mut outcome,
+    )?;
+    let rig_results = if outcome.is_ok() && !rigs.is_empty() {
         if !axis.is_empty() {
-            writeln!(out).map_err(pw)?;
+            writeln!(out).map_err(table_err)?;
         }
-        writeln!(out, "{}", rig_header()).map_err(pw)?;
-        for rc in &rigs {
-            match check_rig_scenario(rc, o, &work) {
-                Ok(r) => {
-                    writeln!(out, "{}", rig_row(&r)).map_err(pw)?;
-                    out.flush().map_err(pw)?;
-                    all_ok &= r.ok();
-                    rig_results.push(r);
-                }
-                Err(e) => {
-                    outcome = Err(e);
-                    break;
-                }
-            }
-        }
-    }
+        writeln!(out, "{}", rig_header()).map_err(table_err)?;
+        check_each(
+            out,
+            &rigs,
+            |rc| check_rig_scenario(rc, o, &work),
+            rig_row,
+            RigResult::ok,
+            &mut all_ok,
+            &mut outcome,
+        )?
+    } else {
+        Vec::new()
+    };
     let _ = std::fs::remove_dir_all(&work);
     outcome?;
-    writeln!(out).map_err(pw)?;
-    output::write_details(out, &results).map_err(pw)?;
-    output::write_rig_details(out, &rig_results).map_err(pw)?;
+    writeln!(out).map_err(table_err)?;
+    output::write_details(out, &results).map_err(table_err)?;
+    output::write_rig_details(out, &rig_results).map_err(table_err)?;
     if let Some(n) = left_out {
         writeln!(
             out,
             "rig scenarios: {n} left out (they run in fast mode only, --speed max)"
         )
-        .map_err(pw)?;
+        .map_err(table_err)?;
     }
     if !rig_results.is_empty() {
         let total: f64 = rig_results.iter().map(|r| r.wall_s).sum();
@@ -672,12 +692,12 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
             "rig scenarios: {} in {total:.1} s wall",
             rig_results.len()
         )
-        .map_err(pw)?;
+        .map_err(table_err)?;
     }
     if let Some(dir) = &o.report_dir {
         output::write_report(dir, &results, o.mode)?;
         output::write_rig_report(dir, &rig_results)?;
-        writeln!(out, "report: {}", dir.display()).map_err(pw)?;
+        writeln!(out, "report: {}", dir.display()).map_err(table_err)?;
     }
     writeln!(
         out,
@@ -688,6 +708,6 @@ pub fn run(o: &CheckOptions, out: &mut dyn Write) -> Result<bool, CheckError> {
             "check: FAILED (a tolerance broke)"
         }
     )
-    .map_err(pw)?;
+    .map_err(table_err)?;
     Ok(all_ok)
 }

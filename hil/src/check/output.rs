@@ -146,6 +146,25 @@ pub fn rig_row(r: &RigResult) -> String {
     )
 }
 
+/// An informational scenario's note, under its limits line.
+fn write_informational(out: &mut dyn Write, informational: bool, note: &str) -> io::Result<()> {
+    if informational && !note.is_empty() {
+        writeln!(out, "  informational: {note}")?;
+    }
+    Ok(())
+}
+
+/// A scenario's notes, then its broken limits, at the end of its details.
+fn write_remarks(out: &mut dyn Write, notes: &[String], failures: &[String]) -> io::Result<()> {
+    for n in notes {
+        writeln!(out, "  {n}")?;
+    }
+    for f in failures {
+        writeln!(out, "  ✗ {f}")?;
+    }
+    Ok(())
+}
+
 fn rig_limits(t: &RigTolerances) -> String {
     let mut s = String::new();
     let mut add = |v: String| {
@@ -175,7 +194,7 @@ fn rig_limits(t: &RigTolerances) -> String {
     if let Some(v) = t.max_valid_all {
         add(format!("valid ≤ {:.0} % of all messages", v * 100.0));
     }
-    add(format!("rate ±{:.0} %", t.max_rate_dev * 100.0));
+    add(format!("rate ±{:.1} %", t.max_rate_dev * 100.0));
     add(format!("gap ≤ {:.1} ms", t.max_gap_ms));
     s
 }
@@ -226,9 +245,7 @@ pub(super) fn write_rig_details(out: &mut dyn Write, results: &[RigResult]) -> i
             yaws(&r.mount_yaws_deg),
             rig_limits(&r.tol)
         )?;
-        if r.tol.informational && !r.tol.note.is_empty() {
-            writeln!(out, "  informational: {}", r.tol.note)?;
-        }
+        write_informational(out, r.tol.informational, r.tol.note)?;
         writeln!(out, "  {}", rig_stream_line("OPTICAL_FLOW", &r.flow))?;
         writeln!(out, "  {}", rig_stream_line("OPTICAL_FLOW_RAD", &r.rad))?;
         let f = &r.flow;
@@ -252,12 +269,7 @@ pub(super) fn write_rig_details(out: &mut dyn Write, results: &[RigResult]) -> i
             opt(f.x.latency_ms, 0),
             opt(f.y.latency_ms, 0)
         )?;
-        for n in &r.notes {
-            writeln!(out, "  {n}")?;
-        }
-        for f in &r.failures {
-            writeln!(out, "  ✗ {f}")?;
-        }
+        write_remarks(out, &r.notes, &r.failures)?;
     }
     Ok(())
 }
@@ -288,7 +300,7 @@ fn limits(t: &Tolerances) -> String {
     if let Some(v) = t.min_sign {
         add("sign ≥", format!("{:.1} %", v * 100.0));
     }
-    add("rate", format!("±{:.0} %", t.max_rate_dev * 100.0));
+    add("rate", format!("±{:.1} %", t.max_rate_dev * 100.0));
     add("gap ≤", format!("{:.1} ms", t.max_gap_ms));
     if let Some(v) = t.max_latency_ms {
         add("lat ≤", format!("{v:.0} ms"));
@@ -300,9 +312,7 @@ fn limits(t: &Tolerances) -> String {
 pub(super) fn write_details(out: &mut dyn Write, results: &[ScenarioResult]) -> io::Result<()> {
     for r in results {
         writeln!(out, "{} [{}]: {}", r.name, r.verdict(), limits(&r.tol))?;
-        if r.tol.informational && !r.tol.note.is_empty() {
-            writeln!(out, "  informational: {}", r.tol.note)?;
-        }
+        write_informational(out, r.tol.informational, r.tol.note)?;
         let rad = &r.rad;
         writeln!(
             out,
@@ -315,12 +325,7 @@ pub(super) fn write_details(out: &mut dyn Write, results: &[ScenarioResult]) -> 
             rad.rate_hz,
             opt(rad.latency_ms, 0)
         )?;
-        for n in &r.notes {
-            writeln!(out, "  {n}")?;
-        }
-        for f in &r.failures {
-            writeln!(out, "  ✗ {f}")?;
-        }
+        write_remarks(out, &r.notes, &r.failures)?;
     }
     Ok(())
 }

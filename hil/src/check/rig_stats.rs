@@ -29,13 +29,12 @@
 //!   run of quality 0 while moving.
 
 use super::decode::Obs;
-use super::tolerances::{MIN_REL_DPS, RATE_HZ, RigTolerances};
+use super::stats::{
+    best_lag, longest_invalid_run_ms, mean_sd, rate_and_max_gap, rate_gap_failures,
+};
+use super::tolerances::{MIN_REL_DPS, RigTolerances};
 use super::truth::RigTruthSeries;
 
-/// Longest lag searched, s.
-const MAX_LAG_S: f64 = 0.5;
-/// Lag search step, s.
-const LAG_STEP_S: f64 = 0.001;
 /// |flow| from which the latency target applies, °/s.
 pub(super) const FAST_DPS: f64 = 100.0;
 /// Fewest valid messages at |flow| ≥ [`FAST_DPS`] to measure the latency there (1 s at 100 Hz).
@@ -101,16 +100,6 @@ pub struct RigStats {
     pub invalid_run_ms: f64,
 }
 
-fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
-    if v.is_empty() {
-        return None;
-    }
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
-    Some((m, var.sqrt()))
-}
-
 /// The `q`-quantile (0…1) of `v`, nearest rank (the element at ⌊q·n⌋, as the one-axis p95).
 fn quantile(v: &[f64], q: f64) -> Option<f64> {
     if v.is_empty() {
@@ -143,40 +132,6 @@ fn angle_deg(a: (f64, f64), b: (f64, f64)) -> f64 {
     cross.atan2(dot).abs().to_degrees()
 }
 
-/// The lag (s) minimising the mean |measured − truth(t − L)| on one axis over `msgs`, errors
-/// clipped at 200 °/s; None when that axis' truth spans < 20 °/s over them.
-fn best_lag(msgs: &[(f64, f64)], truth: impl Fn(f64) -> Option<f64>) -> Option<f64> {
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for &(t, _) in msgs {
-        if let Some(v) = truth(t) {
-            lo = lo.min(v);
-            hi = hi.max(v);
-        }
-    }
-    if hi - lo < 20.0 {
-        return None;
-    }
-    let mut best = (f64::INFINITY, 0.0);
-    let steps = (MAX_LAG_S / LAG_STEP_S).round() as usize;
-    for k in 0..=steps {
-        let l = k as f64 * LAG_STEP_S;
-        let (mut sum, mut n) = (0.0, 0usize);
-        for &(t, m) in msgs {
-            if let Some(v) = truth(t - l) {
-                sum += (m - v).abs().min(200.0);
-                n += 1;
-            }
-        }
-        if n > msgs.len() / 2 {
-            let mae = sum / n as f64;
-            if mae < best.0 {
-                best = (mae, l);
-            }
-        }
-    }
-    best.0.is_finite().then_some(best.1)
-}
-
 /// Compares one stream's messages with the rig truth.
 pub(super) fn evaluate_rig(obs: &[Obs], truth: &RigTruthSeries) -> RigStats {
     let mut s = RigStats::default();
@@ -186,14 +141,8 @@ pub(super) fn evaluate_rig(obs: &[Obs], truth: &RigTruthSeries) -> RigStats {
         .filter_map(|o| truth.at(o.t).map(|t| (o, t)))
         .collect();
     s.n = cmp.len();
-    if cmp.len() >= 2 {
-        let span = cmp[cmp.len() - 1].0.wire_t - cmp[0].0.wire_t;
-        s.rate_hz = (cmp.len() - 1) as f64 / span.max(1e-9);
-        s.max_gap_ms = cmp
-            .windows(2)
-            .map(|w| (w[1].0.wire_t - w[0].0.wire_t) * 1e3)
-            .fold(0.0, f64::max);
-    }
+    let wire_t: Vec<f64> = cmp.iter().map(|(o, _)| o.wire_t).collect();
+    (s.rate_hz, s.max_gap_ms) = rate_and_max_gap(&wire_t);
     if cmp.is_empty() {
         return s;
     }
@@ -207,16 +156,10 @@ pub(super) fn evaluate_rig(obs: &[Obs], truth: &RigTruthSeries) -> RigStats {
         s.valid =
             Some(moving.iter().filter(|(o, _)| o.quality > 0).count() as f64 / moving.len() as f64);
     }
-    let (mut run_start, mut longest) = (None::<f64>, 0.0f64);
-    for (o, t) in &cmp {
-        if o.quality == 0 && mag(*t) >= MIN_REL_DPS {
-            let st = *run_start.get_or_insert(o.t);
-            longest = longest.max(o.t - st + 1.0 / RATE_HZ);
-        } else {
-            run_start = None;
-        }
-    }
-    s.invalid_run_ms = longest * 1e3;
+    s.invalid_run_ms = longest_invalid_run_ms(
+        cmp.iter()
+            .map(|(o, t)| (o.t, o.quality == 0 && mag(*t) >= MIN_REL_DPS)),
+    );
     let valid: Vec<(&Obs, (f64, f64))> =
         cmp.iter().filter(|(o, _)| o.quality > 0).copied().collect();
     if valid.is_empty() {
@@ -386,19 +329,12 @@ pub(super) fn rig_failures(s: &RigStats, t: &RigTolerances, what: &str) -> Vec<S
             None => f.push(format!("{what}: no valid message to compute |error|")),
         }
     }
-    if (s.rate_hz / RATE_HZ - 1.0).abs() > t.max_rate_dev {
-        f.push(format!(
-            "{what}: rate {:.2} Hz not within {:.0} % of {RATE_HZ} Hz",
-            s.rate_hz,
-            pct(t.max_rate_dev)
-        ));
-    }
-    if s.max_gap_ms > t.max_gap_ms {
-        f.push(format!(
-            "{what}: gap {:.1} ms > {:.1} ms",
-            s.max_gap_ms, t.max_gap_ms
-        ));
-    }
+    rate_gap_failures(
+        &mut f,
+        what,
+        (s.rate_hz, s.max_gap_ms),
+        (t.max_rate_dev, t.max_gap_ms),
+    );
     f
 }
 

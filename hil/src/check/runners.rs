@@ -9,7 +9,8 @@
 //! What the runners must not do: judge. They decode and stamp; the wire times, the placement on the
 //! truth's axis and the statistics are [`super::decode`]'s and [`super::stats`]'s.
 
-use std::io::{self, Read};
+use std::fs::File;
+use std::io::{self, BufWriter, Read};
 use std::net::UdpSocket;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -18,7 +19,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::thread;
 use std::time::{Duration, Instant};
 
-use super::decode::{Decoded, collect, read_v2_frames};
+use super::decode::{Decoded, V2Frames, collect, read_v2_frames};
 use super::process::{Reaper, line_reader, run_to_end, wait_prefix};
 use super::scenarios::RigCheck;
 use super::tolerances::{RATE_HZ, Spec};
@@ -36,6 +37,42 @@ pub(super) struct Run {
     pub notes: Vec<String>,
 }
 
+/// Creates the replay file `path` with `comments` and no extra columns.
+fn create_replay(
+    path: &Path,
+    comments: &[String],
+) -> Result<ReplayWriter<BufWriter<File>>, CheckError> {
+    ReplayWriter::create(path, comments, &[]).map_err(|e| CheckError::Io {
+        what: format!("creating {}", path.display()),
+        source: io::Error::other(e.to_string()),
+    })
+}
+
+/// Undecodable stretches of bytes that hold whole frames from their first byte to their last
+/// (a file the bridge wrote, a datagram): a partial frame at either end counts too.
+fn bad_in_whole_frames(f: &V2Frames) -> usize {
+    f.undecodable + usize::from(f.leading > 0) + usize::from(f.trailing > 0)
+}
+
+/// Runs the bridge (`cmd`, whose output is `--out file:OUT`) to its end and decodes `out`; its
+/// stdout lines and the messages (message times are sample time).
+fn run_to_file(
+    cmd: &mut Command,
+    bin: &str,
+    out: &Path,
+) -> Result<(Vec<String>, Decoded), CheckError> {
+    // Generous: the whole paper-sine takes about a second.
+    let stdout = run_to_end(cmd, bin, Duration::from_secs(300))?;
+    let bytes = std::fs::read(out).map_err(io_err(format!("reading {}", out.display())))?;
+    let f = read_v2_frames(&bytes);
+    // A file the bridge wrote holds whole frames from its first byte to its last.
+    let bad = bad_in_whole_frames(&f);
+    Ok((
+        stdout,
+        collect(f.frames.into_iter().map(|x| (None, x.msg)), bad),
+    ))
+}
+
 /// Fast mode: the scenario into a replay file, `totflow --speed max` over it into a raw MAVLink
 /// file, the file decoded. Message times are sample time.
 pub(super) fn run_fast(
@@ -50,10 +87,7 @@ pub(super) fn run_fast(
         "totflow-hil check: scenario={} seed={}",
         scenario.name, opts.seed
     )];
-    let mut w = ReplayWriter::create(&replay, &comments, &[]).map_err(|e| CheckError::Io {
-        what: format!("creating {}", replay.display()),
-        source: io::Error::other(e.to_string()),
-    })?;
+    let mut w = create_replay(&replay, &comments)?;
     let truth = simulate_truth(scenario, opts, Some(&mut w))?;
     w.finish()
         .map_err(io_err(format!("writing {}", replay.display())))?;
@@ -68,13 +102,7 @@ pub(super) fn run_fast(
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
-    // Generous: the whole paper-sine takes about a second.
-    let stdout = run_to_end(&mut cmd, &bin, Duration::from_secs(300))?;
-    let bytes = std::fs::read(&out).map_err(io_err(format!("reading {}", out.display())))?;
-    let f = read_v2_frames(&bytes);
-    // A file the bridge wrote holds whole frames from its first byte to its last.
-    let bad = f.undecodable + usize::from(f.leading > 0) + usize::from(f.trailing > 0);
-    let decoded = collect(f.frames.into_iter().map(|x| (None, x.msg)), bad);
+    let (stdout, decoded) = run_to_file(&mut cmd, &bin, &out)?;
     let notes = stdout
         .iter()
         .filter(|l| l.contains("achieved flow rate"))
@@ -129,10 +157,7 @@ pub(super) fn run_rig_fast(
             opts.seed,
             yaws.len()
         )];
-        let w = ReplayWriter::create(&path, &comments, &[]).map_err(|e| CheckError::Io {
-            what: format!("creating {}", path.display()),
-            source: io::Error::other(e.to_string()),
-        })?;
+        let w = create_replay(&path, &comments)?;
         files.push(path);
         writers.push(w);
     }
@@ -178,12 +203,7 @@ pub(super) fn run_rig_fast(
         .stdin(Stdio::null())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped());
-    let stdout = run_to_end(&mut cmd, &bin, Duration::from_secs(300))?;
-    let bytes = std::fs::read(&out).map_err(io_err(format!("reading {}", out.display())))?;
-    let f = read_v2_frames(&bytes);
-    // A file the bridge wrote holds whole frames from its first byte to its last.
-    let bad = f.undecodable + usize::from(f.leading > 0) + usize::from(f.trailing > 0);
-    let decoded = collect(f.frames.into_iter().map(|x| (None, x.msg)), bad);
+    let (stdout, decoded) = run_to_file(&mut cmd, &bin, &out)?;
     notes.extend(
         stdout
             .iter()
@@ -354,7 +374,7 @@ pub(super) fn run_realtime(
         for (at, d) in datagrams {
             // A datagram holds whole frames.
             let f = read_v2_frames(&d);
-            bad += f.undecodable + usize::from(f.leading > 0) + usize::from(f.trailing > 0);
+            bad += bad_in_whole_frames(&f);
             all.extend(f.frames.into_iter().map(|x| (Some(since(at)), x.msg)));
         }
         outputs.push(("udp".to_string(), collect(all, bad)));

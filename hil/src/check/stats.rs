@@ -56,7 +56,8 @@ pub struct StreamStats {
 /// the slow method's cross-axis error at its top speed (≈ 12 % of 30 °/s plus noise).
 const OTHER_AXIS_P95_RAD_S: f64 = 5.0 * core::f64::consts::PI / 180.0;
 
-fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
+/// Mean and sample standard deviation of `v`; None when it is empty.
+pub(super) fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
     if v.is_empty() {
         return None;
     }
@@ -64,6 +65,93 @@ fn mean_sd(v: &[f64]) -> Option<(f64, f64)> {
     let m = v.iter().sum::<f64>() / n;
     let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
     Some((m, var.sqrt()))
+}
+
+/// Achieved rate, Hz, and longest interval, ms, of messages at wire times `wire_t` (s, in stream
+/// order); zero for fewer than two messages.
+pub(super) fn rate_and_max_gap(wire_t: &[f64]) -> (f64, f64) {
+    if wire_t.len() < 2 {
+        return (0.0, 0.0);
+    }
+    let span = wire_t[wire_t.len() - 1] - wire_t[0];
+    let rate_hz = (wire_t.len() - 1) as f64 / span.max(1e-9);
+    let max_gap_ms = wire_t
+        .windows(2)
+        .map(|w| (w[1] - w[0]) * 1e3)
+        .fold(0.0, f64::max);
+    (rate_hz, max_gap_ms)
+}
+
+/// Longest run of invalid messages, ms, over (time s, invalid while the truth moves) in stream
+/// order; each message counts for one period at [`RATE_HZ`].
+pub(super) fn longest_invalid_run_ms(msgs: impl IntoIterator<Item = (f64, bool)>) -> f64 {
+    let (mut run_start, mut longest) = (None::<f64>, 0.0f64);
+    for (t, invalid) in msgs {
+        if invalid {
+            let st = *run_start.get_or_insert(t);
+            longest = longest.max(t - st + 1.0 / RATE_HZ);
+        } else {
+            run_start = None;
+        }
+    }
+    longest * 1e3
+}
+
+/// The lag (s) minimising the mean |measured − truth(t − L)| over `msgs` (time s, measured °/s),
+/// errors clipped at 200 °/s so a few wild values cannot pull it, over lags 0…[`MAX_LAG_S`] in
+/// [`LAG_STEP_S`] steps where the truth covers more than half of the messages; None when the truth
+/// spans < 20 °/s over them.
+pub(super) fn best_lag(msgs: &[(f64, f64)], truth: impl Fn(f64) -> Option<f64>) -> Option<f64> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for &(t, _) in msgs {
+        if let Some(v) = truth(t) {
+            lo = lo.min(v);
+            hi = hi.max(v);
+        }
+    }
+    if hi - lo < 20.0 {
+        return None;
+    }
+    let mut best = (f64::INFINITY, 0.0);
+    let steps = (MAX_LAG_S / LAG_STEP_S).round() as usize;
+    for k in 0..=steps {
+        let l = k as f64 * LAG_STEP_S;
+        let (mut sum, mut n) = (0.0, 0usize);
+        for &(t, m) in msgs {
+            if let Some(v) = truth(t - l) {
+                sum += (m - v).abs().min(200.0);
+                n += 1;
+            }
+        }
+        if n > msgs.len() / 2 {
+            let mae = sum / n as f64;
+            if mae < best.0 {
+                best = (mae, l);
+            }
+        }
+    }
+    best.0.is_finite().then_some(best.1)
+}
+
+/// The limits on the rate (within `max_rate_dev` of [`RATE_HZ`]) and the longest gap
+/// (`limit_gap_ms`) that a stream `what` with `rate_hz` and `max_gap_ms` breaks, pushed to `f`.
+pub(super) fn rate_gap_failures(
+    f: &mut Vec<String>,
+    what: &str,
+    (rate_hz, max_gap_ms): (f64, f64),
+    (max_rate_dev, limit_gap_ms): (f64, f64),
+) {
+    if (rate_hz / RATE_HZ - 1.0).abs() > max_rate_dev {
+        f.push(format!(
+            "{what}: rate {rate_hz:.2} Hz not within {:.0} % of {RATE_HZ} Hz",
+            max_rate_dev * 100.0
+        ));
+    }
+    if max_gap_ms > limit_gap_ms {
+        f.push(format!(
+            "{what}: gap {max_gap_ms:.1} ms > {limit_gap_ms:.1} ms"
+        ));
+    }
 }
 
 /// Compares `obs` with `truth`; the rate and gap counts cover the messages within the run.
@@ -75,14 +163,8 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
     let in_run: Vec<&Obs> = obs.iter().filter(|o| truth.at(o.t).is_some()).collect();
     let mut s = StreamStats::default();
     // Rate and gaps over the whole run, on the wire's clock.
-    if in_run.len() >= 2 {
-        let span = in_run[in_run.len() - 1].wire_t - in_run[0].wire_t;
-        s.rate_hz = (in_run.len() - 1) as f64 / span.max(1e-9);
-        s.max_gap_ms = in_run
-            .windows(2)
-            .map(|w| (w[1].wire_t - w[0].wire_t) * 1e3)
-            .fold(0.0, f64::max);
-    }
+    let wire_t: Vec<f64> = in_run.iter().map(|o| o.wire_t).collect();
+    (s.rate_hz, s.max_gap_ms) = rate_and_max_gap(&wire_t);
     s.max_abs_x = obs.iter().map(|o| o.x.abs()).fold(0.0, f64::max);
     let mut xs: Vec<f64> = obs
         .iter()
@@ -110,16 +192,10 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
         s.valid = denom.iter().filter(|(o, _)| o.quality > 0).count() as f64 / denom.len() as f64;
     }
     // Longest invalid run while the truth moves.
-    let (mut run_start, mut longest) = (None::<f64>, 0.0f64);
-    for (o, of) in &cmp {
-        if o.quality == 0 && of.abs() >= MIN_REL_DPS {
-            let st = *run_start.get_or_insert(o.t);
-            longest = longest.max(o.t - st + 1.0 / RATE_HZ);
-        } else {
-            run_start = None;
-        }
-    }
-    s.invalid_run_ms = longest * 1e3;
+    s.invalid_run_ms = longest_invalid_run_ms(
+        cmp.iter()
+            .map(|(o, of)| (o.t, o.quality == 0 && of.abs() >= MIN_REL_DPS)),
+    );
     let valid: Vec<&Obs> = cmp
         .iter()
         .filter(|(o, _)| o.quality > 0)
@@ -128,44 +204,16 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
     if valid.is_empty() {
         return s;
     }
-    // Latency: the lag that minimises the mean absolute error (errors clipped at 200 °/s so a few
-    // wild values cannot pull it).
-    let truth_lagged = |o: &Obs, lag: f64| -> Option<f64> {
-        let (of, phase) = truth.at(o.t - lag)?;
+    // Latency: the lag that minimises the mean absolute error.
+    let truth_at = |t: f64| -> Option<f64> {
+        let (of, phase) = truth.at(t)?;
         (!spec.excluded_phases.contains(&phase)).then_some(of)
     };
-    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-    for o in &valid {
-        if let Some(of) = truth_lagged(o, 0.0) {
-            lo = lo.min(of);
-            hi = hi.max(of);
-        }
-    }
-    let mut lag = 0.0;
-    if hi - lo >= 20.0 {
-        let mut best = (f64::INFINITY, 0.0);
-        let steps = (MAX_LAG_S / LAG_STEP_S).round() as usize;
-        for k in 0..=steps {
-            let l = k as f64 * LAG_STEP_S;
-            let (mut sum, mut n) = (0.0, 0usize);
-            for o in &valid {
-                if let Some(of) = truth_lagged(o, l) {
-                    sum += (o.of - of).abs().min(200.0);
-                    n += 1;
-                }
-            }
-            if n > valid.len() / 2 {
-                let mae = sum / n as f64;
-                if mae < best.0 {
-                    best = (mae, l);
-                }
-            }
-        }
-        if best.0.is_finite() {
-            lag = best.1;
-            s.latency_ms = Some(lag * 1e3);
-        }
-    }
+    let truth_lagged = |o: &Obs, lag: f64| truth_at(o.t - lag);
+    let msgs: Vec<(f64, f64)> = valid.iter().map(|o| (o.t, o.of)).collect();
+    let best = best_lag(&msgs, truth_at);
+    s.latency_ms = best.map(|l| l * 1e3);
+    let lag = best.unwrap_or(0.0);
     // Errors against the truth lagged by `lag`, settling windows left out.
     let raw: Vec<f64> = valid
         .iter()
@@ -281,19 +329,12 @@ pub(super) fn failures(s: &StreamStats, t: &Tolerances, what: &str) -> Vec<Strin
             v => need(&mut f, "sign", v),
         }
     }
-    if (s.rate_hz / RATE_HZ - 1.0).abs() > t.max_rate_dev {
-        f.push(format!(
-            "{what}: rate {:.2} Hz not within {:.0} % of {RATE_HZ} Hz",
-            s.rate_hz,
-            pct(t.max_rate_dev)
-        ));
-    }
-    if s.max_gap_ms > t.max_gap_ms {
-        f.push(format!(
-            "{what}: gap {:.1} ms > {:.1} ms",
-            s.max_gap_ms, t.max_gap_ms
-        ));
-    }
+    rate_gap_failures(
+        &mut f,
+        what,
+        (s.rate_hz, s.max_gap_ms),
+        (t.max_rate_dev, t.max_gap_ms),
+    );
     if let (Some(m), Some(l)) = (t.max_latency_ms, s.latency_ms)
         && l > m
     {

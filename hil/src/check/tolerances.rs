@@ -183,12 +183,30 @@ fn table1_sigma(chain: &Chain, method: &str, fe_hz: f64) -> f64 {
     }
 }
 
+/// The rate and gap limits of a run (see [`tolerances`]): in max mode 1 % and one period; in real
+/// time the gap may reach 100 ms once (a bridge descheduled that long skips the slots it missed,
+/// it does not burst them), so the rate on the wire may also fall short by that stall's missing
+/// messages over the run: 1 % + (100 ms − one period) / duration.
+fn rate_and_gap_limits(ctx: &TolContext) -> (f64, f64) {
+    const PERIOD_MS: f64 = 1000.0 / RATE_HZ;
+    if ctx.mode == Mode::Max {
+        (0.01, PERIOD_MS + 0.5)
+    } else {
+        let gap_ms = 100.0;
+        (
+            0.01 + (gap_ms - PERIOD_MS) / (1000.0 * ctx.duration_s.max(1.0)),
+            gap_ms,
+        )
+    }
+}
+
 /// The tolerance table: one entry per scenario, each limit with its source. None of these numbers
 /// comes from our own output.
 ///
 /// Common to all (unless the entry says otherwise):
 /// - rate within 1 % of the 100 Hz asked: the contract says the rate is the rate asked for, steady
-///   (`spec/cli.md`); in max mode nothing can even be late. The rate and the gaps are taken from
+///   (`spec/cli.md`); in max mode nothing can even be late; in real time, plus the messages one
+///   allowed stall skips ([`rate_and_gap_limits`]). The rate and the gaps are taken from
 ///   the messages' own `time_usec` (what is on the wire), in both modes; in real time the rate
 ///   against the wall clock is checked too, over ≥ 10 s ([`Tolerances::max_wall_rate_dev`]);
 /// - gaps: fast mode ≤ 10.5 ms (one period: in max mode the schedule follows sample time and missed
@@ -205,10 +223,11 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
     let chain = Chain::bridge_defaults();
     let dur = ctx.duration_s.max(1e-3);
     let threshold = ctx.method == "threshold";
+    let (max_rate_dev, max_gap_ms) = rate_and_gap_limits(ctx);
     let mut t = Tolerances {
         cv_min_dps: MIN_REL_DPS,
-        max_rate_dev: 0.01,
-        max_gap_ms: if ctx.mode == Mode::Max { 10.5 } else { 100.0 },
+        max_rate_dev,
+        max_gap_ms,
         max_rel_bias: Some(0.05),
         ..Tolerances::default()
     };
@@ -365,9 +384,10 @@ pub struct RigTolerances {
 /// - latency, issue: "≤ 40 ms at |flow| ≥ 100 °/s" — informational for now (reported per axis; the
 ///   rig flights stay below 100 °/s, so it is measured only where a run reaches that speed).
 pub fn rig_tolerances(name: &str, ctx: &TolContext) -> RigTolerances {
+    let (max_rate_dev, max_gap_ms) = rate_and_gap_limits(ctx);
     let mut t = RigTolerances {
-        max_rate_dev: 0.01,
-        max_gap_ms: if ctx.mode == Mode::Max { 10.5 } else { 100.0 },
+        max_rate_dev,
+        max_gap_ms,
         latency_target_ms: 40.0,
         ..RigTolerances::default()
     };

@@ -10,6 +10,23 @@ use super::{CheckError, io_err};
 use crate::replay::ReplayWriter;
 use crate::scenario::{Scenario, SimOptions};
 
+/// Index of the sample of `times` (increasing, period `dt`) nearest to `t` (the earlier on a tie);
+/// None outside the run, more than one period before the first or after the last.
+fn nearest(times: &[f64], dt: f64, t: f64) -> Option<usize> {
+    let (first, last) = (*times.first()?, *times.last()?);
+    if t < first - dt || t > last + dt {
+        return None;
+    }
+    let i = times.partition_point(|&x| x < t);
+    Some(if i == 0 {
+        0
+    } else if i >= times.len() || (t - times[i - 1]) <= (times[i] - t) {
+        i - 1
+    } else {
+        i
+    })
+}
+
 /// The truth of a run, one entry per sample.
 pub(super) struct TruthSeries {
     pub t: Vec<f64>,
@@ -65,18 +82,7 @@ impl TruthSeries {
 
     /// Truth nearest to `t`, None outside the run.
     pub fn at(&self, t: f64) -> Option<(f64, &'static str)> {
-        let (first, last) = (*self.t.first()?, *self.t.last()?);
-        if t < first - self.dt || t > last + self.dt {
-            return None;
-        }
-        let i = self.t.partition_point(|&x| x < t);
-        let j = if i == 0 {
-            0
-        } else if i >= self.t.len() || (t - self.t[i - 1]) <= (self.t[i] - t) {
-            i - 1
-        } else {
-            i
-        };
+        let j = nearest(&self.t, self.dt, t)?;
         Some((self.of[j], self.phase[j]))
     }
 
@@ -146,18 +152,7 @@ impl RigTruthSeries {
 
     /// Body flow `(x, y)`, °/s, at the instant nearest to `t`; None outside the run.
     pub fn at(&self, t: f64) -> Option<(f64, f64)> {
-        let (first, last) = (*self.t.first()?, *self.t.last()?);
-        if t < first - self.dt || t > last + self.dt {
-            return None;
-        }
-        let i = self.t.partition_point(|&x| x < t);
-        let j = if i == 0 {
-            0
-        } else if i >= self.t.len() || (t - self.t[i - 1]) <= (self.t[i] - t) {
-            i - 1
-        } else {
-            i
-        };
+        let j = nearest(&self.t, self.dt, t)?;
         Some((self.fx[j], self.fy[j]))
     }
 }

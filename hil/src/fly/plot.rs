@@ -12,6 +12,17 @@ fn err(e: impl std::fmt::Display) -> FlyError {
     FlyError::Plot(e.to_string())
 }
 
+/// The series' legend, on a white box with a black border.
+fn draw_legend<'a, DB: DrawingBackend + 'a, CT: CoordTranslate>(
+    c: &mut ChartContext<'a, DB, CT>,
+) -> Result<(), FlyError> {
+    c.configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
+}
+
 /// Writes `NAME-top.png`, `NAME-flow.png` and `NAME.csv` into `dir`.
 pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
     std::fs::create_dir_all(dir).map_err(err)?;
@@ -98,11 +109,7 @@ pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
             .map_err(err)?
             .label("EKF track (LOCAL_POSITION_NED)")
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], RED));
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut c)?;
         root.present().map_err(err)?;
     }
     let path = dir.join(format!("{name}-flow.png"));
@@ -152,11 +159,7 @@ pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
             .map_err(err)?
             .label("totflow (as the autopilot forwarded it, quality > 0)")
             .legend(|(x, y)| Circle::new((x + 10, y), 2, RED.filled()));
-        c.configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        draw_legend(&mut c)?;
     }
     root.present().map_err(err)?;
     Ok(())
