@@ -218,17 +218,36 @@ struct Cadence {
     /// Slots lost on the way (the bridge sent them), in `lost_gaps` stretches.
     lost: usize,
     lost_gaps: usize,
-    /// The longest step of schedule time, ms.
+    /// The longest step of schedule time the bridge took (stretches lost on the way left out), ms.
     longest_step_ms: f64,
     /// Steps that do not advance (a repeated or earlier `time_usec`).
     backwards: usize,
 }
+
+/// The longest the bridge may be descheduled once in a real-time run, ms: a fifth of the 500 ms
+/// after which ArduPilot zeroes the flow (`spec/mavlink.md`); the same budget as `check`'s.
+const STALL_MS: f64 = 100.0;
 
 impl Cadence {
     /// What a rare stall may cost on the way: at most 2 stretches lost, 100 slots in all (1 s at
     /// 100 Hz).
     fn little_lost(&self) -> bool {
         self.lost_gaps <= 2 && self.lost <= 100
+    }
+
+    /// Whether the bridge kept a `hz` schedule in real time on a machine that may be busy: no
+    /// step back, no step of schedule time longer than one allowed stall ([`STALL_MS`]), slots
+    /// not sent at most 1 % plus the slots that one stall skips (the schedule skips missed slots
+    /// rather than bursting them), the rate within 1 % plus the same stall's share, and little
+    /// lost on the way.
+    fn kept_schedule(&self, hz: f64) -> bool {
+        let slots = self.span_s * hz;
+        let stall_slots = (STALL_MS * 1e-3 * hz - 1.0).max(0.0);
+        self.backwards == 0
+            && self.longest_step_ms <= STALL_MS + 1.0
+            && self.skipped as f64 <= (0.01 * slots).ceil() + stall_slots
+            && (self.rate_hz / hz - 1.0).abs() <= 0.01 + stall_slots / slots.max(1.0)
+            && self.little_lost()
     }
 }
 
@@ -249,7 +268,6 @@ fn cadence(t: &[u64], period_us: f64, lost: &[(u64, u64)]) -> Cadence {
     let (mut steps, mut step_us) = (0usize, 0f64);
     for w in t.windows(2) {
         let step = w[1] as f64 - w[0] as f64;
-        c.longest_step_ms = c.longest_step_ms.max(step * 1e-3);
         if step <= 0.0 {
             c.backwards += 1;
             continue;
@@ -263,6 +281,7 @@ fn cadence(t: &[u64], period_us: f64, lost: &[(u64, u64)]) -> Cadence {
             }
             c.skipped += missing;
         }
+        c.longest_step_ms = c.longest_step_ms.max(step * 1e-3);
         steps += 1;
         step_us += step;
     }
@@ -540,16 +559,11 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
     let rad = rad_times(&frames);
     let (lost, broken) = rad_intervals(&rad);
     assert!(broken.is_empty(), "pty OPTICAL_FLOW_RAD: {broken:?}");
-    // OPTICAL_FLOW on the pty in schedule time: within 1 % of 100 Hz over ≥ 10 s, at most 10
-    // slots not sent and little lost on the way (a bridge descheduled for > 10 ms is real, but
-    // must be rare).
+    // OPTICAL_FLOW on the pty in schedule time over ≥ 10 s: 100 Hz kept as `kept_schedule` says
+    // (a bridge descheduled for > 10 ms is real, but must be rare and short).
     let c = cadence(&usec(&flow), 10_000.0, &lost);
     assert!(
-        c.span_s >= 10.0
-            && c.backwards == 0
-            && (c.rate_hz / 100.0 - 1.0).abs() < 0.01
-            && c.skipped <= 10
-            && c.little_lost(),
+        c.span_s >= 10.0 && c.kept_schedule(100.0),
         "pty OPTICAL_FLOW: {c:?}"
     );
     // Real time: schedule time advances with the wall clock, measured over ≥ 10 s as the reader's
@@ -624,19 +638,9 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         cadence(&rad_t[..k], 10_000.0, &lost),
         cadence(&rad_t[k + 1..], 20_000.0, &lost),
     );
+    assert!(before.kept_schedule(100.0), "before: {before:?}");
     assert!(
-        (before.rate_hz / 100.0 - 1.0).abs() < 0.02
-            && before.skipped <= 5
-            && before.backwards == 0
-            && before.little_lost(),
-        "before: {before:?}"
-    );
-    assert!(
-        (after.rate_hz / 50.0 - 1.0).abs() < 0.03
-            && after.skipped <= 3
-            && after.backwards == 0
-            && after.little_lost()
-            && after.span_s >= 3.0,
+        after.kept_schedule(50.0) && after.span_s >= 3.0,
         "after: {after:?}"
     );
     let flow_after: Vec<u64> = field("OPTICAL_FLOW", "time_usec")
@@ -645,10 +649,7 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         .collect();
     let f_after = cadence(&flow_after, 10_000.0, &lost);
     assert!(
-        (f_after.rate_hz / 100.0 - 1.0).abs() < 0.02
-            && f_after.skipped <= 5
-            && f_after.little_lost()
-            && f_after.span_s >= 3.0,
+        f_after.kept_schedule(100.0) && f_after.span_s >= 3.0,
         "OPTICAL_FLOW unchanged: {f_after:?}"
     );
 }
@@ -819,20 +820,13 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
     let t = |f: &(f64, u64, u8)| f.1 as f64 * 1e-6;
     // Messages keep their rate the whole time, with or without the board: the OPTICAL_FLOW_RAD
     // intervals tile time across the board's absence (but where frames were lost on the way), and
-    // OPTICAL_FLOW is within 1 % of 100 Hz over the whole run, with at most 10 slots not sent and
-    // little lost on the way (a bridge descheduled for > 10 ms is real but must be rare).
+    // OPTICAL_FLOW keeps 100 Hz over the whole run as `kept_schedule` says (a bridge descheduled
+    // for > 10 ms is real but must be rare and short).
     let rad = rad_times(&frames);
     let (lost, broken) = rad_intervals(&rad);
     assert!(broken.is_empty(), "OPTICAL_FLOW_RAD: {broken:?}");
     let c = cadence(&usec(&sched), 10_000.0, &lost);
-    assert!(
-        c.span_s >= 8.0
-            && c.backwards == 0
-            && (c.rate_hz / 100.0 - 1.0).abs() < 0.01
-            && c.skipped <= 10
-            && c.little_lost(),
-        "{c:?}"
-    );
+    assert!(c.span_s >= 8.0 && c.kept_schedule(100.0), "{c:?}");
     // The board streams for 3 s, goes away for 1 s, comes back: find when the quality first
     // became valid, when it fell to 0 (after the estimate aged out) and when it came back.
     let t_valid = flow
@@ -888,10 +882,7 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
         .map(|f| f.1)
         .collect();
     let ca = cadence(&away, 10_000.0, &lost);
-    assert!(
-        (ca.rate_hz / 100.0 - 1.0).abs() < 0.05 && ca.skipped <= 5 && ca.little_lost(),
-        "while away: {ca:?}"
-    );
+    assert!(ca.kept_schedule(100.0), "while away: {ca:?}");
     let late_away: Vec<f64> = flow
         .iter()
         .zip(&late)

@@ -5,7 +5,10 @@
 //! running sums, cross-correlation computed directly (the paper's O(G·N))
 //! and hybrid, the direct / running ratio measured side by side in the same
 //! run, the CPU share of one core the real-time load would take, and 1000
-//! LMSs at 1 kHz. Timings are wall-clock medians of 5 repetitions on
+//! LMSs at 1 kHz, and the whole chain of a two-retina rig at 1 kHz (two
+//! estimators with the slow method, two fusions, the rig's least squares and
+//! the slow method's calibration at 100 Hz), with the slow method on and off.
+//! Timings are wall-clock medians of 5 repetitions on
 //! pre-generated samples (generation is not timed); the first second of each
 //! stream (filter settling, cross-correlation history) is fed untimed.
 //!
@@ -22,7 +25,11 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use common::{Kind, Retina};
-use totflow_core::{Estimator, EstimatorConfig, Method, Sample};
+use totflow_core::rig::{Rig, RigConfig};
+use totflow_core::{
+    Estimate, Estimator, EstimatorConfig, Fusion, FusionConfig, Method, Sample, SlowConfig,
+    SlowEstimate, TimeUs,
+};
 
 const WARMUP_S: f64 = 1.0;
 
@@ -126,6 +133,55 @@ fn measure(
     }
 }
 
+/// Seconds to run the two-retina chain over `data[i]` (retina `i`) after the untimed warm-up
+/// `w` samples, with the rig estimated every 10 ms of sample time; and the slow-method
+/// estimates made.
+fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool) -> (f64, u64) {
+    let cfg = EstimatorConfig {
+        fe_hz: Some(1000.0),
+        slow: SlowConfig {
+            enabled: slow,
+            ..SlowConfig::default()
+        },
+        ..Default::default()
+    };
+    let mut est: Vec<Estimator> = (0..2)
+        .map(|_| Estimator::new(cfg).expect("valid config"))
+        .collect();
+    let mut fus: Vec<Fusion> = (0..2)
+        .map(|_| Fusion::new(FusionConfig::default()).expect("valid config"))
+        .collect();
+    let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+    let mut slows: [Option<SlowEstimate>; 2] = [None; 2];
+    let mut estimates = [Estimate::default(); 2];
+    let mut n = 0u64;
+    let mut t0 = None;
+    for (k, (s0, s1)) in data[0].iter().zip(&data[1]).enumerate() {
+        if k == w {
+            t0 = Some(Instant::now());
+        }
+        for (i, s) in [s0, s1].into_iter().enumerate() {
+            est[i].handle_sample(black_box(s));
+            while let Some(m) = est[i].poll_measurement() {
+                fus[i].push(&m);
+            }
+            if let Some(e) = est[i].poll_slow() {
+                slows[i] = Some(e);
+                n += 1;
+            }
+        }
+        if k % 10 == 0 {
+            let now: TimeUs = s0.t;
+            for i in 0..2 {
+                estimates[i] = fus[i].estimate(now);
+            }
+            rig.calibrate(&estimates, &slows);
+            black_box(rig.estimate_with_slow(&estimates, &slows, None));
+        }
+    }
+    (t0.map_or(0.0, |t| t.elapsed().as_secs_f64()), n)
+}
+
 fn name(method: Method, direct: bool) -> &'static str {
     match (method, direct) {
         (Method::Threshold, _) => "threshold",
@@ -224,6 +280,36 @@ fn main() {
             f.lms_samples_per_s,
             f.ns_per_lms_sample,
             1000.0 * 1000.0 / f.lms_samples_per_s * 100.0
+        );
+    }
+    println!(
+        "two-retina rig (0°/90°) at Fe = 1000 Hz: 2 estimators (xcorr), 2 fusions, rig at 100 Hz"
+    );
+    let secs = 4.0;
+    let rig_data = [
+        samples(1000.0, WARMUP_S + secs, 3),
+        samples(1000.0, WARMUP_S + secs, 4),
+    ];
+    for slow in [true, false] {
+        let runs: Vec<(f64, u64)> = (0..5)
+            .map(|_| rig_once(&rig_data, (WARMUP_S * 1000.0) as usize, slow))
+            .collect();
+        let mut times: Vec<f64> = runs.iter().map(|r| r.0).collect();
+        times.sort_by(f64::total_cmp);
+        let t = times[2];
+        let label = if slow {
+            "rig, slow method on"
+        } else {
+            "rig, slow method off"
+        };
+        println!(
+            "{:<22} {:>6} {:>16} {:>14.1} {:>11.2}%  ({:.0} slow estimates/s per retina)",
+            label,
+            1000,
+            "-",
+            t * 1e9 / (secs * 1000.0 * 2.0 * 10.0),
+            t / secs * 100.0,
+            runs[0].1 as f64 / (WARMUP_S + secs) / 2.0
         );
     }
 }

@@ -130,13 +130,13 @@ impl MissionResult {
         );
         fail(
             self.failsafes.is_empty(),
-            format!("failsafe / EKF messages: {:?}", self.failsafes),
+            format!("failsafe / EKF messages: {}", self.failsafes.join("; ")),
             &mut notes,
         );
         match self.mission {
             Mission::Hold => fail(
                 self.hold_drift_max_m.is_some_and(|d| d <= 0.5),
-                format!("hold drift max {:?} m > 0.5 m", self.hold_drift_max_m),
+                format!("hold drift max {} m > 0.5 m", metres(self.hold_drift_max_m)),
                 &mut notes,
             ),
             Mission::Limits => fail(
@@ -150,15 +150,16 @@ impl MissionResult {
             Mission::Box => {
                 fail(
                     self.box_closure_m.is_some_and(|c| c <= 1.0),
-                    format!("box closure {:?} m > 1 m", self.box_closure_m),
+                    format!("box closure {} m > 1 m", metres(self.box_closure_m)),
                     &mut notes,
                 );
                 let lim = self.distance_flown_m.map(|d| 0.1 * d);
                 fail(
                     matches!((self.ekf_error_end_m, lim), (Some(e), Some(l)) if e <= l),
                     format!(
-                        "EKF error {:?} m > 10 % of {:?} m flown",
-                        self.ekf_error_end_m, self.distance_flown_m
+                        "EKF error {} m > 10 % of {} m flown",
+                        metres(self.ekf_error_end_m),
+                        metres(self.distance_flown_m)
                     ),
                     &mut notes,
                 );
@@ -170,8 +171,13 @@ impl MissionResult {
     }
 }
 
+/// A distance for a message: two decimals, or "(not measured)".
+fn metres(v: Option<f64>) -> String {
+    v.map_or_else(|| "(not measured)".to_owned(), |v| format!("{v:.2}"))
+}
+
 /// The result skeleton from what the world recorded.
-pub fn summarise(mission: Mission, sensor: Sensor, w: &World, _m: Option<()>) -> MissionResult {
+pub fn summarise(mission: Mission, sensor: Sensor, w: &World) -> MissionResult {
     MissionResult {
         mission,
         sensor,
@@ -366,7 +372,7 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
     if !w.sensor_alive() {
         notes.push(format!("totflow died; its log:\n{}", w.sensor_log()));
     }
-    let mut res = summarise(mission, sensor, &w, None);
+    let mut res = summarise(mission, sensor, &w);
     res.hold_drift_max_m = r.drift_max.take();
     res.hold_drift_end_m = r.drift_end.take();
     res.box_closure_m = r.closure.take();

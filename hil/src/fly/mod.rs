@@ -614,7 +614,7 @@ pub fn attach_only(
             }
         }
     }
-    let mut r = mission::summarise(Mission::None, Sensor::Totflow, &w, None);
+    let mut r = mission::summarise(Mission::None, Sensor::Totflow, &w);
     r.judge();
     Ok(r)
 }
