@@ -68,8 +68,11 @@ pub struct FusionConfig {
     pub min_quality: u8,
     /// Latency compensation: extrapolate the fused value from the moment its measurements
     /// describe ([`Measurement::described`]) to the present with the trend of the recent
-    /// measurements. [D] on. Off: the estimate is the plain weighted mean (it then lags by
-    /// the correlation window and delay, ≈ 0.1 s).
+    /// measurements. [D] off: measured on `check`'s paper scenarios it cut the latency
+    /// (paper-flight 141 → 111–121 ms, accel 109 → 18–62 ms) but raised σ (9.9 → 13–19 °/s,
+    /// 8.6 → 13–20 °/s): the correlation window smooths the flight's pitch wobble, and what it
+    /// smoothed cannot be extrapolated back. Off, the estimate is the plain weighted mean (it
+    /// lags by the correlation window and delay, ≈ 0.1–0.15 s).
     pub lag_compensation: bool,
     /// Measurements (by arrival) the trend is fitted over, s. [D] 0.15 s: several windows'
     /// worth of centres, short against the flight's changes of acceleration.

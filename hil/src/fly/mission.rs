@@ -82,6 +82,9 @@ pub struct MissionResult {
     pub flow_healthy_share: f64,
     /// Largest EKF velocity innovation test ratio from LOITER on.
     pub ekf_velocity_ratio_max: Option<f64>,
+    /// Our flow against the true body flow, per axis (x, y): the regression gain (ours ÷ true)
+    /// and the correlation, over the samples with quality > 0 above 1 m (`None` with too few).
+    pub flow_fit: Option<[FlowFit; 2]>,
     /// Failsafe / EKF messages.
     pub failsafes: Vec<String>,
     /// CPU, % of one core: SITL, totflow, harness.
@@ -172,6 +175,42 @@ impl MissionResult {
 }
 
 /// A distance for a message: two decimals, or "(not measured)".
+/// One axis of [`MissionResult::flow_fit`].
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlowFit {
+    /// Least-squares gain through the origin of our flow on the true flow.
+    pub gain: f64,
+    /// Correlation (about zero, as the gain): 1 follows it, < 0 a sign error, ≈ 0 an axis error.
+    pub r: f64,
+}
+
+/// [`MissionResult::flow_fit`] from the track: the flow the autopilot forwarded against the true
+/// body flow at the same moment, where our quality > 0 and the vehicle is above 1 m.
+pub fn flow_fit(track: &[super::TrackPoint]) -> Option<[FlowFit; 2]> {
+    let mut s = [[0.0f64; 3]; 2];
+    let mut n = 0usize;
+    for p in track {
+        let (t, o) = ([p.true_flow.0, p.true_flow.1], [p.our_flow.0, p.our_flow.1]);
+        if p.our_quality == 0 || p.height_m < 1.0 || !t.iter().chain(&o).all(|v| v.is_finite()) {
+            continue;
+        }
+        n += 1;
+        for a in 0..2 {
+            s[a][0] += t[a] * o[a];
+            s[a][1] += t[a] * t[a];
+            s[a][2] += o[a] * o[a];
+        }
+    }
+    // ≥ 2 s of the 100 Hz stream, with flow on both axes.
+    if n < 200 || s.iter().any(|a| a[1] <= 0.0 || a[2] <= 0.0) {
+        return None;
+    }
+    Some(s.map(|a| FlowFit {
+        gain: a[0] / a[1],
+        r: a[0] / (a[1] * a[2]).sqrt(),
+    }))
+}
+
 fn metres(v: Option<f64>) -> String {
     v.map_or_else(|| "(not measured)".to_owned(), |v| format!("{v:.2}"))
 }
@@ -201,6 +240,10 @@ pub fn summarise(mission: Mission, sensor: Sensor, w: &World) -> MissionResult {
             .iter()
             .map(|e| f64::from(e.velocity))
             .reduce(f64::max),
+        flow_fit: match sensor {
+            Sensor::Totflow => flow_fit(&w.track),
+            Sensor::Ideal => None,
+        },
         failsafes: w.failsafes.clone(),
         cpu_pct: (0.0, 0.0, 0.0),
         notes: Vec::new(),
@@ -386,6 +429,12 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
         pct(cpu0.1, cpu1.1),
         pct(cpu0.2, cpu1.2),
     );
+    if let Some([x, y]) = res.flow_fit {
+        notes.push(format!(
+            "flow vs truth (quality > 0, above 1 m): x gain {:.2} r {:.2}, y gain {:.2} r {:.2}",
+            x.gain, x.r, y.gain, y.r
+        ));
+    }
     res.notes = notes;
     if let Some(dir) = &opts.report {
         let name = format!("{}-{}", mission.name(), sensor.name());
