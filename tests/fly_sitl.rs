@@ -80,11 +80,12 @@ fn arducopter_holds_position_on_totflow_flow() {
     assert_eq!(row[10], "yes", "EKF3 fusing optical flow: {stdout}");
     assert!(num(11) >= 99.0, "flow healthy {}%: {stdout}", row[11]);
     assert_eq!(row[13], "0", "failsafes: {stdout}");
-    // Our flow follows the true body flow, signed, on both axes (`flow vs truth` note: gain and
-    // correlation of what the autopilot forwarded). Measured (`totflow-hil fly --mission hold
-    // --duration 30`, 4 runs): r 0.66–0.80, gain 0.45–0.72 (the slow method reads hover low);
-    // with the mounts given to totflow rotated by 180° (both signs wrong): r −0.23 / −0.94; by
-    // 90° the other way (axes swapped): r −0.15 / −0.74.
+    // Our flow follows the true body flow, signed, on both axes (the `flow vs truth` note): of
+    // the samples where the true flow on an axis is ≥ 0.1 rad/s, the share ours has the same
+    // sign. Measured (`totflow-hil fly --mission hold --duration 30`, 4 runs): 0.85–0.98 on
+    // each axis — also in the two where wild messages dragged the correlation r down to
+    // 0.18–0.31; with the mounts given to totflow rotated by 180° (both signs wrong) 0.48 / 0.07,
+    // by 90° the other way (axes swapped) 0.47 / 0.32.
     let fit = stdout
         .lines()
         .find_map(|l| {
@@ -92,21 +93,21 @@ fn arducopter_holds_position_on_totflow_flow() {
                 .strip_prefix("hold: flow vs truth (quality > 0, above 1 m): ")
         })
         .unwrap_or_else(|| panic!("no flow fit note: {stdout}"));
-    let r: Vec<f64> = fit
+    let sign: Vec<f64> = fit
         .split(", ")
         .map(|axis| {
             let w: Vec<&str> = axis.split_whitespace().collect();
-            assert_eq!((w[1], w[3]), ("gain", "r"), "{fit}");
-            w[4].parse().unwrap()
+            assert_eq!((w[1], w[3], w[5]), ("gain", "r", "sign"), "{fit}");
+            w[6].parse().unwrap()
         })
         .collect();
     assert!(
-        r.len() == 2 && r.iter().all(|&r| r >= 0.4),
+        sign.len() == 2 && sign.iter().all(|&s| s >= 0.7),
         "flow vs truth: {fit}"
     );
     // It held position in LOITER on our flow alone. The issue's target is 0.5 m (SITL's ideal
     // sensor: 0.2–0.35 m) and the README and the closing note give the measured figure; this
-    // bound catches a broken loop: correct runs drifted 0.65–5.4 m at most (CI's included), the
+    // bound catches a broken loop: correct runs drifted 0.65–5.8 m at most (CI's included), the
     // sign-flipped and axis-swapped runs above 189–218 m (they still "fuse", healthy, with no
     // failsafe: ArduPilot does not notice).
     let drift = num(2);

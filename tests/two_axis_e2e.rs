@@ -1,7 +1,8 @@
-//! Two retinas, two axes, end to end: one replay file per retina on the same clock, mounted at
-//! 0° and 90°, through the real `totflow` binary; both body axes come out measured, with the
-//! signs of `mavlink.md` / `two-axis.md` (yaw-0 retina: flow_y = −OF; yaw-90 retina:
-//! flow_x = +OF), decoded by the harness's decoder and by pymavlink alike.
+//! Two retinas, two axes, end to end: one replay file per retina on the same clock (one
+//! simulated vehicle), mounted at 0° and 90°, through the real `totflow` binary; both body axes
+//! come out measured, with the signs of `mavlink.md` / `two-axis.md` (yaw-0 retina:
+//! flow_y = −OF; yaw-90 retina: flow_x = +OF), decoded by the harness's decoder and by
+//! pymavlink alike; and the same vehicle from two `sim:` sources.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -16,38 +17,49 @@ fn tmp(name: &str) -> PathBuf {
     dir.join(name)
 }
 
-fn sim(scenario: &str, out: &Path) {
-    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args([
-            "sim",
-            "--scenario",
-            scenario,
-            "--fe",
-            "1000",
-            "--duration",
-            "6",
-            "--out",
-        ])
-        .arg(out)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
-}
-
 fn median(mut v: Vec<f64>) -> f64 {
     assert!(!v.is_empty());
     v.sort_by(f64::total_cmp);
     v[v.len() / 2]
 }
 
+/// The rig truth `totflow-hil sim` writes: (t, flow_rate_x, flow_rate_y), one row per sample.
+fn rig_truth(path: &Path) -> Vec<(f64, f64, f64)> {
+    let text = std::fs::read_to_string(path).unwrap();
+    let mut lines = text.lines().filter(|l| !l.starts_with('#'));
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    assert_eq!(&header[..3], ["t_s", "flow_rate_x", "flow_rate_y"]);
+    lines
+        .map(|l| {
+            let f: Vec<f64> = l.split(',').take(3).map(|x| x.parse().unwrap()).collect();
+            (f[0], f[1], f[2])
+        })
+        .collect()
+}
+
 #[test]
 fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
-    // Retina 0 (yaw 0) sees `reverse` (+150 °/s, ramp, −150 °/s), retina 1 (yaw 90) `accel`
-    // (100 °/s, ramp to 400 °/s, back to 100 °/s), both at 1 kHz from t = 0.
-    let (a, b, out) = (tmp("fwd.csv"), tmp("right.csv"), tmp("out.bin"));
-    sim("reverse", &a);
-    sim("accel", &b);
+    // One vehicle flying `square` (legs along the body axes, both signs, at 38 °/s), its two
+    // retinas at 0° and 90° written as two replay files on the same clock; `totflow` reads them
+    // as two sources. (Two unrelated one-axis scenarios would not be one flow field: on a
+    // natural ground a retina's rows read |f|²/(u·f), and the rig solves under that law.)
+    let (a, b, truth, out) = (
+        tmp("fwd.csv"),
+        tmp("right.csv"),
+        tmp("sq-replay-truth.csv"),
+        tmp("out.bin"),
+    );
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["sim", "--scenario", "square", "--duration", "12", "--out"])
+        .arg(&a)
+        .arg("--out")
+        .arg(&b)
+        .arg("--truth")
+        .arg(&truth)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
     let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
         .arg("--source")
         .arg(format!("replay:{}", a.display()))
@@ -58,6 +70,8 @@ fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let truth = rig_truth(&truth);
+    let at = |t: f64| truth[((t * 1000.0).round() as usize).min(truth.len() - 1)];
     let bytes = std::fs::read(&out).unwrap();
     let frames = totflow_hil::check::read_v2_frames(&bytes);
     assert_eq!(frames.undecodable, 0);
@@ -74,35 +88,40 @@ fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
             _ => None,
         })
         .collect();
-    assert!(flows.len() > 590, "{} OPTICAL_FLOW", flows.len());
-    let window = |t0: f64, t1: f64| -> (f64, f64, f64) {
-        let w: Vec<_> = flows.iter().filter(|f| f.0 >= t0 && f.0 < t1).collect();
-        let valid = w.iter().filter(|f| f.3 > 0).count() as f64 / w.len() as f64;
-        let ok: Vec<_> = w.iter().filter(|f| f.3 > 0).collect();
-        (
-            median(ok.iter().map(|f| f.1.to_degrees()).collect()),
-            median(ok.iter().map(|f| f.2.to_degrees()).collect()),
-            valid,
-        )
-    };
-    // (t0, t1, flow_x = +OF of the yaw-90 retina, flow_y = −OF of the yaw-0 retina), °/s.
-    for (t0, t1, fx, fy) in [
-        (1.0, 2.0, 100.0, -150.0),
-        (3.6, 4.4, 400.0, f64::NAN),
-        (5.5, 5.9, 100.0, 150.0),
-    ] {
-        let (x, y, valid) = window(t0, t1);
-        assert!(valid > 0.95, "{t0}…{t1}: valid {valid}");
-        assert!(
-            (x / fx - 1.0).abs() < 0.05,
-            "{t0}…{t1}: flow_x {x} °/s, truth {fx}"
-        );
-        if fy.is_finite() {
-            assert!(
-                (y / fy - 1.0).abs() < 0.05,
-                "{t0}…{t1}: flow_y {y} °/s, truth {fy}"
-            );
+    assert!(flows.len() > 1150, "{} OPTICAL_FLOW", flows.len());
+    // Per axis, where the truth (≈ 0.12 s earlier: the measurements' lag) moves along it at
+    // ≥ 25 °/s and the other axis is still: the sign rules (yaw-0 retina → flow_y, yaw-90 →
+    // flow_x) and the magnitude.
+    for axis in 0..2 {
+        let (mut n, mut valid, mut signed, mut ratio) = (0, 0, 0, Vec::new());
+        for f in &flows {
+            let (_, tx, ty) = at(f.0 - 0.12);
+            let (along, across, got) = if axis == 0 {
+                (tx, ty, f.1)
+            } else {
+                (ty, tx, f.2)
+            };
+            if along.abs().to_degrees() < 25.0 || across.abs() > 0.2 * along.abs() {
+                continue;
+            }
+            n += 1;
+            if f.3 > 0 {
+                valid += 1;
+                signed += usize::from(got.signum() == along.signum());
+                ratio.push(got / along);
+            }
         }
+        assert!(n > 150, "axis {axis}: {n} messages");
+        let share = valid as f64 / n as f64;
+        assert!(share > 0.8, "axis {axis}: valid {share}");
+        // Measured (deterministic: seeded simulation, `--speed max`): x valid 344 of 376,
+        // 320 signed right, median ratio 1.002; y 375 of 459, 367, 0.995.
+        assert!(
+            signed * 100 >= valid * 90,
+            "axis {axis}: {signed} of {valid} signed right"
+        );
+        let r = median(ratio);
+        assert!((r - 1.0).abs() < 0.1, "axis {axis}: median ratio {r}");
     }
     // pymavlink decodes the same stream with the same values.
     let py = Command::new(common::python())
@@ -165,16 +184,7 @@ fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let text = std::fs::read_to_string(&truth).unwrap();
-    let mut lines = text.lines().filter(|l| !l.starts_with('#'));
-    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
-    assert_eq!(&header[..3], ["t_s", "flow_rate_x", "flow_rate_y"]);
-    let truth: Vec<(f64, f64, f64)> = lines
-        .map(|l| {
-            let f: Vec<f64> = l.split(',').take(3).map(|x| x.parse().unwrap()).collect();
-            (f[0], f[1], f[2])
-        })
-        .collect();
+    let truth = rig_truth(&truth);
     let at = |t: f64| truth[((t * 1000.0).round() as usize).min(truth.len() - 1)];
     let frames = totflow_hil::check::read_v2_frames(&std::fs::read(&out).unwrap());
     let (mut n, mut valid, mut ex, mut ey) = (0, 0, Vec::new(), Vec::new());

@@ -98,6 +98,8 @@ pub struct Summary {
     pub threshold_measurements: u64,
     /// Cross-correlation measurements.
     pub xcorr_measurements: u64,
+    /// Time-of-travel measurements dropped by the light-change gate (all retinas).
+    pub light_gated: u64,
     /// Messages sent, by type, and inbound counters.
     pub peripheral: PeripheralStats,
     /// Per output: description and counters.
@@ -139,6 +141,9 @@ impl std::fmt::Display for Summary {
             "  measurements        {} xcorr, {} threshold",
             self.xcorr_measurements, self.threshold_measurements
         )?;
+        if self.light_gated > 0 {
+            writeln!(f, "  light-change gated  {} measurements", self.light_gated)?;
+        }
         let c = &self.peripheral;
         writeln!(
             f,
@@ -646,6 +651,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     for r in &p.retinas {
         let s = r.est.stats();
         sum.bad_input += s.bad_values + s.clock.rejected;
+        sum.light_gated += s.light_gated;
     }
     sum.peripheral = p.periph.stats();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();

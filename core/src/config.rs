@@ -124,6 +124,16 @@ pub struct EstimatorConfig {
     /// before the moment their pixel signals describe. [D] 0.01 s: the 30 Hz Butterworth
     /// low-pass's group delay (√2/(2π·30 Hz) = 7.5 ms) plus the 3 Hz high-pass's at ≈ 12 Hz.
     pub filter_delay_s: f64,
+    /// Light-change gate: a sample where the band-passed common mode of the 12 pixels (their
+    /// mean `c`) carries more than this many times the energy of their differences (`c² > k·d²`,
+    /// `d²` their variance about `c`) and exceeds [`XcorrConfig::min_std`] is a light change, not
+    /// motion (a step, the adaptation's recovery from it, a light ramp while little moves); every
+    /// time-of-travel measurement whose window or pair spans such a sample is dropped. [D] 100:
+    /// measured on the simulator (band-passed signals), a 2–3-decade step gives `c²/d²` of
+    /// 130–800 for ≈ 0.2 s; texture in motion stays below 1 at the 90th percentile, but the
+    /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
+    /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it.
+    pub light_gate_ratio: f64,
     /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
     pub method: Method,
     /// Thresholding parameters.
@@ -164,6 +174,7 @@ impl Default for EstimatorConfig {
             highpass_hz: 3.0,
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
+            light_gate_ratio: 100.0,
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),
@@ -211,6 +222,12 @@ impl EstimatorConfig {
             "filter_delay_s",
             self.filter_delay_s,
             "0…0.5 s",
+        )?;
+        check(
+            self.light_gate_ratio >= 0.0 && self.light_gate_ratio <= 1e6,
+            "light_gate_ratio",
+            self.light_gate_ratio,
+            "0 (off) or a ratio ≤ 1e6",
         )?;
         let t = &self.threshold;
         let x = &self.xcorr;

@@ -107,6 +107,10 @@ pub struct EstimatorStats {
     pub xcorr_flat: u64,
     /// Cross-correlation measurements emitted.
     pub xcorr_measurements: u64,
+    /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`]).
+    pub light_change_samples: u64,
+    /// Measurements (either method) dropped because their window spanned a light change.
+    pub light_gated: u64,
     /// Measurements dropped because nobody polled the queue.
     pub dropped: u64,
 }
@@ -146,6 +150,8 @@ pub struct Estimator {
     slow_queue: Option<SlowEstimate>,
     /// The next processed sample is the first of a segment.
     fresh: bool,
+    /// Index (`idx`) of the newest sample the light-change gate flagged.
+    light_idx: Option<f64>,
     stats: EstimatorStats,
 }
 
@@ -228,6 +234,7 @@ impl Estimator {
             },
             slow_queue: None,
             fresh: false,
+            light_idx: None,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -335,6 +342,7 @@ impl Estimator {
         self.idx = 0.0;
         self.dec_phase = 0;
         self.fresh = true;
+        self.light_idx = None;
         if let Some(sl) = &mut self.slow {
             sl.restart(fe);
         }
@@ -385,6 +393,16 @@ impl Estimator {
         for k in 0..N_PIXELS {
             y[k] = self.bp[k].step(&coeffs, px[k] as f64);
         }
+        if self.cfg.light_gate_ratio > 0.0 {
+            let c = y.iter().sum::<f64>() / N_PIXELS as f64;
+            let d2 = y.iter().map(|v| (v - c) * (v - c)).sum::<f64>() / N_PIXELS as f64;
+            if c * c > self.cfg.light_gate_ratio * d2 && libm::fabs(c) > self.cfg.xcorr.min_std {
+                self.light_idx = Some(self.idx);
+                self.stats.light_change_samples += 1;
+            }
+        }
+        // Samples since the last light change (∞ without one).
+        let since_light = self.light_idx.map_or(f64::INFINITY, |l| self.idx - l);
         let te = self.clock.te_s();
         let dphi = self.cfg.delta_phi_deg;
         if self.cfg.method != Method::Xcorr {
@@ -401,6 +419,12 @@ impl Estimator {
                     continue;
                 }
                 for (dt, score, mid) in out.dt.into_iter().flatten() {
+                    // The pair's first crossing (dt before the second, a few samples of
+                    // hysteresis before that) must come after the light change.
+                    if since_light <= dt / te + 2.0 {
+                        self.stats.light_gated += 1;
+                        continue;
+                    }
                     self.stats.threshold_measurements += 1;
                     let back = (self.idx - mid).max(0.0) * te + self.cfg.filter_delay_s;
                     self.emit(Measurement {
@@ -445,6 +469,13 @@ impl Estimator {
                 }
             };
             match r {
+                Ok(hit)
+                    if since_light
+                        <= (self.grid.n as f64 + libm::fabs(hit.delay_samples))
+                            * self.decimation as f64 =>
+                {
+                    self.stats.light_gated += 1;
+                }
                 Ok(hit) => {
                     self.stats.xcorr_measurements += 1;
                     // The window spans [t − Tw, t] of one pixel and the same span Δt earlier of

@@ -14,7 +14,13 @@
 //! weighted least squares on the normal equations: each observation `z_i = u_i·f + e_i`,
 //! `e_i ~ N(0, σ_i²)`, adds `u_i u_iᵀ/σ_i²` to the information matrix `Λ` and `u_i z_i/σ_i²` to
 //! `η`; `f = Λ⁻¹η`, its covariance `Λ⁻¹`. A direction along which `Λ` holds (almost) nothing is
-//! unmeasured and filled as above. With three or more observations spanning both axes, the one
+//! unmeasured and filled as above. When both directions are measured, that projection solution
+//! is refined under time of travel's own law: a retina's rows do not read the component `u·f`
+//! of an oblique motion but `|f|²/(u·f)` (the delay between two pixels is `Δφ·(u·f)/|f|²`,
+//! `hex-lms.md`; 2× the component at 45°), which is linear in `w = f/|f|²`: when the retinas'
+//! time of travel alone spans both axes, closed form, then Gauss–Newton with the slow method's
+//! (linear) observations, residuals on `1/OF` with σ `σ/OF²`. Along a retina's axis the two
+//! agree; with one retina's rows the projection stands. With three or more observations spanning both axes, the one
 //! with the largest normalised residual beyond [`RigConfig::reject_sigma`] is dropped (one
 //! outlier retina cannot drag the flow) and the rest solved again.
 //!
@@ -347,8 +353,9 @@ impl Rig {
         })
     }
 
-    /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]). A pair
-    /// counts only while the slow method itself sees motion (≥ 5 °/s) in roughly the same amount
+    /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]), comparing
+    /// its reading with what it would read of the slow method's motion under its law (oblique
+    /// motion reads `|v|²/v_x`, more than `v_x`). A pair counts only while the slow method itself sees motion (≥ 5 °/s) in roughly the same amount
     /// (0.2…3× the time of travel): a flow field that is not one uniform motion — the expansion
     /// of a climb or descent near the ground, a spin — gives time of travel measurements on some
     /// rows while the slow method reads ≈ 0, and must not teach it a gain.
@@ -359,15 +366,23 @@ impl Rig {
                 continue;
             };
             let v_tot = f64::from(t.of_dps);
-            let ratio = s.v_dps[0] / v_tot;
+            // What time of travel would read of the slow method's motion (its law, see
+            // `along_residual`): |v|²/v_x, within 45° of the rows only (beyond, v_x is small and
+            // noisy, and the rows' correlation weak).
+            let [vx, vy] = s.v_dps;
+            if libm::fabs(vy) > libm::fabs(vx) {
+                continue;
+            }
+            let v_slow = (vx * vx + vy * vy) / vx;
+            let ratio = v_slow / v_tot;
             if t.valid
                 && t.quality >= 100
                 && (lo..=hi).contains(&libm::fabs(v_tot))
                 && s.measured
-                && libm::fabs(s.v_dps[0]) >= 5.0
+                && libm::fabs(vx) >= 5.0
                 && (0.2..=3.0).contains(&ratio)
             {
-                g.update(s.t, s.v_dps[0], v_tot, self.cfg.slow_gain_memory_s);
+                g.update(s.t, v_slow, v_tot, self.cfg.slow_gain_memory_s);
             }
         }
     }
@@ -435,7 +450,10 @@ impl Rig {
                     continue;
                 };
                 let r = match *o {
-                    Observation::Along { u, value, sigma } => libm::fabs(value - u.dot(&f)) / sigma,
+                    Observation::Along { u, value, sigma } => {
+                        let (res, s) = along_residual(u, value, sigma, &f);
+                        libm::fabs(res) / s
+                    }
                     Observation::Full { value, cov } => {
                         let d = value - f;
                         cov.try_inverse()
@@ -497,7 +515,8 @@ impl Rig {
         }
         if l2 >= self.cfg.min_info_ratio * l1 {
             let cov = info.try_inverse()?;
-            let f = cov * eta;
+            let linear = cov * eta;
+            let (f, cov) = refine(obs, use_, linear).unwrap_or((linear, cov));
             // Quality of the weaker axis: its σ against the flow along it.
             let (c1, _, ce) = eig2(&cov);
             let weak = ce.dot(&f).to_degrees();
@@ -534,6 +553,115 @@ impl Rig {
             axes: 1,
         })
     }
+}
+
+/// Time of travel's law (`hex-lms.md`): along direction `u` a motion `f` (isotropic texture)
+/// gives the delay `Δφ·(u·f)/|f|²`, i.e. the reading `OF = |f|²/(u·f)` — the projection `u·f`
+/// only when `f` is along `u`. The residual of an [`Observation::Along`] is taken on the inverse,
+/// where the law is linear in `w = f/|f|²` and a retina nearly across the motion (delay ≈ 0,
+/// `OF` → ∞) stays well-conditioned: `(1/OF − u·f/|f|², σ/OF²)`.
+fn along_residual(u: Vector2<f64>, value: f64, sigma: f64, f: &Vector2<f64>) -> (f64, f64) {
+    let n2 = f.norm_squared();
+    let g = if n2 > 0.0 { u.dot(f) / n2 } else { 0.0 };
+    if libm::fabs(value) < 1e-9 {
+        // No delay the law allows (|OF| ≥ |f|): only a zero flow reads 0.
+        return (value - u.dot(f), sigma);
+    }
+    (1.0 / value - g, sigma / (value * value))
+}
+
+/// Gauss–Newton on the observations under time of travel's law ([`along_residual`]) from the
+/// law's closed form, when the [`Observation::Along`] used span both axes on their own (the slow
+/// method's [`Observation::Full`] join it, linear). Returns the flow and its covariance, or
+/// `None` (then the projection solution `f0` stands) when they do not, the flow is ≈ 0, or the
+/// iteration does not settle.
+fn refine(
+    obs: &[Option<Observation>],
+    use_: &[bool; MAX_OBS],
+    f0: Vector2<f64>,
+) -> Option<(Vector2<f64>, Matrix2<f64>)> {
+    let used = || {
+        obs.iter()
+            .zip(use_)
+            .take(MAX_OBS)
+            .filter_map(|(o, &u)| o.filter(|_| u))
+    };
+    let along = |o: &Observation| match *o {
+        Observation::Along { value, .. } => Some(value),
+        Observation::Full { .. } => None,
+    };
+    if used().filter_map(|o| along(&o)).next().is_none()
+        || used()
+            .filter_map(|o| along(&o))
+            .any(|v| libm::fabs(v) < 1e-9)
+    {
+        return None;
+    }
+    // Start from the law's closed form (w = f/|f|² is a linear least squares).
+    let mut f = {
+        let (mut info, mut eta) = (Matrix2::<f64>::zeros(), Vector2::<f64>::zeros());
+        for o in used() {
+            if let Observation::Along { u, value, sigma } = o {
+                let w = libm::pow(value * value / sigma, 2.0);
+                info += u * u.transpose() * w;
+                eta += u * (w / value);
+            }
+        }
+        // Only where the retinas alone measure both axes: one retina's rows with the slow
+        // method beside them would read a slow-method gain error as motion across the rows (the
+        // law ties |f|² to the reading), so that case keeps the projection.
+        let (l1, l2, _) = eig2(&info);
+        match info.try_inverse() {
+            Some(ci) if l1 > 0.0 && l2 >= 1e-4 * l1 => {
+                let w = ci * eta;
+                let n2 = w.norm_squared();
+                if n2 > 0.0 {
+                    w / n2
+                } else {
+                    return None;
+                }
+            }
+            _ => return None,
+        }
+    };
+    let scale = libm::fmax(f0.norm(), f.norm());
+    if !(scale > 1e-9 && scale.is_finite()) {
+        return None;
+    }
+    for _ in 0..20 {
+        let n2 = f.norm_squared();
+        if !(n2 > 1e-18 && n2.is_finite()) {
+            return None;
+        }
+        let (mut info, mut grad) = (Matrix2::<f64>::zeros(), Vector2::<f64>::zeros());
+        for o in used() {
+            match o {
+                Observation::Along { u, value, sigma } => {
+                    let (r, s) = along_residual(u, value, sigma, &f);
+                    // ∂(u·f/|f|²)/∂f
+                    let j = u / n2 - f * (2.0 * u.dot(&f) / (n2 * n2));
+                    let w = 1.0 / (s * s);
+                    info += j * j.transpose() * w;
+                    grad += j * (r * w);
+                }
+                Observation::Full { value, cov } => {
+                    let ci = cov.try_inverse()?;
+                    info += ci;
+                    grad += ci * (value - f);
+                }
+            }
+        }
+        let cov = info.try_inverse()?;
+        let step = cov * grad;
+        f += step;
+        if !f.norm().is_finite() || f.norm() >= 10.0 * scale {
+            return None;
+        }
+        if step.norm() <= 1e-10 * scale {
+            return Some((f, cov));
+        }
+    }
+    None
 }
 
 #[cfg(test)]
@@ -623,13 +751,11 @@ mod tests {
     fn two_orthogonal_retinas_give_both_axes_and_the_weaker_quality() {
         // Forward 0.5 rad/s and rightward 0.2 rad/s of image motion: flow_y = 0.5·… let the
         // truth be f = (−0.3, 0.8) rad/s; retina yaw 0 reads u0·f, yaw 90 reads u90·f.
+        // Each reads time of travel's law, |f|²/(u·f) (not the projection u·f).
         let f = Vector2::new(-0.3, 0.8);
+        let law = |m: &Mount| (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32;
         let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
-        let ofs: alloc::vec::Vec<f32> = rig
-            .mounts()
-            .iter()
-            .map(|m| m.axis().dot(&f).to_degrees() as f32)
-            .collect();
+        let ofs: alloc::vec::Vec<f32> = rig.mounts().iter().map(law).collect();
         let r = rig.estimate(&[est(ofs[0], 230), est(ofs[1], 120)], Some((5.0, 5.0)));
         assert!(
             (r.flow.x_rad_s - f.x).abs() < 1e-6 && (r.flow.y_rad_s - f.y).abs() < 1e-6,
@@ -639,11 +765,7 @@ mod tests {
         assert!(r.flow.quality.abs_diff(120) <= 1, "{r:?}");
         // Any two non-parallel axes work.
         let rig = Rig::new(RigConfig::default(), &[10.0, 70.0]);
-        let e: alloc::vec::Vec<Estimate> = rig
-            .mounts()
-            .iter()
-            .map(|m| est(m.axis().dot(&f).to_degrees() as f32, 200))
-            .collect();
+        let e: alloc::vec::Vec<Estimate> = rig.mounts().iter().map(|m| est(law(m), 200)).collect();
         let r = rig.estimate(&e, None);
         assert!(
             (r.flow.x_rad_s - f.x).abs() < 1e-6 && (r.flow.y_rad_s - f.y).abs() < 1e-6,
@@ -660,6 +782,85 @@ mod tests {
     }
 
     #[test]
+    fn oblique_motion_is_read_under_time_of_travels_law() {
+        // 45° to both retinas of 0,90 at 46 °/s: each row reads |f|²/(u·f) = 65 °/s, the
+        // projection (what the plain least squares assumed) 32.5 °/s.
+        let f = Vector2::new(-1.0, 1.0) * (46f64.to_radians() / 2f64.sqrt());
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let law = |m: &Mount| (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32;
+        let e: alloc::vec::Vec<Estimate> = rig.mounts().iter().map(|m| est(law(m), 200)).collect();
+        assert!((f64::from(e[0].of_dps).abs() - 46.0 * 2f64.sqrt()).abs() < 1e-3);
+        let r = rig.estimate(&e, None);
+        assert!(
+            (Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-6,
+            "{r:?}"
+        );
+        // Every direction, and a rig at other yaws with a third retina.
+        for deg in (0..360).step_by(15) {
+            let f = Vector2::new(
+                f64::from(deg).to_radians().cos(),
+                f64::from(deg).to_radians().sin(),
+            ) * 0.8;
+            let rig = Rig::new(RigConfig::default(), &[20.0, 80.0, 140.0]);
+            // A retina (nearly) across the motion sees no delay it can measure: invalid.
+            let e: alloc::vec::Vec<Estimate> = rig
+                .mounts()
+                .iter()
+                .map(|m| {
+                    let c = m.axis().dot(&f);
+                    if c.abs() < 0.2 * f.norm() {
+                        Estimate::default()
+                    } else {
+                        est((f.norm_squared() / c).to_degrees() as f32, 200)
+                    }
+                })
+                .collect();
+            let r = rig.estimate(&e, None);
+            assert_eq!(r.axes, 2, "{deg}°");
+            assert!(
+                (Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-5,
+                "{deg}° {r:?}"
+            );
+        }
+        // With a slow-method (two-axis, linear) observation in the hand-over zone: consistent
+        // readings give the same flow; its weight pulls only as far as its σ says.
+        let f = Vector2::new(0.3, 0.5);
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let e: alloc::vec::Vec<Estimate> = rig
+            .mounts()
+            .iter()
+            .map(|m| {
+                est(
+                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
+                    150,
+                )
+            })
+            .collect();
+        let mut obs = [None; 3];
+        obs[0] = rig.observe(0, &e[0]);
+        obs[1] = rig.observe(1, &e[1]);
+        obs[2] = Some(Observation::Full {
+            value: f,
+            cov: Matrix2::identity() * 1e-4,
+        });
+        let r = rig.solve(&obs, None);
+        assert!(
+            (Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-6,
+            "{r:?}"
+        );
+        obs[2] = Some(Observation::Full {
+            value: f * 0.5,
+            cov: Matrix2::identity() * 1e-2,
+        });
+        let r = rig.solve(&obs, None);
+        let got = Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s);
+        assert!(
+            (got - f).norm() < (got - f * 0.5).norm() && (got - f).norm() > 1e-3,
+            "{r:?}"
+        );
+    }
+
+    #[test]
     fn three_retinas_reject_an_outlier_and_weights_follow_sigma() {
         let f = Vector2::new(0.4, -0.6);
         let yaws = [0.0, 60.0, 120.0, 90.0];
@@ -667,9 +868,17 @@ mod tests {
         let mut e: alloc::vec::Vec<Estimate> = rig
             .mounts()
             .iter()
-            .map(|m| est(m.axis().dot(&f).to_degrees() as f32, 220))
+            .map(|m| {
+                est(
+                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
+                    220,
+                )
+            })
             .collect();
-        e[2].of_dps = -e[2].of_dps + 40.0; // a wrong retina
+        // A wrong retina: a sign error on one that reads the motion well (46 °/s). (Under the
+        // law, a retina nearly across the motion — the one at 120° reads 642 °/s — pins
+        // `u·f/|f|²` ≈ 0 whatever its sign, so an error there hardly matters.)
+        e[1].of_dps = -e[1].of_dps;
         let r = rig.estimate(&e, None);
         assert_eq!((r.used, r.rejected), (3, 1), "{r:?}");
         assert!(

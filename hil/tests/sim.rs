@@ -492,3 +492,67 @@ fn textures_scenes_all_give_usable_contrast() {
         assert!(c > 0.01, "{scene:?}: contrast {c}");
     }
 }
+
+/// The light-change gate (`EstimatorConfig::light_gate_ratio`): through the estimator, the
+/// `light-step` scenario's ±2–3-decade steps at a constant 100 °/s give wrong time-of-travel
+/// measurements (> 30 % off) without it and hardly any with it, and measurements come back
+/// within 0.5 s of every step.
+#[test]
+fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
+    use totflow_core::{Estimator, EstimatorConfig};
+    let scenario = Scenario::by_name("light-step").unwrap();
+    let world = scenario.world().unwrap();
+    let cfg = scenario.config(&world, &SimOptions::default());
+    let samples: Vec<SimSample> = run(world.clone(), cfg);
+    let steps: Vec<f64> = world
+        .lighting
+        .keyframes
+        .windows(2)
+        .filter(|w| w[0].0 == w[1].0 && w[0].1 != w[1].1)
+        .map(|w| w[0].0)
+        .collect();
+    assert!(steps.len() >= 4, "{steps:?}");
+    let measure = |ratio: f64| {
+        let mut est = Estimator::new(EstimatorConfig {
+            light_gate_ratio: ratio,
+            ..EstimatorConfig::default()
+        })
+        .unwrap();
+        let (mut n, mut wrong) = (0usize, 0usize);
+        let mut first_after = vec![f64::INFINITY; steps.len()];
+        for s in &samples {
+            est.handle_sample(&s.sample);
+            while let Some(m) = est.poll_measurement() {
+                let t = m.t.0 as f64 * 1e-6;
+                n += 1;
+                if (f64::from(m.of_dps) / s.truth.of_dps - 1.0).abs() > 0.3 {
+                    wrong += 1;
+                }
+                for (i, &ts) in steps.iter().enumerate() {
+                    if t > ts && t - ts < first_after[i] {
+                        first_after[i] = t - ts;
+                    }
+                }
+            }
+        }
+        (n, wrong, first_after, est.stats())
+    };
+    let (n_off, wrong_off, _, _) = measure(0.0);
+    let (n_on, wrong_on, first_after, stats) = measure(EstimatorConfig::default().light_gate_ratio);
+    assert!(n_off > 10_000 && n_on * 10 > n_off * 9, "{n_on} of {n_off}");
+    assert!(
+        stats.light_change_samples > 0 && stats.light_gated > 0,
+        "{stats:?}"
+    );
+    // Measured: 222 of 139 806 (0.16 %) gated, 4 037 of 145 689 (2.8 %) without the gate.
+    assert!(
+        wrong_on * 200 <= n_on && wrong_on * 10 < wrong_off,
+        "wrong: {wrong_on} of {n_on} gated, {wrong_off} of {n_off} without the gate"
+    );
+    for (ts, d) in steps.iter().zip(&first_after) {
+        assert!(
+            *d < 0.5,
+            "no measurement within 0.5 s of the step at {ts} s ({d} s)"
+        );
+    }
+}

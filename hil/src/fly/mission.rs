@@ -181,13 +181,18 @@ pub struct FlowFit {
     /// Least-squares gain through the origin of our flow on the true flow.
     pub gain: f64,
     /// Correlation (about zero, as the gain): 1 follows it, < 0 a sign error, ≈ 0 an axis error.
+    /// Not robust: one wild message pulls it down.
     pub r: f64,
+    /// Share of the samples where the true flow on this axis is ≥ 0.1 rad/s (5.7 °/s) whose sign
+    /// ours shares (robust: a sign or axis error gives ≤ ½).
+    pub sign: f64,
 }
 
 /// [`MissionResult::flow_fit`] from the track: the flow the autopilot forwarded against the true
 /// body flow at the same moment, where our quality > 0 and the vehicle is above 1 m.
 pub fn flow_fit(track: &[super::TrackPoint]) -> Option<[FlowFit; 2]> {
     let mut s = [[0.0f64; 3]; 2];
+    let mut signs = [(0usize, 0usize); 2];
     let mut n = 0usize;
     for p in track {
         let (t, o) = ([p.true_flow.0, p.true_flow.1], [p.our_flow.0, p.our_flow.1]);
@@ -199,15 +204,24 @@ pub fn flow_fit(track: &[super::TrackPoint]) -> Option<[FlowFit; 2]> {
             s[a][0] += t[a] * o[a];
             s[a][1] += t[a] * t[a];
             s[a][2] += o[a] * o[a];
+            if t[a].abs() >= 0.1 {
+                signs[a].0 += 1;
+                signs[a].1 += usize::from((t[a] > 0.0) == (o[a] > 0.0));
+            }
         }
     }
     // ≥ 2 s of the 100 Hz stream, with flow on both axes.
     if n < 200 || s.iter().any(|a| a[1] <= 0.0 || a[2] <= 0.0) {
         return None;
     }
-    Some(s.map(|a| FlowFit {
-        gain: a[0] / a[1],
-        r: a[0] / (a[1] * a[2]).sqrt(),
+    Some([0, 1].map(|i| FlowFit {
+        gain: s[i][0] / s[i][1],
+        r: s[i][0] / (s[i][1] * s[i][2]).sqrt(),
+        sign: if signs[i].0 > 0 {
+            signs[i].1 as f64 / signs[i].0 as f64
+        } else {
+            f64::NAN
+        },
     }))
 }
 
@@ -431,8 +445,8 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
     );
     if let Some([x, y]) = res.flow_fit {
         notes.push(format!(
-            "flow vs truth (quality > 0, above 1 m): x gain {:.2} r {:.2}, y gain {:.2} r {:.2}",
-            x.gain, x.r, y.gain, y.r
+            "flow vs truth (quality > 0, above 1 m): x gain {:.2} r {:.2} sign {:.2}, y gain {:.2} r {:.2} sign {:.2}",
+            x.gain, x.r, x.sign, y.gain, y.r, y.sign
         ));
     }
     res.notes = notes;
