@@ -23,6 +23,21 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// 12 s of the `square` rig scenario at 0°/90°: one replay file per retina and the truth.
+fn sim_square(fwd: &Path, right: &Path, truth: &Path) {
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["sim", "--scenario", "square", "--duration", "12", "--out"])
+        .arg(fwd)
+        .arg("--out")
+        .arg(right)
+        .arg("--truth")
+        .arg(truth)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+}
+
 /// The rig truth `totflow-hil sim` writes: (t, flow_rate_x, flow_rate_y), one row per sample.
 fn rig_truth(path: &Path) -> Vec<(f64, f64, f64)> {
     let text = std::fs::read_to_string(path).unwrap();
@@ -49,17 +64,7 @@ fn two_replay_retinas_at_0_and_90_degrees_measure_both_axes() {
         tmp("sq-replay-truth.csv"),
         tmp("out.bin"),
     );
-    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args(["sim", "--scenario", "square", "--duration", "12", "--out"])
-        .arg(&a)
-        .arg("--out")
-        .arg(&b)
-        .arg("--truth")
-        .arg(&truth)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
+    sim_square(&a, &b, &truth);
     let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
         .arg("--source")
         .arg(format!("replay:{}", a.display()))
@@ -159,17 +164,7 @@ fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
     // `sim:square` twice at 0°/90°: the built-in rig simulator renders both retinas from the
     // same pose; compare the stream with the truth `totflow-hil sim` writes for the same seed.
     let (out, truth) = (tmp("sq.bin"), tmp("sq-truth.csv"));
-    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args(["sim", "--scenario", "square", "--duration", "12", "--out"])
-        .arg(tmp("sq0.csv"))
-        .arg("--out")
-        .arg(tmp("sq1.csv"))
-        .arg("--truth")
-        .arg(&truth)
-        .stdout(Stdio::null())
-        .status()
-        .unwrap();
-    assert!(st.success());
+    sim_square(&tmp("sq0.csv"), &tmp("sq1.csv"), &truth);
     let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
         .args([
             "--source",
