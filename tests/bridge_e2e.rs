@@ -14,6 +14,8 @@ use mavlink::MavHeader;
 use mavlink::dialects::common::{
     COMMAND_LONG_DATA, MavCmd, MavMessage, MavResult, OPTICAL_FLOW_DATA,
 };
+// The bridge's own account of its stalls, and the real-time budget it allows (as `check`'s).
+use totflow_hil::check::BridgeStalls as Stalls;
 
 fn totflow() -> Command {
     Command::new(env!("CARGO_BIN_EXE_totflow"))
@@ -224,10 +226,6 @@ struct Cadence {
     backwards: usize,
 }
 
-/// The longest the bridge may be descheduled once in a real-time run, ms: a fifth of the 500 ms
-/// after which ArduPilot zeroes the flow (`spec/mavlink.md`); the same budget as `check`'s.
-const STALL_MS: f64 = 100.0;
-
 impl Cadence {
     /// What a rare stall may cost on the way: at most 2 stretches lost, 100 slots in all (1 s at
     /// 100 Hz).
@@ -236,15 +234,17 @@ impl Cadence {
     }
 
     /// Whether the bridge kept a `hz` schedule in real time on a machine that may be busy: no
-    /// step back, no step of schedule time longer than one allowed stall ([`STALL_MS`]), slots
-    /// not sent at most 1 % plus the slots that one stall skips (the schedule skips missed slots
-    /// rather than bursting them), the rate within 1 % plus the same stall's share, and little
-    /// lost on the way.
-    fn kept_schedule(&self, hz: f64) -> bool {
+    /// step back, no step of schedule time longer than one allowed stall, slots not sent at most
+    /// 1 % plus the slots the stalls skip (the schedule skips missed slots rather than bursting
+    /// them), the rate within 1 % plus the same stalls' share, and little lost on the way. The
+    /// allowed stall is 100 ms once, or — when the bridge reports that its thread was waiting for
+    /// a CPU for most of its stalls — what it reports (`BridgeStalls::budget`): then the gaps are
+    /// the machine's descheduling, measured by the bridge itself, not a fault of its schedule.
+    fn kept_schedule(&self, hz: f64, stalls: &Stalls) -> bool {
         let slots = self.span_s * hz;
-        let stall_slots = (STALL_MS * 1e-3 * hz - 1.0).max(0.0);
+        let (stall_ms, stall_slots) = stalls.budget(hz);
         self.backwards == 0
-            && self.longest_step_ms <= STALL_MS + 1.0
+            && self.longest_step_ms <= stall_ms + 1.0
             && self.skipped as f64 <= (0.01 * slots).ceil() + stall_slots
             && (self.rate_hz / hz - 1.0).abs() <= 0.01 + stall_slots / slots.max(1.0)
             && self.little_lost()
@@ -543,10 +543,13 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    let (path, _rd) = wait_line(&mut child, "OUT PTY");
+    let (path, mut rd) = wait_line(&mut child, "OUT PTY");
     let frames = read_pty(&path, 12.5, vec![]);
     let status = child.wait().unwrap();
     assert!(status.success());
+    let mut summary = String::new();
+    rd.read_to_string(&mut summary).ok();
+    let stalls = Stalls::from_summary(&summary);
     let flow: Vec<(f64, u64)> = frames
         .iter()
         .filter_map(|(a, _, m)| match m {
@@ -563,8 +566,8 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
     // (a bridge descheduled for > 10 ms is real, but must be rare and short).
     let c = cadence(&usec(&flow), 10_000.0, &lost);
     assert!(
-        c.span_s >= 10.0 && c.kept_schedule(100.0),
-        "pty OPTICAL_FLOW: {c:?}"
+        c.span_s >= 10.0 && c.kept_schedule(100.0, &stalls),
+        "pty OPTICAL_FLOW: {c:?} {stalls:?}"
     );
     // Real time: schedule time advances with the wall clock, measured over ≥ 10 s as the reader's
     // wall-clock span between two messages against their schedule span. Within 2 %: on a loaded
@@ -638,10 +641,13 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         cadence(&rad_t[..k], 10_000.0, &lost),
         cadence(&rad_t[k + 1..], 20_000.0, &lost),
     );
-    assert!(before.kept_schedule(100.0), "before: {before:?}");
     assert!(
-        after.kept_schedule(50.0) && after.span_s >= 3.0,
-        "after: {after:?}"
+        before.kept_schedule(100.0, &stalls),
+        "before: {before:?} {stalls:?}"
+    );
+    assert!(
+        after.kept_schedule(50.0, &stalls) && after.span_s >= 3.0,
+        "after: {after:?} {stalls:?}"
     );
     let flow_after: Vec<u64> = field("OPTICAL_FLOW", "time_usec")
         .into_iter()
@@ -649,8 +655,8 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
         .collect();
     let f_after = cadence(&flow_after, 10_000.0, &lost);
     assert!(
-        f_after.kept_schedule(100.0) && f_after.span_s >= 3.0,
-        "OPTICAL_FLOW unchanged: {f_after:?}"
+        f_after.kept_schedule(100.0, &stalls) && f_after.span_s >= 3.0,
+        "OPTICAL_FLOW unchanged: {f_after:?} {stalls:?}"
     );
 }
 
@@ -826,7 +832,11 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
     let (lost, broken) = rad_intervals(&rad);
     assert!(broken.is_empty(), "OPTICAL_FLOW_RAD: {broken:?}");
     let c = cadence(&usec(&sched), 10_000.0, &lost);
-    assert!(c.span_s >= 8.0 && c.kept_schedule(100.0), "{c:?}");
+    let stalls = Stalls::from_summary(&summary);
+    assert!(
+        c.span_s >= 8.0 && c.kept_schedule(100.0, &stalls),
+        "{c:?} {stalls:?}"
+    );
     // The board streams for 3 s, goes away for 1 s, comes back: find when the quality first
     // became valid, when it fell to 0 (after the estimate aged out) and when it came back.
     let t_valid = flow
@@ -882,7 +892,10 @@ fn board_on_the_bridge_pty_survives_corruption_and_a_reconnect() {
         .map(|f| f.1)
         .collect();
     let ca = cadence(&away, 10_000.0, &lost);
-    assert!(ca.kept_schedule(100.0), "while away: {ca:?}");
+    assert!(
+        ca.kept_schedule(100.0, &stalls),
+        "while away: {ca:?} {stalls:?}"
+    );
     let late_away: Vec<f64> = flow
         .iter()
         .zip(&late)

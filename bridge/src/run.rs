@@ -85,6 +85,52 @@ pub struct Timing {
     /// Age of the newest sample when a flow message is handed to the outputs
     /// (sample to wire: waiting for the message slot + processing + lateness).
     pub sample_to_wire: Hist,
+    /// Passes that found a message due a whole period or more ago (the missed slots are
+    /// skipped, not burst).
+    pub stalls: Stalls,
+}
+
+/// Where the schedule fell behind by a whole period or more: how long, and how much of it the
+/// bridge's thread spent runnable but waiting for a CPU (Linux `/proc/thread-self/schedstat`;
+/// the rest it was not runnable: blocked in a call, or the clock jumped).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Stalls {
+    /// How many.
+    pub count: u64,
+    /// The longest, µs late.
+    pub longest_us: i64,
+    /// All of them, µs late.
+    pub total_us: i64,
+    /// Run-queue wait over the passes that found them, µs (`None`: not measurable here).
+    pub cpu_wait_us: Option<i64>,
+}
+
+impl Stalls {
+    fn show(&self) -> String {
+        if self.count == 0 {
+            return "0".into();
+        }
+        let wait = self.cpu_wait_us.map_or_else(
+            || "CPU wait not measurable".to_owned(),
+            |w| format!("{:.1} ms of it waiting for a CPU", w as f64 * 1e-3),
+        );
+        format!(
+            "{} (longest {:.1} ms, {:.1} ms in all, {wait})",
+            self.count,
+            self.longest_us as f64 * 1e-3,
+            self.total_us as f64 * 1e-3
+        )
+    }
+}
+
+/// Nanoseconds this thread has spent runnable but waiting for a CPU (Linux schedstat).
+fn runqueue_wait_ns() -> Option<u64> {
+    std::fs::read_to_string("/proc/thread-self/schedstat")
+        .ok()?
+        .split_whitespace()
+        .nth(1)?
+        .parse()
+        .ok()
 }
 
 /// What a run did, for the summary and the tests.
@@ -175,6 +221,7 @@ impl std::fmt::Display for Summary {
                 "  timing: sample to wire      {}",
                 t.sample_to_wire.show()
             )?;
+            writeln!(f, "  timing: stalls              {}", t.stalls.show())?;
         }
         for (i, (g, cal, c)) in self.slow_gains.iter().enumerate() {
             writeln!(
@@ -251,6 +298,8 @@ struct Pump {
     last_sample_wall: Option<Instant>,
     /// The newest sample's instant when the previous flow message left.
     last_flow_sample: Option<Instant>,
+    /// [`runqueue_wait_ns`] at the previous `emit_due` (paced and live runs).
+    runqueue_prev: Option<u64>,
     started: bool,
 }
 
@@ -331,6 +380,12 @@ impl Pump {
 
     /// Emits every message due at or before `now`.
     fn emit_due(&mut self, now: TimeUs) -> anyhow::Result<()> {
+        let runqueue = if self.timing.is_some() {
+            runqueue_wait_ns()
+        } else {
+            None
+        };
+        let mut stall_seen = false;
         while let Some(mut due) = self.periph.next_due() {
             if due > now {
                 break;
@@ -341,6 +396,22 @@ impl Pump {
             // over the stall, so it stays contiguous. In `max` every slot is sent (sample time
             // is not late).
             if self.map.is_some() && now - due >= self.periph.shortest_period_us() {
+                if !stall_seen && let Some(t) = &mut self.timing {
+                    stall_seen = true;
+                    let late = now - due;
+                    let st = &mut t.stalls;
+                    st.count += 1;
+                    st.longest_us = st.longest_us.max(late);
+                    st.total_us += late;
+                    let wait = runqueue
+                        .zip(self.runqueue_prev)
+                        .map(|(a, b)| (a.saturating_sub(b) / 1000) as i64);
+                    st.cpu_wait_us = match (st.count, st.cpu_wait_us, wait) {
+                        (1, _, w) => w,
+                        (_, Some(a), Some(w)) => Some(a + w),
+                        _ => None,
+                    };
+                }
                 due = now;
             }
             let rates = self.periph.body_rates(due);
@@ -380,6 +451,9 @@ impl Pump {
                     self.last_flow_sample = Some(ls);
                 }
             }
+        }
+        if runqueue.is_some() {
+            self.runqueue_prev = runqueue;
         }
         Ok(())
     }
@@ -583,6 +657,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         timing: factor.is_some().then(Timing::default),
         last_sample_wall: None,
         last_flow_sample: None,
+        runqueue_prev: None,
         started: false,
     };
     let dur_us = cfg.duration_s.map(|d| (d * 1e6).round() as i64);

@@ -11,6 +11,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use std::collections::VecDeque;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex, mpsc};
 
 use crate::port::Port;
 use totflow_core::Sample;
@@ -431,18 +433,38 @@ impl Source for ReplaySource {
 
 /// A sensor board streaming sample frames (format in the README), on a
 /// serial device or on a pty we create.
+///
+/// The port is read by a thread of its own, which decodes the frames and hands them over through
+/// a bounded channel: the bridge's schedule never waits in the kernel's tty layer. (Measured with
+/// the bridge's `timing: stalls` under `stress-ng --cpu 2`: with the reads on the schedule's
+/// thread, a pty read now and then slept 0.2–0.5 s while the kernel worker that moves pty data
+/// waited for a CPU, and the messages' schedule skipped that long.)
 pub struct BoardSource {
-    /// Reopened after a loss (device) or kept with its slave (pty), see [`Port`].
-    port: Port,
-    dec: FrameDecoder,
-    /// Frames decoded and not handed out yet (a read may complete several).
+    rx: mpsc::Receiver<Frame>,
+    shared: Arc<Mutex<ReaderState>>,
+    stop: Arc<AtomicBool>,
+    reader: Option<std::thread::JoinHandle<()>>,
+    describe: String,
+    pty_path: Option<String>,
+    /// Frames received and not handed out yet.
     frames: VecDeque<Frame>,
     /// The last frame handed out was a restart and its sample is still to come.
     restart_sent: bool,
-    buf: Vec<u8>,
     stats: SourceStats,
     seen_corrupt: u64,
 }
+
+/// What the reader thread knows that the source reports.
+#[derive(Clone, Copy, Debug, Default)]
+struct ReaderState {
+    decoder: totflow_core::wire::frame::DecoderStats,
+    reconnects: u64,
+}
+
+/// Frames the channel holds (16 s at 1 kHz): beyond, the reader waits and the kernel buffers.
+const FRAME_QUEUE: usize = 16_384;
+/// Longest wait of one read in the reader thread (bounds how long a stop takes).
+const READER_WAIT: Duration = Duration::from_millis(20);
 
 impl BoardSource {
     /// A board on the serial device `path`.
@@ -451,7 +473,7 @@ impl BoardSource {
             path: path.into(),
             source,
         })?;
-        Ok(Self::with(port))
+        Self::with(port)
     }
 
     /// A pty for a board to connect to, at [`Self::pty_path`].
@@ -460,33 +482,71 @@ impl BoardSource {
             path: "pty".into(),
             source,
         })?;
-        Ok(Self::with(port))
+        Self::with(port)
     }
 
     /// For a pty source: the slave path the board must open.
     pub fn pty_path(&self) -> Option<&str> {
-        self.port.pty_path()
+        self.pty_path.as_deref()
     }
 
-    fn with(port: Port) -> BoardSource {
-        BoardSource {
-            port,
-            dec: FrameDecoder::new(),
+    fn with(mut port: Port) -> Result<BoardSource, SourceError> {
+        let describe = port.describe();
+        let pty_path = port.pty_path().map(str::to_owned);
+        let (tx, rx) = mpsc::sync_channel(FRAME_QUEUE);
+        let shared = Arc::new(Mutex::new(ReaderState::default()));
+        let stop = Arc::new(AtomicBool::new(false));
+        let (sh, st) = (Arc::clone(&shared), Arc::clone(&stop));
+        let reader = std::thread::Builder::new()
+            .name("board-reader".into())
+            .spawn(move || {
+                let mut dec = FrameDecoder::new();
+                let mut buf = vec![0u8; 4096];
+                while !st.load(Ordering::Relaxed) {
+                    // A loss is logged and retried by the port; the decoder resynchronises on
+                    // whatever comes after it.
+                    let n = port.read(&mut buf, READER_WAIT).unwrap_or(0);
+                    for f in dec.frames(&buf[..n]) {
+                        if tx.send(f).is_err() {
+                            return;
+                        }
+                    }
+                    if let Ok(mut s) = sh.lock() {
+                        s.decoder = dec.stats();
+                        s.reconnects = port.reconnects();
+                    }
+                }
+            })
+            .map_err(|e| SourceError::Port {
+                path: describe.clone(),
+                source: serialport::Error::from(e),
+            })?;
+        Ok(BoardSource {
+            rx,
+            shared,
+            stop,
+            reader: Some(reader),
+            describe,
+            pty_path,
             frames: VecDeque::new(),
             restart_sent: false,
-            buf: vec![0u8; 4096],
             stats: SourceStats::default(),
             seen_corrupt: 0,
-        }
+        })
     }
 
-    /// Reads what arrives within `wait` into the decoder. A loss is logged and retried by the
-    /// port; the decoder resynchronises on whatever comes after it.
-    fn fill(&mut self, wait: Duration) {
-        let n = self.port.read(&mut self.buf, wait).unwrap_or(0);
-        self.stats.reconnects = self.port.reconnects();
-        if n > 0 {
-            self.frames.extend(self.dec.frames(&self.buf[..n]));
+    fn state(&self) -> ReaderState {
+        self.shared.lock().map(|s| *s).unwrap_or_default()
+    }
+}
+
+impl Drop for BoardSource {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        // Unblock a reader waiting for room in a full channel.
+        while self.rx.try_recv().is_ok() {}
+        if let Some(h) = self.reader.take() {
+            let _ = h.join();
         }
     }
 }
@@ -494,8 +554,28 @@ impl BoardSource {
 impl Source for BoardSource {
     fn poll(&mut self, wait: Duration) -> SourceEvent {
         if self.frames.is_empty() {
-            self.fill(wait);
+            // Wait the whole `wait` (the pacer's, until the next message at most) and take what
+            // came: samples only matter when a message is due, and one wake-up per pass costs
+            // less than one per frame.
+            if !wait.is_zero() {
+                std::thread::sleep(wait);
+            }
+            let first = self
+                .rx
+                .try_recv()
+                .map_err(|e| e == mpsc::TryRecvError::Disconnected);
+            match first {
+                Ok(f) => {
+                    self.frames.push_back(f);
+                    self.frames.extend(self.rx.try_iter().take(FRAME_QUEUE));
+                }
+                Err(true) => {
+                    return SourceEvent::Fatal(format!("{}: its reader stopped", self.describe));
+                }
+                Err(false) => {}
+            }
         }
+        self.stats.reconnects = self.state().reconnects;
         match self.frames.front().copied() {
             Some(f) if f.is_restart() && !self.restart_sent => {
                 // The restart first, then (next poll) its sample.
@@ -515,13 +595,14 @@ impl Source for BoardSource {
         true
     }
     fn describe(&self) -> String {
-        self.port.describe()
+        self.describe.clone()
     }
     fn stats(&self) -> SourceStats {
-        let d = self.dec.stats();
+        let st = self.state();
         SourceStats {
-            bad: d.corrupt,
-            missing: d.missing_frames,
+            bad: st.decoder.corrupt,
+            missing: st.decoder.missing_frames,
+            reconnects: st.reconnects,
             ..self.stats
         }
     }
@@ -529,7 +610,7 @@ impl Source for BoardSource {
 
 impl BoardSource {
     fn corrupt_or_idle(&mut self) -> SourceEvent {
-        let c = self.dec.stats().corrupt;
+        let c = self.state().decoder.corrupt;
         if c > self.seen_corrupt {
             let n = c - self.seen_corrupt;
             self.seen_corrupt = c;

@@ -99,7 +99,9 @@ pub use output::{header, rig_header, rig_row, row};
 pub use rig_stats::{AxisStats, RigStats};
 pub use scenarios::{CheckScenario, RigCheck, rig_checks};
 pub use stats::StreamStats;
-pub use tolerances::{RigTolerances, TolContext, Tolerances, rig_tolerances, tolerances};
+pub use tolerances::{
+    BridgeStalls, RigTolerances, STALL_MS, TolContext, Tolerances, rig_tolerances, tolerances,
+};
 
 use decode::Decoded;
 use rig_stats::{evaluate_rig, rig_failures};
@@ -387,6 +389,7 @@ pub fn check_scenario(
             mode: o.mode,
             light_steps: run.truth.light_steps,
             pixel_tau_s: run.truth.pixel_tau_s,
+            stalls: run.stalls,
         },
     );
     let mut notes = run.notes;
@@ -513,6 +516,7 @@ pub fn check_rig_scenario(
             mode: o.mode,
             light_steps: 0,
             pixel_tau_s: crate::pixel::PixelConfig::default().tau_s,
+            stalls: BridgeStalls::default(),
         },
     );
     let d = &run.decoded;

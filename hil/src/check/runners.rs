@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 use super::decode::{Decoded, V2Frames, collect, read_v2_frames};
 use super::process::{Reaper, line_reader, run_to_end, wait_prefix};
 use super::scenarios::RigCheck;
-use super::tolerances::{RATE_HZ, Spec};
+use super::tolerances::{BridgeStalls, RATE_HZ, Spec};
 use super::truth::{RigTruthSeries, TruthSeries, simulate_rig_truth, simulate_truth};
 use super::{CheckError, CheckOptions, io_err};
 use crate::board::{self, Board, BoardFaults, BoardPort};
@@ -35,6 +35,8 @@ pub(super) struct Run {
     /// (name, messages) per output; the first is the primary one.
     pub outputs: Vec<(String, Decoded)>,
     pub notes: Vec<String>,
+    /// The bridge's stalls (real time; zero in fast runs).
+    pub stalls: BridgeStalls,
 }
 
 /// Creates the replay file `path` with `comments` and no extra columns.
@@ -112,6 +114,7 @@ pub(super) fn run_fast(
         truth,
         outputs: vec![("file".into(), decoded)],
         notes,
+        stalls: BridgeStalls::default(),
     })
 }
 
@@ -381,12 +384,17 @@ pub(super) fn run_realtime(
     }
     let notes = summary
         .iter()
-        .filter(|l| l.contains("sample to wire") || l.contains("achieved flow rate"))
+        .filter(|l| {
+            l.contains("sample to wire")
+                || l.contains("achieved flow rate")
+                || l.contains("timing: stalls")
+        })
         .map(|l| format!("bridge: {}", l.trim()))
         .collect();
     Ok(Run {
         truth,
         outputs,
         notes,
+        stalls: BridgeStalls::from_summary(&summary.join("\n")),
     })
 }

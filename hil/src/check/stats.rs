@@ -408,6 +408,7 @@ mod tests {
             mode: Mode::Max,
             light_steps: 0,
             pixel_tau_s: 0.5,
+            stalls: Default::default(),
         };
         let mut t = tolerances("reverse", &ctx);
         let good = StreamStats {
