@@ -575,7 +575,6 @@ impl Source for BoardSource {
                 Err(false) => {}
             }
         }
-        self.stats.reconnects = self.state().reconnects;
         match self.frames.front().copied() {
             Some(f) if f.is_restart() && !self.restart_sent => {
                 // The restart first, then (next poll) its sample.
