@@ -129,26 +129,45 @@ fn rig_scenarios_run_both_axes_through_the_bridge() {
     }
     // Featureless floor: nothing is measured, nothing invented (valid ≤ 2 % of all messages).
     assert_eq!(rig_row(&stdout, "hover-blank")[22], "PASS", "{stdout}");
-    // `hover` and `square` are not asserted PASS yet: they miss the estimator targets
-    // (hover: |error| median ≈ 3 °/s against ≤ 2 °/s; square: valid ≈ 87 % against ≥ 95 %,
-    // per-axis median error 7–10 % against ≤ 5 %, direction 3.5° against ≤ 3°, with seed 1).
-    // Those failures are findings for the estimator; when they pass, assert PASS here.
-    for name in ["hover", "square"] {
-        assert!(
-            matches!(rig_row(&stdout, name)[22], "PASS" | "FAIL"),
-            "{stdout}"
-        );
-    }
+    // Hover passes (|error| median ≤ 2 °/s, valid ≥ 90 %) with the replays' gyro: the gyro brings
+    // the slow method's late, low-passed view of the attitude wobble to the present.
+    assert_eq!(rig_row(&stdout, "hover")[22], "PASS", "{stdout}");
+    assert!(num(rig_row(&stdout, "hover")[12]) <= 2.0, "{stdout}");
+    // `square` is not asserted PASS yet: its valid share (≈ 85 % against ≥ 95 %, with seed 1) is
+    // a finding for the estimator; its per-axis errors meet the 5 % (2.4 %, 2.7 %).
+    assert!(
+        matches!(rig_row(&stdout, "square")[22], "PASS" | "FAIL"),
+        "{stdout}"
+    );
     // Hover: the slow method keeps the output valid (≥ 90 % of all messages, the target).
     assert!(num(rig_row(&stdout, "hover")[5]) >= 90.0, "{stdout}");
     // Square: both axes are measured, with the signs right (a flipped axis would be ≈ 200 %).
     let sq = rig_row(&stdout, "square");
-    assert!(num(sq[6]) < 50.0 && num(sq[7]) < 50.0, "{stdout}");
+    assert!(num(sq[6]) < 5.0 && num(sq[7]) < 5.0, "{stdout}");
     let ok = ["hover", "hover-blank", "square"]
         .iter()
         .all(|n| rig_row(&stdout, n)[22] == "PASS");
     assert_eq!(out.status.code(), Some(if ok { 0 } else { 1 }), "{stdout}");
     assert!(took < Duration::from_secs(30), "took {took:?}");
+}
+
+#[test]
+fn without_the_gyro_hover_reads_the_wobble_late() {
+    // The same hover with the replays' gyro columns left out (`--no-gyro`): no body rates reach
+    // the bridge, the slow method's window lags and attenuates the 1–4 Hz wobble, and the median
+    // error is larger than with the gyro (≈ 2.7 against ≈ 1.3 °/s with seed 1).
+    let (_, with, _) = check(&["--scenario", "hover", "--speed", "max"]);
+    let (_, without, _) = check(&["--scenario", "hover", "--speed", "max", "--no-gyro"]);
+    let (a, b) = (
+        num(rig_row(&with, "hover")[12]),
+        num(rig_row(&without, "hover")[12]),
+    );
+    assert!(
+        a < 2.0 && b > 1.5 * a,
+        "with {a} without {b}\n{with}\n{without}"
+    );
+    // Both are the bridge's valid flow, not silence.
+    assert!(num(rig_row(&without, "hover")[5]) >= 90.0, "{without}");
 }
 
 #[test]

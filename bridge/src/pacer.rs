@@ -58,6 +58,8 @@ pub enum Event {
     Restart,
     /// Input skipped, with the reason (already counted by the source).
     Bad(String),
+    /// Body rates `(p, q)`, rad/s, at `t` on the feed's clock ([`SourceEvent::Rates`]).
+    Rates(TimeUs, f64, f64),
 }
 
 /// The result of one pass.
@@ -121,6 +123,7 @@ fn fill(i: usize, f: &mut Feed, sink: &mut impl FnMut(usize, Event)) -> Result<(
             SourceEvent::Sample(s) => f.head = Some(s),
             SourceEvent::Restart => sink(i, Event::Restart),
             SourceEvent::Bad(why) => sink(i, Event::Bad(why)),
+            SourceEvent::Rates { t, p, q } => sink(i, Event::Rates(t, p, q)),
             SourceEvent::Idle => break,
             SourceEvent::End => f.ended = true,
             SourceEvent::Fatal(why) => return Err(why),
@@ -249,6 +252,7 @@ impl Pacer {
                             SourceEvent::Sample(s) => sink(i, Event::Sample(s)),
                             SourceEvent::Restart => sink(i, Event::Restart),
                             SourceEvent::Bad(why) => sink(i, Event::Bad(why)),
+                            SourceEvent::Rates { t, p, q } => sink(i, Event::Rates(t, p, q)),
                             SourceEvent::Idle => break,
                             SourceEvent::End => {
                                 f.ended = true;

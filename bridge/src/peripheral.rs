@@ -405,6 +405,11 @@ impl Peripheral {
         self.notices.pop_front()
     }
 
+    /// The autopilot's newest body rates: (arrival time, p, q), rad/s.
+    pub fn latest_rates(&self) -> Option<(TimeUs, f64, f64)> {
+        self.rates.map(|r| (r.t, r.p, r.q))
+    }
+
     /// The autopilot's body rates `(p, q)`, rad/s, when fresh at `now`.
     pub fn body_rates(&self, now: TimeUs) -> Option<(f64, f64)> {
         self.rates

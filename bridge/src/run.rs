@@ -16,7 +16,9 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use mavlink::dialects::common::MavMessage;
-use totflow_core::rig::{Rig, RigConfig, RigEstimate};
+use nalgebra::Vector2;
+use totflow_core::rates::RateHistory;
+use totflow_core::rig::{GainSource, Rig, RigConfig, RigEstimate, RotDelta};
 use totflow_core::{
     Estimate, Estimator, Fusion, Measurement, MethodKind, Sample, SlowEstimate, TimeUs,
 };
@@ -160,9 +162,9 @@ pub struct Summary {
     pub flow_span: Option<(TimeUs, TimeUs)>,
     /// Scheduled flow messages (OPTICAL_FLOW, or OPTICAL_FLOW_RAD when only that is on).
     pub flow_ticks: u64,
-    /// Per retina: the slow method's gain in use, whether calibrated, and the time-of-travel
-    /// calibration's consistency (R²).
-    pub slow_gains: Vec<(f64, bool, Option<f64>)>,
+    /// Per retina: the slow method's gain in use, where it comes from, the time-of-travel
+    /// calibration's consistency (R²) and the gyro calibration (gain, standard error).
+    pub slow_gains: Vec<SlowGainReport>,
 }
 
 impl Summary {
@@ -223,16 +225,21 @@ impl std::fmt::Display for Summary {
             )?;
             writeln!(f, "  timing: stalls              {}", t.stalls.show())?;
         }
-        for (i, (g, cal, c)) in self.slow_gains.iter().enumerate() {
+        for (i, (g, source, c, gyro)) in self.slow_gains.iter().enumerate() {
             writeln!(
                 f,
-                "  retina {i}: slow method gain {g:.2} ({}){}",
-                if *cal {
-                    "calibrated by time of travel"
-                } else {
-                    "prior"
+                "  retina {i}: slow method gain {g:.2} ({}){}{}",
+                match source {
+                    GainSource::Gyro => "calibrated by the gyro",
+                    GainSource::TimeOfTravel => "calibrated by time of travel",
+                    GainSource::Prior => "prior",
                 },
-                c.map_or(String::new(), |c| format!("; calibration R² {c:.2}"))
+                c.map_or(String::new(), |c| format!(
+                    "; time-of-travel calibration R² {c:.2}"
+                )),
+                gyro.map_or(String::new(), |(g, se)| format!(
+                    "; gyro calibration {g:.2} ± {se:.2}"
+                ))
             )?;
         }
         for (name, s) in &self.links {
@@ -301,7 +308,22 @@ struct Pump {
     /// [`runqueue_wait_ns`] at the previous `emit_due` (paced and live runs).
     runqueue_prev: Option<u64>,
     started: bool,
+    /// The body rates over the last seconds (a replay's gyro columns, the autopilot's
+    /// ATTITUDE/IMU), to compare the slow method with the rotation it saw
+    /// ([`Rig::calibrate_gyro`]).
+    rate_hist: RateHistory,
+    /// Per retina, scratch: the gyro's corrections of its estimates (see `emit_due`).
+    rot_delta: Vec<RotDelta>,
 }
+
+/// One retina's slow-method gain in the summary: the gain in use, where it comes from, the
+/// time-of-travel calibration's R² and the gyro calibration (gain, standard error).
+pub type SlowGainReport = (f64, GainSource, Option<f64>, Option<(f64, f64)>);
+
+/// Body-rate samples kept: 4 s of a replay's 1 kHz gyro, a minute of 50 Hz ATTITUDE.
+const RATE_HISTORY_LEN: usize = 4096;
+/// Two body-rate samples farther apart than this are not interpolated across, µs.
+const RATE_MAX_GAP_US: i64 = 100_000;
 
 impl Pump {
     /// Timestamp for tlog: wall clock when paced at real time or slower, schedule time otherwise.
@@ -323,6 +345,15 @@ impl Pump {
             Event::Bad(why) => {
                 self.sum.bad_input += 1;
                 tracing::debug!("skipped: {why}");
+                Ok(())
+            }
+            Event::Rates(t, p, q) => {
+                // A live board's clock is mapped onto the host's, as its samples are.
+                let t = match (self.live_clock, self.timing.is_some()) {
+                    (Some(m), _) => m.sample_time(Instant::now()),
+                    _ => t,
+                };
+                self.rate_hist.push(t, p, q);
                 Ok(())
             }
         }
@@ -369,6 +400,13 @@ impl Pump {
                 e.described = h + -(e.t - e.described);
                 e.t = h;
             }
+            // The rotation as the slow method saw it: through its forgetting window, which
+            // ends where `described` starts its window's mean age.
+            let tau = self.retinas[i].est.config().slow.window_s;
+            let tau_us = (tau * 1e6).round() as i64;
+            if let Some(r) = self.rate_hist.window_mean(e.described + tau_us, tau_us) {
+                self.rig.calibrate_gyro(i, &e, r);
+            }
             self.retinas[i].slow = Some(e);
         }
         if let (Some(t_in), Some(t)) = (t_in, &mut self.timing) {
@@ -414,7 +452,13 @@ impl Pump {
                 }
                 due = now;
             }
-            let rates = self.periph.body_rates(due);
+            if let Some((t, p, q)) = self.periph.latest_rates() {
+                self.rate_hist.push(t, p, q);
+            }
+            let rates = self
+                .periph
+                .body_rates(due)
+                .or_else(|| self.rate_hist.at(due));
             for ((e, s), r) in self
                 .estimates
                 .iter_mut()
@@ -427,9 +471,27 @@ impl Pump {
                     .filter(|s| due >= s.t && due - s.t <= SLOW_MAX_AGE_US);
             }
             self.rig.calibrate(&self.estimates, &self.slows);
-            let rig = self
-                .rig
-                .estimate_with_slow(&self.estimates, &self.slows, rates);
+            // The gyro brings each estimate to the present (`Rig::estimate_compensated`).
+            self.rot_delta.clear();
+            if let Some((p, q)) = rates {
+                let now = Vector2::new(p, q);
+                let seen = |r: Option<(f64, f64)>| r.map(|(p, q)| now - Vector2::new(p, q));
+                for (i, (e, s)) in self.estimates.iter().zip(&self.slows).enumerate() {
+                    let tot = e
+                        .valid
+                        .then(|| seen(self.rate_hist.at(e.described)))
+                        .flatten();
+                    let tau = self.retinas[i].est.config().slow.window_s;
+                    let tau_us = (tau * 1e6).round() as i64;
+                    let slow = s.and_then(|s| {
+                        seen(self.rate_hist.window_mean(s.described + tau_us, tau_us))
+                    });
+                    self.rot_delta.push((tot, slow));
+                }
+            }
+            let rig =
+                self.rig
+                    .estimate_compensated(&self.estimates, &self.slows, rates, &self.rot_delta);
             let em = self.periph.handle_timeout(due, &rig.flow);
             self.last_est = self.estimates[0];
             self.last_rig = rig;
@@ -624,6 +686,8 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         rig: Rig::new(RigConfig::default(), &cfg.mount_yaws_deg),
         estimates: vec![Estimate::default(); feeds.len()],
         slows: vec![None; feeds.len()],
+        rate_hist: RateHistory::new(RATE_HISTORY_LEN, RATE_MAX_GAP_US),
+        rot_delta: Vec::with_capacity(feeds.len()),
         last_rig: RigEstimate::default(),
         periph: Peripheral::new(cfg.peripheral),
         links,
@@ -738,8 +802,8 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     sum.timing = p.timing.clone();
     sum.slow_gains = (0..p.retinas.len())
         .map(|i| {
-            let (g, cal) = p.rig.slow_gain(i);
-            (g, cal, p.rig.slow_consistency(i))
+            let (g, source) = p.rig.slow_gain(i);
+            (g, source, p.rig.slow_consistency(i), p.rig.gyro_gain_raw(i))
         })
         .collect();
     Ok(sum)

@@ -15,8 +15,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 
 use crate::port::Port;
-use totflow_core::Sample;
 use totflow_core::wire::frame::{Frame, FrameDecoder};
+use totflow_core::{Sample, TimeUs};
 use totflow_hil::replay::{ReplayError, ReplayReader};
 
 /// Default scenario of the `sim` source.
@@ -134,6 +134,17 @@ pub enum SourceEvent {
     Restart,
     /// Input that was skipped, with the reason (already counted).
     Bad(String),
+    /// The vehicle's body rates `(p, q)` (rad/s, MAVLink body axes) at `t` on this source's
+    /// clock: a replay's `gyro_x_dps`/`gyro_y_dps` columns (the recording's gyro). Comes just
+    /// before the sample of the same row.
+    Rates {
+        /// Time of the row.
+        t: TimeUs,
+        /// Roll rate, rad/s.
+        p: f64,
+        /// Pitch rate, rad/s.
+        q: f64,
+    },
     /// Nothing available within the wait.
     Idle,
     /// No more samples, ever (end of file or scenario).
@@ -384,32 +395,88 @@ impl Source for SimSource {
     }
 }
 
-/// A replay file.
+/// A replay file. Its optional `gyro_x_dps` and `gyro_y_dps` columns (the extra columns
+/// `totflow-hil sim --truth-columns` writes: the body rates about x and y, °/s) are the
+/// recording's gyro: each row's rates come as a [`SourceEvent::Rates`] before its sample. A row
+/// whose gyro cell is not a finite number within a gyro's range keeps its sample and gives no
+/// rates (counted in [`ReplaySource::bad_gyro`], logged once).
 pub struct ReplaySource {
     rd: ReplayReader<std::io::BufReader<std::fs::File>>,
     strict: bool,
     path: String,
     stats: SourceStats,
+    /// Indices of gyro_x_dps and gyro_y_dps among the extra columns.
+    gyro_cols: Option<(usize, usize)>,
+    pending: Option<Sample>,
+    bad_gyro: u64,
 }
+
+/// Largest gyro reading a replay may carry, °/s (a 2000 °/s gyro's range).
+const MAX_GYRO_DPS: f64 = 2000.0;
 
 impl ReplaySource {
     /// Opens `path`.
     pub fn new(path: &str, strict: bool) -> Result<ReplaySource, SourceError> {
         let rd = ReplayReader::open(path)?.strict(strict);
+        let col = |name: &str| rd.extra_columns().iter().position(|c| c == name);
+        let gyro_cols = col("gyro_x_dps").zip(col("gyro_y_dps"));
         Ok(ReplaySource {
             rd,
             strict,
             path: path.to_string(),
             stats: SourceStats::default(),
+            gyro_cols,
+            pending: None,
+            bad_gyro: 0,
         })
+    }
+
+    /// Whether the file has gyro columns.
+    pub fn has_gyro(&self) -> bool {
+        self.gyro_cols.is_some()
+    }
+
+    /// Rows whose gyro cells were unusable.
+    pub fn bad_gyro(&self) -> u64 {
+        self.bad_gyro
+    }
+
+    fn gyro(&mut self) -> Option<(f64, f64)> {
+        let (ix, iy) = self.gyro_cols?;
+        let ex = self.rd.last_extras();
+        let cell = |k: usize| {
+            ex.get(k)
+                .and_then(|c| c.parse::<f64>().ok())
+                .filter(|v| v.is_finite() && v.abs() <= MAX_GYRO_DPS)
+        };
+        match (cell(ix), cell(iy)) {
+            (Some(x), Some(y)) => Some((x.to_radians(), y.to_radians())),
+            _ => {
+                self.bad_gyro += 1;
+                if self.bad_gyro == 1 {
+                    tracing::warn!(
+                        "replay:{}: a row's gyro_x_dps/gyro_y_dps is not a number within ±{MAX_GYRO_DPS} °/s: its rates are skipped (counted)",
+                        self.path
+                    );
+                }
+                None
+            }
+        }
     }
 }
 
 impl Source for ReplaySource {
     fn poll(&mut self, _wait: Duration) -> SourceEvent {
+        if let Some(s) = self.pending.take() {
+            return SourceEvent::Sample(s);
+        }
         match self.rd.next_sample() {
             Some(Ok(s)) => {
                 self.stats.samples += 1;
+                if let Some((p, q)) = self.gyro() {
+                    self.pending = Some(s);
+                    return SourceEvent::Rates { t: s.t, p, q };
+                }
                 SourceEvent::Sample(s)
             }
             Some(Err(e)) => {
@@ -666,6 +733,58 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    #[test]
+    fn a_replays_gyro_columns_come_as_rates_before_each_sample() {
+        let dir = std::env::temp_dir().join(format!("totflow-gyro-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("g.csv");
+        let px = (0..12).map(|_| "0.5").collect::<Vec<_>>().join(",");
+        let cols = (0..12)
+            .map(|k| format!("p{k}"))
+            .collect::<Vec<_>>()
+            .join(",");
+        std::fs::write(
+            &path,
+            format!(
+                "t_s,{cols},gyro_x_dps,gyro_y_dps\n0.000,{px},10,-20\n0.001,{px},nan,1\n0.002,{px},3000,0\n0.003,{px},0.5,0.25\n"
+            ),
+        )
+        .unwrap();
+        let mut src = ReplaySource::new(path.to_str().unwrap(), false).unwrap();
+        assert!(src.has_gyro());
+        let mut ev = Vec::new();
+        loop {
+            match src.poll(Duration::ZERO) {
+                SourceEvent::End => break,
+                e => ev.push(e),
+            }
+        }
+        let rates: Vec<(i64, f64, f64)> = ev
+            .iter()
+            .filter_map(|e| match e {
+                SourceEvent::Rates { t, p, q } => Some((t.0, *p, *q)),
+                _ => None,
+            })
+            .collect();
+        let samples = ev
+            .iter()
+            .filter(|e| matches!(e, SourceEvent::Sample(_)))
+            .count();
+        // Every row's sample; rates only for the two rows with sane gyro cells (NaN and a value
+        // beyond a gyro's range are skipped and counted), each just before its sample.
+        assert_eq!(samples, 4);
+        assert_eq!(rates.len(), 2);
+        assert_eq!(rates[0].0, 0);
+        assert!((rates[0].1 - 10f64.to_radians()).abs() < 1e-12);
+        assert!((rates[0].2 + 20f64.to_radians()).abs() < 1e-12);
+        assert_eq!(rates[1].0, 3000);
+        assert!(
+            matches!(ev[0], SourceEvent::Rates { .. }) && matches!(ev[1], SourceEvent::Sample(_))
+        );
+        assert_eq!(src.bad_gyro(), 2);
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

@@ -191,6 +191,9 @@ pub struct Estimate {
     pub age_s: f32,
     /// Whether autopilots may use it (quality > 0).
     pub valid: bool,
+    /// The moment its measurements describe: the inliers' weighted mean of
+    /// [`Measurement::described`] (a held estimate keeps its own; 0 when invalid).
+    pub described: TimeUs,
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -362,6 +365,7 @@ impl Fusion {
             spread_dps: s as f32,
             age_s: ((now - newest) as f64 * 1e-6) as f32,
             valid: true,
+            described: now + libm::round(swtau / sw * 1e6) as i64,
         };
         self.last = Some((est, newest));
         est
@@ -484,6 +488,23 @@ mod tests {
             f.push(&meas(1_000_000 + i as i64, v, k));
         }
         f.estimate(TimeUs(1_010_000))
+    }
+
+    #[test]
+    fn an_estimate_says_which_moment_it_describes() {
+        // Equal-weight measurements made at 10…29 ms, each describing 70 ms before it was made.
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        for i in 10..30 {
+            let mut m = meas(i * 1000, 100.0, MethodKind::Xcorr);
+            m.described = TimeUs(i * 1000 - 70_000);
+            f.push(&m);
+        }
+        let e = f.estimate(TimeUs(30_000));
+        assert!(e.valid);
+        // The window (40 ms) holds them all: mean made at 19.5 ms, described at −50.5 ms.
+        assert_eq!(e.described, TimeUs(-50_500), "{e:?}");
+        // A held estimate keeps the moment it described.
+        assert_eq!(f.estimate(TimeUs(100_000)).described, TimeUs(-50_500));
     }
 
     #[test]

@@ -39,6 +39,7 @@ pub mod config;
 pub mod estimator;
 pub mod fusion;
 pub mod median;
+pub mod rates;
 pub mod retina;
 pub mod rig;
 pub mod slow;

@@ -135,6 +135,30 @@ pub struct RigConfig {
     /// Time of travel calibrates the slow method's gain while its |OF| is within this band, °/s,
     /// with quality ≥ 100. [D] 25…120 °/s: above it the slow method's linearisation fails.
     pub slow_calibration_dps: (f64, f64),
+    /// The gyro calibration ([`GyroGain`]) high-passes the slow method's reading and the
+    /// gyro's rotational flow at this corner, Hz, so that the translation (drift, slow in hover)
+    /// drops out and the attitude wobble stays. [D] 0.3 Hz.
+    pub gyro_highpass_hz: f64,
+    /// Memory of the gyro calibration, s. [D] 30 s (a hover's wobble is a few °/s: it takes
+    /// tens of seconds to pin the gain to ±10 %).
+    pub gyro_memory_s: f64,
+    /// Largest relative standard error of a gyro-calibrated gain in use. [D] 0.1.
+    pub gyro_max_rel_se: f64,
+    /// Use the gyro calibration as the slow method's gain ([`Rig::slow_gain`]) when it is
+    /// pinned down. [D] off: it is computed and reported (the bridge's summary) but, measured,
+    /// not yet trustworthy — `check`'s hover pins it only to ±15 % in 20 s (0.78 ± 0.16 and
+    /// 1.01 ± 0.14 on the two retinas), the square's corners read 0.23 ± 0.09 on one retina
+    /// (a manoeuvre's translation changes follow the tilt), and in the ArduCopter SITL's hold
+    /// the two retinas of one vehicle over one floor read 0.83 and 1.40 (a tilt's translation
+    /// is in phase with the rotation, `g/(h·ω²)` of it, and biases the ratio at low heights
+    /// and wobble frequencies).
+    pub use_gyro_gain: bool,
+    /// The gyro calibrates only while the slow method reads at most this speed, °/s. [D] 15 °/s
+    /// (hover and slow flight, where the slow method is used alone).
+    pub gyro_max_speed_dps: f64,
+    /// Variance inflation of the calibration's standard error for correlated estimates (the
+    /// slow method's 50 Hz estimates overlap through its 0.15 s window). [D] 8.
+    pub gyro_se_inflation: f64,
 }
 
 impl Default for RigConfig {
@@ -151,6 +175,12 @@ impl Default for RigConfig {
             slow_gain_memory_s: 10.0,
             slow_min_consistency: 0.85,
             slow_calibration_dps: (25.0, 120.0),
+            gyro_highpass_hz: 0.3,
+            gyro_memory_s: 30.0,
+            gyro_max_rel_se: 0.1,
+            use_gyro_gain: false,
+            gyro_max_speed_dps: 15.0,
+            gyro_se_inflation: 8.0,
         }
     }
 }
@@ -232,12 +262,98 @@ impl SlowGain {
     }
 }
 
+/// The gyro's correction of one retina's estimates: (for its fused time-of-travel estimate, for
+/// its slow estimate), each the body rates now minus the rotation that estimate saw, rad/s
+/// ([`Rig::estimate_compensated`]).
+pub type RotDelta = (Option<Vector2<f64>>, Option<Vector2<f64>>);
+
+/// Where a retina's slow-method gain comes from ([`Rig::slow_gain_source`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GainSource {
+    /// Not calibrated: [`RigConfig::slow_gain_prior`].
+    Prior,
+    /// Calibrated against time of travel ([`Rig::calibrate`]).
+    TimeOfTravel,
+    /// Calibrated against the gyro ([`Rig::calibrate_gyro`]).
+    Gyro,
+}
+
+/// The slow method's gain on one retina calibrated against the gyro: in hover the image moves
+/// mostly because the vehicle rotates (attitude wobble), and a rotation's flow is the body rates
+/// themselves (`two-axis.md`: a pure rotation reports the gyro rates). Both the slow method's
+/// reading (retina frame) and the rotational flow at the moment the reading describes
+/// ([`crate::rates::RateHistory`]) are high-passed ([`RigConfig::gyro_highpass_hz`]: the drift
+/// drops out), and a forgetful regression through the origin over both axes gives the gain,
+/// with its standard error from the residual (which holds the translation left after the
+/// high-pass, noise, and the texture's own changes). The translation a tilt causes lags the
+/// rotation by 90° (it is the tilt's integral) and averages out of the regression.
+/// ArduPilot's own flow calibration (`FLOW_FXSCALER`) compares flow with the gyro the same way.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct GyroGain {
+    /// High-pass state: previous input and output of (slow x, slow y, rot x, rot y).
+    x_prev: [f64; 4],
+    y_prev: [f64; 4],
+    sxy: f64,
+    sxx: f64,
+    syy: f64,
+    n: f64,
+    last: Option<TimeUs>,
+}
+
+impl GyroGain {
+    /// Longest pause between two estimates the high-pass runs across, µs.
+    const MAX_STEP_US: i64 = 500_000;
+    /// Least rotational excitation before a gain is given, (°/s)²: ≈ 2 s of a 1 °/s wobble on
+    /// both axes at 50 estimates/s.
+    const MIN_SXX: f64 = 200.0;
+
+    /// The gain and its standard error (`inflation` for correlated estimates), once the
+    /// rotation has excited it enough.
+    pub fn gain(&self, inflation: f64) -> Option<(f64, f64)> {
+        if self.sxx < Self::MIN_SXX || self.n < 2.0 {
+            return None;
+        }
+        let g = self.sxy / self.sxx;
+        let res = libm::fmax(self.syy - self.sxy * g, 0.0) / self.n;
+        Some((g, libm::sqrt(res / self.sxx * inflation)))
+    }
+
+    /// One slow estimate `v` (retina frame, °/s) made at `t` against the rotational flow `rot`
+    /// (retina frame, °/s) at the moment it describes.
+    fn update(&mut self, t: TimeUs, v: [f64; 2], rot: [f64; 2], cfg: &RigConfig) {
+        let x = [v[0], v[1], rot[0], rot[1]];
+        let dt_us = self.last.map(|l| t - l);
+        self.last = Some(t);
+        let Some(dt_us) = dt_us.filter(|&d| d > 0 && d <= Self::MAX_STEP_US) else {
+            // A new start: prime the high-pass.
+            self.x_prev = x;
+            self.y_prev = [0.0; 4];
+            return;
+        };
+        let dt = dt_us as f64 * 1e-6;
+        let tau = 1.0 / (core::f64::consts::TAU * cfg.gyro_highpass_hz);
+        let a = tau / (tau + dt);
+        let mut y = [0.0; 4];
+        for k in 0..4 {
+            y[k] = a * (self.y_prev[k] + x[k] - self.x_prev[k]);
+        }
+        self.x_prev = x;
+        self.y_prev = y;
+        let k = libm::exp(-dt / cfg.gyro_memory_s);
+        self.sxy = self.sxy * k + y[0] * y[2] + y[1] * y[3];
+        self.sxx = self.sxx * k + y[2] * y[2] + y[3] * y[3];
+        self.syy = self.syy * k + y[0] * y[0] + y[1] * y[1];
+        self.n = self.n * k + 2.0;
+    }
+}
+
 /// Several retinas mounted on one vehicle (see the module docs).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rig {
     cfg: RigConfig,
     mounts: alloc::vec::Vec<Mount>,
     gains: alloc::vec::Vec<SlowGain>,
+    gyro: alloc::vec::Vec<GyroGain>,
 }
 
 const MAX_OBS: usize = 16;
@@ -274,6 +390,7 @@ impl Rig {
             cfg,
             mounts: yaws_deg.iter().map(|&y| Mount::new(y)).collect(),
             gains: alloc::vec![SlowGain::default(); yaws_deg.len()],
+            gyro: alloc::vec![GyroGain::default(); yaws_deg.len()],
         }
     }
 
@@ -287,9 +404,15 @@ impl Rig {
         self.gains.get(i).and_then(SlowGain::consistency)
     }
 
-    /// The slow method's gain on retina `i` and whether it is calibrated against time of travel
-    /// (when that calibration is consistent), else the prior.
-    pub fn slow_gain(&self, i: usize) -> (f64, bool) {
+    /// The slow method's gain on retina `i` and where it comes from: the gyro's calibration when
+    /// it is in use ([`RigConfig::use_gyro_gain`], off by default) and pinned to
+    /// [`RigConfig::gyro_max_rel_se`] (it is measured on the floor under the vehicle now, at the
+    /// slow speeds the slow method is used at), else time of travel's when that is consistent,
+    /// else the prior.
+    pub fn slow_gain(&self, i: usize) -> (f64, GainSource) {
+        if let Some((g, _)) = self.gyro_gain(i) {
+            return (g, GainSource::Gyro);
+        }
         let tot = self.gains.get(i).and_then(|g| {
             g.gain().filter(|_| {
                 g.consistency()
@@ -297,9 +420,55 @@ impl Rig {
             })
         });
         match tot {
-            Some(g) => (g, true),
-            None => (self.cfg.slow_gain_prior, false),
+            Some(g) => (g, GainSource::TimeOfTravel),
+            None => (self.cfg.slow_gain_prior, GainSource::Prior),
         }
+    }
+
+    /// The gyro calibration of retina `i` (gain, standard error) when it is in use
+    /// ([`RigConfig::use_gyro_gain`]) and good enough.
+    pub fn gyro_gain(&self, i: usize) -> Option<(f64, f64)> {
+        if !self.cfg.use_gyro_gain {
+            return None;
+        }
+        self.gyro_gain_raw(i)
+            .filter(|&(g, se)| g >= self.cfg.slow_gain_min && se <= self.cfg.gyro_max_rel_se * g)
+    }
+
+    /// The gyro calibration of retina `i` (gain, standard error) whatever its error.
+    pub fn gyro_gain_raw(&self, i: usize) -> Option<(f64, f64)> {
+        self.gyro
+            .get(i)
+            .and_then(|g| g.gain(self.cfg.gyro_se_inflation))
+    }
+
+    /// Lets the gyro calibrate retina `i`'s slow-method gain ([`GyroGain`]): `e` a new slow
+    /// estimate, `rates` the body rates `(p, q)` (rad/s) as the estimate saw them: through the
+    /// slow method's forgetting window ([`crate::rates::RateHistory::window_mean`], ending at
+    /// [`SlowEstimate::described`] plus the window) — the window low-passes the wobble (a
+    /// 3.5 Hz wobble keeps 29 % through 0.15 s), and the gain is the ratio to the rotation
+    /// *seen*. Call it once per new estimate.
+    pub fn calibrate_gyro(&mut self, i: usize, e: &SlowEstimate, rates: (f64, f64)) {
+        let (Some(m), Some(g)) = (self.mounts.get(i), self.gyro.get_mut(i)) else {
+            return;
+        };
+        let r = Vector2::new(rates.0, rates.1);
+        // The rotation's image velocity in the retina frame: f = u·v_x + u⊥·v_y.
+        let rot = [
+            m.axis().dot(&r).to_degrees(),
+            m.perpendicular().dot(&r).to_degrees(),
+        ];
+        let v = e.v_dps;
+        if !(e.measured && v[0].is_finite() && v[1].is_finite() && rot[0].is_finite()) {
+            return;
+        }
+        // Hover and slow flight only: in a manoeuvre the translation's changes follow the tilt
+        // and would be read as rotation.
+        if libm::sqrt(v[0] * v[0] + v[1] * v[1]) > self.cfg.gyro_max_speed_dps {
+            g.last = None;
+            return;
+        }
+        g.update(e.t, v, rot, &self.cfg);
     }
 
     /// σ (°/s) of a fused estimate from its quality (see the module docs); `None` when invalid.
@@ -336,12 +505,13 @@ impl Rig {
     /// The estimate is divided by the retina's calibrated gain ([`Rig::slow_gain`]), its σ too.
     pub fn observe_slow(&self, i: usize, e: &SlowEstimate) -> Option<Observation> {
         let m = self.mounts.get(i)?;
-        let (g, _) = self.slow_gain(i);
-        let consistent = self
-            .gains
-            .get(i)
-            .and_then(SlowGain::consistency)
-            .is_none_or(|c| c >= self.cfg.slow_min_consistency);
+        let (g, source) = self.slow_gain(i);
+        let consistent = source == GainSource::Gyro
+            || self
+                .gains
+                .get(i)
+                .and_then(SlowGain::consistency)
+                .is_none_or(|c| c >= self.cfg.slow_min_consistency);
         if !e.valid || g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
             return None;
         }
@@ -402,12 +572,36 @@ impl Rig {
         slow: &[Option<SlowEstimate>],
         rates: Option<(f64, f64)>,
     ) -> RigEstimate {
+        self.estimate_compensated(estimates, slow, rates, &[])
+    }
+
+    /// As [`Rig::estimate_with_slow`], with each observation brought to the present by the gyro:
+    /// `rot_delta[i] = (for the fused estimate, for the slow estimate)` of retina `i`, each the
+    /// body rates now minus the rotation that estimate saw (rad/s, body axes; `None`: no
+    /// correction). A rotation's flow *is* the body rates, so the part of the flow the vehicle's
+    /// rotation makes is known now, exactly, while the estimates describe the past (the slow
+    /// method low-passes through its 0.15 s window: a hover's 1–4 Hz attitude wobble comes out
+    /// attenuated and late). Adding the difference keeps the estimates' translation and swaps
+    /// their old rotation for the present one. The slow estimate's correction is added after
+    /// its gain is divided out (the gyro's rotation is true flow); a time-of-travel reading gets
+    /// the component along its rows.
+    pub fn estimate_compensated(
+        &self,
+        estimates: &[Estimate],
+        slow: &[Option<SlowEstimate>],
+        rates: Option<(f64, f64)>,
+        rot_delta: &[RotDelta],
+    ) -> RigEstimate {
         let mut obs = [None; MAX_OBS];
         let mut n = 0;
+        let delta = |i: usize| rot_delta.get(i).copied().unwrap_or((None, None));
         for (i, e) in estimates.iter().enumerate() {
             if n < MAX_OBS
-                && let Some(o) = self.observe(i, e)
+                && let Some(mut o) = self.observe(i, e)
             {
+                if let (Some(d), Observation::Along { u, value, .. }) = (delta(i).0, &mut o) {
+                    *value += u.dot(&d);
+                }
                 obs[n] = Some(o);
                 n += 1;
             }
@@ -418,8 +612,11 @@ impl Rig {
             });
             if n < MAX_OBS
                 && !fast
-                && let Some(o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
+                && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
             {
+                if let (Some(d), Observation::Full { value, .. }) = (delta(i).1, &mut o) {
+                    *value += d;
+                }
                 obs[n] = Some(o);
                 n += 1;
             }
@@ -918,6 +1115,104 @@ mod tests {
     }
 
     #[test]
+    fn the_gyro_brings_estimates_to_the_present() {
+        // Hover, retina at yaw 0: the slow method saw (through its window) a rotation of
+        // (p, q) = (2, −1) °/s on top of a drift of (0.5, 0) °/s; the gyro reads (5, 3) °/s now.
+        // The output is the drift plus the present rotation.
+        let rig = Rig::new(RigConfig::default(), &[0.0]);
+        let seen = Vector2::new(2.5f64.to_radians(), (-1f64).to_radians());
+        // Body (fx, fy) → retina frame: v_x = u·f = −fy, v_y = u⊥·f = fx.
+        let s = SlowEstimate {
+            v_dps: [-seen.y.to_degrees(), seen.x.to_degrees()],
+            cov_dps2: [[1.0, 0.0], [0.0, 1.0]],
+            valid: true,
+            ..Default::default()
+        };
+        let now = Vector2::new(5f64.to_radians(), 3f64.to_radians());
+        let rot_seen = Vector2::new(2f64.to_radians(), (-1f64).to_radians());
+        let r = rig.estimate_compensated(
+            &[Estimate::default()],
+            &[Some(s)],
+            None,
+            &[(None, Some(now - rot_seen))],
+        );
+        assert!((r.flow.x_rad_s.to_degrees() - 5.5).abs() < 1e-9, "{r:?}");
+        assert!((r.flow.y_rad_s.to_degrees() - 3.0).abs() < 1e-9, "{r:?}");
+        // Without a correction it is the estimate as it was.
+        let r0 = rig.estimate_with_slow(&[Estimate::default()], &[Some(s)], None);
+        assert!((r0.flow.x_rad_s - seen.x).abs() < 1e-12);
+        // A time-of-travel reading gets the component along its rows: −(Δq) for yaw 0.
+        let tot = Estimate {
+            of_dps: -40.0,
+            quality: 255,
+            valid: true,
+            ..Default::default()
+        };
+        let d = Vector2::new(0.0, 4f64.to_radians());
+        let r = rig.estimate_compensated(&[tot], &[], None, &[(Some(d), None)]);
+        assert!((r.flow.y_rad_s.to_degrees() - 44.0).abs() < 1e-9, "{r:?}");
+    }
+
+    #[test]
+    fn the_gyro_calibrates_the_slow_method_in_hover_and_not_in_a_manoeuvre() {
+        // The slow method reads 0.6 of a wobble (1.2 Hz, 3 °/s, both axes) plus noise-free
+        // drift; the rotation the gyro saw is given. After 20 s the gain is 0.6.
+        let cfg = RigConfig {
+            use_gyro_gain: true,
+            ..RigConfig::default()
+        };
+        let mut rig = Rig::new(cfg, &[30.0]);
+        assert!(rig.gyro_gain(0).is_none());
+        let m = rig.mounts()[0];
+        let mut noise = 0x2545_f491_u64;
+        for k in 0..1000 {
+            let t = k as f64 * 0.02;
+            let w = core::f64::consts::TAU * 1.2 * t;
+            let rates = (
+                3f64.to_radians() * libm::sin(w),
+                3f64.to_radians() * libm::cos(1.3 * w),
+            );
+            let r = Vector2::new(rates.0, rates.1);
+            noise = noise
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let n = ((noise >> 33) as f64 / (1u64 << 31) as f64 - 0.5) * 0.5;
+            let e = SlowEstimate {
+                t: TimeUs::from_secs_f64(t),
+                v_dps: [
+                    0.6 * m.axis().dot(&r).to_degrees() + 1.0 + n,
+                    0.6 * m.perpendicular().dot(&r).to_degrees() - 0.5,
+                ],
+                measured: true,
+                valid: true,
+                ..Default::default()
+            };
+            rig.calibrate_gyro(0, &e, rates);
+        }
+        let (g, se) = rig.gyro_gain(0).expect("calibrated");
+        assert!((g - 0.6).abs() < 0.02 && se < 0.03, "{g} ± {se}");
+        assert_eq!(rig.slow_gain(0), (g, GainSource::Gyro));
+        // Off by default: computed, reported, not used.
+        let mut off = rig.clone();
+        off.cfg.use_gyro_gain = false;
+        assert_eq!(off.slow_gain(0), (1.0, GainSource::Prior));
+        assert!(off.gyro_gain_raw(0).is_some());
+        // Fast: the slow method reads 40 °/s, a manoeuvre: nothing is learnt.
+        let mut rig = Rig::new(RigConfig::default(), &[0.0]);
+        for k in 0..1000 {
+            let e = SlowEstimate {
+                t: TimeUs(k * 20_000),
+                v_dps: [40.0 + (k % 7) as f64, 0.0],
+                measured: true,
+                valid: true,
+                ..Default::default()
+            };
+            rig.calibrate_gyro(0, &e, ((k % 5) as f64 * 0.01, 0.0));
+        }
+        assert!(rig.gyro_gain_raw(0).is_none());
+    }
+
+    #[test]
     fn a_slow_estimate_maps_the_retina_frame_onto_the_body_and_blends_by_sigma() {
         // Yaw 0: v_x (the OF) is −flow_y, v_y is +flow_x. Hover with a little drift.
         let slow = |vx: f64, vy: f64, s: f64| SlowEstimate {
@@ -951,7 +1246,7 @@ mod tests {
         // Calibration: time of travel at 60 °/s while the slow method reads 36 (gain 0.6): after a
         // few seconds the slow readings are divided by 0.6.
         let mut rig = Rig::new(RigConfig::default(), &[0.0]);
-        assert_eq!(rig.slow_gain(0), (1.0, false));
+        assert_eq!(rig.slow_gain(0), (1.0, GainSource::Prior));
         let tot = Estimate {
             of_dps: 60.0,
             quality: 200,
@@ -964,8 +1259,11 @@ mod tests {
             s.t = TimeUs(k * 10_000);
             rig.calibrate(&[tot], &[Some(s)]);
         }
-        let (g, calibrated) = rig.slow_gain(0);
-        assert!(calibrated && (g - 0.6).abs() < 1e-9, "{g}");
+        let (g, source) = rig.slow_gain(0);
+        assert!(
+            source == GainSource::TimeOfTravel && (g - 0.6).abs() < 1e-9,
+            "{g}"
+        );
         let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(3.0, 0.0, 0.5))], None);
         assert!((-r.flow.y_rad_s.to_degrees() - 5.0).abs() < 1e-9, "{r:?}");
         // A texture that aliases (gain 0.25): the slow method says nothing.
@@ -987,7 +1285,7 @@ mod tests {
             s.t = TimeUs(k * 10_000);
             rig.calibrate(&[tot], &[Some(s)]);
         }
-        assert_eq!(rig.slow_gain(0), (1.0, false));
+        assert_eq!(rig.slow_gain(0), (1.0, GainSource::Prior));
         // An invalid slow estimate is no observation.
         let mut bad = slow(1.0, 1.0, 1.0);
         bad.valid = false;

@@ -216,6 +216,11 @@ struct CheckArgs {
     /// Write check.csv (one row per scenario and stream) and NAME.csv (t, truth, flow, quality).
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
+    /// Rig scenarios: leave the vehicle's gyro out of the replay files (by default they carry
+    /// `gyro_x_dps,gyro_y_dps`, the body rates an autopilot would send; `totflow` uses them for
+    /// the unmeasured axis and to calibrate the slow method)
+    #[arg(long)]
+    no_gyro: bool,
 }
 
 #[derive(Args)]
@@ -550,6 +555,7 @@ fn check_cmd(a: CheckArgs) -> Result<ExitCode> {
         seed: a.seed,
         mode,
         report_dir: a.report,
+        gyro: !a.no_gyro,
         totflow_bin: check::CheckOptions::default_totflow_bin()?,
     };
     let mut out = std::io::stdout().lock();

@@ -198,6 +198,9 @@ pub struct CheckOptions {
     pub mode: Mode,
     /// Write CSV reports here.
     pub report_dir: Option<PathBuf>,
+    /// Rig scenarios (fast mode): the replay files carry the vehicle's gyro (`gyro_x_dps`,
+    /// `gyro_y_dps`: what an autopilot's ATTITUDE gives `totflow` on a vehicle).
+    pub gyro: bool,
     /// The `totflow` binary.
     pub totflow_bin: PathBuf,
 }

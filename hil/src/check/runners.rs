@@ -160,11 +160,19 @@ pub(super) fn run_rig_fast(
             opts.seed,
             yaws.len()
         )];
-        let w = create_replay(&path, &comments)?;
+        let extra: &[&str] = if o.gyro {
+            &["gyro_x_dps", "gyro_y_dps"]
+        } else {
+            &[]
+        };
+        let w = ReplayWriter::create(&path, &comments, extra).map_err(|e| CheckError::Io {
+            what: format!("creating {}", path.display()),
+            source: io::Error::other(e.to_string()),
+        })?;
         files.push(path);
         writers.push(w);
     }
-    let truth = simulate_rig_truth(sim, &mut writers)?;
+    let truth = simulate_rig_truth(sim, &mut writers, o.gyro)?;
     for (w, path) in writers.into_iter().zip(&files) {
         w.finish()
             .map_err(io_err(format!("writing {}", path.display())))?;

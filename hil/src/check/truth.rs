@@ -157,16 +157,20 @@ impl RigTruthSeries {
     }
 }
 
-/// Runs a rig simulation to its end, writing retina i's samples to `replays[i]`, and records the
-/// truth.
+/// Runs a rig simulation to its end, writing retina i's samples to `replays[i]` (with the
+/// body rates p, q in °/s as two extra columns when `gyro`), and records the truth.
 pub(super) fn simulate_rig_truth(
     mut sim: crate::rig::RigSimulator,
     replays: &mut [ReplayWriter<BufWriter<File>>],
+    gyro: bool,
 ) -> Result<RigTruthSeries, CheckError> {
     let mut truth = RigTruthSeries::new(1.0 / sim.config().fe_hz);
     while let Some(s) = sim.next_instant() {
+        let p = &s.truth.pose;
+        let rates = [p.p.to_degrees(), p.q.to_degrees()];
+        let extra: &[f64] = if gyro { &rates } else { &[] };
         for (w, r) in replays.iter_mut().zip(&s.retinas) {
-            w.write(&r.sample, &[])
+            w.write(&r.sample, extra)
                 .map_err(io_err("writing a replay file"))?;
         }
         truth.push(&s.truth);
