@@ -393,7 +393,14 @@ impl Pump {
                 fm.described = h + -(m.t - m.described);
                 fm.t = h;
             }
-            self.retinas[i].fusion.push(&fm);
+            // The rotation along this retina's rows when the measurement's moment was: the
+            // fusion swaps it for the present one (`Fusion::estimate_with_rotation`).
+            let u = self.rig.mounts()[i].axis();
+            let rot = self
+                .rate_hist
+                .at(fm.described)
+                .map_or(f64::NAN, |(p, q)| u.dot(&Vector2::new(p, q)).to_degrees());
+            self.retinas[i].fusion.push_with_rotation(&fm, rot);
         }
         if let Some(mut e) = self.retinas[i].est.poll_slow() {
             if let Some(h) = host {
@@ -459,13 +466,15 @@ impl Pump {
                 .periph
                 .body_rates(due)
                 .or_else(|| self.rate_hist.at(due));
-            for ((e, s), r) in self
+            for (((e, s), r), m) in self
                 .estimates
                 .iter_mut()
                 .zip(&mut self.slows)
                 .zip(&mut self.retinas)
+                .zip(self.rig.mounts())
             {
-                *e = r.fusion.estimate(due);
+                let rot_now = rates.map(|(p, q)| m.axis().dot(&Vector2::new(p, q)).to_degrees());
+                *e = r.fusion.estimate_with_rotation(due, rot_now);
                 *s = r
                     .slow
                     .filter(|s| due >= s.t && due - s.t <= SLOW_MAX_AGE_US);
@@ -477,8 +486,9 @@ impl Pump {
                 let now = Vector2::new(p, q);
                 let seen = |r: Option<(f64, f64)>| r.map(|(p, q)| now - Vector2::new(p, q));
                 for (i, (e, s)) in self.estimates.iter().zip(&self.slows).enumerate() {
-                    let tot = e
-                        .valid
+                    // A fresh fused estimate is at the present rotation already (its
+                    // measurements were swapped in the fusion); a held one is not.
+                    let tot = (e.valid && e.n_used == 0)
                         .then(|| seen(self.rate_hist.at(e.described)))
                         .flatten();
                     let tau = self.retinas[i].est.config().slow.window_s;

@@ -397,7 +397,9 @@ impl Source for SimSource {
 
 /// A replay file. Its optional `gyro_x_dps` and `gyro_y_dps` columns (the extra columns
 /// `totflow-hil sim --truth-columns` writes: the body rates about x and y, °/s) are the
-/// recording's gyro: each row's rates come as a [`SourceEvent::Rates`] before its sample. A row
+/// recording's gyro: each row's rates come as a [`SourceEvent::Rates`] before its sample. A file
+/// with `gyro_y_dps` alone (the one-axis simulator's pitch rate) gives `p = 0`: no roll is
+/// corrected, and an unmeasured x axis is filled as without rates. A row
 /// whose gyro cell is not a finite number within a gyro's range keeps its sample and gives no
 /// rates (counted in [`ReplaySource::bad_gyro`], logged once).
 pub struct ReplaySource {
@@ -405,8 +407,8 @@ pub struct ReplaySource {
     strict: bool,
     path: String,
     stats: SourceStats,
-    /// Indices of gyro_x_dps and gyro_y_dps among the extra columns.
-    gyro_cols: Option<(usize, usize)>,
+    /// Indices of gyro_x_dps (if any) and gyro_y_dps among the extra columns.
+    gyro_cols: Option<(Option<usize>, usize)>,
     pending: Option<Sample>,
     bad_gyro: u64,
 }
@@ -419,7 +421,7 @@ impl ReplaySource {
     pub fn new(path: &str, strict: bool) -> Result<ReplaySource, SourceError> {
         let rd = ReplayReader::open(path)?.strict(strict);
         let col = |name: &str| rd.extra_columns().iter().position(|c| c == name);
-        let gyro_cols = col("gyro_x_dps").zip(col("gyro_y_dps"));
+        let gyro_cols = col("gyro_y_dps").map(|y| (col("gyro_x_dps"), y));
         Ok(ReplaySource {
             rd,
             strict,
@@ -449,7 +451,11 @@ impl ReplaySource {
                 .and_then(|c| c.parse::<f64>().ok())
                 .filter(|v| v.is_finite() && v.abs() <= MAX_GYRO_DPS)
         };
-        match (cell(ix), cell(iy)) {
+        let x = match ix {
+            Some(ix) => cell(ix),
+            None => Some(0.0),
+        };
+        match (x, cell(iy)) {
             (Some(x), Some(y)) => Some((x.to_radians(), y.to_radians())),
             _ => {
                 self.bad_gyro += 1;

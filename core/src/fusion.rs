@@ -19,6 +19,12 @@
 //!    are few, when they disagree (larger relative spread) and when many are
 //!    rejected. A valid estimate never has quality 0 (PX4 ignores 0).
 //!
+//! With the gyro ([`Fusion::push_with_rotation`], [`Fusion::estimate_with_rotation`]) every
+//! measurement's value counts as its value minus the rotational OF of the moment it describes
+//! plus the present one: the flow a rotation makes is the body rates, known now, so the
+//! estimate's rotation is current and only its translation is the measurements' (late) one; and
+//! a wobble no longer spreads the window's measurements.
+//!
 //! A new estimate needs inliers from at least `min_lms` (2) LMSs (else the
 //! window counts as empty) and a quality of at least `min_quality` (20; else
 //! the estimate is invalid and the held one is dropped). With no measurement
@@ -71,8 +77,11 @@ pub struct FusionConfig {
     /// measurements. [D] off: measured on `check`'s paper scenarios it cut the latency
     /// (paper-flight 141 → 111–121 ms, accel 109 → 18–62 ms) but raised σ (9.9 → 13–19 °/s,
     /// 8.6 → 13–20 °/s): the correlation window smooths the flight's pitch wobble, and what it
-    /// smoothed cannot be extrapolated back. Off, the estimate is the plain weighted mean (it
-    /// lags by the correlation window and delay, ≈ 0.1–0.15 s).
+    /// smoothed cannot be extrapolated back. With the gyro's rotation swapped out of the
+    /// measurements ([`Fusion::push_with_rotation`]) it is no better: paper-flight σ 11.3 →
+    /// 19.3 °/s, accel 8.6 → 20.4 °/s, light-step CV 0.023 → 0.133. Off, the estimate is the
+    /// plain weighted mean (its translation lags by the correlation window and delay,
+    /// ≈ 0.1–0.15 s; its rotation is current when the gyro is given).
     pub lag_compensation: bool,
     /// Measurements (by arrival) the trend is fitted over, s. [D] 0.15 s: several windows'
     /// worth of centres, short against the flight's changes of acceleration.
@@ -204,6 +213,8 @@ struct Entry {
     of: f64,
     w: f64,
     lms: u8,
+    /// The rotational OF the gyro gave at the moment it describes, °/s (NaN: unknown).
+    rot: f64,
 }
 
 /// The fusion (see the module docs).
@@ -261,6 +272,15 @@ impl Fusion {
 
     /// Adds one measurement (non-finite values are ignored).
     pub fn push(&mut self, m: &Measurement) {
+        self.push_with_rotation(m, f64::NAN);
+    }
+
+    /// Adds one measurement with the rotational OF along the retina's rows, °/s, that the gyro
+    /// gave at the moment it describes ([`Measurement::described`]; NaN: unknown). An estimate
+    /// asked with the present rotation ([`Fusion::estimate_with_rotation`]) swaps each
+    /// measurement's rotation for the present one: a rotation's flow is the body rates, known now,
+    /// so only the translation is left to the measurements' (late) moment.
+    pub fn push_with_rotation(&mut self, m: &Measurement, rot_dps: f64) {
         let of = m.of_dps as f64;
         if !of.is_finite() {
             return;
@@ -286,6 +306,7 @@ impl Fusion {
             of,
             w,
             lms: m.lms,
+            rot: rot_dps,
         });
     }
 
@@ -298,6 +319,18 @@ impl Fusion {
 
     /// The estimate at `now` (see the module docs).
     pub fn estimate(&mut self, now: TimeUs) -> Estimate {
+        self.estimate_with_rotation(now, None)
+    }
+
+    /// As [`Fusion::estimate`], with the rotational OF along the rows now, °/s: each
+    /// measurement pushed with its own rotation ([`Fusion::push_with_rotation`]) counts as its
+    /// value minus that rotation plus this one.
+    pub fn estimate_with_rotation(&mut self, now: TimeUs, rot_now_dps: Option<f64>) -> Estimate {
+        let rn = rot_now_dps.filter(|r| r.is_finite());
+        let val = move |e: &Entry| match rn {
+            Some(r) if e.rot.is_finite() => e.of - e.rot + r,
+            _ => e.of,
+        };
         let win = libm::round(self.cfg.window_s * 1e6) as i64;
         let keep = if self.cfg.lag_compensation {
             win.max(libm::round(self.cfg.trend_window_s * 1e6) as i64)
@@ -310,7 +343,7 @@ impl Fusion {
         self.scratch.clear();
         let mut newest: Option<TimeUs> = None;
         for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < win) {
-            self.scratch.push((e.of, e.w));
+            self.scratch.push((val(e), e.w));
             newest = Some(newest.map_or(e.t, |n: TimeUs| n.max(e.t)));
         }
         let Some(newest) = newest else {
@@ -322,9 +355,10 @@ impl Fusion {
         let k = self.cfg.reject_k * s;
         let (mut sw, mut swx, mut swtau, mut n_used, mut lms_seen) = (0.0, 0.0, 0.0, 0u32, 0u64);
         for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < win) {
-            if libm::fabs(e.of - m) <= k {
+            let v = val(e);
+            if libm::fabs(v - m) <= k {
                 sw += e.w;
-                swx += e.w * e.of;
+                swx += e.w * v;
                 swtau += e.w * ((e.t - now) as f64 * 1e-6 + e.back_s);
                 n_used += 1;
                 lms_seen |= 1u64 << (e.lms % 64);
@@ -337,7 +371,7 @@ impl Fusion {
         }
         let mut of = swx / sw;
         if self.cfg.lag_compensation {
-            of += self.trend(now, of, swtau / sw, s);
+            of += self.trend(now, of, swtau / sw, s, rn);
         }
         let n_eff = sw / self.w_ref;
         let c = n_eff / (n_eff + self.cfg.n_half);
@@ -375,21 +409,26 @@ impl Fusion {
     /// `now`: the weighted least-squares trend of the measurements of the last
     /// `trend_window_s` that lie within `reject_k` robust σ of the line through (`tau_s`, `of`)
     /// with the previous trend, times the extrapolation. Stores the trend.
-    fn trend(&mut self, now: TimeUs, of: f64, tau_s: f64, s: f64) -> f64 {
+    fn trend(&mut self, now: TimeUs, of: f64, tau_s: f64, s: f64, rn: Option<f64>) -> f64 {
+        let val = move |e: &Entry| match rn {
+            Some(r) if e.rot.is_finite() => e.of - e.rot + r,
+            _ => e.of,
+        };
         let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
         let b0 = self.slope;
         self.dev.clear();
         for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < tw) {
             let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
             self.dev
-                .push((libm::fabs(e.of - (of + b0 * (tau - tau_s))), e.w));
+                .push((libm::fabs(val(e) - (of + b0 * (tau - tau_s))), e.w));
         }
         let s_t = libm::fmax(1.4826 * weighted_median(&mut self.dev), s);
         let k = self.cfg.reject_k * s_t;
         let (mut sw, mut st, mut sx) = (0.0, 0.0, 0.0);
         let inlier = |e: &Entry| {
             let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
-            (libm::fabs(e.of - (of + b0 * (tau - tau_s))) <= k).then_some((tau, e.of, e.w))
+            let v = val(e);
+            (libm::fabs(v - (of + b0 * (tau - tau_s))) <= k).then_some((tau, v, e.w))
         };
         for (tau, x, w) in self
             .buf
@@ -488,6 +527,35 @@ mod tests {
             f.push(&meas(1_000_000 + i as i64, v, k));
         }
         f.estimate(TimeUs(1_010_000))
+    }
+
+    #[test]
+    fn measurements_swap_the_rotation_they_saw_for_the_present_one() {
+        // A wobble: the measurements saw rotations of −10…+9 °/s on top of a 50 °/s
+        // translation. Without the gyro the estimate is their mean; with it, each is
+        // translation + the present rotation (20 °/s): 70, and the spread (the wobble) is gone.
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        let mut g = Fusion::new(FusionConfig::default()).unwrap();
+        for i in 0..20 {
+            let rot = (i - 10) as f64;
+            let m = meas(i * 1000, 50.0 + rot, MethodKind::Xcorr);
+            f.push_with_rotation(&m, rot);
+            g.push(&m);
+        }
+        let now = TimeUs(20_000);
+        let plain = g.estimate(now);
+        let with = f.estimate_with_rotation(now, Some(20.0));
+        assert!((with.of_dps - 70.0).abs() < 1e-4, "{with:?}");
+        assert!(with.spread_dps < plain.spread_dps && with.quality >= plain.quality);
+        // No present rotation known: the measurements as they are.
+        let without = f.estimate_with_rotation(now, None);
+        assert!((without.of_dps - plain.of_dps).abs() < 1e-4);
+        // A measurement pushed without its rotation keeps its value.
+        let mut h = Fusion::new(FusionConfig::default()).unwrap();
+        for i in 0..20 {
+            h.push(&meas(i * 1000, 50.0, MethodKind::Xcorr));
+        }
+        assert!((h.estimate_with_rotation(now, Some(20.0)).of_dps - 50.0).abs() < 1e-4);
     }
 
     #[test]

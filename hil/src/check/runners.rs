@@ -89,8 +89,15 @@ pub(super) fn run_fast(
         "totflow-hil check: scenario={} seed={}",
         scenario.name, opts.seed
     )];
-    let mut w = create_replay(&replay, &comments)?;
-    let truth = simulate_truth(scenario, opts, Some(&mut w))?;
+    let mut w = if o.gyro {
+        ReplayWriter::create(&replay, &comments, &["gyro_y_dps"]).map_err(|e| CheckError::Io {
+            what: format!("creating {}", replay.display()),
+            source: io::Error::other(e.to_string()),
+        })?
+    } else {
+        create_replay(&replay, &comments)?
+    };
+    let truth = simulate_truth(scenario, opts, Some(&mut w), o.gyro)?;
     w.finish()
         .map_err(io_err(format!("writing {}", replay.display())))?;
     let bin = o.totflow_bin.display().to_string();
@@ -287,7 +294,7 @@ pub(super) fn run_realtime(
     o: &CheckOptions,
     spec: &Spec,
 ) -> Result<Run, CheckError> {
-    let truth = simulate_truth(scenario, opts, None)?;
+    let truth = simulate_truth(scenario, opts, None, false)?;
     let duration = truth.duration_s();
     let bin = o.totflow_bin.display().to_string();
     let udp = if spec.udp {

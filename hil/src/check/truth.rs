@@ -92,11 +92,14 @@ impl TruthSeries {
     }
 }
 
-/// Simulates `scenario` and records its truth; writes the samples to `replay` if given.
+/// Simulates `scenario` and records its truth; writes the samples to `replay` if given (with
+/// the vehicle's pitch rate, °/s, as one extra column when `gyro`: 0 on the bench scenarios,
+/// where the sensor does not rotate).
 pub(super) fn simulate_truth(
     scenario: &Scenario,
     opts: &SimOptions,
     mut replay: Option<&mut ReplayWriter<BufWriter<File>>>,
+    gyro: bool,
 ) -> Result<TruthSeries, CheckError> {
     let mut sim = scenario.simulator(opts)?;
     let cfg = sim.config();
@@ -104,7 +107,8 @@ pub(super) fn simulate_truth(
     let mut last_irr = None;
     while let Some(s) = sim.next_sample() {
         if let Some(w) = replay.as_mut() {
-            w.write(&s.sample, &[])
+            let q = [s.truth.flight.map_or(0.0, |f| f.pitch_rate_dps)];
+            w.write(&s.sample, if gyro { &q } else { &[] })
                 .map_err(io_err("writing the replay file"))?;
         }
         truth.push(&s.truth, &mut last_irr);
