@@ -85,6 +85,12 @@ pub const SCENARIOS: &[Scenario] = &[
         build: accel,
     },
     Scenario {
+        name: "constant",
+        description: "constant 100 °/s at 7e-4 W/cm² (60 s): a steady flow for autopilot acceptance runs (PX4's EKF2 in the tests)",
+        default_fe_hz: 1000,
+        build: constant,
+    },
+    Scenario {
         name: "still",
         description: "no motion (OF 0) under 1e-3 W/cm² with 10 % 100 Hz flicker: an estimator must not invent flow",
         default_fe_hz: 1000,
@@ -308,6 +314,15 @@ fn light_step() -> Result<World, String> {
             keyframes: steps(&[1e-4, 1e-1, 1e-4, 1e-2, 1e-5, 1e-4], 3.0),
             ..Lighting::constant(1.0)
         },
+        SceneKind::Natural,
+    ))
+}
+
+/// \[D\] a steady flow at the paper-steps irradiance: what an autopilot must accept unchanged.
+fn constant() -> Result<World, String> {
+    Ok(world(
+        Motion::Pattern(OfProfile::new(vec![hold(60.0, 100.0)])?),
+        Lighting::constant(7e-4),
         SceneKind::Natural,
     ))
 }

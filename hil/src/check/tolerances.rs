@@ -367,6 +367,14 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             bench(&mut t, 0.003 + steps * chain.tw_s() / dur);
             // Constant truth: no latency to measure.
         }
+        "constant" => {
+            // 100 °/s at the paper-steps irradiance: Fig. 6b's CV < 0.1 (the bench's 5 %
+            // outliers); only the start-up and the fusion's first window may be invalid.
+            // Constant truth: no latency.
+            t.min_valid =
+                Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
+            bench(&mut t, 0.05);
+        }
         "reverse" => {
             // ±150 °/s with a ramp through zero and an instant flip: a bench scenario at the
             // paper-steps irradiance (7e-4 W·cm⁻²), so Fig. 6b's CV < 0.1 applies. Valid: the

@@ -1,0 +1,415 @@
+//! Open-loop acceptance by a real PX4 (SITL with its SIH physics, `../shared/tools/px4`): `totflow`
+//! streams a constant 100 °/s replay as `OPTICAL_FLOW_RAD` to PX4's onboard MAVLink port, and
+//! PX4's own state says what it made of it — read with its `listener` client:
+//! `sensor_optical_flow` (what its MAVLink receiver took: the flow integral, the interval, the
+//! quality), `estimator_status_flags` (`cs_opt_flow`: EKF2 fuses optical flow; `fs_bad_optflow_*`,
+//! `reject_optflow_*`; the `innovation_fault_status_changes` counter, which moves whenever a
+//! rejection starts or ends) and `estimator_aid_src_optical_flow` (`fused`, `innovation_rejected`).
+//! GPS is off (`SENS_EN_GPSSIM 0`, `EKF2_GPS_CTRL 0`, given as `PX4_PARAM_*` environment, which
+//! its startup script applies): with GPS, a vehicle at rest and a flow saying it moves contradict
+//! each other and EKF2 rightly rejects the flow.
+//!
+//! Needs the PX4 tree (`$PX4_SITL`, else `../shared/tools/px4` beside the checkout, as CI has it)
+//! and root for the private network namespace PX4 runs in (it binds UDP ports on every interface);
+//! without them the test says so and skips. One PX4 instance 0 per machine (its `/tmp/px4_lock-0`):
+//! the test takes a lock file of its own for the whole run.
+
+use std::io::Read;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn px4_dir() -> Option<PathBuf> {
+    if let Some(p) = std::env::var_os("PX4_SITL") {
+        return Some(PathBuf::from(p));
+    }
+    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/px4");
+    p.join("bin/px4").exists().then_some(p)
+}
+
+fn can_make_netns() -> bool {
+    let name = format!("tfprobe{}", std::process::id());
+    let ok = Command::new("ip")
+        .args(["netns", "add", &name])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        let _ = Command::new("ip").args(["netns", "del", &name]).status();
+    }
+    ok
+}
+
+/// PX4's module commands (`px4-listener`, `px4-param`, …) are links to the one `px4` binary,
+/// which dispatches on its name; a tree copied without links has 3-byte files saying "px4"
+/// instead. Build a `bin/` of real links in `work`.
+fn module_links(px4: &Path, work: &Path) -> PathBuf {
+    let bin = work.join("bin");
+    std::fs::create_dir_all(&bin).unwrap();
+    let main = px4.join("bin/px4").canonicalize().unwrap();
+    for e in std::fs::read_dir(px4.join("bin")).unwrap() {
+        let e = e.unwrap();
+        let name = e.file_name();
+        let target = if name == "px4" {
+            main.clone()
+        } else {
+            let p = e.path();
+            let text = std::fs::read(&p).unwrap_or_default();
+            if text.len() < 16 && String::from_utf8_lossy(&text).trim() == "px4" {
+                main.clone()
+            } else {
+                p.canonicalize().unwrap_or(p)
+            }
+        };
+        std::os::unix::fs::symlink(&target, bin.join(&name)).unwrap();
+    }
+    bin
+}
+
+/// Everything the run started, undone on drop (also when an assertion fails).
+struct Run {
+    netns: String,
+    bin: PathBuf,
+    px4: Option<Child>,
+    totflow: Option<Child>,
+    _lock: std::fs::File,
+}
+
+impl Drop for Run {
+    fn drop(&mut self) {
+        if let Some(mut c) = self.totflow.take() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let _ = Command::new(self.bin.join("px4-shutdown"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status();
+        if let Some(mut c) = self.px4.take() {
+            let t0 = Instant::now();
+            while t0.elapsed() < Duration::from_secs(5) {
+                if c.try_wait().ok().flatten().is_some() {
+                    break;
+                }
+                std::thread::sleep(Duration::from_millis(100));
+            }
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+        let _ = Command::new("ip")
+            .args(["netns", "del", &self.netns])
+            .status();
+    }
+}
+
+/// One `listener TOPIC -n 1` print, as `field → value` text.
+fn listen(bin: &Path, topic: &str) -> Vec<(String, String)> {
+    let out = Command::new(bin.join("px4-listener"))
+        .args([topic, "-n", "1"])
+        .output()
+        .expect("px4-listener runs");
+    String::from_utf8_lossy(&out.stdout)
+        .lines()
+        .filter_map(|l| {
+            let (k, v) = l.trim().split_once(": ")?;
+            Some((k.trim().to_string(), v.trim().to_string()))
+        })
+        .collect()
+}
+
+fn field<'a>(f: &'a [(String, String)], name: &str) -> Option<&'a str> {
+    f.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str())
+}
+
+fn flag(f: &[(String, String)], name: &str) -> Option<bool> {
+    field(f, name).map(|v| v == "True")
+}
+
+/// `[a, b]` → (a, b).
+fn pair(v: &str) -> Option<(f64, f64)> {
+    let (a, b) = v.trim_matches(|c| c == '[' || c == ']').split_once(',')?;
+    Some((a.trim().parse().ok()?, b.trim().parse().ok()?))
+}
+
+/// One poll of PX4's state.
+struct Poll {
+    t: Duration,
+    flags: Vec<(String, String)>,
+    sensor: Vec<(String, String)>,
+    aid: Vec<(String, String)>,
+}
+
+/// Streams `replay` from `totflow` (in the namespace) to PX4's onboard port for `secs`, polling
+/// PX4 every 250 ms; `t` counts from the start of `totflow`.
+fn stream(run: &mut Run, work: &Path, replay: &Path, secs: u64, name: &str) -> Vec<Poll> {
+    let log = std::fs::File::create(work.join(format!("totflow-{name}.log"))).unwrap();
+    run.totflow = Some(
+        Command::new("ip")
+            .args(["netns", "exec", &run.netns])
+            .arg(env!("CARGO_BIN_EXE_totflow"))
+            .arg("--source")
+            .arg(format!("replay:{}", replay.display()))
+            .args([
+                "--out",
+                "udpout:127.0.0.1:14580",
+                "--messages",
+                "flow_rad,heartbeat",
+            ])
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log)
+            .spawn()
+            .expect("totflow starts"),
+    );
+    let start = Instant::now();
+    let mut polls = Vec::new();
+    while start.elapsed() < Duration::from_secs(secs) {
+        std::thread::sleep(Duration::from_millis(250));
+        polls.push(Poll {
+            t: start.elapsed(),
+            flags: listen(&run.bin, "estimator_status_flags"),
+            sensor: listen(&run.bin, "sensor_optical_flow"),
+            aid: listen(&run.bin, "estimator_aid_src_optical_flow"),
+        });
+    }
+    if let Some(mut c) = run.totflow.take() {
+        let _ = c.kill();
+        let _ = c.wait();
+    }
+    polls
+}
+
+/// Simulates `scenario` into `work/NAME.csv`.
+fn replay(work: &Path, scenario: &str, secs: &str) -> PathBuf {
+    let path = work.join(format!("{scenario}.csv"));
+    let sim = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["sim", "--scenario", scenario, "--duration", secs, "--out"])
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(sim.status.success(), "{sim:?}");
+    path
+}
+
+#[test]
+fn px4_ekf2_fuses_totflow_optical_flow_rad() {
+    let Some(px4) = px4_dir() else {
+        eprintln!(
+            "SKIPPED: no PX4 SITL tree (set $PX4_SITL, or put it at ../shared/tools/px4 with bin/px4 and etc/)"
+        );
+        return;
+    };
+    if !can_make_netns() {
+        eprintln!(
+            "SKIPPED: `ip netns add` failed (PX4 runs in a private network namespace: needs root and iproute2)"
+        );
+        return;
+    }
+    let lock = std::fs::File::create(std::env::temp_dir().join("totflow-px4-instance0.lock"))
+        .expect("lock file");
+    lock.lock().expect("lock");
+    let work = std::env::temp_dir().join(format!("totflow-px4-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&work);
+    std::fs::create_dir_all(&work).unwrap();
+    let bin = module_links(&px4, &work);
+    let netns = format!("tfpx4{}", std::process::id());
+    let mut run = Run {
+        netns: netns.clone(),
+        bin: bin.clone(),
+        px4: None,
+        totflow: None,
+        _lock: lock,
+    };
+    assert!(
+        Command::new("ip")
+            .args(["netns", "add", &netns])
+            .status()
+            .unwrap()
+            .success()
+    );
+    assert!(
+        Command::new("ip")
+            .args(["netns", "exec", &netns, "ip", "link", "set", "lo", "up"])
+            .status()
+            .unwrap()
+            .success()
+    );
+
+    let path = format!(
+        "{}:{}",
+        bin.display(),
+        std::env::var("PATH").unwrap_or_default()
+    );
+    let log = std::fs::File::create(work.join("px4.log")).unwrap();
+    run.px4 = Some(
+        Command::new("ip")
+            .args(["netns", "exec", &netns, "env"])
+            .arg("HEADLESS=1")
+            .arg("PX4_SIM_MODEL=sihsim_quadx")
+            .arg("PX4_SIMULATOR=sihsim")
+            .arg("PX4_PARAM_SENS_EN_GPSSIM=0")
+            .arg("PX4_PARAM_EKF2_GPS_CTRL=0")
+            .arg(format!("PATH={path}"))
+            .arg(bin.join("px4"))
+            .arg("-d")
+            .arg(px4.join("etc"))
+            .arg("-w")
+            .arg(&work)
+            .current_dir(&work)
+            .stdin(Stdio::null())
+            .stdout(log.try_clone().unwrap())
+            .stderr(log)
+            .spawn()
+            .expect("px4 starts"),
+    );
+    let px4_log = || {
+        let mut s = String::new();
+        if let Ok(mut f) = std::fs::File::open(work.join("px4.log")) {
+            let _ = f.read_to_string(&mut s);
+        }
+        s
+    };
+    // Up: its startup script has run and EKF2 has aligned its tilt.
+    let t0 = Instant::now();
+    loop {
+        let started = px4_log().contains("Startup script returned successfully");
+        if started && flag(&listen(&bin, "estimator_status_flags"), "cs_tilt_align") == Some(true) {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(90),
+            "PX4 did not come up in 90 s:\n{}",
+            px4_log()
+        );
+        std::thread::sleep(Duration::from_millis(500));
+    }
+
+    let still = replay(&work, "still", "40");
+    let constant = replay(&work, "constant", "20");
+
+    // 1. The vehicle at rest over a textured floor sees no motion: our flow is ≈ 0 with a
+    //    quality > 0 (the slow method). EKF2 must take it up and keep fusing it, unrejected.
+    let polls = stream(&mut run, &work, &still, 35, "still");
+    let fusing = |p: &Poll| flag(&p.flags, "cs_opt_flow") == Some(true);
+    let fa = polls
+        .iter()
+        .find(|p| fusing(p))
+        .map(|p| p.t)
+        .unwrap_or_else(|| {
+            panic!(
+                "EKF2 never fused our flow (cs_opt_flow stayed False)\npx4:\n{}",
+                px4_log()
+            )
+        });
+    assert!(fa <= Duration::from_secs(5), "fusing only after {fa:?}");
+    let settled: Vec<&Poll> = polls
+        .iter()
+        .filter(|p| p.t >= fa + Duration::from_secs(2))
+        .collect();
+    assert!(settled.len() >= 80, "{} polls", settled.len());
+    let stopped: Vec<Duration> = settled.iter().filter(|p| !fusing(p)).map(|p| p.t).collect();
+    assert!(stopped.is_empty(), "stopped fusing at {stopped:?}");
+    let mut seen = Vec::new();
+    for p in &settled {
+        for name in [
+            "fs_bad_optflow_x",
+            "fs_bad_optflow_y",
+            "reject_optflow_x",
+            "reject_optflow_y",
+        ] {
+            if flag(&p.flags, name) == Some(true) {
+                seen.push(format!("{name} at {:?}", p.t));
+            }
+        }
+        if flag(&p.aid, "innovation_rejected") == Some(true) {
+            seen.push(format!("innovation_rejected at {:?}", p.t));
+        }
+    }
+    assert!(seen.is_empty(), "{seen:?}");
+    // A rejection shorter than a poll still moves EKF2's counter of innovation fault changes.
+    let changes = |p: &Poll| {
+        field(&p.flags, "innovation_fault_status_changes").and_then(|v| v.parse::<u64>().ok())
+    };
+    let (c0, c1) = (
+        settled.first().and_then(|p| changes(p)),
+        settled.last().and_then(|p| changes(p)),
+    );
+    assert_eq!(
+        c0, c1,
+        "EKF2's innovation fault status changed while it fused our flow"
+    );
+    // It keeps fusing: its last fusion of our flow is recent at every poll.
+    let mut worst_us = 0u64;
+    for p in &settled {
+        if let (Some(ts), Some(lf)) = (
+            field(&p.aid, "timestamp").and_then(|v| v.split(' ').next()?.parse::<u64>().ok()),
+            field(&p.aid, "time_last_fuse").and_then(|v| v.parse::<u64>().ok()),
+        ) {
+            worst_us = worst_us.max(ts.saturating_sub(lf));
+        }
+    }
+    assert!(
+        worst_us <= 500_000,
+        "EKF2 went {worst_us} µs without fusing our flow"
+    );
+
+    // 2. A constant 100 °/s: what PX4's MAVLink receiver takes of it — the rate, the interval,
+    //    the quality, the device. (EKF2's view of it is not asserted: a vehicle at rest whose
+    //    flow says it moves contradicts EKF2's own at-rest detection, and it rejects and stops
+    //    fusing for seconds at a time — measured; only a vehicle in the air can check that,
+    //    the closed loop.)
+    let polls = stream(&mut run, &work, &constant, 12, "constant");
+    let steady: Vec<&Poll> = polls
+        .iter()
+        .filter(|p| p.t >= Duration::from_secs(2))
+        .collect();
+    let mut rates = Vec::new();
+    let mut intervals = Vec::new();
+    for p in &steady {
+        let (Some((_, y)), Some(dt)) = (
+            field(&p.sensor, "pixel_flow").and_then(pair),
+            field(&p.sensor, "integration_timespan_us").and_then(|v| v.parse::<f64>().ok()),
+        ) else {
+            panic!("no sensor_optical_flow at {:?}: {:?}", p.t, p.sensor);
+        };
+        // Our 100 Hz: the intervals PX4 took are ours (10 ms; one stretched over a stall of a
+        // busy machine and the next one shorter, as the schedule keeps its grid), never merged.
+        assert!(
+            (1_000.0..=30_000.0).contains(&dt),
+            "interval {dt} µs at {:?}",
+            p.t
+        );
+        intervals.push(dt);
+        rates.push(y / (dt * 1e-6));
+        let q: u32 = field(&p.sensor, "quality")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0);
+        assert!(q > 0, "quality 0 at {:?}", p.t);
+        assert!(
+            field(&p.sensor, "device_id").is_some_and(|d| d.contains("MAVLINK")),
+            "{:?}",
+            p.sensor
+        );
+    }
+    assert!(rates.len() >= 30, "{} polls", rates.len());
+    intervals.sort_by(f64::total_cmp);
+    let med_dt = intervals[intervals.len() / 2];
+    assert!((med_dt - 10_000.0).abs() <= 1.0, "{intervals:?}");
+    // Our 100 °/s along the sensor's x is body flow_y = −1.745 rad/s; PX4's pixel_flow carries
+    // our integrated_x/y as sent: within 1 % (median of the polls).
+    rates.sort_by(f64::total_cmp);
+    let med = rates[rates.len() / 2];
+    let truth = -100f64.to_radians();
+    assert!(
+        (med - truth).abs() <= 0.01 * truth.abs(),
+        "PX4's flow rate {med} rad/s against {truth}: {rates:?}"
+    );
+    eprintln!(
+        "PX4: EKF2 fusing our flow {fa:?} after our first message, {} polls over {:?} fusing with no rejection (longest without fusing it {worst_us} µs); flow rate {med:.4} rad/s (truth {truth:.4}), median interval {med_dt} µs",
+        settled.len(),
+        settled
+            .last()
+            .map(|p| p.t - settled[0].t)
+            .unwrap_or_default()
+    );
+    drop(run);
+}
