@@ -14,6 +14,8 @@
 //! without them the test says so and skips. One PX4 instance 0 per machine (its `/tmp/px4_lock-0`):
 //! the test takes a lock file of its own for the whole run.
 
+mod common;
+
 use std::io::Read;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -140,7 +142,14 @@ struct Poll {
 
 /// Streams `replay` from `totflow` (in the namespace) to PX4's onboard port for `secs`, polling
 /// PX4 every 250 ms; `t` counts from the start of `totflow`.
-fn stream(run: &mut Run, work: &Path, replay: &Path, secs: u64, name: &str) -> Vec<Poll> {
+fn stream(
+    run: &mut Run,
+    work: &Path,
+    replay: &Path,
+    secs: u64,
+    name: &str,
+    mut at: Option<(Duration, &mut dyn FnMut())>,
+) -> Vec<Poll> {
     let log = std::fs::File::create(work.join(format!("totflow-{name}.log"))).unwrap();
     run.totflow = Some(
         Command::new("ip")
@@ -151,6 +160,8 @@ fn stream(run: &mut Run, work: &Path, replay: &Path, secs: u64, name: &str) -> V
             .args([
                 "--out",
                 "udpout:127.0.0.1:14580",
+                "--out",
+                "udpin:127.0.0.1:14600",
                 "--messages",
                 "flow_rad,heartbeat",
             ])
@@ -164,6 +175,12 @@ fn stream(run: &mut Run, work: &Path, replay: &Path, secs: u64, name: &str) -> V
     let mut polls = Vec::new();
     while start.elapsed() < Duration::from_secs(secs) {
         std::thread::sleep(Duration::from_millis(250));
+        if let Some((when, f)) = at.as_mut()
+            && start.elapsed() >= *when
+        {
+            f();
+            at = None;
+        }
         polls.push(Poll {
             t: start.elapsed(),
             flags: listen(&run.bin, "estimator_status_flags"),
@@ -177,6 +194,17 @@ fn stream(run: &mut Run, work: &Path, replay: &Path, secs: u64, name: &str) -> V
     }
     polls
 }
+
+/// A ground station's SET_MESSAGE_INTERVAL(OPTICAL_FLOW_RAD, 20 000 µs) to totflow (sysid 1,
+/// compid 158) on its udpin output; prints the COMMAND_ACK's command and result.
+const SET_INTERVAL_PY: &str = r#"
+from pymavlink import mavutil
+m = mavutil.mavlink_connection("udpout:127.0.0.1:14600", source_system=255, source_component=190)
+m.mav.heartbeat_send(6, 8, 0, 0, 0)
+m.mav.command_long_send(1, 158, 511, 0, 106, 20000, 0, 0, 0, 0, 0)
+a = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+print("ACK", a.command, a.result) if a else print("no ACK")
+"#;
 
 /// Simulates `scenario` into `work/NAME.csv`.
 fn replay(work: &Path, scenario: &str, secs: &str) -> PathBuf {
@@ -288,7 +316,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
 
     // 1. The vehicle at rest over a textured floor sees no motion: our flow is ≈ 0 with a
     //    quality > 0 (the slow method). EKF2 must take it up and keep fusing it, unrejected.
-    let polls = stream(&mut run, &work, &still, 35, "still");
+    let polls = stream(&mut run, &work, &still, 35, "still", None);
     let fusing = |p: &Poll| flag(&p.flags, "cs_opt_flow") == Some(true);
     let fa = polls
         .iter()
@@ -357,10 +385,50 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
     //    flow says it moves contradicts EKF2's own at-rest detection, and it rejects and stops
     //    fusing for seconds at a time — measured; only a vehicle in the air can check that,
     //    the closed loop.)
-    let polls = stream(&mut run, &work, &constant, 12, "constant");
+    // At 8 s a ground station on our second output (udpin, in the namespace: pymavlink) sets
+    // OPTICAL_FLOW_RAD to 50 Hz with SET_MESSAGE_INTERVAL: PX4 must then take 20 ms intervals.
+    let netns = run.netns.clone();
+    let mut acked = String::new();
+    let mut set_50hz = || {
+        let py = common::python();
+        let out = Command::new("ip")
+            .args(["netns", "exec", &netns])
+            .arg(&py)
+            .arg("-c")
+            .arg(SET_INTERVAL_PY)
+            .output()
+            .expect("python runs");
+        acked = String::from_utf8_lossy(&out.stdout).trim().to_string();
+    };
+    let polls = stream(
+        &mut run,
+        &work,
+        &constant,
+        16,
+        "constant",
+        Some((Duration::from_secs(8), &mut set_50hz)),
+    );
+    assert!(
+        acked.contains("ACK 511 0"),
+        "SET_MESSAGE_INTERVAL not accepted: {acked:?}"
+    );
+    let at_50hz: Vec<f64> = polls
+        .iter()
+        .filter(|p| p.t >= Duration::from_secs(10))
+        .filter_map(|p| {
+            field(&p.sensor, "integration_timespan_us").and_then(|v| v.parse::<f64>().ok())
+        })
+        .collect();
+    assert!(at_50hz.len() >= 15, "{at_50hz:?}");
+    let mut sorted = at_50hz.clone();
+    sorted.sort_by(f64::total_cmp);
+    assert!(
+        (sorted[sorted.len() / 2] - 20_000.0).abs() <= 1.0,
+        "after SET_MESSAGE_INTERVAL 50 Hz PX4 took {at_50hz:?}"
+    );
     let steady: Vec<&Poll> = polls
         .iter()
-        .filter(|p| p.t >= Duration::from_secs(2))
+        .filter(|p| p.t >= Duration::from_secs(2) && p.t < Duration::from_secs(8))
         .collect();
     let mut rates = Vec::new();
     let mut intervals = Vec::new();
@@ -390,7 +458,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
             p.sensor
         );
     }
-    assert!(rates.len() >= 30, "{} polls", rates.len());
+    assert!(rates.len() >= 20, "{} polls", rates.len());
     intervals.sort_by(f64::total_cmp);
     let med_dt = intervals[intervals.len() / 2];
     assert!((med_dt - 10_000.0).abs() <= 1.0, "{intervals:?}");
@@ -404,12 +472,13 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
         "PX4's flow rate {med} rad/s against {truth}: {rates:?}"
     );
     eprintln!(
-        "PX4: EKF2 fusing our flow {fa:?} after our first message, {} polls over {:?} fusing with no rejection (longest without fusing it {worst_us} µs); flow rate {med:.4} rad/s (truth {truth:.4}), median interval {med_dt} µs",
+        "PX4: EKF2 fusing our flow {fa:?} after our first message, {} polls over {:?} fusing with no rejection (longest without fusing it {worst_us} µs); flow rate {med:.4} rad/s (truth {truth:.4}), median interval {med_dt} µs, then {} µs after SET_MESSAGE_INTERVAL 50 Hz",
         settled.len(),
         settled
             .last()
             .map(|p| p.t - settled[0].t)
-            .unwrap_or_default()
+            .unwrap_or_default(),
+        sorted[sorted.len() / 2]
     );
     drop(run);
 }

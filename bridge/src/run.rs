@@ -148,6 +148,8 @@ pub struct Summary {
     pub xcorr_measurements: u64,
     /// Time-of-travel measurements dropped by the light-change gate (all retinas).
     pub light_gated: u64,
+    /// Samples whose common mode was subtracted (all retinas).
+    pub common_mode_rejected: u64,
     /// Messages sent, by type, and inbound counters.
     pub peripheral: PeripheralStats,
     /// Per output: description and counters.
@@ -189,6 +191,13 @@ impl std::fmt::Display for Summary {
             "  measurements        {} xcorr, {} threshold",
             self.xcorr_measurements, self.threshold_measurements
         )?;
+        if self.common_mode_rejected > 0 {
+            writeln!(
+                f,
+                "  common mode removed {} samples",
+                self.common_mode_rejected
+            )?;
+        }
         if self.light_gated > 0 {
             writeln!(f, "  light-change gated  {} measurements", self.light_gated)?;
         }
@@ -801,6 +810,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         let s = r.est.stats();
         sum.bad_input += s.bad_values + s.clock.rejected;
         sum.light_gated += s.light_gated;
+        sum.common_mode_rejected += s.common_mode_rejected;
     }
     sum.peripheral = p.periph.stats();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();

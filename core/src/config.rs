@@ -134,6 +134,13 @@ pub struct EstimatorConfig {
     /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
     /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it.
     pub light_gate_ratio: f64,
+    /// Common-mode rejection: when the band-passed common mode of the 12 pixels carries, on a
+    /// 0.5 s average, more than this many times the energy of their differences, something that
+    /// is not motion moves all pixels together for longer than a light step does — flicker
+    /// aliased into the band (an LED's ≈ 1 kHz PWM sampled at 1 kHz lands at a few Hz), a
+    /// flickering or pulsing source — and the common mode is subtracted from every band-passed
+    /// pixel before time of travel reads them. [D] 1 (0 disables it).
+    pub common_mode_ratio: f64,
     /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
     pub method: Method,
     /// Thresholding parameters.
@@ -175,6 +182,7 @@ impl Default for EstimatorConfig {
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
+            common_mode_ratio: 5.0,
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),

@@ -107,6 +107,8 @@ pub struct EstimatorStats {
     pub xcorr_flat: u64,
     /// Cross-correlation measurements emitted.
     pub xcorr_measurements: u64,
+    /// Samples whose common mode was subtracted ([`EstimatorConfig::common_mode_ratio`]).
+    pub common_mode_rejected: u64,
     /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`]).
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
@@ -152,6 +154,10 @@ pub struct Estimator {
     fresh: bool,
     /// Index (`idx`) of the newest sample the light-change gate flagged.
     light_idx: Option<f64>,
+    /// Leaky 0.5 s means of the band-passed common mode's and differences' energy.
+    cm_c2: f64,
+    cm_d2: f64,
+    cm_alpha: f64,
     stats: EstimatorStats,
 }
 
@@ -235,6 +241,9 @@ impl Estimator {
             slow_queue: None,
             fresh: false,
             light_idx: None,
+            cm_c2: 0.0,
+            cm_d2: 0.0,
+            cm_alpha: 0.0,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -343,6 +352,9 @@ impl Estimator {
         self.dec_phase = 0;
         self.fresh = true;
         self.light_idx = None;
+        self.cm_c2 = 0.0;
+        self.cm_d2 = 0.0;
+        self.cm_alpha = libm::exp(-1.0 / (0.5 * fe));
         if let Some(sl) = &mut self.slow {
             sl.restart(fe);
         }
@@ -393,12 +405,26 @@ impl Estimator {
         for k in 0..N_PIXELS {
             y[k] = self.bp[k].step(&coeffs, px[k] as f64);
         }
-        if self.cfg.light_gate_ratio > 0.0 {
+        if self.cfg.light_gate_ratio > 0.0 || self.cfg.common_mode_ratio > 0.0 {
             let c = y.iter().sum::<f64>() / N_PIXELS as f64;
             let d2 = y.iter().map(|v| (v - c) * (v - c)).sum::<f64>() / N_PIXELS as f64;
-            if c * c > self.cfg.light_gate_ratio * d2 && libm::fabs(c) > self.cfg.xcorr.min_std {
+            if self.cfg.light_gate_ratio > 0.0
+                && c * c > self.cfg.light_gate_ratio * d2
+                && libm::fabs(c) > self.cfg.xcorr.min_std
+            {
                 self.light_idx = Some(self.idx);
                 self.stats.light_change_samples += 1;
+            }
+            if self.cfg.common_mode_ratio > 0.0 {
+                let a = self.cm_alpha;
+                self.cm_c2 = a * self.cm_c2 + (1.0 - a) * c * c;
+                self.cm_d2 = a * self.cm_d2 + (1.0 - a) * d2;
+                if self.cm_c2 > self.cfg.common_mode_ratio * self.cm_d2 {
+                    for v in y.iter_mut() {
+                        *v -= c;
+                    }
+                    self.stats.common_mode_rejected += 1;
+                }
             }
         }
         // Samples since the last light change (∞ without one).

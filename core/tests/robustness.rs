@@ -227,3 +227,46 @@ proptest! {
         }
     }
 }
+
+/// Common-mode rejection (`EstimatorConfig::common_mode_ratio`): a texture moving at 100 °/s under
+/// a light that swings all 12 pixels together at 5 Hz (an LED's PWM aliased by the sampling).
+/// With the rejection the swing is taken out of every pixel before time of travel reads them and
+/// the measurements read the motion; without it, the pairs correlate on the shared swing too and
+/// many read something else.
+#[test]
+fn a_common_swing_of_all_pixels_is_removed_not_measured() {
+    let run = |ratio: f64| {
+        let mut est = Estimator::new(EstimatorConfig {
+            common_mode_ratio: ratio,
+            ..Default::default()
+        })
+        .unwrap();
+        let mut ret = Retina::new(Kind::Natural, 7);
+        let mut out = Vec::new();
+        for i in 0..8000i64 {
+            let mut s = ret.step(i * 1000, 100.0, 1e-3);
+            let swing = 0.15 * (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
+            for p in s.px.iter_mut() {
+                *p = (*p as f64 + swing).clamp(0.0, 1.0) as f32;
+            }
+            est.handle_sample(&s);
+            drain(&mut est, &mut out);
+        }
+        let good = out
+            .iter()
+            .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
+            .count();
+        (good, out.len(), est.stats().common_mode_rejected)
+    };
+    let (good_on, n_on, rejected) = run(EstimatorConfig::default().common_mode_ratio);
+    let (good_off, n_off, none) = run(0.0);
+    assert!(rejected > 5000 && none == 0, "{rejected} {none}");
+    assert!(
+        n_on > 1000 && good_on as f64 >= 0.9 * n_on as f64,
+        "with the rejection {good_on} of {n_on} within 10 %"
+    );
+    assert!(
+        n_off > 1000 && (good_off as f64) < 0.5 * n_off as f64,
+        "without it {good_off} of {n_off} within 10 %"
+    );
+}

@@ -91,6 +91,30 @@ pub const SCENARIOS: &[Scenario] = &[
         build: constant,
     },
     Scenario {
+        name: "flicker-100",
+        description: "constant 100 °/s at 7e-4 W/cm² under 30 % flicker at 100 Hz (50 Hz mains, full-wave) (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_100,
+    },
+    Scenario {
+        name: "flicker-120",
+        description: "constant 100 °/s at 7e-4 W/cm² under 30 % flicker at 120 Hz (60 Hz mains) (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_120,
+    },
+    Scenario {
+        name: "flicker-pwm",
+        description: "constant 100 °/s at 7e-4 W/cm² under 30 % flicker at 1005 Hz (an LED dimmer's PWM: aliases to 5 Hz at Fe = 1 kHz, inside the 3–30 Hz band) (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_pwm,
+    },
+    Scenario {
+        name: "dusk",
+        description: "constant 100 °/s while the light falls 4 decades (1e-2 → 1e-6 W/cm², the paper's floor) over 14 s, stays 4 s and comes back (36 s)",
+        default_fe_hz: 1000,
+        build: dusk,
+    },
+    Scenario {
         name: "still",
         description: "no motion (OF 0) under 1e-3 W/cm² with 10 % 100 Hz flicker: an estimator must not invent flow",
         default_fe_hz: 1000,
@@ -323,6 +347,51 @@ fn constant() -> Result<World, String> {
     Ok(world(
         Motion::Pattern(OfProfile::new(vec![hold(60.0, 100.0)])?),
         Lighting::constant(7e-4),
+        SceneKind::Natural,
+    ))
+}
+
+/// \[D\] `constant` under flicker of depth 0.3 at `hz` (the 10–30 %: the deepest).
+fn flickering(hz: f64) -> Result<World, String> {
+    Ok(world(
+        Motion::Pattern(OfProfile::new(vec![hold(20.0, 100.0)])?),
+        Lighting {
+            flicker_depth: 0.3,
+            flicker_hz: hz,
+            ..Lighting::constant(7e-4)
+        },
+        SceneKind::Natural,
+    ))
+}
+
+fn flicker_100() -> Result<World, String> {
+    flickering(100.0)
+}
+
+fn flicker_120() -> Result<World, String> {
+    flickering(120.0)
+}
+
+fn flicker_pwm() -> Result<World, String> {
+    flickering(1005.0)
+}
+
+/// \[D\] a 4-decade fall to the paper's 1e-6 W/cm² floor (§2: 7 decades, down to ≈ 1e-6) and
+/// back, log-linear.
+fn dusk() -> Result<World, String> {
+    Ok(world(
+        Motion::Pattern(OfProfile::new(vec![hold(36.0, 100.0)])?),
+        Lighting {
+            keyframes: vec![
+                (0.0, 1e-2),
+                (2.0, 1e-2),
+                (16.0, 1e-6),
+                (20.0, 1e-6),
+                (34.0, 1e-2),
+                (36.0, 1e-2),
+            ],
+            ..Lighting::constant(1e-2)
+        },
         SceneKind::Natural,
     ))
 }

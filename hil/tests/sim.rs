@@ -512,9 +512,10 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         .map(|w| w[0].0)
         .collect();
     assert!(steps.len() >= 4, "{steps:?}");
-    let measure = |ratio: f64| {
+    let measure = |ratio: f64, common_mode: f64| {
         let mut est = Estimator::new(EstimatorConfig {
             light_gate_ratio: ratio,
+            common_mode_ratio: common_mode,
             ..EstimatorConfig::default()
         })
         .unwrap();
@@ -537,8 +538,11 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         }
         (n, wrong, first_after, est.stats())
     };
-    let (n_off, wrong_off, _, _) = measure(0.0);
-    let (n_on, wrong_on, first_after, stats) = measure(EstimatorConfig::default().light_gate_ratio);
+    // The gate alone (common-mode rejection off), then both as by default.
+    let d = EstimatorConfig::default();
+    let (n_off, wrong_off, _, _) = measure(0.0, 0.0);
+    let (n_on, wrong_on, first_after, stats) = measure(d.light_gate_ratio, 0.0);
+    let (n_def, wrong_def, first_def, _) = measure(d.light_gate_ratio, d.common_mode_ratio);
     assert!(n_off > 10_000 && n_on * 10 > n_off * 9, "{n_on} of {n_off}");
     assert!(
         stats.light_change_samples > 0 && stats.light_gated > 0,
@@ -549,10 +553,15 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         wrong_on * 200 <= n_on && wrong_on * 10 < wrong_off,
         "wrong: {wrong_on} of {n_on} gated, {wrong_off} of {n_off} without the gate"
     );
-    for (ts, d) in steps.iter().zip(&first_after) {
+    // With the common-mode rejection too (the defaults): measured 66 of 124 075 (0.05 %).
+    assert!(
+        n_def * 10 > n_off * 8 && wrong_def * 1000 <= 2 * n_def,
+        "wrong: {wrong_def} of {n_def} with the defaults"
+    );
+    for (ts, (d, dd)) in steps.iter().zip(first_after.iter().zip(&first_def)) {
         assert!(
-            *d < 0.5,
-            "no measurement within 0.5 s of the step at {ts} s ({d} s)"
+            *d < 0.5 && *dd < 0.5,
+            "no measurement within 0.5 s of the step at {ts} s ({d} s, {dd} s)"
         );
     }
 }

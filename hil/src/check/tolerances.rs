@@ -375,6 +375,25 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
                 Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
             bench(&mut t, 0.05);
         }
+        "flicker-100" | "flicker-120" | "flicker-pwm" => {
+            // `constant` under 30 % flicker: the same bench limits (Fig. 6b's CV < 0.1, 5 %
+            // outliers — a flicker-locked value, e.g. ±215/±430 °/s at 100 Hz, would be an
+            // outlier) and valid share.
+            t.min_valid =
+                Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
+            bench(&mut t, 0.05);
+        }
+        "dusk" => {
+            // 100 °/s while the light falls 4 decades to 1e-6 W/cm² and comes back (log-linear,
+            // 3.5 s per decade). The issue: quality falls to 0 near the floor and comes back,
+            // never a valid wrong value — outliers (> 30 %) ≤ 1 % of the valid messages and the
+            // bench CV < 0.1 on them. Valid: at least the time the light is above 1e-5 W/cm²
+            // (light-step's lowest level, where the chain is known to work): 36 s less 3.5 s
+            // down, the 4 s at the floor and 3.5 s up, less the start-up.
+            bench(&mut t, 0.01);
+            t.min_valid =
+                Some((1.0 - (11.0 + chain.startup_s(ctx.fe_hz)) / dur.max(11.0)).max(0.0));
+        }
         "reverse" => {
             // ±150 °/s with a ramp through zero and an instant flip: a bench scenario at the
             // paper-steps irradiance (7e-4 W·cm⁻²), so Fig. 6b's CV < 0.1 applies. Valid: the
