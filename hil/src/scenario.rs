@@ -73,6 +73,24 @@ pub const SCENARIOS: &[Scenario] = &[
         build: light_step,
     },
     Scenario {
+        name: "light-steps-50",
+        description: "constant 50 °/s with irradiance steps of +1, −1, +2, −2, −1, +3, −3 decades every 3 s between 1e-4 and 1e-1 W/cm² (24 s)",
+        default_fe_hz: 1000,
+        build: light_steps_50,
+    },
+    Scenario {
+        name: "light-steps-200",
+        description: "constant 200 °/s with irradiance steps of +1, −1, +2, −2, −1, +3, −3 decades every 3 s between 1e-4 and 1e-1 W/cm² (24 s)",
+        default_fe_hz: 1000,
+        build: light_steps_200,
+    },
+    Scenario {
+        name: "light-steps-800",
+        description: "constant 800 °/s (pattern at 0.08 m, as in paper-steps) with irradiance steps of +1, −1, +2, −2, −1, +3, −3 decades every 3 s between 1e-4 and 1e-1 W/cm² (24 s)",
+        default_fe_hz: 1000,
+        build: light_steps_800,
+    },
+    Scenario {
         name: "reverse",
         description: "+150 °/s, ramp through zero to −150 °/s, then an instant flip back to +150 °/s (7e-4 W/cm²)",
         default_fe_hz: 500,
@@ -394,6 +412,35 @@ fn dusk() -> Result<World, String> {
         },
         SceneKind::Natural,
     ))
+}
+
+/// \[D\] light steps of ±1, ±2 and ±3 decades, both ways, at a constant `of_dps` (the pattern at
+/// 0.08 m above 200 °/s, as in `paper-steps`, to keep its temporal frequencies in the band).
+fn light_steps(of_dps: f64) -> Result<World, String> {
+    Ok(world(
+        Motion::Pattern(OfProfile::new(vec![OfSegment {
+            duration_s: 24.0,
+            distance_m: if of_dps <= 200.0 { 0.4 } else { 0.08 },
+            shape: OfShape::Hold { of_dps },
+        }])?),
+        Lighting {
+            keyframes: steps(&[1e-3, 1e-2, 1e-3, 1e-1, 1e-3, 1e-4, 1e-1, 1e-4], 3.0),
+            ..Lighting::constant(1.0)
+        },
+        SceneKind::Natural,
+    ))
+}
+
+fn light_steps_50() -> Result<World, String> {
+    light_steps(50.0)
+}
+
+fn light_steps_200() -> Result<World, String> {
+    light_steps(200.0)
+}
+
+fn light_steps_800() -> Result<World, String> {
+    light_steps(800.0)
 }
 
 /// \[D\] sign change, smooth and abrupt.

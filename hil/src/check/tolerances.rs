@@ -357,7 +357,7 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             // The slowest forward OF is the arc's 72 °/s (§5.2: 72…215 °/s).
             t.max_latency_ms = Some(latency_bound_ms(&chain, ctx, 72.0));
         }
-        "light-step" => {
+        "light-step" | "light-steps-50" | "light-steps-200" | "light-steps-800" => {
             // Constant 100 °/s under ±2…3-decade light steps: the pixels adapt with τ (0.5 s, §2):
             // each step may cost up to τ of valid output, and one cross-correlation window Tw
             // of disturbed signal may give outliers.
