@@ -1070,3 +1070,80 @@ fn replay_with_bad_rows_skips_them_or_stops_when_strict() {
         "{err}"
     );
 }
+
+/// A service that waits for its devices: `--source serial:PATH` whose device is not there at
+/// start (a sensor that enumerates after the companion computer boots) is waited for — logged
+/// once, opened when it appears, its samples measured — while `--fail-fast` exits at once with
+/// the path named.
+#[test]
+fn a_serial_source_missing_at_start_is_waited_for_unless_fail_fast() {
+    let dir = tmp("late-device");
+    std::fs::create_dir_all(&dir).unwrap();
+    let dev = dir.join("board");
+    let _ = std::fs::remove_file(&dev);
+    let out = dir.join("out.bin");
+    let mut tf = totflow()
+        .arg("--source")
+        .arg(format!("serial:{}:921600", dev.display()))
+        .arg("--out")
+        .arg(format!("file:{}", out.display()))
+        .args(["--duration", "9"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(
+        tf.try_wait().unwrap().is_none(),
+        "totflow exited while its device was missing"
+    );
+    // The device appears: a virtual board's pty, linked at the path totflow was given.
+    let mut board = hil()
+        .args(["board", "--scenario", "reverse", "--port", "pty"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let (pty, _keep) = wait_line(&mut board, "PTY");
+    std::os::unix::fs::symlink(&pty, &dev).unwrap();
+    let res = tf.wait_with_output().unwrap();
+    let _ = board.kill();
+    let _ = board.wait();
+    let stderr = String::from_utf8_lossy(&res.stderr);
+    let stdout = String::from_utf8_lossy(&res.stdout);
+    assert!(res.status.success(), "{stderr}\n{stdout}");
+    assert_eq!(
+        stderr.matches("waiting for the device").count(),
+        1,
+        "logged once: {stderr}"
+    );
+    assert!(stderr.contains("appeared and opened"), "{stderr}");
+    let samples: u64 = stdout
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("samples in"))
+        .and_then(|v| v.trim().parse().ok())
+        .unwrap_or(0);
+    // The board streams 500 Hz from ≈ 1.5 s; the device is tried with backoff (≤ 2 s apart).
+    assert!(samples > 1000, "{samples} samples\n{stdout}");
+    let frames = decode_v2(&std::fs::read(&out).unwrap()).0;
+    assert!(
+        optical_flows(&frames).iter().any(|f| f.quality > 0),
+        "no valid flow once the device appeared"
+    );
+
+    // --fail-fast: the missing device is an error naming it, at once.
+    let t0 = Instant::now();
+    let res = totflow()
+        .arg("--source")
+        .arg(format!("serial:{}:921600", dir.join("never").display()))
+        .args(["--out", "file:/dev/null", "--fail-fast"])
+        .output()
+        .unwrap();
+    assert_eq!(res.status.code(), Some(1));
+    assert!(
+        String::from_utf8_lossy(&res.stderr).contains("never"),
+        "{}",
+        String::from_utf8_lossy(&res.stderr)
+    );
+    assert!(t0.elapsed() < Duration::from_secs(5));
+}

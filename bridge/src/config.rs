@@ -66,6 +66,10 @@ pub struct Args {
     /// Stop at the first malformed replay row instead of counting and skipping it
     #[arg(long)]
     pub strict: bool,
+    /// Exit at once when a serial source or output is not there at start, instead of waiting for
+    /// it to appear (a sensor that enumerates after the companion computer boots)
+    #[arg(long = "fail-fast")]
+    pub fail_fast: bool,
     /// Lowest fused quality sent as valid (0…255, 0 = no gate); below it the message carries quality 0 [default: 20]
     #[arg(long = "min-quality", value_name = "Q")]
     pub min_quality: Option<u32>,
@@ -108,6 +112,7 @@ pub struct FileConfig {
     measurements: Option<PathBuf>,
     fused: Option<PathBuf>,
     strict: Option<bool>,
+    fail_fast: Option<bool>,
     min_quality: Option<u32>,
 }
 
@@ -149,6 +154,8 @@ pub struct RunConfig {
     pub fused: Option<PathBuf>,
     /// Strict replay.
     pub strict: bool,
+    /// Serial devices missing at start are an error instead of waited for.
+    pub fail_fast: bool,
 }
 
 /// A configuration that cannot run.
@@ -406,6 +413,7 @@ impl RunConfig {
             measurements: args.measurements.clone().or(file.measurements),
             fused: args.fused.clone().or(file.fused),
             strict: args.strict || file.strict.unwrap_or(false),
+            fail_fast: args.fail_fast || file.fail_fast.unwrap_or(false),
         })
     }
 }

@@ -63,6 +63,17 @@ pub struct Port {
     /// The current loss is logged (reset on recovery, so each loss is logged once).
     lost_logged: bool,
     reconnects: u64,
+    /// A device that was not there at start and has not been opened yet.
+    awaited: bool,
+}
+
+/// Whether an open failed because the device is not there (yet): no such file or device.
+fn is_missing(e: &serialport::Error) -> bool {
+    match e.kind() {
+        serialport::ErrorKind::NoDevice => true,
+        serialport::ErrorKind::Io(k) => k == io::ErrorKind::NotFound,
+        _ => false,
+    }
 }
 
 fn open_tty(path: &str, baud: u32) -> serialport::Result<TTYPort> {
@@ -118,7 +129,43 @@ impl Port {
             backoff: Backoff::new(),
             lost_logged: false,
             reconnects: 0,
+            awaited: false,
         }
+    }
+
+    /// As [`Self::open_device`], but a device that is not there yet (no such file or device: a
+    /// companion computer that boots before the sensor enumerates) gives a port that waits for
+    /// it: logged once, opened when it appears (tried with the reopen backoff, 100 ms → 2 s), not
+    /// counted as a reconnect. Other failures (permissions, a bad baud rate) still fail.
+    pub fn open_device_or_wait(path: &str, baud: u32) -> serialport::Result<Port> {
+        match open_tty(path, baud) {
+            Ok(port) => Ok(Self::with(Kind::Device {
+                path: path.to_string(),
+                baud,
+                port: Some(port),
+                writer: Writer::Untried,
+            })),
+            Err(e) if is_missing(&e) => {
+                tracing::warn!(
+                    "serial:{path}:{baud}: {e}: waiting for the device (tried again with backoff up to 2 s; --fail-fast exits instead)"
+                );
+                let mut p = Self::with(Kind::Device {
+                    path: path.to_string(),
+                    baud,
+                    port: None,
+                    writer: Writer::Untried,
+                });
+                p.awaited = true;
+                p.lost_logged = true;
+                Ok(p)
+            }
+            Err(e) => Err(e),
+        }
+    }
+
+    /// True while a device that was missing at start has not appeared yet.
+    pub fn awaited(&self) -> bool {
+        self.awaited
     }
 
     /// Opens the device `path` at `baud`. Fails if it cannot be opened now; later losses are
@@ -201,10 +248,14 @@ impl Port {
         }
         match open_tty(path, *baud) {
             Ok(p) => {
-                tracing::info!(port = %desc, "serial port reopened");
                 *port = Some(p);
                 *writer = Writer::Untried;
-                self.reconnects += 1;
+                if core::mem::take(&mut self.awaited) {
+                    tracing::info!(port = %desc, "serial port appeared and opened");
+                } else {
+                    tracing::info!(port = %desc, "serial port reopened");
+                    self.reconnects += 1;
+                }
                 self.backoff.reset();
                 self.lost_logged = false;
                 true

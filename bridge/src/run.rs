@@ -666,7 +666,12 @@ impl Pump {
 pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut feeds = Vec::new();
     let mut live = false;
-    for src in source::open_all(&cfg.sources, &cfg.mount_yaws_deg, cfg.strict)? {
+    for src in source::open_all(
+        &cfg.sources,
+        &cfg.mount_yaws_deg,
+        cfg.strict,
+        !cfg.fail_fast,
+    )? {
         if let Some(p) = &src.pty_path {
             println!("SOURCE PTY {p}");
         }
@@ -676,7 +681,8 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     }
     let mut links = Vec::new();
     for spec in &cfg.outputs {
-        let o = link::open(spec).map_err(|e| anyhow::anyhow!("--out {spec}: {e}"))?;
+        let o =
+            link::open(spec, !cfg.fail_fast).map_err(|e| anyhow::anyhow!("--out {spec}: {e}"))?;
         if let Some(p) = &o.pty_path {
             println!("OUT PTY {p}");
         }

@@ -197,10 +197,12 @@ pub struct OpenedSource {
 /// Opens one source per retina: `specs[i]` mounted at `yaws_deg[i]`. Several `sim:` sources are
 /// retinas of one simulated vehicle: a rig scenario (`totflow-hil scenarios`) renders each at its
 /// own mount yaw from the same pose; a one-axis scenario has one retina only.
+/// `wait`: a serial device not there yet is waited for (see [`open`]).
 pub fn open_all(
     specs: &[SourceSpec],
     yaws_deg: &[f64],
     strict: bool,
+    wait: bool,
 ) -> Result<Vec<OpenedSource>, SourceError> {
     let sims: Vec<(usize, &str)> = specs
         .iter()
@@ -237,7 +239,7 @@ pub fn open_all(
                 });
                 k += 1;
             }
-            _ => out.push(open(s, strict)?),
+            _ => out.push(open(s, strict, wait)?),
         }
     }
     Ok(out)
@@ -333,12 +335,13 @@ impl Source for RigSimSource {
     }
 }
 
-/// Opens the source for `spec`. `strict` makes a replay stop at its first bad row.
-pub fn open(spec: &SourceSpec, strict: bool) -> Result<OpenedSource, SourceError> {
+/// Opens the source for `spec`. `strict` makes a replay stop at its first bad row; `wait` makes a
+/// serial device that is not there yet a source that waits for it (else that is an error).
+pub fn open(spec: &SourceSpec, strict: bool, wait: bool) -> Result<OpenedSource, SourceError> {
     let source: Box<dyn Source> = match spec {
         SourceSpec::Sim { scenario } => Box::new(SimSource::new(scenario)?),
         SourceSpec::Replay { path } => Box::new(ReplaySource::new(path, strict)?),
-        SourceSpec::Serial { path, baud } => Box::new(BoardSource::serial(path, *baud)?),
+        SourceSpec::Serial { path, baud } => Box::new(BoardSource::serial(path, *baud, wait)?),
         SourceSpec::Pty => {
             let board = BoardSource::pty()?;
             let pty_path = board.pty_path().map(str::to_string);
@@ -540,9 +543,15 @@ const FRAME_QUEUE: usize = 16_384;
 const READER_WAIT: Duration = Duration::from_millis(20);
 
 impl BoardSource {
-    /// A board on the serial device `path`.
-    pub fn serial(path: &str, baud: u32) -> Result<BoardSource, SourceError> {
-        let port = Port::open_device(path, baud).map_err(|source| SourceError::Port {
+    /// A board on the serial device `path`; with `wait`, one that is not there yet is waited
+    /// for ([`Port::open_device_or_wait`]).
+    pub fn serial(path: &str, baud: u32, wait: bool) -> Result<BoardSource, SourceError> {
+        let port = if wait {
+            Port::open_device_or_wait(path, baud)
+        } else {
+            Port::open_device(path, baud)
+        };
+        let port = port.map_err(|source| SourceError::Port {
             path: path.into(),
             source,
         })?;
@@ -726,6 +735,7 @@ mod tests {
                 &SourceSpec::Sim {
                     scenario: "nope".into()
                 },
+                false,
                 false
             )
             .is_err()
@@ -735,6 +745,7 @@ mod tests {
                 &SourceSpec::Replay {
                     path: "/nonexistent.csv".into()
                 },
+                false,
                 false
             )
             .is_err()
@@ -796,7 +807,9 @@ mod tests {
     #[test]
     fn sim_source_streams_samples_in_order() {
         use totflow_core::TimeUs;
-        let mut s = open(&"sim:reverse".parse().unwrap(), false).unwrap().source;
+        let mut s = open(&"sim:reverse".parse().unwrap(), false, false)
+            .unwrap()
+            .source;
         let mut last = None;
         for _ in 0..1000 {
             match s.poll(Duration::ZERO) {

@@ -116,7 +116,7 @@ mod tests {
     #[test]
     fn raw_file_decodes() {
         let path = tmp("raw.bin");
-        let mut link = match open(&ConnSpec::File { path: path.clone() }) {
+        let mut link = match open(&ConnSpec::File { path: path.clone() }, false) {
             Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };
@@ -140,7 +140,7 @@ mod tests {
     #[test]
     fn tlog_has_be_timestamps_before_each_frame() {
         let path = tmp("x.tlog");
-        let mut link = match open(&ConnSpec::Tlog { path: path.clone() }) {
+        let mut link = match open(&ConnSpec::Tlog { path: path.clone() }, false) {
             Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };

@@ -241,9 +241,14 @@ pub struct Opened {
 ///
 /// Errors: a malformed/unresolvable address, a port that cannot be bound, a serial device that
 /// cannot be opened at start, a file that cannot be created.
-pub fn open(spec: &ConnSpec) -> Result<Opened, LinkError> {
+///
+/// `wait`: a serial device that is not there yet is waited for instead (see
+/// [`SerialLink::open_device_waiting`]).
+pub fn open(spec: &ConnSpec, wait: bool) -> Result<Opened, LinkError> {
     let link: Box<dyn Link> = match spec {
-        ConnSpec::Serial { path, baud } => Box::new(SerialLink::open_device(path, *baud)?),
+        ConnSpec::Serial { path, baud } => {
+            Box::new(SerialLink::open_device_waiting(path, *baud, wait)?)
+        }
         ConnSpec::Pty => {
             let link = SerialLink::open_pty()?;
             let pty_path = link.pty_path().map(str::to_string);
@@ -491,9 +496,12 @@ mod tests {
 
     #[test]
     fn open_errors_name_the_conn() {
-        let e = open(&ConnSpec::File {
-            path: "/nonexistent-dir-totflow/x.bin".into(),
-        });
+        let e = open(
+            &ConnSpec::File {
+                path: "/nonexistent-dir-totflow/x.bin".into(),
+            },
+            true,
+        );
         match e {
             Err(e) => assert!(
                 e.to_string()
@@ -501,16 +509,24 @@ mod tests {
             ),
             Ok(_) => panic!("opened a file in a missing directory"),
         }
-        let e = open(&ConnSpec::Serial {
+        let missing = ConnSpec::Serial {
             path: "/dev/totflow-no-such-port".into(),
             baud: 115200,
-        });
-        match e {
+        };
+        match open(&missing, false) {
             Err(e) => assert!(
                 e.to_string()
                     .contains("serial:/dev/totflow-no-such-port:115200")
             ),
             Ok(_) => panic!("opened a missing serial port"),
+        }
+        // Waiting for it instead: a link whose frames are dropped (counted) until it appears.
+        match open(&missing, true) {
+            Ok(mut o) => {
+                assert_eq!(o.link.send(0, &[0xFD, 0, 0]).ok(), Some(false));
+                assert_eq!(o.link.describe(), "serial:/dev/totflow-no-such-port:115200");
+            }
+            Err(e) => panic!("waiting for a missing serial port failed: {e}"),
         }
     }
 }

@@ -65,7 +65,18 @@ impl SerialLink {
     /// Opens `path` at `baud`, 8N1, no flow control, non-exclusive. Fails if it cannot be opened
     /// now; later losses are recovered automatically.
     pub fn open_device(path: &str, baud: u32) -> Result<Self, LinkError> {
-        let port = Port::open_device(path, baud).map_err(|e| LinkError::Open {
+        Self::open_device_waiting(path, baud, false)
+    }
+
+    /// As [`Self::open_device`]; with `wait`, a device that is not there yet is waited for
+    /// ([`Port::open_device_or_wait`]): frames sent meanwhile are dropped (counted).
+    pub fn open_device_waiting(path: &str, baud: u32, wait: bool) -> Result<Self, LinkError> {
+        let port = if wait {
+            Port::open_device_or_wait(path, baud)
+        } else {
+            Port::open_device(path, baud)
+        };
+        let port = port.map_err(|e| LinkError::Open {
             conn: format!("serial:{path}:{baud}"),
             source: e.into(),
         })?;
@@ -268,7 +279,7 @@ mod tests {
 
     #[test]
     fn pty_peer_round_trip_close_and_reopen() {
-        let Opened { mut link, pty_path } = match open(&ConnSpec::Pty) {
+        let Opened { mut link, pty_path } = match open(&ConnSpec::Pty, false) {
             Ok(o) => o,
             Err(e) => panic!("{e}"),
         };

@@ -238,7 +238,7 @@ mod tests {
         let spec: ConnSpec = format!("udpout:127.0.0.1:{port}")
             .parse()
             .unwrap_or(ConnSpec::Pty);
-        let mut link = match open(&spec) {
+        let mut link = match open(&spec, false) {
             Ok(o) => o.link,
             Err(e) => panic!("{e}"),
         };
