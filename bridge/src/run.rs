@@ -624,12 +624,23 @@ impl Pump {
         self.transmit(now);
     }
 
-    fn status_line(&mut self, now: TimeUs) {
+    fn status_line(&mut self, now: TimeUs, feeds: &[Feed]) {
         let Some(st) = &mut self.status else { return };
         let wall = Instant::now();
         if wall < st.next {
             return;
         }
+        // Devices missing since start, still awaited: said at the end of the line.
+        let waiting: Vec<String> = feeds
+            .iter()
+            .filter(|f| f.source.stats().waiting)
+            .map(|f| f.source.describe())
+            .collect();
+        let waiting = if waiting.is_empty() {
+            String::new()
+        } else {
+            format!(" | waiting for {}", waiting.join(", "))
+        };
         let dt = (wall - st.last).as_secs_f64().max(1e-3);
         let meas = self.sum.threshold_measurements + self.sum.xcorr_measurements;
         let ps = self.periph.stats();
@@ -654,6 +665,7 @@ impl Pump {
             bad,
             ps.rejected.total()
         );
+        eprint!("{waiting}");
         st.printed = true;
         st.meas_at_last = meas;
         st.flow_at_last = flows;
@@ -788,7 +800,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         }
         p.emit_due(now)?;
         p.inbound(now);
-        p.status_line(now);
+        p.status_line(now, &feeds);
         if let (Some(d), Some(t0)) = (dur_us, t0)
             && now - t0 >= d
         {

@@ -164,6 +164,8 @@ pub struct SourceStats {
     pub missing: u64,
     /// Times the port was (re)opened after a loss.
     pub reconnects: u64,
+    /// A device missing at start that has not appeared yet ([`Port::open_device_or_wait`]).
+    pub waiting: bool,
 }
 
 /// A sample source. Only [`Source::poll`] is required.
@@ -535,6 +537,7 @@ pub struct BoardSource {
 struct ReaderState {
     decoder: totflow_core::wire::frame::DecoderStats,
     reconnects: u64,
+    waiting: bool,
 }
 
 /// Frames the channel holds (16 s at 1 kHz): beyond, the reader waits and the kernel buffers.
@@ -576,7 +579,10 @@ impl BoardSource {
         let describe = port.describe();
         let pty_path = port.pty_path().map(str::to_owned);
         let (tx, rx) = mpsc::sync_channel(FRAME_QUEUE);
-        let shared = Arc::new(Mutex::new(ReaderState::default()));
+        let shared = Arc::new(Mutex::new(ReaderState {
+            waiting: port.awaited(),
+            ..ReaderState::default()
+        }));
         let stop = Arc::new(AtomicBool::new(false));
         let (sh, st) = (Arc::clone(&shared), Arc::clone(&stop));
         let reader = std::thread::Builder::new()
@@ -596,6 +602,7 @@ impl BoardSource {
                     if let Ok(mut s) = sh.lock() {
                         s.decoder = dec.stats();
                         s.reconnects = port.reconnects();
+                        s.waiting = port.awaited();
                     }
                 }
             })
@@ -684,6 +691,7 @@ impl Source for BoardSource {
             bad: st.decoder.corrupt,
             missing: st.decoder.missing_frames,
             reconnects: st.reconnects,
+            waiting: st.waiting,
             ..self.stats
         }
     }
@@ -750,6 +758,16 @@ mod tests {
             )
             .is_err()
         );
+    }
+
+    #[test]
+    fn a_missing_board_device_is_waited_for_and_says_so() {
+        let path = "/dev/totflow-no-such-board";
+        assert!(BoardSource::serial(path, 921_600, false).is_err());
+        let mut src = BoardSource::serial(path, 921_600, true).expect("waits");
+        assert!(src.stats().waiting, "{:?}", src.stats());
+        assert_eq!(src.poll(Duration::from_millis(30)), SourceEvent::Idle);
+        assert_eq!(src.stats().reconnects, 0);
     }
 
     #[test]
