@@ -6,6 +6,8 @@
 //! the checkout, as CI has it) and root for the private network namespace the SITL runs in;
 //! without them the test says so and skips.
 
+mod common;
+
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -17,18 +19,6 @@ fn sitl() -> Option<PathBuf> {
     p.exists().then_some(p)
 }
 
-fn can_make_netns() -> bool {
-    let name = format!("tfprobe{}", std::process::id());
-    let ok = Command::new("ip")
-        .args(["netns", "add", &name])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        let _ = Command::new("ip").args(["netns", "del", &name]).status();
-    }
-    ok
-}
-
 #[test]
 fn arducopter_holds_position_on_totflow_flow() {
     let Some(bin) = sitl() else {
@@ -37,7 +27,7 @@ fn arducopter_holds_position_on_totflow_flow() {
         );
         return;
     };
-    if !can_make_netns() {
+    if !common::can_make_netns() {
         eprintln!(
             "SKIPPED: `ip netns add` failed (the SITL runs in a private network namespace: needs root and iproute2)"
         );

@@ -29,18 +29,6 @@ fn px4_dir() -> Option<PathBuf> {
     p.join("bin/px4").exists().then_some(p)
 }
 
-fn can_make_netns() -> bool {
-    let name = format!("tfprobe{}", std::process::id());
-    let ok = Command::new("ip")
-        .args(["netns", "add", &name])
-        .output()
-        .is_ok_and(|o| o.status.success());
-    if ok {
-        let _ = Command::new("ip").args(["netns", "del", &name]).status();
-    }
-    ok
-}
-
 /// PX4's module commands (`px4-listener`, `px4-param`, …) are links to the one `px4` binary,
 /// which dispatches on its name; a tree copied without links has 3-byte files saying "px4"
 /// instead. Build a `bin/` of real links in `work`.
@@ -226,7 +214,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
         );
         return;
     };
-    if !can_make_netns() {
+    if !common::can_make_netns() {
         eprintln!(
             "SKIPPED: `ip netns add` failed (PX4 runs in a private network namespace: needs root and iproute2)"
         );

@@ -163,6 +163,19 @@ impl Port {
         }
     }
 
+    /// [`Self::open_device_or_wait`] when `wait`, else [`Self::open_device`].
+    pub fn open_device_maybe_waiting(
+        path: &str,
+        baud: u32,
+        wait: bool,
+    ) -> serialport::Result<Port> {
+        if wait {
+            Self::open_device_or_wait(path, baud)
+        } else {
+            Self::open_device(path, baud)
+        }
+    }
+
     /// True while a device that was missing at start has not appeared yet.
     pub fn awaited(&self) -> bool {
         self.awaited

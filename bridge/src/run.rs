@@ -276,6 +276,8 @@ struct Retina {
     est: Estimator,
     fusion: Fusion,
     slow: Option<SlowEstimate>,
+    /// The rotation `slow` saw (rates through its window), looked up once when it arrived.
+    slow_rot_seen: Option<(f64, f64)>,
 }
 
 /// A slow-method estimate older than this is not used, µs (its output period is 20 ms).
@@ -358,10 +360,7 @@ impl Pump {
             }
             Event::Rates(t, p, q) => {
                 // A live board's clock is mapped onto the host's, as its samples are.
-                let t = match (self.live_clock, self.timing.is_some()) {
-                    (Some(m), _) => m.sample_time(Instant::now()),
-                    _ => t,
-                };
+                let t = self.live_clock.map_or(t, |m| m.sample_time(Instant::now()));
                 self.rate_hist.push(t, p, q);
                 Ok(())
             }
@@ -420,10 +419,12 @@ impl Pump {
             // ends where `described` starts its window's mean age.
             let tau = self.retinas[i].est.config().slow.window_s;
             let tau_us = (tau * 1e6).round() as i64;
-            if let Some(r) = self.rate_hist.window_mean(e.described + tau_us, tau_us) {
+            let seen = self.rate_hist.window_mean(e.described + tau_us, tau_us);
+            if let Some(r) = seen {
                 self.rig.calibrate_gyro(i, &e, r);
             }
             self.retinas[i].slow = Some(e);
+            self.retinas[i].slow_rot_seen = seen;
         }
         if let (Some(t_in), Some(t)) = (t_in, &mut self.timing) {
             t.processing.add(t_in.elapsed().as_micros() as i64);
@@ -500,11 +501,7 @@ impl Pump {
                     let tot = (e.valid && e.n_used == 0)
                         .then(|| seen(self.rate_hist.at(e.described)))
                         .flatten();
-                    let tau = self.retinas[i].est.config().slow.window_s;
-                    let tau_us = (tau * 1e6).round() as i64;
-                    let slow = s.and_then(|s| {
-                        seen(self.rate_hist.window_mean(s.described + tau_us, tau_us))
-                    });
+                    let slow = s.and(seen(self.retinas[i].slow_rot_seen));
                     self.rot_delta.push((tot, slow));
                 }
             }
@@ -717,6 +714,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                     est: Estimator::new(cfg.estimator)?,
                     fusion: Fusion::new(cfg.fusion)?,
                     slow: None,
+                    slow_rot_seen: None,
                 })
             })
             .collect::<anyhow::Result<_>>()?,

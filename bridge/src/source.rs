@@ -549,14 +549,11 @@ impl BoardSource {
     /// A board on the serial device `path`; with `wait`, one that is not there yet is waited
     /// for ([`Port::open_device_or_wait`]).
     pub fn serial(path: &str, baud: u32, wait: bool) -> Result<BoardSource, SourceError> {
-        let port = if wait {
-            Port::open_device_or_wait(path, baud)
-        } else {
-            Port::open_device(path, baud)
-        };
-        let port = port.map_err(|source| SourceError::Port {
-            path: path.into(),
-            source,
+        let port = Port::open_device_maybe_waiting(path, baud, wait).map_err(|source| {
+            SourceError::Port {
+                path: path.into(),
+                source,
+            }
         })?;
         Self::with(port)
     }

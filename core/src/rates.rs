@@ -124,15 +124,25 @@ impl RateHistory {
         if t_end - newest > self.max_gap_us || self.get(0).0 - start > self.max_gap_us {
             return None;
         }
+        // The first sample at or after `start` (binary search), then only the window's samples.
+        let (mut lo, mut hi) = (0usize, self.len);
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if self.get(mid).0 < start {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
         let (mut sw, mut sp, mut sq) = (0.0, 0.0, 0.0);
-        let mut prev: Option<TimeUs> = None;
-        for k in 0..self.len {
+        let mut prev: Option<TimeUs> = lo.checked_sub(1).map(|k| self.get(k).0);
+        for k in lo..self.len {
             let (t, p, q) = self.get(k);
+            if t > t_end {
+                break;
+            }
             let dt = prev.map_or(0, |pt| t - pt);
             prev = Some(t);
-            if t < start || t > t_end {
-                continue;
-            }
             if dt > self.max_gap_us {
                 return None;
             }

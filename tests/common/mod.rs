@@ -173,3 +173,17 @@ pub fn python() -> PathBuf {
         Err(e) => panic!("a Python with pymavlink is needed: {e}"),
     }
 }
+
+/// Whether this process may make a network namespace (root and iproute2): the autopilot SITLs run
+/// in one of their own.
+pub fn can_make_netns() -> bool {
+    let name = format!("tfprobe{}", std::process::id());
+    let ok = Command::new("ip")
+        .args(["netns", "add", &name])
+        .output()
+        .is_ok_and(|o| o.status.success());
+    if ok {
+        let _ = Command::new("ip").args(["netns", "del", &name]).status();
+    }
+    ok
+}

@@ -71,15 +71,11 @@ impl SerialLink {
     /// As [`Self::open_device`]; with `wait`, a device that is not there yet is waited for
     /// ([`Port::open_device_or_wait`]): frames sent meanwhile are dropped (counted).
     pub fn open_device_waiting(path: &str, baud: u32, wait: bool) -> Result<Self, LinkError> {
-        let port = if wait {
-            Port::open_device_or_wait(path, baud)
-        } else {
-            Port::open_device(path, baud)
-        };
-        let port = port.map_err(|e| LinkError::Open {
-            conn: format!("serial:{path}:{baud}"),
-            source: e.into(),
-        })?;
+        let port =
+            Port::open_device_maybe_waiting(path, baud, wait).map_err(|e| LinkError::Open {
+                conn: format!("serial:{path}:{baud}"),
+                source: e.into(),
+            })?;
         Ok(Self::with(port, Some(queue_budget(baud))))
     }
 
