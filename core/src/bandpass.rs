@@ -10,6 +10,8 @@
 
 use core::f64::consts::{PI, SQRT_2};
 
+use crate::signal::Signal;
+
 /// Validated coefficients for one sampling rate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct BandpassCoeffs {
@@ -75,6 +77,16 @@ impl BandpassCoeffs {
         self.fe_hz
     }
 
+    /// The coefficients in the precision `S` runs in (rounded once, here).
+    pub fn taps<S: Signal>(&self) -> Taps<S> {
+        Taps {
+            hb0: S::from_f64(self.hb0),
+            ha1: S::from_f64(self.ha1),
+            lb: self.lb.map(S::from_f64),
+            la: self.la.map(S::from_f64),
+        }
+    }
+
     /// Magnitude of the digital transfer function at `f_hz` (evaluated on the
     /// unit circle from the coefficients).
     pub fn gain_at(&self, f_hz: f64) -> f64 {
@@ -119,26 +131,36 @@ pub fn warped_hz(corner_hz: f64, f_hz: f64, fe_hz: f64) -> f64 {
     corner_hz * libm::tan(PI * f_hz / fe_hz) / libm::tan(PI * corner_hz / fe_hz)
 }
 
-/// Per-pixel filter state.
+/// The coefficients in one precision ([`BandpassCoeffs::taps`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Bandpass {
-    x1: f64,
-    hy1: f64,
-    lx: [f64; 2],
-    ly: [f64; 2],
+pub struct Taps<S> {
+    hb0: S,
+    ha1: S,
+    lb: [S; 3],
+    la: [S; 2],
+}
+
+/// Per-pixel filter state, in the precision `S` (`f64` by default; `f32` for a
+/// single-precision FPU, see [`crate::signal`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Bandpass<S = f64> {
+    x1: S,
+    hy1: S,
+    lx: [S; 2],
+    ly: [S; 2],
     primed: bool,
 }
 
-impl Bandpass {
+impl<S: Signal> Bandpass<S> {
     /// Forgets the past; the next sample is taken as the new steady level
     /// (output starts at 0 instead of with a step transient).
     pub fn reset(&mut self) {
         *self = Bandpass::default();
     }
 
-    /// Filters one sample.
+    /// Filters one input value with coefficients in the same precision.
     #[inline]
-    pub fn step(&mut self, c: &BandpassCoeffs, x: f64) -> f64 {
+    pub fn step_taps(&mut self, c: &Taps<S>, x: S) -> S {
         if !self.primed {
             self.x1 = x;
             self.primed = true;
@@ -152,6 +174,15 @@ impl Bandpass {
         self.lx = [h, self.lx[0]];
         self.ly = [y, self.ly[0]];
         y
+    }
+}
+
+impl Bandpass<f64> {
+    /// Filters one input value.
+    #[inline]
+    pub fn step(&mut self, c: &BandpassCoeffs, x: f64) -> f64 {
+        let t = c.taps::<f64>();
+        self.step_taps(&t, x)
     }
 }
 

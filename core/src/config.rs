@@ -94,6 +94,11 @@ pub struct XcorrConfig {
     /// handful of independent samples after the 3–30 Hz band-pass, and among
     /// 478 delays some reach ρ > 0.99 — invented flow when nothing moves.
     pub min_std: f64,
+    /// Holds the running sums in `i64` instead of integer-valued `f64` ([`crate::xcorr::Acc`]):
+    /// as exact and drift-free, for microcontrollers without a double-precision FPU
+    /// (Cortex-M4F), where it makes the sliding sums integer adds and multiplies and forms each
+    /// lag's N·Σuv − Σu·Σv exactly before one conversion. [D] false.
+    pub integer_sums: bool,
 }
 
 impl Default for XcorrConfig {
@@ -107,6 +112,7 @@ impl Default for XcorrConfig {
             decimation: None,
             hybrid_min_rate_hz: 250.0,
             min_std: 0.004,
+            integer_sums: false,
         }
     }
 }
@@ -139,8 +145,15 @@ pub struct EstimatorConfig {
     /// is not motion moves all pixels together for longer than a light step does — flicker
     /// aliased into the band (an LED's ≈ 1 kHz PWM sampled at 1 kHz lands at a few Hz), a
     /// flickering or pulsing source — and the common mode is subtracted from every band-passed
-    /// pixel before time of travel reads them. [D] 1 (0 disables it).
+    /// pixel before time of travel reads them. [D] 5 (0 disables it).
     pub common_mode_ratio: f64,
+    /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
+    /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
+    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 19.8 % to 4.3 % of a 168 MHz
+    /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
+    /// cross-correlation's exact integer sums stay `f64`. [D] false (`f64`, the reference every
+    /// figure of the README is measured with).
+    pub single_precision: bool,
     /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
     pub method: Method,
     /// Thresholding parameters.
@@ -183,6 +196,7 @@ impl Default for EstimatorConfig {
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
             common_mode_ratio: 5.0,
+            single_precision: false,
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),

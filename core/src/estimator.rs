@@ -15,10 +15,11 @@
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
 
-use crate::bandpass::{Bandpass, BandpassCoeffs};
+use crate::bandpass::{Bandpass, BandpassCoeffs, Taps};
 use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
 use crate::retina::{N_LMS, N_PIXELS, lms_pixels};
+use crate::signal::Signal;
 use crate::slow::{SlowEstimate, SlowLk};
 use crate::threshold::{Hysteresis, PixelEvents, ThresholdLms};
 use crate::time::TimeUs;
@@ -119,7 +120,107 @@ pub struct EstimatorStats {
 
 enum Engine {
     Running(Vec<RunningXcorr>),
+    /// Running sums in `i64` ([`crate::XcorrConfig::integer_sums`]).
+    RunningInt(Vec<RunningXcorr<i64>>),
     Direct(Vec<DirectXcorr>),
+}
+
+/// The per-sample front end in one precision ([`EstimatorConfig::single_precision`]): the
+/// band-pass filters, the common-mode statistics and the hysteresis comparators.
+#[derive(Clone, Copy, Debug, Default)]
+struct Front<S: Signal> {
+    taps: Taps<S>,
+    bp: [Bandpass<S>; N_PIXELS],
+    hyst: [Hysteresis<S>; N_PIXELS],
+    /// Leaky 0.5 s means of the band-passed common mode's and differences' energy.
+    cm_c2: S,
+    cm_d2: S,
+    cm_alpha: S,
+    high: S,
+    low: S,
+    light_gate_ratio: S,
+    common_mode_ratio: S,
+    min_std: S,
+}
+
+/// What the front end found in one sample besides the filtered values.
+struct FrontOut {
+    light_change: bool,
+    common_mode_rejected: bool,
+}
+
+impl<S: Signal> Front<S> {
+    fn new(cfg: &EstimatorConfig) -> Front<S> {
+        let t = &cfg.threshold;
+        Front {
+            high: S::from_f64(t.full_scale * t.high_frac),
+            low: S::from_f64(t.full_scale * t.high_frac * t.low_of_high),
+            light_gate_ratio: S::from_f64(cfg.light_gate_ratio),
+            common_mode_ratio: S::from_f64(cfg.common_mode_ratio),
+            min_std: S::from_f64(cfg.xcorr.min_std),
+            ..Front::default()
+        }
+    }
+
+    fn restart(&mut self, coeffs: &BandpassCoeffs, fe: f64) {
+        self.taps = coeffs.taps();
+        self.bp.iter_mut().for_each(Bandpass::reset);
+        self.hyst.iter_mut().for_each(Hysteresis::reset);
+        self.cm_c2 = S::ZERO;
+        self.cm_d2 = S::ZERO;
+        self.cm_alpha = S::from_f64(libm::exp(-1.0 / (0.5 * fe)));
+    }
+
+    /// Band-pass, light-change gate and common-mode rejection of one sample into `y`.
+    #[inline]
+    fn filter(&mut self, px: &[f32; N_PIXELS], y: &mut [S; N_PIXELS]) -> FrontOut {
+        for k in 0..N_PIXELS {
+            y[k] = self.bp[k].step_taps(&self.taps, S::from_f32(px[k]));
+        }
+        let mut out = FrontOut {
+            light_change: false,
+            common_mode_rejected: false,
+        };
+        let (gate, cm) = (
+            self.light_gate_ratio > S::ZERO,
+            self.common_mode_ratio > S::ZERO,
+        );
+        if gate || cm {
+            let n = S::from_f64(N_PIXELS as f64);
+            let c = y.iter().fold(S::NEG_ZERO, |a, &v| a + v) / n;
+            let d2 = y.iter().fold(S::NEG_ZERO, |a, &v| a + (v - c) * (v - c)) / n;
+            if gate && c * c > self.light_gate_ratio * d2 && c.abs() > self.min_std {
+                out.light_change = true;
+            }
+            if cm {
+                let a = self.cm_alpha;
+                self.cm_c2 = a * self.cm_c2 + (S::ONE - a) * c * c;
+                self.cm_d2 = a * self.cm_d2 + (S::ONE - a) * d2;
+                if self.cm_c2 > self.common_mode_ratio * self.cm_d2 {
+                    for v in y.iter_mut() {
+                        *v -= c;
+                    }
+                    out.common_mode_rejected = true;
+                }
+            }
+        }
+        out
+    }
+
+    /// The hysteresis comparators' crossings of one filtered sample (sample number `idx`).
+    #[inline]
+    fn events(
+        &mut self,
+        y: &[S; N_PIXELS],
+        idx: f64,
+        interpolate: bool,
+    ) -> [PixelEvents; N_PIXELS] {
+        let mut ev = [PixelEvents::default(); N_PIXELS];
+        for k in 0..N_PIXELS {
+            ev[k] = self.hyst[k].step(y[k], idx, self.high, self.low, interpolate);
+        }
+        ev
+    }
 }
 
 /// Capacity of the measurement queue: 64 samples' worth of the most one
@@ -131,8 +232,9 @@ pub struct Estimator {
     cfg: EstimatorConfig,
     clock: SampleClock,
     coeffs: Option<BandpassCoeffs>,
-    bp: [Bandpass; N_PIXELS],
-    hyst: [Hysteresis; N_PIXELS],
+    /// The front end in `f64` (the default) and in `f32` (`single_precision`); only one runs.
+    f64f: Front<f64>,
+    f32f: Front<f32>,
     thr: [ThresholdLms; N_LMS],
     grid: Grid,
     xc: Engine,
@@ -141,8 +243,6 @@ pub struct Estimator {
     decimation: u32,
     dec_phase: u32,
     interpolate: bool,
-    high: f64,
-    low: f64,
     idx: f64,
     active: bool,
     started: bool,
@@ -154,10 +254,6 @@ pub struct Estimator {
     fresh: bool,
     /// Index (`idx`) of the newest sample the light-change gate flagged.
     light_idx: Option<f64>,
-    /// Leaky 0.5 s means of the band-passed common mode's and differences' energy.
-    cm_c2: f64,
-    cm_d2: f64,
-    cm_alpha: f64,
     stats: EstimatorStats,
 }
 
@@ -198,6 +294,12 @@ impl Estimator {
         let n_xc = if uses_xcorr { N_LMS } else { 0 };
         let xc = if direct {
             Engine::Direct((0..n_xc).map(|_| DirectXcorr::new(hist)).collect())
+        } else if x.integer_sums {
+            Engine::RunningInt(
+                (0..n_xc)
+                    .map(|_| RunningXcorr::new(hist, grid.len()))
+                    .collect(),
+            )
         } else {
             Engine::Running(
                 (0..n_xc)
@@ -207,6 +309,8 @@ impl Estimator {
         };
         let t = &cfg.threshold;
         Ok(Estimator {
+            f64f: Front::new(&cfg),
+            f32f: Front::new(&cfg),
             clock: SampleClock::new(ClockConfig {
                 fe_hz: cfg.fe_hz,
                 min_fe_hz: cfg.min_fe_hz,
@@ -217,8 +321,6 @@ impl Estimator {
                 backwards_restart: cfg.backwards_restart,
             }),
             coeffs: None,
-            bp: [Bandpass::default(); N_PIXELS],
-            hyst: [Hysteresis::default(); N_PIXELS],
             thr: [ThresholdLms::new(t.median); N_LMS],
             grid,
             xc,
@@ -226,8 +328,6 @@ impl Estimator {
             decimation: 1,
             dec_phase: 0,
             interpolate: false,
-            high: t.full_scale * t.high_frac,
-            low: t.full_scale * t.high_frac * t.low_of_high,
             idx: 0.0,
             active: false,
             started: false,
@@ -241,9 +341,6 @@ impl Estimator {
             slow_queue: None,
             fresh: false,
             light_idx: None,
-            cm_c2: 0.0,
-            cm_d2: 0.0,
-            cm_alpha: 0.0,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -341,20 +438,23 @@ impl Estimator {
         if libm::fabs(fe / self.built_fe - 1.0) > 1e-3 || self.coeffs.is_none() {
             self.rebuild(fe);
         }
-        self.bp.iter_mut().for_each(Bandpass::reset);
-        self.hyst.iter_mut().for_each(Hysteresis::reset);
         self.thr.iter_mut().for_each(ThresholdLms::reset);
         match &mut self.xc {
             Engine::Running(v) => v.iter_mut().for_each(RunningXcorr::reset),
+            Engine::RunningInt(v) => v.iter_mut().for_each(RunningXcorr::reset),
             Engine::Direct(v) => v.iter_mut().for_each(DirectXcorr::reset),
         }
         self.idx = 0.0;
         self.dec_phase = 0;
         self.fresh = true;
         self.light_idx = None;
-        self.cm_c2 = 0.0;
-        self.cm_d2 = 0.0;
-        self.cm_alpha = libm::exp(-1.0 / (0.5 * fe));
+        if let Some(c) = &self.coeffs {
+            if self.cfg.single_precision {
+                self.f32f.restart(c, fe);
+            } else {
+                self.f64f.restart(c, fe);
+            }
+        }
         if let Some(sl) = &mut self.slow {
             sl.restart(fe);
         }
@@ -375,10 +475,10 @@ impl Estimator {
         if !ok {
             self.coeffs = None;
         }
-        if let Engine::Running(v) = &mut self.xc {
-            for r in v.iter_mut() {
-                r.configure(&self.grid);
-            }
+        match &mut self.xc {
+            Engine::Running(v) => v.iter_mut().for_each(|r| r.configure(&self.grid)),
+            Engine::RunningInt(v) => v.iter_mut().for_each(|r| r.configure(&self.grid)),
+            Engine::Direct(_) => {}
         }
         self.built_fe = fe;
     }
@@ -392,7 +492,9 @@ impl Estimator {
     }
 
     fn process(&mut self, t: TimeUs, px: &[f32; N_PIXELS], emit: bool) {
-        let Some(coeffs) = self.coeffs else { return };
+        if self.coeffs.is_none() {
+            return;
+        }
         self.stats.processed += 1;
         self.last_px = *px;
         if let Some(sl) = &mut self.slow {
@@ -402,40 +504,34 @@ impl Estimator {
             }
         }
         let mut y = [0.0f64; N_PIXELS];
-        for k in 0..N_PIXELS {
-            y[k] = self.bp[k].step(&coeffs, px[k] as f64);
+        let mut y32 = [0.0f32; N_PIXELS];
+        let single = self.cfg.single_precision;
+        let out = if single {
+            let o = self.f32f.filter(px, &mut y32);
+            if self.cfg.method != Method::Threshold {
+                y = y32.map(f64::from);
+            }
+            o
+        } else {
+            self.f64f.filter(px, &mut y)
+        };
+        if out.light_change {
+            self.light_idx = Some(self.idx);
+            self.stats.light_change_samples += 1;
         }
-        if self.cfg.light_gate_ratio > 0.0 || self.cfg.common_mode_ratio > 0.0 {
-            let c = y.iter().sum::<f64>() / N_PIXELS as f64;
-            let d2 = y.iter().map(|v| (v - c) * (v - c)).sum::<f64>() / N_PIXELS as f64;
-            if self.cfg.light_gate_ratio > 0.0
-                && c * c > self.cfg.light_gate_ratio * d2
-                && libm::fabs(c) > self.cfg.xcorr.min_std
-            {
-                self.light_idx = Some(self.idx);
-                self.stats.light_change_samples += 1;
-            }
-            if self.cfg.common_mode_ratio > 0.0 {
-                let a = self.cm_alpha;
-                self.cm_c2 = a * self.cm_c2 + (1.0 - a) * c * c;
-                self.cm_d2 = a * self.cm_d2 + (1.0 - a) * d2;
-                if self.cm_c2 > self.cfg.common_mode_ratio * self.cm_d2 {
-                    for v in y.iter_mut() {
-                        *v -= c;
-                    }
-                    self.stats.common_mode_rejected += 1;
-                }
-            }
+        if out.common_mode_rejected {
+            self.stats.common_mode_rejected += 1;
         }
         // Samples since the last light change (∞ without one).
         let since_light = self.light_idx.map_or(f64::INFINITY, |l| self.idx - l);
         let te = self.clock.te_s();
         let dphi = self.cfg.delta_phi_deg;
         if self.cfg.method != Method::Xcorr {
-            let mut ev = [PixelEvents::default(); N_PIXELS];
-            for k in 0..N_PIXELS {
-                ev[k] = self.hyst[k].step(y[k], self.idx, self.high, self.low, self.interpolate);
-            }
+            let ev = if single {
+                self.f32f.events(&y32, self.idx, self.interpolate)
+            } else {
+                self.f64f.events(&y, self.idx, self.interpolate)
+            };
             let (dmin, dmax) = (self.cfg.threshold.dt_min_s, self.cfg.threshold.dt_max_s);
             for l in 0..N_LMS {
                 let (a, b) = lms_pixels(l);
@@ -480,6 +576,13 @@ impl Estimator {
             let (qa, qb) = (quantise(y[a]), quantise(y[b]));
             let r: Result<Hit, Miss> = match &mut self.xc {
                 Engine::Running(v) => {
+                    v[l].push(qa, qb);
+                    if !emit {
+                        continue;
+                    }
+                    v[l].evaluate(&self.grid, rho_min)
+                }
+                Engine::RunningInt(v) => {
                     v[l].push(qa, qb);
                     if !emit {
                         continue;

@@ -42,6 +42,7 @@ pub mod median;
 pub mod rates;
 pub mod retina;
 pub mod rig;
+pub mod signal;
 pub mod slow;
 pub mod threshold;
 pub mod time;

@@ -13,6 +13,7 @@
 //! else whole samples — Δt is then a multiple of Te, as in the paper.
 
 use crate::median::Median;
+use crate::signal::Signal;
 
 /// One threshold crossing of one pixel.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -32,16 +33,17 @@ pub struct PixelEvents {
     pub off: Option<Crossing>,
 }
 
-/// Per-pixel hysteresis comparator.
+/// Per-pixel hysteresis comparator, on values in the precision `S` (`f64` by default; a
+/// crossing's time and slope are computed in `f64` whatever `S`).
 #[derive(Clone, Copy, Debug, Default)]
-pub struct Hysteresis {
-    prev: f64,
+pub struct Hysteresis<S = f64> {
+    prev: S,
     on_armed: bool,
     off_armed: bool,
     started: bool,
 }
 
-impl Hysteresis {
+impl<S: Signal> Hysteresis<S> {
     /// Forgets the past (a signal that is already beyond a threshold after a
     /// reset does not count as a crossing).
     pub fn reset(&mut self) {
@@ -50,12 +52,13 @@ impl Hysteresis {
 
     /// Feeds sample number `n` (since reset) of value `y`.
     #[inline]
-    pub fn step(&mut self, y: f64, n: f64, high: f64, low: f64, interpolate: bool) -> PixelEvents {
+    pub fn step(&mut self, y: S, n: f64, high: S, low: S, interpolate: bool) -> PixelEvents {
         let mut ev = PixelEvents::default();
         if self.started {
             let p = self.prev;
             let slope = y - p;
-            let at = |level: f64| {
+            let at = |level: S| {
+                let (level, p, slope): (f64, f64, f64) = (level.into(), p.into(), slope.into());
                 if interpolate && slope != 0.0 {
                     n - 1.0 + ((level - p) / slope).clamp(0.0, 1.0)
                 } else {
@@ -65,14 +68,14 @@ impl Hysteresis {
             if self.on_armed && y >= high && p < high {
                 ev.on = Some(Crossing {
                     t: at(high),
-                    slope: slope.abs(),
+                    slope: libm::fabs(slope.into()),
                 });
                 self.on_armed = false;
             }
             if self.off_armed && y <= -high && p > -high {
                 ev.off = Some(Crossing {
                     t: at(-high),
-                    slope: slope.abs(),
+                    slope: libm::fabs(slope.into()),
                 });
                 self.off_armed = false;
             }

@@ -19,12 +19,15 @@
 //!   integers (2⁻²⁰ of full scale, see [`QUANT_SCALE`]) held in `f64`, and every
 //!   partial sum stays below 2⁵³, so additions and subtractions never round and
 //!   nothing drifts however long it runs. Only the final ρ of each grid point
-//!   is computed in floating point, afresh each sample.
+//!   is computed in floating point, afresh each sample. The sums can also be
+//!   held in `i64` ([`Acc`], [`crate::XcorrConfig::integer_sums`]): as exact,
+//!   and cheap on a microcontroller whose FPU has no `f64` (Cortex-M4F).
 //!
 //! Neither allocates after construction.
 
 use alloc::vec;
 use alloc::vec::Vec;
+use core::ops::{Add, Mul, Sub};
 
 /// Scale of the integer quantisation of band-passed signals: one unit is
 /// 2⁻²⁰ of the pixel full scale (≈ 1e-6, far below a 10-bit ADC step).
@@ -33,6 +36,69 @@ pub const QUANT_SCALE: f64 = 1_048_576.0;
 pub const QUANT_MAX: f64 = 2_097_152.0;
 /// Longest window for which the exact-sum bound holds: N·QUANT_MAX² < 2⁵³/2.
 pub const MAX_WINDOW: usize = 1023;
+
+/// The number type of the running sums: `f64` holding integers (the default; exact below 2⁵³)
+/// or `i64` (exact by construction). Both give the same sums; the `i64` path also forms the
+/// per-lag products N·Σuv − Σu·Σv exactly before the one conversion to `f64`.
+pub trait Acc:
+    Copy
+    + Default
+    + PartialEq
+    + core::fmt::Debug
+    + Add<Output = Self>
+    + Sub<Output = Self>
+    + Mul<Output = Self>
+{
+    /// A quantised sample (an integer held in `f64`, |q| ≤ [`QUANT_MAX`]).
+    fn from_q(q: f64) -> Self;
+    /// A count (the window length).
+    fn from_count(n: usize) -> Self;
+    /// `n·a − b·c` as `f64` (for `f64`: computed in `f64`, in that order; for `i64`: exactly,
+    /// then rounded once).
+    fn det(n: Self, a: Self, b: Self, c: Self) -> f64;
+    /// As `f64`.
+    fn to_f64(self) -> f64;
+}
+
+impl Acc for f64 {
+    #[inline(always)]
+    fn from_q(q: f64) -> f64 {
+        q
+    }
+    #[inline(always)]
+    fn from_count(n: usize) -> f64 {
+        n as f64
+    }
+    #[inline(always)]
+    fn det(n: f64, a: f64, b: f64, c: f64) -> f64 {
+        n * a - b * c
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
+}
+
+impl Acc for i64 {
+    #[inline(always)]
+    fn from_q(q: f64) -> i64 {
+        q as i64
+    }
+    #[inline(always)]
+    fn from_count(n: usize) -> i64 {
+        n as i64
+    }
+    #[inline(always)]
+    fn det(n: i64, a: i64, b: i64, c: i64) -> f64 {
+        // |n·a| and |b·c| ≤ N²·QUANT_MAX² < 2⁶², and so is the result (Cauchy–Schwarz):
+        // wrapping arithmetic gives the exact value.
+        n.wrapping_mul(a).wrapping_sub(b.wrapping_mul(c)) as f64
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+}
 
 /// Quantises a band-passed value to the integer grid the correlators use.
 #[inline]
@@ -224,30 +290,30 @@ pub enum Miss {
 
 /// A power-of-two ring indexed by the absolute sample counter.
 #[derive(Clone, Debug)]
-struct Ring {
-    buf: Vec<f64>,
+struct Ring<T = f64> {
+    buf: Vec<T>,
     mask: usize,
 }
 
-impl Ring {
-    fn new(min_len: usize) -> Ring {
+impl<T: Copy + Default> Ring<T> {
+    fn new(min_len: usize) -> Ring<T> {
         let len = min_len.next_power_of_two().max(8);
         Ring {
-            buf: vec![0.0; len],
+            buf: vec![T::default(); len],
             mask: len - 1,
         }
     }
     #[inline(always)]
-    fn at(&self, i: usize) -> f64 {
+    fn at(&self, i: usize) -> T {
         self.buf[i & self.mask]
     }
     #[inline(always)]
-    fn set(&mut self, i: usize, v: f64) {
+    fn set(&mut self, i: usize, v: T) {
         let m = self.mask;
         self.buf[i & m] = v;
     }
     fn clear(&mut self) {
-        self.buf.iter_mut().for_each(|x| *x = 0.0);
+        self.buf.iter_mut().for_each(|x| *x = T::default());
     }
 }
 
@@ -256,17 +322,17 @@ impl Ring {
 /// before the last reset read as 0, which keeps the sliding sums exact from
 /// the first sample on.
 #[derive(Clone, Debug)]
-struct History {
-    a: Ring,
-    b: Ring,
+struct History<T = f64> {
+    a: Ring<T>,
+    b: Ring<T>,
     /// Absolute index of the newest sample (valid when `len > 0`).
     n: usize,
     /// Samples pushed since the last reset.
     len: usize,
 }
 
-impl History {
-    fn new(cap: usize) -> History {
+impl<T: Copy + Default> History<T> {
+    fn new(cap: usize) -> History<T> {
         History {
             a: Ring::new(cap),
             b: Ring::new(cap),
@@ -281,7 +347,7 @@ impl History {
         self.len = 0;
     }
     #[inline]
-    fn push(&mut self, a: f64, b: f64) {
+    fn push(&mut self, a: T, b: T) {
         if self.len > 0 {
             self.n = self.n.wrapping_add(1);
         } else {
@@ -421,13 +487,13 @@ impl DirectXcorr {
 
 /// Per-direction state of the running implementation.
 #[derive(Clone, Debug)]
-struct Direction {
+struct Direction<A> {
     /// Sorted distinct integer lags this direction needs.
     lags: Vec<usize>,
     /// For each grid point of this direction, the index in `lags` of its m.
     li: Vec<usize>,
     /// Exact sliding sums Σ_{k∈W} u[k]·v[k − lag] per lag.
-    c: Vec<f64>,
+    c: Vec<A>,
     /// Per-lag scratch: K = N·C − Su·W1v(lag), V = N·W2v − W1v², X = N·W11v − W1v(lag)·W1v(lag+1).
     k: Vec<f64>,
     var: Vec<f64>,
@@ -442,8 +508,8 @@ struct Direction {
     f: Vec<f64>,
 }
 
-impl Direction {
-    fn with_capacity(cap: usize) -> Direction {
+impl<A: Acc> Direction<A> {
+    fn with_capacity(cap: usize) -> Direction<A> {
         Direction {
             lags: Vec::with_capacity(cap),
             li: Vec::with_capacity(cap),
@@ -484,7 +550,9 @@ impl Direction {
             }
         }
         let nl = self.lags.len();
-        for v in [&mut self.c, &mut self.k, &mut self.var, &mut self.x] {
+        self.c.clear();
+        self.c.resize(nl, A::default());
+        for v in [&mut self.k, &mut self.var, &mut self.x] {
             v.clear();
             v.resize(nl, 0.0);
         }
@@ -493,65 +561,66 @@ impl Direction {
 
 /// Exact window sums of one signal and their history (one entry per sample).
 #[derive(Clone, Debug)]
-struct WindowSums {
-    s1: f64,
-    s2: f64,
-    s11: f64,
-    h1: Ring,
-    h2: Ring,
-    h11: Ring,
+struct WindowSums<A> {
+    s1: A,
+    s2: A,
+    s11: A,
+    h1: Ring<A>,
+    h2: Ring<A>,
+    h11: Ring<A>,
 }
 
-impl WindowSums {
-    fn new(cap: usize) -> WindowSums {
+impl<A: Acc> WindowSums<A> {
+    fn new(cap: usize) -> WindowSums<A> {
         WindowSums {
-            s1: 0.0,
-            s2: 0.0,
-            s11: 0.0,
+            s1: A::default(),
+            s2: A::default(),
+            s11: A::default(),
             h1: Ring::new(cap),
             h2: Ring::new(cap),
             h11: Ring::new(cap),
         }
     }
     fn reset(&mut self) {
-        self.s1 = 0.0;
-        self.s2 = 0.0;
-        self.s11 = 0.0;
+        self.s1 = A::default();
+        self.s2 = A::default();
+        self.s11 = A::default();
         self.h1.clear();
         self.h2.clear();
         self.h11.clear();
     }
     #[inline(always)]
-    fn slide(&mut self, sig: &Ring, n: usize, w: usize) {
+    fn slide(&mut self, sig: &Ring<A>, n: usize, w: usize) {
         let x = sig.at(n);
         let x1 = sig.at(n.wrapping_sub(1));
         let o = sig.at(n.wrapping_sub(w));
         let o1 = sig.at(n.wrapping_sub(w + 1));
         // Each term and each partial sum is an integer below 2⁵³: exact.
-        self.s1 += x - o;
-        self.s2 += x * x - o * o;
-        self.s11 += x * x1 - o * o1;
+        self.s1 = self.s1 + (x - o);
+        self.s2 = self.s2 + (x * x - o * o);
+        self.s11 = self.s11 + (x * x1 - o * o1);
         self.h1.set(n, self.s1);
         self.h2.set(n, self.s2);
         self.h11.set(n, self.s11);
     }
 }
 
-/// The production cross-correlator: exact sliding sums, O(G + L) per sample.
+/// The production cross-correlator: exact sliding sums, O(G + L) per sample, held in `A`
+/// (`f64` by default, `i64` with [`crate::XcorrConfig::integer_sums`]).
 #[derive(Clone, Debug)]
-pub struct RunningXcorr {
-    h: History,
-    wa: WindowSums,
-    wb: WindowSums,
+pub struct RunningXcorr<A = f64> {
+    h: History<A>,
+    wa: WindowSums<A>,
+    wb: WindowSums<A>,
     /// dirs[0]: positive OF (u = b, v = a delayed); dirs[1]: negative (u = a, v = b).
-    dirs: [Direction; 2],
+    dirs: [Direction<A>; 2],
     n: usize,
 }
 
-impl RunningXcorr {
+impl<A: Acc> RunningXcorr<A> {
     /// With room for grids needing up to `history` samples and `grid_len`
     /// grid points.
-    pub fn new(history: usize, grid_len: usize) -> RunningXcorr {
+    pub fn new(history: usize, grid_len: usize) -> RunningXcorr<A> {
         let cap = grid_len + 2;
         RunningXcorr {
             h: History::new(history),
@@ -578,14 +647,14 @@ impl RunningXcorr {
         self.wa.reset();
         self.wb.reset();
         for d in &mut self.dirs {
-            d.c.iter_mut().for_each(|x| *x = 0.0);
+            d.c.iter_mut().for_each(|x| *x = A::default());
         }
     }
 
     /// Adds one quantised sample of each pixel and slides every sum.
     #[inline]
     pub fn push(&mut self, a: f64, b: f64) {
-        self.h.push(a, b);
+        self.h.push(A::from_q(a), A::from_q(b));
         let n = self.h.n;
         let w = self.n;
         self.wa.slide(&self.h.a, n, w);
@@ -603,7 +672,7 @@ impl RunningXcorr {
         if self.h.len < grid.history {
             return Err(Miss::Warmup);
         }
-        let nf = self.n as f64;
+        let na = A::from_count(self.n);
         let thr = rho_min * rho_min;
         let mut best: Option<(usize, f64)> = None;
         let mut any = false;
@@ -613,12 +682,12 @@ impl RunningXcorr {
             .enumerate()
         {
             let d = &mut self.dirs[di];
-            let varu = nf * u.s2 - u.s1 * u.s1;
+            let varu = A::det(na, u.s2, u.s1, u.s1);
             if varu < grid.min_var {
                 continue;
             }
             any = true;
-            prepare_lags(d, u.s1, v, n, nf);
+            prepare_lags(d, u.s1, v, n, na);
             // Pass 1 (no division): keep only grid points that can beat ρ_min;
             // the argmax is among them whenever there is an output at all.
             // Grid points are visited by runs sharing one lag pair, so the
@@ -668,15 +737,15 @@ impl RunningXcorr {
     /// ρ of every grid point (NaN where undefined), from the running sums;
     /// for tests.
     pub fn rho_grid(&mut self, out: &mut [f64]) {
-        let nf = self.n as f64;
+        let na = A::from_count(self.n);
         let n = self.h.n;
         for (di, (u, v)) in [(&self.wb, &self.wa), (&self.wa, &self.wb)]
             .into_iter()
             .enumerate()
         {
             let d = &mut self.dirs[di];
-            let varu = nf * u.s2 - u.s1 * u.s1;
-            prepare_lags(d, u.s1, v, n, nf);
+            let varu = A::det(na, u.s2, u.s1, u.s1);
+            prepare_lags(d, u.s1, v, n, na);
             for (j, (&i, &f)) in d.li.iter().zip(&d.f).enumerate() {
                 let cov = (1.0 - f) * d.k[i] + f * d.k[i + 1];
                 let varv = (1.0 - f) * (1.0 - f) * d.var[i]
@@ -698,13 +767,13 @@ impl RunningXcorr {
         let n = self.h.n;
         let mut ok = true;
         for (ws, sig) in [(&self.wa, &self.h.a), (&self.wb, &self.h.b)] {
-            let (mut s1, mut s2, mut s11) = (0.0, 0.0, 0.0);
+            let (mut s1, mut s2, mut s11) = (A::default(), A::default(), A::default());
             for k in 0..w {
                 let i = n.wrapping_sub(k);
                 let x = sig.at(i);
-                s1 += x;
-                s2 += x * x;
-                s11 += x * sig.at(i.wrapping_sub(1));
+                s1 = s1 + x;
+                s2 = s2 + x * x;
+                s11 = s11 + x * sig.at(i.wrapping_sub(1));
             }
             ok &= s1 == ws.s1 && s2 == ws.s2 && s11 == ws.s11;
         }
@@ -714,10 +783,10 @@ impl RunningXcorr {
         {
             let d = &self.dirs[di];
             for (l, &lag) in d.lags.iter().enumerate() {
-                let mut c = 0.0;
+                let mut c = A::default();
                 for k in 0..w {
                     let i = n.wrapping_sub(k);
-                    c += u.at(i) * v.at(i.wrapping_sub(lag));
+                    c = c + u.at(i) * v.at(i.wrapping_sub(lag));
                 }
                 ok &= c == d.c[l];
             }
@@ -727,22 +796,22 @@ impl RunningXcorr {
 }
 
 #[inline(always)]
-fn slide_lags(d: &mut Direction, un: f64, uo: f64, v: &Ring, n: usize, old: usize) {
+fn slide_lags<A: Acc>(d: &mut Direction<A>, un: A, uo: A, v: &Ring<A>, n: usize, old: usize) {
     for (c, &lag) in d.c.iter_mut().zip(&d.lags) {
-        *c += un * v.at(n.wrapping_sub(lag)) - uo * v.at(old.wrapping_sub(lag));
+        *c = *c + (un * v.at(n.wrapping_sub(lag)) - uo * v.at(old.wrapping_sub(lag)));
     }
 }
 
 #[inline(always)]
-fn prepare_lags(d: &mut Direction, su: f64, v: &WindowSums, n: usize, nf: f64) {
+fn prepare_lags<A: Acc>(d: &mut Direction<A>, su: A, v: &WindowSums<A>, n: usize, na: A) {
     let per_lag = d.k.iter_mut().zip(d.var.iter_mut()).zip(d.x.iter_mut());
     for (((k, var), x), (&lag, &c)) in per_lag.zip(d.lags.iter().zip(&d.c)) {
         let j = n.wrapping_sub(lag);
         let w1 = v.h1.at(j);
         let w1n = v.h1.at(j.wrapping_sub(1));
-        *k = nf * c - su * w1;
-        *var = nf * v.h2.at(j) - w1 * w1;
-        *x = nf * v.h11.at(j) - w1 * w1n;
+        *k = A::det(na, c, su, w1);
+        *var = A::det(na, v.h2.at(j), w1, w1);
+        *x = A::det(na, v.h11.at(j), w1, w1n);
     }
 }
 
@@ -811,16 +880,27 @@ mod tests {
         for (delay, sign) in [(43usize, 1.0), (10, -1.0)] {
             let (a, b) = pair(3000, delay, 7 + delay as u64);
             let (a, b) = if sign > 0.0 { (a, b) } else { (b, a) };
-            let mut r = RunningXcorr::new(g.history, g.len());
+            let mut r = RunningXcorr::<f64>::new(g.history, g.len());
             r.configure(&g);
+            let mut ri = RunningXcorr::<i64>::new(g.history, g.len());
+            ri.configure(&g);
             let mut d = DirectXcorr::new(g.history);
             let mut rho_r = vec![0.0; g.len()];
             let mut rho_d = vec![0.0; g.len()];
             let mut hits = 0;
             for i in 0..a.len() {
                 r.push(a[i], b[i]);
+                ri.push(a[i], b[i]);
                 d.push(a[i], b[i]);
                 let hr = r.evaluate(&g, 0.99);
+                // The i64 sums are the f64 ones; only the per-lag products round differently.
+                match (hr, ri.evaluate(&g, 0.99)) {
+                    (Ok(x), Ok(y)) => {
+                        assert_eq!(x.g, y.g, "sample {i}");
+                        assert!((x.rho - y.rho).abs() < 1e-12, "sample {i}");
+                    }
+                    (x, y) => assert_eq!(x, y, "sample {i}"),
+                }
                 if i % 37 == 0 || hr.is_ok() && i % 5 == 0 {
                     let hd = d.evaluate(&g, 0.99);
                     match (hr, hd) {
@@ -849,13 +929,14 @@ mod tests {
             }
             assert!(hits > 20, "hits {hits}");
             assert!(r.sums_are_exact());
+            assert!(ri.sums_are_exact());
         }
     }
 
     #[test]
     fn warmup_and_flat_signals_give_no_output() {
         let g = grid(250.0);
-        let mut r = RunningXcorr::new(g.history, g.len());
+        let mut r = RunningXcorr::<f64>::new(g.history, g.len());
         r.configure(&g);
         r.push(1.0, 2.0);
         assert_eq!(r.evaluate(&g, 0.99), Err(Miss::Warmup));

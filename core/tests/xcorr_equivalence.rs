@@ -199,8 +199,18 @@ fn no_drift_after_one_hour_at_1khz() {
             r
         })
         .collect();
+    // The same sums in i64 (`XcorrConfig::integer_sums`).
+    let mut runi: Vec<RunningXcorr<i64>> = lms
+        .iter()
+        .map(|_| {
+            let mut r = RunningXcorr::new(g.history, g.len());
+            r.configure(&g);
+            r
+        })
+        .collect();
     let mut dir: Vec<DirectXcorr> = lms.iter().map(|_| DirectXcorr::new(g.history)).collect();
     let mut retina = Retina::new(Kind::Natural, 5);
+    let mut int_hits = 0;
     let mut rho_d = vec![0.0; g.len()];
     let mut tally = Tally::default();
     let n: i64 = 3600 * 1000 + 2000;
@@ -211,9 +221,18 @@ fn no_drift_after_one_hour_at_1khz() {
         for (j, &l) in lms.iter().enumerate() {
             let (a, b) = lms_pixels(l);
             run[j].push(q[a], q[b]);
+            runi[j].push(q[a], q[b]);
             dir[j].push(q[a], q[b]);
             if last && i % 5 == 0 {
                 let r = run[j].evaluate(&g, RHO_MIN);
+                match (r, runi[j].evaluate(&g, RHO_MIN)) {
+                    (Ok(x), Ok(y)) => {
+                        assert_eq!(x.g, y.g, "sample {i} LMS {l}");
+                        assert!((x.rho - y.rho).abs() < 1e-12, "sample {i} LMS {l}");
+                        int_hits += 1;
+                    }
+                    (x, y) => assert_eq!(x, y, "sample {i} LMS {l}"),
+                }
                 let d = dir[j].evaluate(&g, RHO_MIN);
                 compare(
                     &g,
@@ -230,9 +249,14 @@ fn no_drift_after_one_hour_at_1khz() {
             for r in &run {
                 assert!(r.sums_are_exact(), "sums drifted by sample {i}");
             }
+            for r in &runi {
+                assert!(r.sums_are_exact(), "i64 sums drifted by sample {i}");
+            }
         }
     }
     assert!(run.iter().all(RunningXcorr::sums_are_exact));
-    println!("{tally:?}");
+    assert!(runi.iter().all(RunningXcorr::sums_are_exact));
+    println!("{tally:?}, i64 hits {int_hits}");
     assert!(tally.both_hit > 50, "{tally:?}");
+    assert!(int_hits > 50, "{int_hits}");
 }
