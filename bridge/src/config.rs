@@ -221,19 +221,32 @@ fn parse_speed(s: &str) -> Result<Speed, ConfigError> {
 impl RunConfig {
     /// Merges the TOML file (if any) under the command line and validates.
     pub fn from_args(args: &Args) -> Result<RunConfig, ConfigError> {
-        let file = match &args.config {
+        match &args.config {
             Some(p) => {
                 let text = std::fs::read_to_string(p).map_err(|e| ConfigError::File {
                     path: p.display().to_string(),
                     why: e.to_string(),
                 })?;
-                toml::from_str::<FileConfig>(&text).map_err(|e| ConfigError::File {
-                    path: p.display().to_string(),
-                    why: e.to_string(),
-                })?
+                Self::from_args_and_text(args, &p.display().to_string(), &text)
             }
-            None => FileConfig::default(),
-        };
+            None => Self::merge(args, FileConfig::default()),
+        }
+    }
+
+    /// The same with the configuration file's `text` given (as read from `path`, named in errors).
+    pub fn from_args_and_text(
+        args: &Args,
+        path: &str,
+        text: &str,
+    ) -> Result<RunConfig, ConfigError> {
+        let file = toml::from_str::<FileConfig>(text).map_err(|e| ConfigError::File {
+            path: path.to_string(),
+            why: e.to_string(),
+        })?;
+        Self::merge(args, file)
+    }
+
+    fn merge(args: &Args, file: FileConfig) -> Result<RunConfig, ConfigError> {
         let sources: Vec<String> = if !args.source.is_empty() {
             args.source.clone()
         } else {

@@ -18,6 +18,7 @@ pub const MAX_RETINAS: usize = 8;
 
 pub mod cli;
 pub mod config;
+pub mod fuzzing;
 pub mod link;
 pub mod pacer;
 pub mod peripheral;

@@ -118,6 +118,7 @@ pub struct EstimatorStats {
     pub dropped: u64,
 }
 
+#[derive(Clone)]
 enum Engine {
     Running(Vec<RunningXcorr>),
     /// Running sums in `i64` ([`crate::XcorrConfig::integer_sums`]).
@@ -227,7 +228,9 @@ impl<S: Signal> Front<S> {
 /// sample can give (10 xcorr + 20 thresholding).
 const QUEUE: usize = 64 * 3 * N_LMS;
 
-/// The estimator (see the module docs).
+/// The estimator (see the module docs). `Clone` copies its whole state (a snapshot, or a
+/// built prototype to start many runs from without paying construction again).
+#[derive(Clone)]
 pub struct Estimator {
     cfg: EstimatorConfig,
     clock: SampleClock,

@@ -303,12 +303,30 @@ fn kriging_weights(delta_phi_deg: f64, sigma: f64, alpha: f64) -> [[[f64; N_PIXE
         let (x, y) = pixel_position_deg(k, delta_phi_deg);
         Vector2::new(x, y)
     });
-    let c0 = image_covariance(0.0, sigma, alpha).0;
+    // The covariance depends on the distance only, and 12 lattice points have few distinct
+    // distances: each is integrated once (a 1201-point quadrature of Bessel functions; doing it
+    // for every pair and right-hand side took 33 ms on a PC). Keyed on the exact bits of r, so
+    // the weights are the same to the last bit as without the cache.
+    // 12 points have at most 66 pairwise distances, plus 0; a miss beyond the cache computes.
+    let mut memo: [(u64, (f64, f64)); 72] = [(u64::MAX, (0.0, 0.0)); 72];
+    let mut cov = |r: f64| -> (f64, f64) {
+        let key = r.to_bits();
+        for slot in memo.iter_mut() {
+            if slot.0 == key {
+                return slot.1;
+            }
+            if slot.0 == u64::MAX {
+                *slot = (key, image_covariance(r, sigma, alpha));
+                return slot.1;
+            }
+        }
+        image_covariance(r, sigma, alpha)
+    };
+    let c0 = cov(0.0).0;
     let mut m = SMatrix::<f64, 13, 13>::zeros();
     for i in 0..N_PIXELS {
         for j in 0..N_PIXELS {
-            m[(i, j)] = image_covariance((pos[i] - pos[j]).norm(), sigma, alpha).0
-                + if i == j { 0.01 * c0 } else { 0.0 };
+            m[(i, j)] = cov((pos[i] - pos[j]).norm()).0 + if i == j { 0.01 * c0 } else { 0.0 };
         }
         m[(i, 12)] = 1.0;
         m[(12, i)] = 1.0;
@@ -323,7 +341,7 @@ fn kriging_weights(delta_phi_deg: f64, sigma: f64, alpha: f64) -> [[[f64; N_PIXE
                 let r = d.norm();
                 if r > 0.0 {
                     // Cov(∂_c I(p_k), I(p_i)) = C'(r)·(p_k − p_i)_c / r.
-                    rhs[i] = image_covariance(r, sigma, alpha).1 * d[comp] / r;
+                    rhs[i] = cov(r).1 * d[comp] / r;
                 }
             }
             if let Some(sol) = lu.solve(&rhs) {

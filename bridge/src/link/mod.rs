@@ -21,7 +21,7 @@ use mavlink::MavHeader;
 use mavlink::dialects::common::MavMessage;
 
 mod file;
-mod frame;
+pub(crate) mod frame;
 mod serial;
 mod tcp;
 mod udp;

@@ -15,6 +15,7 @@
 //! The microcontroller adds `cal`, `cost`, `heap` and `stack` lines (its measured costs) that the
 //! host cannot give; [`is_platform_line`] tells them apart.
 
+use alloc::string::String;
 use alloc::vec::Vec;
 use core::fmt::{self, Write};
 
@@ -209,6 +210,43 @@ pub enum Phase {
     Counting,
 }
 
+/// A board in memory: input from a slice, output into a string, no timer (the host's reference
+/// run and the tests). Reads at most `chunk` bytes at a time.
+pub struct MemBoard<'a> {
+    input: &'a [u8],
+    pos: usize,
+    chunk: usize,
+    /// Everything written.
+    pub out: String,
+}
+
+impl<'a> MemBoard<'a> {
+    /// Over `input`, in reads of at most `chunk` bytes (≥ 1).
+    pub fn new(input: &'a [u8], chunk: usize) -> MemBoard<'a> {
+        MemBoard {
+            input,
+            pos: 0,
+            chunk: chunk.max(1),
+            out: String::new(),
+        }
+    }
+}
+
+impl Board for MemBoard<'_> {
+    fn read(&mut self, buf: &mut [u8]) -> Result<usize, &'static str> {
+        let n = buf.len().min(self.input.len() - self.pos).min(self.chunk);
+        buf[..n].copy_from_slice(&self.input[self.pos..self.pos + n]);
+        self.pos += n;
+        Ok(n)
+    }
+    fn write(&mut self, s: &str) {
+        self.out.push_str(s);
+    }
+    fn ticks(&mut self) -> u64 {
+        0
+    }
+}
+
 /// Totals of one run.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Summary {
@@ -226,6 +264,8 @@ pub struct Summary {
     pub estimator_ticks: u64,
     /// Timer ticks in `Fusion::push` + `Fusion::estimate`, over the counted samples.
     pub fusion_ticks: u64,
+    /// Timer ticks building the estimator and the fusion (the board's start-up).
+    pub construction_ticks: u64,
 }
 
 /// A line of at most 192 bytes, formatted without allocating.
@@ -303,12 +343,14 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
         got += n;
     }
     let header = Header::decode(&head)?;
+    let t_build = board.ticks();
     let mut est = Estimator::new(header.estimator_config()).map_err(InputError::Config)?;
     let mut fusion = Fusion::new(FusionConfig {
         capacity: FUSION_CAPACITY,
         ..FusionConfig::default()
     })
     .map_err(InputError::Config)?;
+    let construction_ticks = board.ticks() - t_build;
     emit(
         board,
         format_args!(
@@ -327,7 +369,10 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
     let mut done: Vec<Measurement> = Vec::with_capacity(64);
     let mut dec = FrameDecoder::new();
     board.phase(Phase::Constructed);
-    let mut sum = Summary::default();
+    let mut sum = Summary {
+        construction_ticks,
+        ..Summary::default()
+    };
     let mut first: Option<TimeUs> = None;
     let mut next_estimate: Option<TimeUs> = None;
     let mut buf = [0u8; 1024];
@@ -455,7 +500,6 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use alloc::string::String;
 
     #[test]
     fn header_round_trips_and_names_what_is_wrong() {
@@ -480,34 +524,10 @@ mod tests {
         assert_eq!(Header::decode(&b[..3]), Err(InputError::Short(3)));
     }
 
-    struct Mem {
-        input: Vec<u8>,
-        pos: usize,
-        out: String,
-    }
-    impl Board for Mem {
-        fn read(&mut self, buf: &mut [u8]) -> Result<usize, &'static str> {
-            // Odd chunk sizes: frames straddle reads.
-            let n = buf.len().min(self.input.len() - self.pos).min(37);
-            buf[..n].copy_from_slice(&self.input[self.pos..self.pos + n]);
-            self.pos += n;
-            Ok(n)
-        }
-        fn write(&mut self, s: &str) {
-            self.out.push_str(s);
-        }
-        fn ticks(&mut self) -> u64 {
-            0
-        }
-    }
-
     #[test]
     fn a_bad_header_is_an_error_and_garbage_frames_are_counted() {
-        let mut m = Mem {
-            input: b"TFW1\x09".to_vec(),
-            pos: 0,
-            out: String::new(),
-        };
+        // Odd chunk sizes: the header and frames straddle reads.
+        let mut m = MemBoard::new(b"TFW1\x09", 37);
         assert_eq!(run(&mut m), Err(InputError::Short(5)));
         let h = Header {
             method: Method::Xcorr,
@@ -519,11 +539,7 @@ mod tests {
         };
         let mut input = h.encode().to_vec();
         input.extend_from_slice(&[0x55; 100]);
-        let mut m = Mem {
-            input,
-            pos: 0,
-            out: String::new(),
-        };
+        let mut m = MemBoard::new(&input, 37);
         let s = run(&mut m).expect("garbage is skipped, not an error");
         assert_eq!(s.frames, 0);
         assert!(m.out.contains("skipped_bytes=100"), "{}", m.out);

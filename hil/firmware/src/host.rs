@@ -15,7 +15,7 @@ use totflow_core::retina::N_LMS;
 use totflow_core::wire::frame::{FLAG_RESTART, Frame};
 use totflow_hil::{Scenario, SimOptions};
 
-use crate::app::{self, Board, Header, Summary, is_platform_line, method_name};
+use crate::app::{self, Header, MemBoard, Summary, is_platform_line, method_name};
 
 /// The Rust target both builds use.
 pub const TARGET: &str = "thumbv7em-none-eabihf";
@@ -153,34 +153,9 @@ pub fn generate(spec: &GenSpec) -> Result<Vec<u8>, String> {
     Ok(out)
 }
 
-struct HostBoard<'a> {
-    input: &'a [u8],
-    pos: usize,
-    out: String,
-}
-
-impl Board for HostBoard<'_> {
-    fn read(&mut self, buf: &mut [u8]) -> Result<usize, &'static str> {
-        let n = buf.len().min(self.input.len() - self.pos);
-        buf[..n].copy_from_slice(&self.input[self.pos..self.pos + n]);
-        self.pos += n;
-        Ok(n)
-    }
-    fn write(&mut self, s: &str) {
-        self.out.push_str(s);
-    }
-    fn ticks(&mut self) -> u64 {
-        0
-    }
-}
-
 /// The host's run of the same [`app`] on `input`: its output text.
 pub fn run_host(input: &[u8]) -> Result<(String, Summary), String> {
-    let mut b = HostBoard {
-        input,
-        pos: 0,
-        out: String::new(),
-    };
+    let mut b = MemBoard::new(input, 1024);
     let s = app::run(&mut b).map_err(|e| e.to_string())?;
     Ok((b.out, s))
 }
@@ -350,6 +325,8 @@ pub struct Costs {
     pub estimator_per_lms_sample: f64,
     /// Fusion instructions per sample.
     pub fusion_per_sample: f64,
+    /// Instructions to build the estimator and the fusion (start-up).
+    pub construction: f64,
     /// Heap peak, bytes.
     pub heap_peak: u64,
     /// Allocations while counted (must be 0).
@@ -376,6 +353,7 @@ pub fn costs(text: &str) -> Result<Costs, String> {
         samples,
         estimator_per_lms_sample: est / samples as f64 / N_LMS as f64,
         fusion_per_sample: fus / samples as f64,
+        construction: field_u64(text, "cost ", "construction_ticks")? as f64 * ipt,
         heap_peak: field_u64(text, "heap ", "peak_bytes")?,
         allocations_counted: field_u64(text, "heap ", "allocations_counted")?,
         stack_peak: field_u64(text, "stack ", "peak_bytes")?,
@@ -438,13 +416,16 @@ pub fn table(rows: &[BenchRow]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "| CPU (QEMU) | method | front end | sums | slow | Fe | estimator insns / LMS-sample | fusion insns / sample | estimator load at CPI 1 | with the fusion | heap | stack | = host |"
+        "| CPU (QEMU) | method | front end | sums | slow | Fe | estimator insns / LMS-sample | fusion insns / sample | estimator load at CPI 1 | with the fusion | start-up insns | heap | stack | = host |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    );
     for r in rows {
         let _ = writeln!(
             s,
-            "| {} @ {:.0} MHz ({}) | {} | {} | {} | {} | {} Hz | {:.0} | {:.0} | {:.2} % | {:.2} % | {} KiB | {} B | {} |",
+            "| {} @ {:.0} MHz ({}) | {} | {} | {} | {} | {} Hz | {:.0} | {:.0} | {:.2} % | {:.2} % | {:.2e} | {} KiB | {} B | {} |",
             r.cpu.name(),
             r.cpu.clock_hz() / 1e6,
             r.cpu.machine(),
@@ -457,6 +438,7 @@ pub fn table(rows: &[BenchRow]) -> String {
             r.costs.fusion_per_sample,
             100.0 * r.load(),
             100.0 * r.chain_load(),
+            r.costs.construction,
             r.costs.heap_peak.div_ceil(1024),
             r.costs.stack_peak,
             if r.identical { "yes" } else { "**no**" }

@@ -9,7 +9,7 @@
 use core::alloc::{GlobalAlloc, Layout};
 use core::mem::MaybeUninit;
 use core::panic::PanicInfo;
-use core::sync::atomic::{AtomicUsize, Ordering};
+use core::sync::atomic::{AtomicU32, AtomicUsize, Ordering};
 
 use cortex_m::peripheral::SYST;
 use cortex_m::peripheral::syst::SystClkSource;
@@ -58,19 +58,30 @@ static HEAP: Counting = Counting {
     allocs: AtomicUsize::new(0),
 };
 
-/// SysTick as a 64-bit count (it counts down, 24 bits; read at least every 2²⁴ ticks).
-struct Ticks {
-    last: u32,
-    acc: u64,
-}
+/// SysTick periods completed (its exception counts them).
+static WRAPS: AtomicU32 = AtomicU32::new(0);
+/// SysTick's reload: it counts down from here, a period of 2²⁴ ticks.
+const RELOAD: u32 = 0x00FF_FFFF;
+
+/// SysTick as a 64-bit count: periods counted by the exception, the rest read from the counter.
+struct Ticks;
 
 impl Ticks {
     fn now(&mut self) -> u64 {
-        let v = SYST::get_current();
-        self.acc += u64::from(self.last.wrapping_sub(v) & 0x00FF_FFFF);
-        self.last = v;
-        self.acc
+        loop {
+            let w = WRAPS.load(Ordering::Acquire);
+            let v = SYST::get_current();
+            // A wrap between the two reads has taken its exception by now: read again.
+            if WRAPS.load(Ordering::Acquire) == w {
+                return u64::from(w) * (u64::from(RELOAD) + 1) + u64::from(RELOAD - v);
+            }
+        }
     }
+}
+
+#[exception]
+fn SysTick() {
+    WRAPS.fetch_add(1, Ordering::Release);
 }
 
 /// The board: semihosting file in, buffered semihosting stdout out.
@@ -181,8 +192,9 @@ fn main() -> ! {
         None => exit(false),
     };
     cp.SYST.set_clock_source(SystClkSource::Core);
-    cp.SYST.set_reload(0x00FF_FFFF);
+    cp.SYST.set_reload(RELOAD);
     cp.SYST.clear_current();
+    cp.SYST.enable_interrupt();
     cp.SYST.enable_counter();
     let host = hio::hstdout().ok();
     let fd = unsafe { syscall!(OPEN, INPUT.as_ptr(), 1, INPUT.len() - 1) };
@@ -190,10 +202,7 @@ fn main() -> ! {
         fd,
         out: [0; 8192],
         len: 0,
-        ticks: Ticks {
-            last: SYST::get_current(),
-            acc: 0,
-        },
+        ticks: Ticks,
         host,
         allocs_at: [0; 2],
     };
@@ -233,8 +242,8 @@ fn main() -> ! {
             app::emit(
                 &mut mcu,
                 format_args!(
-                    "cost counted_samples={} estimator_ticks={} fusion_ticks={}",
-                    s.counted_samples, s.estimator_ticks, s.fusion_ticks
+                    "cost counted_samples={} estimator_ticks={} fusion_ticks={} construction_ticks={}",
+                    s.counted_samples, s.estimator_ticks, s.fusion_ticks, s.construction_ticks
                 ),
             );
             true

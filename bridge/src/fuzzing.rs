@@ -1,0 +1,155 @@
+//! Entry points for coverage-guided fuzzing of everything that parses outside bytes, shared by
+//! the `cargo fuzz` targets in `bridge/fuzz/` and by `bridge/tests/fuzz_corpus.rs`, which runs
+//! the committed corpora on every `cargo test`.
+//!
+//! Each function takes arbitrary bytes and must neither panic nor loop; each checks what it can
+//! about its output (a decoded frame re-encodes to the same bytes, a parsed row is a valid
+//! sample, counters add up) and feeds what it parsed on into the estimator or the peripheral, so
+//! that odd timestamps, values and commands reach the code behind the parser too.
+//!
+//! Run one (stable toolchain: `--sanitizer none`):
+//! `cargo install cargo-fuzz --locked && cd bridge/fuzz && cargo fuzz run --sanitizer none
+//! frame_decoder -- -max_total_time=60`.
+
+use totflow_core::rig::BodyFlow;
+use totflow_core::wire::frame::{FRAME_LEN, Frame, FrameDecoder};
+use totflow_core::wire::replay::{Header, RowParser};
+use totflow_core::{Estimator, EstimatorConfig, Fusion, FusionConfig, Method, TimeUs};
+
+use crate::config::{Args, RunConfig};
+use crate::link::frame::Framer;
+use crate::peripheral::{MessageSet, Peripheral, PeripheralConfig};
+
+/// Both methods and the slow one, the rate locked on the timestamps; buffers sized for at most
+/// 250 Hz, built once and cloned for each input (a fresh estimator every time, cheaply).
+fn estimator() -> Estimator {
+    static PROTO: std::sync::OnceLock<Estimator> = std::sync::OnceLock::new();
+    PROTO
+        .get_or_init(|| {
+            Estimator::new(EstimatorConfig {
+                method: Method::Hybrid,
+                max_fe_hz: 250.0,
+                ..Default::default()
+            })
+            .expect("a valid configuration")
+        })
+        .clone()
+}
+
+fn fusion() -> Fusion {
+    Fusion::new(FusionConfig {
+        capacity: 256,
+        ..Default::default()
+    })
+    .expect("a valid configuration")
+}
+
+fn drain(est: &mut Estimator, fusion: &mut Fusion) {
+    while let Some(m) = est.poll_measurement() {
+        assert!(m.of_dps.is_finite(), "non-finite measurement {m:?}");
+        fusion.push(&m);
+    }
+    let _ = est.poll_slow();
+}
+
+/// The sensor board's frame decoder, then the estimator on what it decoded.
+pub fn frame_decoder(data: &[u8]) {
+    let mut dec = FrameDecoder::new();
+    let mut est = estimator();
+    let mut fusion = fusion();
+    let mut frames = 0u64;
+    // Two halves: a frame split across pushes must come out the same.
+    let (a, b) = data.split_at(data.len() / 2);
+    for chunk in [a, b] {
+        for f in dec.frames(chunk) {
+            frames += 1;
+            let bytes = f.encode();
+            assert_eq!(Frame::decode(&bytes), Some(f), "a decoded frame re-encodes");
+            if f.is_restart() {
+                est.restart_time_base();
+            }
+            let s = f.sample();
+            est.handle_sample(&s);
+            drain(&mut est, &mut fusion);
+            let e = fusion.estimate(s.t);
+            assert!(e.of_dps.is_finite());
+        }
+    }
+    let st = dec.stats();
+    assert_eq!(st.frames, frames);
+    assert!(st.frames * FRAME_LEN as u64 <= data.len() as u64);
+}
+
+/// A replay file: its header line, then its rows, then the estimator on the rows it accepted.
+pub fn replay_rows(data: &[u8]) {
+    let text = String::from_utf8_lossy(data);
+    let mut lines = text.lines();
+    let Some(first) = lines.next() else { return };
+    let Ok(header) = Header::parse(first) else {
+        return;
+    };
+    let mut rows = RowParser::new(header);
+    let mut est = estimator();
+    let mut fusion = fusion();
+    let mut last: Option<TimeUs> = None;
+    for line in lines.filter(|l| !l.trim().is_empty()) {
+        if let Ok(s) = rows.parse(line) {
+            assert!(s.is_valid(), "an accepted row is a valid sample: {s:?}");
+            assert!(
+                last.is_none_or(|t| s.t > t),
+                "accepted rows increase in time"
+            );
+            last = Some(s.t);
+            est.handle_sample(&s);
+            drain(&mut est, &mut fusion);
+        }
+    }
+}
+
+/// Inbound MAVLink bytes: the framer, then every message into the peripheral, whose schedule
+/// then runs for a simulated 0.1 s (what the commands changed: rates, requested messages).
+pub fn inbound_mavlink(data: &[u8]) {
+    let mut framer = Framer::new();
+    let mut p = Peripheral::new(PeripheralConfig {
+        request_rates_hz: Some(50.0),
+        sysid: 1,
+        compid: 158,
+        rate_hz: 100.0,
+        messages: MessageSet {
+            flow: true,
+            flow_rad: true,
+            heartbeat: true,
+        },
+    });
+    let mut now = TimeUs(1_000_000);
+    p.start(now);
+    let (a, b) = data.split_at(data.len() / 3);
+    for chunk in [a, b] {
+        framer.push(chunk);
+        while let Some((h, msg)) = framer.next_message() {
+            now = now + 1_000;
+            let _ = p.handle_message(now, 0, &h, &msg);
+            while p.poll_notice().is_some() {}
+            while p.poll_transmit().is_some() {}
+        }
+    }
+    let flow = BodyFlow::default();
+    let end = now + 100_000;
+    while let Some(t) = p.next_due() {
+        if t > end {
+            break;
+        }
+        let _ = p.handle_timeout(t, &flow);
+        while p.poll_transmit().is_some() {}
+        while p.poll_notice().is_some() {}
+    }
+}
+
+/// A configuration file (TOML), merged under an empty command line and validated.
+pub fn config_file(data: &[u8]) {
+    let Ok(text) = std::str::from_utf8(data) else {
+        return;
+    };
+    let args = <Args as clap::Parser>::parse_from(["totflow"]);
+    let _ = RunConfig::from_args_and_text(&args, "fuzz.toml", text);
+}
