@@ -50,6 +50,17 @@ bad[42 * 10 + 20] ^= 0x10
 out("frame_decoder", "garbage_and_bad_crc", b"\x00\xa5\x13\xa5\x5a\x02" + bytes(bad))
 out("frame_decoder", "glitch_code", board_frame(7, 7000, [1023] * 11 + [4000]) + board_frame(8, 7000, [0] * 12))
 
+# Raw samples for the estimator: (u16 LE time step in µs, 12 bytes b/253), 200 Hz, a gap, a
+# backwards-looking zero step, bad values (254 NaN, 255 out of range).
+def sample(dt, vals):
+    return struct.pack("<H", dt) + bytes(vals)
+
+
+grating = b"".join(sample(5000, [min(253, c // 4) for c in moving_codes(i, 200)]) for i in range(300))
+out("estimator_samples", "grating_300", grating)
+out("estimator_samples", "gap_and_zero_steps", grating[: 14 * 40] + sample(60000, [100] * 12) + sample(0, [100] * 12) + grating[14 * 40 : 14 * 120])
+out("estimator_samples", "bad_values", b"".join(sample(1000, [254 if k == i % 12 else 255 if k == 3 else 120 for k in range(12)]) for i in range(40)))
+
 # Replay files (spec: t_s,p0..p11[,extra columns]).
 head = "t_s," + ",".join(f"p{k}" for k in range(12))
 rows = "\n".join(

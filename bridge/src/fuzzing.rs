@@ -80,6 +80,36 @@ pub fn frame_decoder(data: &[u8]) {
     assert!(st.frames * FRAME_LEN as u64 <= data.len() as u64);
 }
 
+/// Raw samples straight into the estimator, past every parser's checks: each 14 bytes are a time
+/// step (u16 LE, µs, 0 allowed) and 12 pixel bytes (`b / 253`; 254 is NaN, 255 is 1.5 — bad values
+/// the estimator must count and drop). Reaches the rate lock, gap filling, restarts, both methods
+/// and the slow one with timings no simulator produces.
+pub fn estimator_samples(data: &[u8]) {
+    let mut est = estimator();
+    let mut fusion = fusion();
+    let mut t = 0i64;
+    for (i, c) in data.chunks_exact(14).enumerate() {
+        t += i64::from(u16::from_le_bytes([c[0], c[1]]));
+        let mut px = [0.0f32; 12];
+        for (p, &b) in px.iter_mut().zip(&c[2..]) {
+            *p = match b {
+                254 => f32::NAN,
+                255 => 1.5,
+                b => f32::from(b) / 253.0,
+            };
+        }
+        if i % 97 == 96 {
+            est.restart_time_base();
+        }
+        est.handle_sample(&totflow_core::Sample { t: TimeUs(t), px });
+        drain(&mut est, &mut fusion);
+        let e = fusion.estimate(TimeUs(t));
+        assert!(e.of_dps.is_finite());
+    }
+    let s = est.stats();
+    assert!(s.bad_values <= s.samples && s.processed <= s.samples + s.filled);
+}
+
 /// A replay file: its header line, then its rows, then the estimator on the rows it accepted.
 pub fn replay_rows(data: &[u8]) {
     let text = String::from_utf8_lossy(data);

@@ -8,8 +8,9 @@ use totflow_bridge::fuzzing;
 
 type Target = fn(&[u8]);
 
-const TARGETS: [(&str, Target); 4] = [
+const TARGETS: [(&str, Target); 5] = [
     ("frame_decoder", fuzzing::frame_decoder),
+    ("estimator_samples", fuzzing::estimator_samples),
     ("replay_rows", fuzzing::replay_rows),
     ("inbound_mavlink", fuzzing::inbound_mavlink),
     ("config_file", fuzzing::config_file),
