@@ -149,7 +149,7 @@ fn command(cmd: MavCmd, p1: f32, p2: f32) -> Vec<u8> {
         param2: p2,
         command: cmd,
         target_system: 1,
-        target_component: 158,
+        target_component: 192,
         ..Default::default()
     });
     mavlink::write_v2_msg(&mut v, h, &m).unwrap();
@@ -585,7 +585,7 @@ fn realtime_over_pty_and_udp_at_the_asked_rate_with_commands_from_pymavlink() {
     );
     let js = common::peer_json(&py.wait_with_output().unwrap());
     assert!(js.contains("\"errors\": 0"), "{js}");
-    assert!(js.contains("\"ids\": [[1, 158]]"), "{js}");
+    assert!(js.contains("\"ids\": [[1, 192]]"), "{js}");
     // ACKs: ACCEPTED for the interval, UNSUPPORTED for arming, ACCEPTED for the request.
     let acc = MavResult::MAV_RESULT_ACCEPTED as u32;
     let uns = MavResult::MAV_RESULT_UNSUPPORTED as u32;
@@ -708,7 +708,7 @@ fn set_message_interval_over_the_pty_and_unknown_commands() {
     assert_eq!(acks[2].1.result, MavResult::MAV_RESULT_UNSUPPORTED);
     assert!(
         acks.iter()
-            .all(|(c, a)| *c == 158 && a.target_system == 255 && a.target_component == 190)
+            .all(|(c, a)| *c == 192 && a.target_system == 255 && a.target_component == 190)
     );
     // Rates in schedule time (`time_usec`), split where the bridge answered each command in the
     // stream (it applies a command where it sends its ACK), not at the reader's clock.

@@ -184,12 +184,12 @@ fn stream(
 }
 
 /// A ground station's SET_MESSAGE_INTERVAL(OPTICAL_FLOW_RAD, 20 000 µs) to totflow (sysid 1,
-/// compid 158) on its udpin output; prints the COMMAND_ACK's command and result.
+/// compid 192) on its udpin output; prints the COMMAND_ACK's command and result.
 const SET_INTERVAL_PY: &str = r#"
 from pymavlink import mavutil
 m = mavutil.mavlink_connection("udpout:127.0.0.1:14600", source_system=255, source_component=190)
 m.mav.heartbeat_send(6, 8, 0, 0, 0)
-m.mav.command_long_send(1, 158, 511, 0, 106, 20000, 0, 0, 0, 0, 0)
+m.mav.command_long_send(1, 192, 511, 0, 106, 20000, 0, 0, 0, 0, 0)
 a = m.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
 print("ACK", a.command, a.result) if a else print("no ACK")
 "#;

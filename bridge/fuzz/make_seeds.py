@@ -89,14 +89,21 @@ out("replay_rows", "bom_crlf", ("\ufeff" + head + "\r\n0.1," + ",".join(["0.25"]
 m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
 msgs = [
     m.heartbeat_encode(mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_ARDUPILOTMEGA, 0, 0, 0),
-    m.command_long_encode(1, 158, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 100, 20000, 0, 0, 0, 0, 0),
-    m.command_long_encode(1, 158, mav.MAV_CMD_REQUEST_MESSAGE, 0, 100, 0, 0, 0, 0, 0, 0),
+    m.command_long_encode(1, 192, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 100, 20000, 0, 0, 0, 0, 0),
+    m.command_long_encode(1, 192, mav.MAV_CMD_REQUEST_MESSAGE, 0, 100, 0, 0, 0, 0, 0, 0),
     m.command_long_encode(0, 0, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 106, -1, 0, 0, 0, 0, 0),
     m.attitude_encode(1000, 0.01, -0.02, 0.0, 0.1, -0.2, 0.05),
     m.highres_imu_encode(2_000_000, 0, 0, 9.8, 0.1, 0.2, 0.3, 0, 0, 0, 0, 0, 0, 0, 0xFFFF),
     m.scaled_imu_encode(3000, 0, 0, 1000, 100, -200, 50, 0, 0, 0),
     m.distance_sensor_encode(4000, 10, 400, 150, 0, 0, 25, 0),
-    m.param_request_list_encode(1, 158),
+    m.param_request_list_encode(1, 192),
+    m.param_request_read_encode(1, 192, b"TF_RATE", -1),
+    m.param_request_read_encode(1, 192, b"", 4),
+    m.param_set_encode(1, 192, b"TF_RATE", 50.0, mav.MAV_PARAM_TYPE_REAL32),
+    m.param_set_encode(1, 192, b"TF_MIN_QUAL", 20.5, mav.MAV_PARAM_TYPE_INT32),
+    m.param_set_encode(1, 192, b"TF_MSGS", 5, mav.MAV_PARAM_TYPE_INT32),
+    m.param_set_encode(1, 192, b"TF_YAW2", -45.0, mav.MAV_PARAM_TYPE_REAL32),
+    m.file_transfer_protocol_encode(0, 1, 192, bytes([0, 0, 0, 4, 15, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM/param.pck" + bytes(223)),
 ]
 stream = b"".join(x.pack(m) for x in msgs)
 out("inbound_mavlink", "autopilot_mix", stream)
@@ -109,7 +116,26 @@ ms.signing.secret_key = bytes(range(32))
 ms.signing.link_id = 1
 ms.signing.timestamp = 1
 ms.signing.sign_outgoing = True
-out("inbound_mavlink", "signed_command", ms.command_long_encode(1, 158, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 100, 50000, 0, 0, 0, 0, 0).pack(ms))
+out("inbound_mavlink", "signed_command", ms.command_long_encode(1, 192, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 100, 50000, 0, 0, 0, 0, 0).pack(ms))
+# With the fuzz target's key (a leading "S" turns signing on in the target): signed with it, with
+# another key, replayed, unsigned, and a stream that starts a day old.
+import hashlib  # noqa: E402
+
+fk = mav.MAVLink(None, srcSystem=255, srcComponent=190)
+fk.signing.secret_key = hashlib.sha256(b"totflow fuzz key").digest()
+fk.signing.link_id = 2
+fk.signing.timestamp = (1_780_000_000 - 1_420_070_400) * 100_000
+fk.signing.sign_outgoing = True
+good = fk.param_set_encode(1, 192, b"TF_RATE", 20.0, mav.MAV_PARAM_TYPE_REAL32).pack(fk)
+cmd = fk.command_long_encode(1, 192, mav.MAV_CMD_SET_MESSAGE_INTERVAL, 0, 100, 50000, 0, 0, 0, 0, 0).pack(fk)
+old = mav.MAVLink(None, srcSystem=255, srcComponent=191)
+old.signing.secret_key = fk.signing.secret_key
+old.signing.link_id = 3
+old.signing.timestamp = fk.signing.timestamp - 86_400 * 100_000
+old.signing.sign_outgoing = True
+stale = old.param_request_list_encode(1, 192).pack(old)
+unsigned = m.param_set_encode(1, 192, b"TF_RATE", 10.0, mav.MAV_PARAM_TYPE_REAL32).pack(m)
+out("inbound_mavlink", "signing_mix", b"S" + good + cmd + good + stale + unsigned + ms.param_request_list_encode(1, 192).pack(ms))
 
 # Configuration files.
 out(
@@ -122,7 +148,9 @@ rate = 50
 method = "hybrid"
 messages = "flow,rad,heartbeat"
 sysid = 1
-compid = 158
+compid = 192
+params = "/var/lib/totflow/params.toml"
+signing_key = "/etc/totflow/key"
 speed = "max"
 duration = 10.5
 strict = false

@@ -39,7 +39,8 @@ pub struct Args {
     /// MAVLink system id: the vehicle's, 1…255 [default: 1]
     #[arg(long, value_name = "N")]
     pub sysid: Option<u32>,
-    /// MAVLink component id, 1…255 [default: 158 = MAV_COMP_ID_PERIPHERAL]
+    /// MAVLink component id, 1…255 [default: 192 = MAV_COMP_ID_ONBOARD_COMPUTER2: we serve parameters;
+    /// 158 = MAV_COMP_ID_PERIPHERAL, the id of devices without parameters, works too]
     #[arg(long, value_name = "N")]
     pub compid: Option<u32>,
     /// Yaw of each retina's x axis from the vehicle's forward axis, degrees, facing down: one angle per
@@ -73,6 +74,16 @@ pub struct Args {
     /// Lowest fused quality sent as valid (0…255, 0 = no gate); below it the message carries quality 0 [default: 20]
     #[arg(long = "min-quality", value_name = "Q")]
     pub min_quality: Option<u32>,
+    /// Keep the parameters set over MAVLink (PARAM_SET: TF_RATE, TF_MIN_QUAL, TF_METHOD, TF_MSGS,
+    /// TF_YAW1…) in this TOML file, written atomically; at start they override the command line
+    /// [default: not kept]
+    #[arg(long, value_name = "FILE")]
+    pub params: Option<PathBuf>,
+    /// MAVLink 2 signing key file: 64 hex digits, or one line of passphrase (key = SHA-256 of it, as
+    /// MAVProxy's `signing setup`). Every frame sent is signed; inbound messages are obeyed only when
+    /// signed with it. The last timestamp is kept in FILE.timestamp [default: no signing]
+    #[arg(long = "signing-key", value_name = "FILE")]
+    pub signing_key: Option<PathBuf>,
     /// TOML file with the same keys as these options (mount_yaw for --mount-yaw; out is a list)
     #[arg(long, value_name = "FILE")]
     pub config: Option<PathBuf>,
@@ -114,6 +125,8 @@ pub struct FileConfig {
     strict: Option<bool>,
     fail_fast: Option<bool>,
     min_quality: Option<u32>,
+    params: Option<PathBuf>,
+    signing_key: Option<PathBuf>,
 }
 
 /// How fast sample time runs against the wall clock.
@@ -156,6 +169,10 @@ pub struct RunConfig {
     pub strict: bool,
     /// Serial devices missing at start are an error instead of waited for.
     pub fail_fast: bool,
+    /// Where the parameters set over MAVLink are kept.
+    pub params_file: Option<PathBuf>,
+    /// MAVLink 2 signing: the key and its file (the timestamp is kept beside it).
+    pub signing: Option<(crate::signing::SigningKey, PathBuf)>,
 }
 
 /// A configuration that cannot run.
@@ -339,7 +356,11 @@ impl RunConfig {
                 .ok_or_else(|| invalid(format!("--{name} {v}: expected 1…255")))
         };
         let sysid = id("sysid", args.sysid.or(file.sysid), 1)?;
-        let compid = id("compid", args.compid.or(file.compid), 158)?;
+        let compid = id(
+            "compid",
+            args.compid.or(file.compid),
+            u32::from(crate::peripheral::DEFAULT_COMPID),
+        )?;
         if (sysid, compid) == (1, 1) {
             return Err(invalid(
                 "--sysid 1 --compid 1 is the autopilot's own id: ArduPilot drops it as loopback"
@@ -401,6 +422,14 @@ impl RunConfig {
             ..Default::default()
         };
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
+        let signing = match args.signing_key.clone().or(file.signing_key) {
+            Some(p) => Some((
+                crate::signing::SigningKey::load(&p)
+                    .map_err(|e| invalid(format!("--signing-key: {e}")))?,
+                p,
+            )),
+            None => None,
+        };
         let bidirectional = outputs
             .iter()
             .any(|o| !matches!(o, ConnSpec::File { .. } | ConnSpec::Tlog { .. }));
@@ -427,6 +456,8 @@ impl RunConfig {
             fused: args.fused.clone().or(file.fused),
             strict: args.strict || file.strict.unwrap_or(false),
             fail_fast: args.fail_fast || file.fail_fast.unwrap_or(false),
+            params_file: args.params.clone().or(file.params),
+            signing,
         })
     }
 }
@@ -449,7 +480,7 @@ mod tests {
         assert_eq!(c.mount_yaws_deg, [0.0]);
         assert_eq!(c.outputs[0].to_string(), DEFAULT_OUT);
         assert_eq!(c.peripheral.rate_hz, 100.0);
-        assert_eq!((c.peripheral.sysid, c.peripheral.compid), (1, 158));
+        assert_eq!((c.peripheral.sysid, c.peripheral.compid), (1, 192));
         assert!(
             c.peripheral.messages.flow
                 && c.peripheral.messages.flow_rad

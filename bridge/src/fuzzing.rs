@@ -18,7 +18,9 @@ use totflow_core::{Estimator, EstimatorConfig, Fusion, FusionConfig, Method, Tim
 
 use crate::config::{Args, RunConfig};
 use crate::link::frame::Framer;
+use crate::params::Params;
 use crate::peripheral::{MessageSet, Peripheral, PeripheralConfig};
+use crate::signing::{Signer, SigningKey, Verifier, timestamp_of_unix_us};
 
 /// Both methods and the slow one, the rate locked on the timestamps; buffers sized for at most
 /// 250 Hz, built once and cloned for each input (a fresh estimator every time, cheaply).
@@ -136,29 +138,55 @@ pub fn replay_rows(data: &[u8]) {
     }
 }
 
-/// Inbound MAVLink bytes: the framer, then every message into the peripheral, whose schedule
-/// then runs for a simulated 0.1 s (what the commands changed: rates, requested messages).
+/// The key of the signed inbound fuzz seeds (`make_seeds.py` signs with the same passphrase).
+pub const FUZZ_SIGNING_PASSPHRASE: &str = "totflow fuzz key";
+
+/// Inbound MAVLink bytes: the framer, then every frame into the peripheral (commands, parameter
+/// requests and writes, autopilot inputs), whose schedule then runs for a simulated 0.1 s (what
+/// the commands and parameters changed: rates, messages, requested messages). When the first
+/// byte is `S`, the peripheral has a signing key ([`FUZZ_SIGNING_PASSPHRASE`]) and checks every
+/// frame's signature.
 pub fn inbound_mavlink(data: &[u8]) {
+    let _ = inbound_mavlink_stats(data);
+}
+
+/// [`inbound_mavlink`], returning the peripheral's counters (to check that the seeds reach the
+/// paths they are for).
+pub fn inbound_mavlink_stats(data: &[u8]) -> crate::peripheral::PeripheralStats {
     let mut framer = Framer::new();
     let mut p = Peripheral::new(PeripheralConfig {
         request_rates_hz: Some(50.0),
         sysid: 1,
-        compid: 158,
+        compid: crate::peripheral::DEFAULT_COMPID,
         rate_hz: 100.0,
         messages: MessageSet {
             flow: true,
             flow_rad: true,
             heartbeat: true,
         },
-    });
+    })
+    .with_params(Params::new(&crate::params::Initial {
+        rate_hz: 100.0,
+        min_quality: 20,
+        method: Method::Xcorr,
+        messages: 7,
+        mount_yaws_deg: vec![0.0, 90.0],
+    }));
+    if data.first() == Some(&b'S') {
+        let key = SigningKey::from_passphrase(FUZZ_SIGNING_PASSPHRASE);
+        p = p.with_signing(Signer::with_floor(key.clone(), 0, 0), Verifier::new(key));
+        // The seeds' timestamps are from 2025–2027: a clock in 2026.
+        p.set_signing_clock(timestamp_of_unix_us(1_780_000_000_000_000));
+    }
     let mut now = TimeUs(1_000_000);
     p.start(now);
     let (a, b) = data.split_at(data.len() / 3);
     for chunk in [a, b] {
         framer.push(chunk);
-        while let Some((h, msg)) = framer.next_message() {
+        while let Some(inb) = framer.next_frame() {
             now = now + 1_000;
-            let _ = p.handle_message(now, 0, &h, &msg);
+            let _ = p.handle_inbound(now, 0, &inb);
+            while p.poll_change().is_some() {}
             while p.poll_notice().is_some() {}
             while p.poll_transmit().is_some() {}
         }
@@ -173,6 +201,7 @@ pub fn inbound_mavlink(data: &[u8]) {
         while p.poll_transmit().is_some() {}
         while p.poll_notice().is_some() {}
     }
+    p.stats()
 }
 
 /// A configuration file (TOML), merged under an empty command line and validated.

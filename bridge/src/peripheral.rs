@@ -27,10 +27,15 @@ use std::collections::VecDeque;
 
 use mavlink::MavHeader;
 use mavlink::dialects::common::{
-    COMMAND_ACK_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavResult,
-    MavSensorOrientation, MavState, MavType, OPTICAL_FLOW_DATA, OPTICAL_FLOW_RAD_DATA,
+    COMMAND_ACK_DATA, HEARTBEAT_DATA, MavAutopilot, MavCmd, MavMessage, MavModeFlag, MavParamType,
+    MavResult, MavSensorOrientation, MavState, MavType, OPTICAL_FLOW_DATA, OPTICAL_FLOW_RAD_DATA,
+    PARAM_VALUE_DATA,
 };
 use totflow_core::{BodyFlow, TimeUs};
+
+use crate::link::Inbound;
+use crate::params::{MSG_FLOW, MSG_FLOW_RAD, MSG_HEARTBEAT, ParamType, Params, Setting};
+use crate::signing::{Signer, Verdict, Verifier};
 
 /// HEARTBEAT.
 pub const ID_HEARTBEAT: u32 = 0;
@@ -38,6 +43,14 @@ pub const ID_HEARTBEAT: u32 = 0;
 pub const ID_OPTICAL_FLOW: u32 = 100;
 /// OPTICAL_FLOW_RAD (PX4).
 pub const ID_OPTICAL_FLOW_RAD: u32 = 106;
+/// PARAM_VALUE.
+pub const ID_PARAM_VALUE: u32 = 22;
+/// The default component id: `MAV_COMP_ID_ONBOARD_COMPUTER2`. We implement the parameter
+/// microservice, so not 158 (`MAV_COMP_ID_PERIPHERAL`, "for devices that do not implement the
+/// parameter microservice", still available with `--compid 158`); we run on a companion computer
+/// and say so in HEARTBEAT (`MAV_TYPE_ONBOARD_CONTROLLER`), and the id of that type that other
+/// companion software takes first is 191, so we take the next one.
+pub const DEFAULT_COMPID: u8 = 192;
 
 /// Body rates older than this are not used, µs.
 const RATES_MAX_AGE_US: i64 = 500_000;
@@ -73,7 +86,7 @@ pub struct MessageSet {
 pub struct PeripheralConfig {
     /// System id (the vehicle's), 1..=255.
     pub sysid: u8,
-    /// Component id, default 158 (MAV_COMP_ID_PERIPHERAL).
+    /// Component id, default [`DEFAULT_COMPID`].
     pub compid: u8,
     /// Default rate of each flow message, Hz.
     pub rate_hz: f64,
@@ -129,6 +142,8 @@ pub struct Emitted {
     pub heartbeat: u32,
     /// COMMAND_ACK frames.
     pub acks: u32,
+    /// PARAM_VALUE frames.
+    pub params: u32,
 }
 
 impl Emitted {
@@ -181,6 +196,19 @@ pub struct PeripheralStats {
     pub rate_requests: u64,
     /// Body-rate messages (ATTITUDE, HIGHRES_IMU, SCALED_IMU) taken.
     pub rates_taken: u64,
+    /// PARAM_VALUE sent.
+    pub param_values_sent: u64,
+    /// PARAM_SET accepted.
+    pub param_sets: u64,
+    /// PARAM_SET refused (value out of range, not an integer…): answered with the current value.
+    pub param_sets_refused: u64,
+    /// Parameter requests for a name or index we do not have (not answered).
+    pub param_unknown: u64,
+    /// With a signing key: inbound messages refused as unsigned.
+    pub unsigned_refused: u64,
+    /// With a signing key: inbound messages refused for a bad signature, a replay or a stale
+    /// timestamp.
+    pub bad_signature: u64,
 }
 
 /// A rejection, reported once per peer and kind (for the log).
@@ -301,6 +329,12 @@ pub struct Peripheral {
     notices: VecDeque<Notice>,
     stats: PeripheralStats,
     last_rate_request: Option<TimeUs>,
+    params: Option<Params>,
+    /// Settings changed by PARAM_SET, for the owner to apply (and persist).
+    changes: VecDeque<Setting>,
+    signing: Option<(Signer, Verifier)>,
+    /// The signing timestamp of now (10 µs since 2015), given by the owner.
+    sign_clock: u64,
 }
 
 /// Why an inbound value was refused.
@@ -347,7 +381,46 @@ impl Peripheral {
             notices: VecDeque::new(),
             stats: PeripheralStats::default(),
             last_rate_request: None,
+            params: None,
+            changes: VecDeque::new(),
+            signing: None,
+            sign_clock: 0,
         }
+    }
+
+    /// Serves these parameters (PARAM_REQUEST_LIST/READ, PARAM_SET → PARAM_VALUE). Their
+    /// values must be the ones the peripheral was configured with (rate, messages).
+    pub fn with_params(mut self, params: Params) -> Peripheral {
+        self.params = Some(params);
+        self
+    }
+
+    /// Signs every frame with `signer`, and obeys only inbound messages `verifier` accepts.
+    pub fn with_signing(mut self, signer: Signer, verifier: Verifier) -> Peripheral {
+        self.signing = Some((signer, verifier));
+        self
+    }
+
+    /// Sets the signing clock: the signing timestamp of now ([`crate::signing::timestamp_of_unix_us`]).
+    pub fn set_signing_clock(&mut self, ts: u64) {
+        self.sign_clock = ts;
+    }
+
+    /// The last signing timestamp used (to persist across restarts), when signing.
+    pub fn signing_timestamp(&self) -> Option<u64> {
+        self.signing.as_ref().map(|s| s.0.last_timestamp())
+    }
+
+    /// The parameters served.
+    pub fn params(&self) -> Option<&Params> {
+        self.params.as_ref()
+    }
+
+    /// The next setting changed by a PARAM_SET that the owner applies (min quality, method,
+    /// mount yaw; rate and messages the peripheral applied itself) and persists (all).
+    #[must_use]
+    pub fn poll_change(&mut self) -> Option<Setting> {
+        self.changes.pop_front()
     }
 
     /// Counters.
@@ -434,8 +507,18 @@ impl Peripheral {
             self.stats.encode_errors += 1;
             return;
         }
-        self.seq = self.seq.wrapping_add(1);
         let msg_id = mavlink::Message::message_id(msg);
+        if let Some((signer, _)) = &mut self.signing
+            && !signer.sign(
+                &mut bytes,
+                <MavMessage as mavlink::Message>::extra_crc(msg_id),
+                self.sign_clock,
+            )
+        {
+            self.stats.encode_errors += 1;
+            return;
+        }
+        self.seq = self.seq.wrapping_add(1);
         match msg_id {
             ID_OPTICAL_FLOW => {
                 self.stats.flow_sent += 1;
@@ -450,6 +533,10 @@ impl Peripheral {
                 em.heartbeat += 1;
             }
             77 => em.acks += 1,
+            ID_PARAM_VALUE => {
+                self.stats.param_values_sent += 1;
+                em.params += 1;
+            }
             _ => {}
         }
         self.out.push_back(Transmit {
@@ -675,7 +762,8 @@ impl Peripheral {
         }
     }
 
-    /// Handles one inbound message that arrived on link `link` at `now`.
+    /// Handles one inbound message that arrived on link `link` at `now` (an unsigned one: with a
+    /// signing key, refused).
     pub fn handle_message(
         &mut self,
         now: TimeUs,
@@ -683,13 +771,79 @@ impl Peripheral {
         h: &MavHeader,
         msg: &MavMessage,
     ) -> Emitted {
+        self.handle_parts(now, link, h, msg, None)
+    }
+
+    /// Handles one inbound frame (with its signature, if any) that arrived on link `link`.
+    pub fn handle_inbound(&mut self, now: TimeUs, link: usize, i: &Inbound) -> Emitted {
+        self.handle_parts(now, link, &i.header, &i.msg, i.signature.as_ref())
+    }
+
+    fn handle_parts(
+        &mut self,
+        now: TimeUs,
+        link: usize,
+        h: &MavHeader,
+        msg: &MavMessage,
+        sig: Option<&crate::signing::SignatureBlock>,
+    ) -> Emitted {
         let mut em = Emitted::default();
         if h.system_id == u32::from(self.cfg.sysid) && h.component_id == self.cfg.compid {
             self.stats.ignored += 1; // our own messages echoed back
             return em;
         }
+        if !Self::used(msg) {
+            self.stats.ignored += 1;
+            return em;
+        }
+        if let Some((signer, verifier)) = &mut self.signing {
+            let ours = self.sign_clock.max(signer.last_timestamp());
+            let sysid = h.system_id.min(255) as u8;
+            let v = verifier.verify(sysid, h.component_id, sig, ours);
+            if v != Verdict::Good {
+                if v == Verdict::Unsigned {
+                    self.stats.unsigned_refused += 1;
+                } else {
+                    self.stats.bad_signature += 1;
+                }
+                let name = mavlink::Message::message_name(msg);
+                let peer = (sysid, h.component_id, "signature");
+                if !self.noticed.contains(&peer) && self.noticed.len() < 256 {
+                    self.noticed.push(peer);
+                    self.notices.push_back(Notice {
+                        sysid,
+                        compid: h.component_id,
+                        message: name,
+                        reason: v.reason(),
+                    });
+                }
+                return em;
+            }
+        }
         match msg {
             MavMessage::COMMAND_LONG(c) => self.command(now, link, h, c, &mut em),
+            MavMessage::PARAM_REQUEST_LIST(r) => {
+                if self.params_for_us(r.target_system, r.target_component, true) {
+                    let n = self.params.as_ref().map_or(0, Params::len);
+                    for i in 0..n {
+                        self.send_param(i, Dest::Link(link), &mut em);
+                    }
+                }
+            }
+            MavMessage::PARAM_REQUEST_READ(r) => {
+                if self.params_for_us(r.target_system, r.target_component, true) {
+                    match self.param_index(r.param_index, r.param_id.to_str().ok()) {
+                        Some(i) => self.send_param(i, Dest::Link(link), &mut em),
+                        None => self.stats.param_unknown += 1,
+                    }
+                }
+            }
+            MavMessage::PARAM_SET(r) => {
+                if self.params_for_us(r.target_system, r.target_component, false) {
+                    self.param_set(now, link, r.param_id.to_str().ok(), r.param_value, &mut em);
+                }
+            }
+            MavMessage::FILE_TRANSFER_PROTOCOL(f) => self.ftp(link, h, f, &mut em),
             MavMessage::ATTITUDE(a) => {
                 let r = check_rates(a.rollspeed, a.pitchspeed, a.yawspeed);
                 let t = u64::from(a.time_boot_ms) * 1000;
@@ -741,6 +895,194 @@ impl Peripheral {
             _ => self.stats.ignored += 1,
         }
         em
+    }
+
+    /// Whether we act on this kind of message at all (others are ignored before any check).
+    fn used(msg: &MavMessage) -> bool {
+        matches!(
+            msg,
+            MavMessage::COMMAND_LONG(_)
+                | MavMessage::PARAM_REQUEST_LIST(_)
+                | MavMessage::PARAM_REQUEST_READ(_)
+                | MavMessage::PARAM_SET(_)
+                | MavMessage::FILE_TRANSFER_PROTOCOL(_)
+                | MavMessage::ATTITUDE(_)
+                | MavMessage::HIGHRES_IMU(_)
+                | MavMessage::SCALED_IMU(_)
+                | MavMessage::DISTANCE_SENSOR(_)
+        )
+    }
+
+    /// Whether a parameter message is for us (and we serve parameters); counted when not.
+    /// Requests may be broadcast (component 0), a PARAM_SET only to us.
+    fn params_for_us(&mut self, sys: u8, comp: u8, broadcast: bool) -> bool {
+        let ok = self.params.is_some()
+            && sys == self.cfg.sysid
+            && (comp == self.cfg.compid || (broadcast && comp == 0));
+        if !ok {
+            self.stats.ignored += 1;
+        }
+        ok
+    }
+
+    /// The parameter a request names: by index when ≥ 0, else by name.
+    fn param_index(&self, index: i16, name: Option<&str>) -> Option<usize> {
+        let p = self.params.as_ref()?;
+        if index >= 0 {
+            let i = index as usize;
+            return (i < p.len()).then_some(i);
+        }
+        p.index_of(name?)
+    }
+
+    fn send_param(&mut self, i: usize, dest: Dest, em: &mut Emitted) {
+        let Some(p) = self.params.as_ref() else {
+            return;
+        };
+        let (Some(param), n) = (p.get(i), p.len()) else {
+            return;
+        };
+        let msg = MavMessage::PARAM_VALUE(PARAM_VALUE_DATA {
+            param_value: param.value as f32,
+            param_count: n as u16,
+            param_index: i as u16,
+            param_id: param.name.as_str().into(),
+            param_type: match param.ty {
+                ParamType::Real32 => MavParamType::MAV_PARAM_TYPE_REAL32,
+                ParamType::Int32 => MavParamType::MAV_PARAM_TYPE_INT32,
+            },
+        });
+        self.push(dest, &msg, em);
+    }
+
+    /// PARAM_SET: a valid value is applied (rate and messages here, the rest by the owner via
+    /// [`Peripheral::poll_change`]) and broadcast as PARAM_VALUE on every link; a refused one is
+    /// answered with the current value on the asking link; an unknown name is not answered.
+    fn param_set(
+        &mut self,
+        now: TimeUs,
+        link: usize,
+        name: Option<&str>,
+        v: f32,
+        em: &mut Emitted,
+    ) {
+        let Some(i) = self.param_index(-1, name) else {
+            self.stats.param_unknown += 1;
+            return;
+        };
+        let Some(p) = self.params.as_mut() else {
+            return;
+        };
+        match p.set(i, f64::from(v)) {
+            Ok(setting) => {
+                self.stats.param_sets += 1;
+                let value = p.value(setting).unwrap_or(f64::from(v));
+                match setting {
+                    Setting::Rate => self.apply_rate(value, now),
+                    Setting::Messages => self.apply_messages(value as u8, now),
+                    _ => {}
+                }
+                self.changes.push_back(setting);
+                self.send_param(i, Dest::All, em);
+            }
+            Err(why) => {
+                self.stats.param_sets_refused += 1;
+                let name = p.get(i).map_or(String::new(), |q| q.name.clone());
+                tracing::warn!("PARAM_SET {name} = {v} refused: {why}");
+                self.send_param(i, Dest::Link(link), em);
+            }
+        }
+    }
+
+    /// MAVLink FTP: we have no files. Ground stations (MAVProxy, QGroundControl) first try to
+    /// fetch parameters as `@PARAM/param.pck` over FTP; a prompt NAK (FileNotFound for an open,
+    /// UnknownCommand for anything else; sessions reset and terminated are ACKed) makes them
+    /// fall back to PARAM_REQUEST_LIST at once instead of after their FTP timeouts.
+    fn ftp(
+        &mut self,
+        link: usize,
+        h: &MavHeader,
+        f: &mavlink::dialects::common::FILE_TRANSFER_PROTOCOL_DATA,
+        em: &mut Emitted,
+    ) {
+        const OP_TERMINATE_SESSION: u8 = 1;
+        const OP_RESET_SESSIONS: u8 = 2;
+        const OP_OPEN_FILE_RO: u8 = 4;
+        const OP_ACK: u8 = 128;
+        const OP_NAK: u8 = 129;
+        const ERR_UNKNOWN_COMMAND: u8 = 7;
+        const ERR_FILE_NOT_FOUND: u8 = 10;
+        if f.target_system != self.cfg.sysid || f.target_component != self.cfg.compid {
+            self.stats.ignored += 1;
+            return;
+        }
+        let p = &f.payload;
+        let seq = u16::from_le_bytes([p[0], p[1]]);
+        let (session, opcode) = (p[2], p[3]);
+        if opcode == OP_ACK || opcode == OP_NAK {
+            self.stats.ignored += 1;
+            return;
+        }
+        let mut reply = [0u8; 251];
+        reply[..2].copy_from_slice(&seq.wrapping_add(1).to_le_bytes());
+        reply[2] = session;
+        reply[5] = opcode; // req_opcode
+        match opcode {
+            OP_TERMINATE_SESSION | OP_RESET_SESSIONS => reply[3] = OP_ACK,
+            _ => {
+                reply[3] = OP_NAK;
+                reply[4] = 1; // size
+                reply[12] = if opcode == OP_OPEN_FILE_RO {
+                    ERR_FILE_NOT_FOUND
+                } else {
+                    ERR_UNKNOWN_COMMAND
+                };
+            }
+        }
+        let msg = MavMessage::FILE_TRANSFER_PROTOCOL(
+            mavlink::dialects::common::FILE_TRANSFER_PROTOCOL_DATA {
+                target_network: 0,
+                target_system: h.system_id.min(255) as u8,
+                target_component: h.component_id,
+                payload: reply,
+            },
+        );
+        self.push(Dest::Link(link), &msg, em);
+    }
+
+    /// `TF_RATE`: the default rate of the flow messages, applied now to those enabled.
+    fn apply_rate(&mut self, hz: f64, now: TimeUs) {
+        self.cfg.rate_hz = hz;
+        for s in [&mut self.flow_sched, &mut self.flow_rad_sched] {
+            if s.period_us.is_some() {
+                s.set_rate(Some(hz), now);
+            }
+        }
+    }
+
+    /// `TF_MSGS`: enables and disables messages (enabled ones at their default rate).
+    fn apply_messages(&mut self, bits: u8, now: TimeUs) {
+        let want = MessageSet {
+            flow: bits & MSG_FLOW != 0,
+            flow_rad: bits & MSG_FLOW_RAD != 0,
+            heartbeat: bits & MSG_HEARTBEAT != 0,
+        };
+        let rate = self.cfg.rate_hz;
+        for (on, s, hz) in [
+            (want.heartbeat, &mut self.heartbeat, 1.0),
+            (want.flow, &mut self.flow_sched, rate),
+            (want.flow_rad, &mut self.flow_rad_sched, rate),
+        ] {
+            if on != s.period_us.is_some() {
+                s.set_rate(on.then_some(hz), now);
+            }
+        }
+        if want.flow_rad && !self.cfg.messages.flow_rad {
+            // Re-enabled: a fresh, contiguous integration interval from now, on every link.
+            self.rad = Some(Interval::new(now));
+            self.rad_own.clear();
+        }
+        self.cfg.messages = want;
     }
 
     fn command(
@@ -861,7 +1203,8 @@ impl Peripheral {
 mod tests {
     use super::*;
     use mavlink::dialects::common::{
-        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA, SCALED_IMU_DATA,
+        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA,
+        PARAM_REQUEST_LIST_DATA, PARAM_REQUEST_READ_DATA, PARAM_SET_DATA, SCALED_IMU_DATA,
     };
 
     fn cfg() -> PeripheralConfig {
@@ -945,6 +1288,248 @@ mod tests {
             target_component: 158,
             ..Default::default()
         })
+    }
+
+    pub(super) fn params_table() -> Params {
+        Params::new(&crate::params::Initial {
+            rate_hz: 100.0,
+            min_quality: 20,
+            method: totflow_core::Method::Xcorr,
+            messages: 7,
+            mount_yaws_deg: vec![0.0, 90.0],
+        })
+    }
+
+    fn param_set(name: &str, v: f32, comp: u8) -> MavMessage {
+        MavMessage::PARAM_SET(PARAM_SET_DATA {
+            param_value: v,
+            target_system: 1,
+            target_component: comp,
+            param_id: name.into(),
+            param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+        })
+    }
+
+    fn values(out: &[(Dest, MavHeader, MavMessage)]) -> Vec<(Dest, String, f32, u16, u16)> {
+        out.iter()
+            .filter_map(|(d, _, m)| match m {
+                MavMessage::PARAM_VALUE(v) => Some((
+                    d.clone(),
+                    v.param_id.to_str().unwrap().to_string(),
+                    v.param_value,
+                    v.param_index,
+                    v.param_count,
+                )),
+                _ => None,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn parameters_are_listed_read_and_set_within_their_ranges() {
+        let mut p = Peripheral::new(cfg()).with_params(params_table());
+        p.start(TimeUs(0));
+        let _ = run(&mut p, 0, 0.05, flow_y(0.0));
+        // The whole list on the asking link, indexed, with the count.
+        let list = MavMessage::PARAM_REQUEST_LIST(PARAM_REQUEST_LIST_DATA {
+            target_system: 1,
+            target_component: 0,
+        });
+        let em = p.handle_message(TimeUs(60_000), 2, &GCS, &list);
+        assert_eq!(em.params, 6);
+        let v = values(&drain(&mut p));
+        let names: Vec<&str> = v.iter().map(|x| x.1.as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "TF_RATE",
+                "TF_MIN_QUAL",
+                "TF_METHOD",
+                "TF_MSGS",
+                "TF_YAW1",
+                "TF_YAW2"
+            ]
+        );
+        assert!(
+            v.iter()
+                .enumerate()
+                .all(|(i, x)| x.0 == Dest::Link(2) && usize::from(x.3) == i && x.4 == 6)
+        );
+        assert_eq!((v[0].2, v[2].2, v[5].2), (100.0, 1.0, 90.0));
+        // One by name, one by index.
+        for (index, name) in [(-1i16, "TF_YAW2"), (1, "")] {
+            let r = MavMessage::PARAM_REQUEST_READ(PARAM_REQUEST_READ_DATA {
+                param_index: index,
+                target_system: 1,
+                target_component: 158,
+                param_id: name.into(),
+            });
+            p.handle_message(TimeUs(61_000), 1, &GCS, &r);
+        }
+        let v = values(&drain(&mut p));
+        assert_eq!(v.len(), 2);
+        assert_eq!(
+            (v[0].1.as_str(), v[1].1.as_str()),
+            ("TF_YAW2", "TF_MIN_QUAL")
+        );
+        // TF_RATE 50: broadcast, and both flow messages at 50 Hz from now.
+        p.handle_message(TimeUs(62_000), 1, &GCS, &param_set("TF_RATE", 50.0, 158));
+        let v = values(&drain(&mut p));
+        assert_eq!(v.len(), 1);
+        assert_eq!((v[0].0.clone(), v[0].2), (Dest::All, 50.0));
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(50.0));
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW_RAD), Some(50.0));
+        assert_eq!(p.poll_change(), Some(Setting::Rate));
+        let out = run(&mut p, 62_000, 1.0, flow_y(0.1));
+        let n = out
+            .iter()
+            .filter(|o| matches!(o.2, MavMessage::OPTICAL_FLOW(_)))
+            .count();
+        assert!((49..=51).contains(&n), "{n} OPTICAL_FLOW in 1 s at 50 Hz");
+        // Refused: out of range, not an integer, no flow bit — the current value, to the asker only.
+        for (name, bad, current) in [
+            ("TF_RATE", 5000.0, 50.0),
+            ("TF_MIN_QUAL", 20.5, 20.0),
+            ("TF_MSGS", 4.0, 7.0),
+            ("TF_YAW1", f32::NAN, 0.0),
+        ] {
+            p.handle_message(TimeUs(1_100_000), 3, &GCS, &param_set(name, bad, 158));
+            let v = values(&drain(&mut p));
+            assert_eq!(v.len(), 1, "{name}");
+            assert_eq!((v[0].0.clone(), v[0].2), (Dest::Link(3), current), "{name}");
+        }
+        assert_eq!(p.stats().param_sets_refused, 4);
+        assert_eq!(p.poll_change(), None);
+        // Not ours: another component, or a name we do not have (not answered).
+        p.handle_message(TimeUs(1_100_000), 3, &GCS, &param_set("TF_RATE", 20.0, 1));
+        p.handle_message(TimeUs(1_100_000), 3, &GCS, &param_set("TF_NOPE", 1.0, 158));
+        assert!(values(&drain(&mut p)).is_empty());
+        assert_eq!(p.stats().param_unknown, 1);
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(50.0));
+        // TF_MSGS 5: OPTICAL_FLOW_RAD off; 7 again: back, with a fresh interval.
+        p.handle_message(TimeUs(1_200_000), 0, &GCS, &param_set("TF_MSGS", 5.0, 158));
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW_RAD), None);
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(50.0));
+        p.handle_message(TimeUs(1_300_000), 0, &GCS, &param_set("TF_MSGS", 7.0, 158));
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW_RAD), Some(50.0));
+        let _ = drain(&mut p);
+        let out = run(&mut p, 1_300_000, 0.2, flow_y(0.1));
+        let first = out.iter().find_map(|o| match &o.2 {
+            MavMessage::OPTICAL_FLOW_RAD(r) => Some(r),
+            _ => None,
+        });
+        let r = first.expect("OPTICAL_FLOW_RAD back");
+        assert_eq!(r.time_usec - u64::from(r.integration_time_us), 1_300_000);
+        // The owner's settings are queued for it.
+        p.handle_message(
+            TimeUs(1_600_000),
+            0,
+            &GCS,
+            &param_set("TF_METHOD", 2.0, 158),
+        );
+        p.handle_message(
+            TimeUs(1_600_000),
+            0,
+            &GCS,
+            &param_set("TF_YAW2", -90.0, 158),
+        );
+        let ch: Vec<Setting> = std::iter::from_fn(|| p.poll_change()).collect();
+        assert_eq!(
+            ch,
+            [
+                Setting::Messages,
+                Setting::Messages,
+                Setting::Method,
+                Setting::MountYaw(1)
+            ]
+        );
+        assert_eq!(p.params().unwrap().value(Setting::MountYaw(1)), Some(-90.0));
+        // Without a table, parameter messages are ignored.
+        let mut bare = Peripheral::new(cfg());
+        bare.handle_message(TimeUs(0), 0, &GCS, &list);
+        assert!(drain(&mut bare).is_empty());
+    }
+
+    /// A GCS's signed frame of `msg` (its own signer: link 1).
+    fn signed(s: &mut Signer, msg: &MavMessage, clock: u64) -> Inbound {
+        let mut b = Vec::new();
+        mavlink::write_v2_msg(&mut b, GCS, msg).unwrap();
+        let id = mavlink::Message::message_id(msg);
+        assert!(s.sign(
+            &mut b,
+            <MavMessage as mavlink::Message>::extra_crc(id),
+            clock
+        ));
+        let mut f = crate::link::Framer::new();
+        f.push(&b);
+        f.next_frame().expect("a signed frame decodes")
+    }
+
+    #[test]
+    fn with_a_key_every_frame_is_signed_and_only_signed_input_obeyed() {
+        use crate::signing::{SignatureBlock, SigningKey};
+        let key = SigningKey::from_passphrase("correct horse battery");
+        let clock = 300_000_000_000; // 2015 + 35 days, in 10 µs
+        let mut p = Peripheral::new(cfg())
+            .with_params(params_table())
+            .with_signing(
+                Signer::with_floor(key.clone(), 0, 0),
+                Verifier::new(key.clone()),
+            );
+        p.set_signing_clock(clock);
+        p.start(TimeUs(0));
+        // Outgoing: signed, verifiable, timestamps increasing from the clock.
+        let mut check = Verifier::new(key.clone());
+        let mut last = 0;
+        let mut n = 0;
+        let end = 300_000;
+        while let Some(t) = p.next_due().filter(|t| t.0 <= end) {
+            p.handle_timeout(t, &flow_y(0.2));
+            while let Some(tx) = p.poll_transmit() {
+                let b = SignatureBlock::of_frame(&tx.bytes).expect("signed");
+                assert!(b.timestamp > last && b.timestamp >= clock);
+                last = b.timestamp;
+                assert_eq!(check.verify(1, 158, Some(&b), clock), Verdict::Good);
+                n += 1;
+            }
+        }
+        assert!(n >= 30, "{n}");
+        assert_eq!(p.signing_timestamp(), Some(last));
+        // Inbound: unsigned → ignored (no ACK), logged once.
+        let slow = cmd(MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL, 100.0, 1e6);
+        let em = p.handle_message(TimeUs(end), 0, &GCS, &slow);
+        assert_eq!(em, Emitted::default());
+        let em = p.handle_message(TimeUs(end), 0, &GCS, &param_set("TF_RATE", 1.0, 158));
+        assert_eq!(em, Emitted::default());
+        assert_eq!(p.stats().unsigned_refused, 2);
+        let notice = p.poll_notice().expect("logged");
+        assert!(notice.reason.contains("not signed"), "{notice:?}");
+        assert!(p.poll_notice().is_none(), "once per peer");
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(100.0));
+        // Signed with another key → refused; with ours → obeyed.
+        let mut forger = Signer::with_floor(SigningKey::from_passphrase("not the key!"), 1, 0);
+        let em = p.handle_inbound(TimeUs(end), 0, &signed(&mut forger, &slow, clock));
+        assert_eq!(em.acks, 0);
+        let mut gcs = Signer::with_floor(key.clone(), 1, 0);
+        let good = signed(&mut gcs, &slow, clock + 5);
+        let em = p.handle_inbound(TimeUs(end), 0, &good);
+        assert_eq!(em.acks, 1);
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(1.0));
+        // The same frame again is a replay; an old timestamp on a new stream is stale.
+        let em = p.handle_inbound(TimeUs(end), 0, &good);
+        assert_eq!(em.acks, 0);
+        let mut old = Signer::with_floor(key.clone(), 2, 0);
+        let em = p.handle_inbound(TimeUs(end), 0, &signed(&mut old, &slow, clock - 7_000_000));
+        assert_eq!(em.acks, 0);
+        assert_eq!(p.stats().bad_signature, 3);
+        // A signed PARAM_SET works.
+        let em = p.handle_inbound(
+            TimeUs(end),
+            0,
+            &signed(&mut gcs, &param_set("TF_RATE", 20.0, 158), clock + 6),
+        );
+        assert_eq!(em.params, 1);
+        assert_eq!(p.rate_hz(ID_OPTICAL_FLOW), Some(20.0));
     }
 
     #[test]
@@ -1047,7 +1632,8 @@ mod tests {
                 flow: 1,
                 flow_rad: 0,
                 heartbeat: 1,
-                acks: 0
+                acks: 0,
+                params: 0
             }
         );
         let em = p.handle_timeout(TimeUs(10_000), &flow_y(0.0));
@@ -1057,7 +1643,8 @@ mod tests {
                 flow: 1,
                 flow_rad: 1,
                 heartbeat: 0,
-                acks: 0
+                acks: 0,
+                params: 0
             }
         );
         let em = p.handle_message(
@@ -1072,7 +1659,8 @@ mod tests {
                 flow: 1,
                 flow_rad: 0,
                 heartbeat: 0,
-                acks: 1
+                acks: 1,
+                params: 0
             }
         );
         assert_eq!(drain(&mut p).len(), 6);
@@ -1376,9 +1964,11 @@ mod tests {
 /// Whatever arrives from the autopilot side, every field we send is finite and in range.
 #[cfg(test)]
 mod inbound_properties {
+    use super::tests::params_table;
     use super::*;
     use mavlink::dialects::common::{
-        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA, SCALED_IMU_DATA,
+        ATTITUDE_DATA, COMMAND_LONG_DATA, DISTANCE_SENSOR_DATA, HIGHRES_IMU_DATA, PARAM_SET_DATA,
+        SCALED_IMU_DATA,
     };
     use proptest::prelude::*;
 
@@ -1469,6 +2059,26 @@ mod inbound_properties {
                         ..Default::default()
                     })
                 }),
+            (
+                wild_f32(),
+                prop_oneof![
+                    Just("TF_RATE"),
+                    Just("TF_MIN_QUAL"),
+                    Just("TF_METHOD"),
+                    Just("TF_MSGS"),
+                    Just("TF_YAW1"),
+                    Just("TF_NOPE")
+                ]
+            )
+                .prop_map(|(v, name)| {
+                    MavMessage::PARAM_SET(PARAM_SET_DATA {
+                        param_value: v,
+                        target_system: 1,
+                        target_component: 158,
+                        param_id: name.into(),
+                        param_type: MavParamType::MAV_PARAM_TYPE_REAL32,
+                    })
+                }),
         ]
     }
 
@@ -1503,6 +2113,11 @@ mod inbound_properties {
                 );
                 prop_assert!(r.integrated_xgyro.is_nan(), "NaN = no gyro, by the spec");
             }
+            MavMessage::PARAM_VALUE(v) => {
+                let t = params_table();
+                let i = t.index_of(v.param_id.to_str().unwrap_or("")).unwrap();
+                prop_assert!(t.check(i, f64::from(v.param_value)).is_ok(), "{v:?}");
+            }
             _ => {}
         }
         Ok(())
@@ -1521,7 +2136,8 @@ mod inbound_properties {
                 compid: 158,
                 rate_hz: 100.0,
                 messages: MessageSet { flow: true, flow_rad: true, heartbeat: true },
-            });
+            })
+            .with_params(params_table());
             p.start(TimeUs(0));
             let ap = MavHeader { system_id: 1, component_id: 1, sequence: 0 };
             let mut t = 0i64;

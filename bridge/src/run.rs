@@ -26,7 +26,9 @@ use totflow_core::{
 use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
 use crate::pacer::{Event, Feed, Mapping, Pacer};
-use crate::peripheral::{Emitted, Peripheral, PeripheralStats, Transmit};
+use crate::params::{self, ParamFile, Params, Setting};
+use crate::peripheral::{Emitted, MessageSet, Peripheral, PeripheralStats, Transmit};
+use crate::signing::{self, Signer, Verifier};
 use crate::source::{self, SourceStats};
 
 /// A latency histogram with 1 µs bins up to 100 ms (exact percentiles, no allocation per value).
@@ -167,6 +169,8 @@ pub struct Summary {
     /// Per retina: the slow method's gain in use, where it comes from, the time-of-travel
     /// calibration's consistency (R²) and the gyro calibration (gain, standard error).
     pub slow_gains: Vec<SlowGainReport>,
+    /// With signing: the last signing timestamp used.
+    pub signing_timestamp: Option<u64>,
 }
 
 impl Summary {
@@ -224,6 +228,20 @@ impl std::fmt::Display for Summary {
             "  inbound refused     {} ATTITUDE, {} HIGHRES_IMU, {} SCALED_IMU, {} DISTANCE_SENSOR",
             r.attitude, r.highres_imu, r.scaled_imu, r.distance_sensor
         )?;
+        if c.param_values_sent + c.param_sets + c.param_sets_refused + c.param_unknown > 0 {
+            writeln!(
+                f,
+                "  parameters          {} PARAM_VALUE sent, {} set, {} refused, {} unknown asked",
+                c.param_values_sent, c.param_sets, c.param_sets_refused, c.param_unknown
+            )?;
+        }
+        if let Some(ts) = self.signing_timestamp {
+            writeln!(
+                f,
+                "  signing             every frame signed (last timestamp {ts}); inbound refused: {} unsigned, {} bad signature or replay",
+                c.unsigned_refused, c.bad_signature
+            )?;
+        }
         if let Some(t) = &self.timing {
             writeln!(f, "  timing: sample processing   {}", t.processing.show())?;
             writeln!(f, "  timing: message lateness    {}", t.lateness.show())?;
@@ -325,11 +343,23 @@ struct Pump {
     rate_hist: RateHistory,
     /// Per retina, scratch: the gyro's corrections of its estimates (see `emit_due`).
     rot_delta: Vec<RotDelta>,
+    /// The estimators' configuration (its method changes with `TF_METHOD`).
+    est_cfg: totflow_core::EstimatorConfig,
+    /// `--params FILE`.
+    param_file: Option<ParamFile>,
+    /// With signing: where the last timestamp is kept, and when it was last written.
+    sign_state: Option<(std::path::PathBuf, Instant)>,
 }
 
 /// One retina's slow-method gain in the summary: the gain in use, where it comes from, the
 /// time-of-travel calibration's R² and the gyro calibration (gain, standard error).
 pub type SlowGainReport = (f64, GainSource, Option<f64>, Option<(f64, f64)>);
+
+/// The signing timestamp is written this often (and at the end); a restart starts this much past
+/// the one written, so it never repeats one sent after the last write.
+const SIGN_SAVE_EVERY: Duration = Duration::from_secs(10);
+/// [`SIGN_SAVE_EVERY`] in signing-timestamp units (10 µs), plus a second of margin.
+const SIGN_RESTART_STEP: u64 = 11 * 100_000;
 
 /// Body-rate samples kept: 4 s of a replay's 1 kHz gyro, a minute of 50 Hz ATTITUDE.
 const RATE_HISTORY_LEN: usize = 4096;
@@ -603,22 +633,98 @@ impl Pump {
         for i in 0..self.links.len() {
             // Bounded per pass so a flood on one link cannot starve the schedule.
             for _ in 0..64 {
-                let Some((h, msg)) = self.links[i].try_recv() else {
+                let Some(inb) = self.links[i].try_recv_frame() else {
                     break;
                 };
-                if let MavMessage::COMMAND_LONG(c) = &msg {
+                let em = self.periph.handle_inbound(now, i, &inb);
+                if em.acks > 0
+                    && let MavMessage::COMMAND_LONG(c) = &inb.msg
+                {
                     tracing::info!(
-                        "command {:?} from {}/{} on {}",
+                        "command {:?} from {}/{} on {}{}",
                         c.command,
-                        h.system_id,
-                        h.component_id,
-                        self.links[i].describe()
+                        inb.header.system_id,
+                        inb.header.component_id,
+                        self.links[i].describe(),
+                        if inb.signature.is_some() {
+                            " (signed)"
+                        } else {
+                            ""
+                        }
                     );
                 }
-                let _ = self.periph.handle_message(now, i, &h, &msg);
             }
         }
+        self.apply_changes();
         self.transmit(now);
+    }
+
+    /// Applies the settings PARAM_SET changed that live outside the peripheral, and keeps them.
+    fn apply_changes(&mut self) {
+        let mut changed = false;
+        while let Some(s) = self.periph.poll_change() {
+            changed = true;
+            let Some(v) = self.periph.params().and_then(|p| p.value(s)) else {
+                continue;
+            };
+            let name = self.periph.params().map_or(String::new(), |p| p.name_of(s));
+            tracing::info!("{name} set to {v} over MAVLink");
+            match s {
+                Setting::MinQuality => {
+                    for r in &mut self.retinas {
+                        r.fusion.set_min_quality(v as u8);
+                    }
+                }
+                Setting::Method => {
+                    let cfg = totflow_core::EstimatorConfig {
+                        method: params::method_of_code(v),
+                        ..self.est_cfg
+                    };
+                    match cfg.validate() {
+                        Ok(()) => {
+                            self.est_cfg = cfg;
+                            for r in &mut self.retinas {
+                                // A new estimator from the next sample on; the fusion keeps
+                                // the measurements it has (they stay valid measurements).
+                                if let Ok(e) = Estimator::new(cfg) {
+                                    r.est = e;
+                                    r.slow = None;
+                                }
+                            }
+                        }
+                        Err(e) => tracing::warn!("TF_METHOD {v}: {e}"),
+                    }
+                }
+                Setting::MountYaw(i) => self.rig.set_mount_yaw(i, v),
+                Setting::Rate | Setting::Messages => {} // the peripheral's own
+            }
+        }
+        if changed && let (Some(f), Some(p)) = (&mut self.param_file, self.periph.params()) {
+            match f.save(p) {
+                Ok(()) => tracing::debug!("parameters written to {}", f.path().display()),
+                Err(e) => tracing::warn!("params file {}: cannot write: {e}", f.path().display()),
+            }
+        }
+    }
+
+    /// With signing: gives the peripheral the time, and keeps the last timestamp every 10 s.
+    fn signing_tick(&mut self, force: bool) {
+        let Some((path, last)) = &mut self.sign_state else {
+            return;
+        };
+        let unix_us = SystemTime::now()
+            .duration_since(UNIX_EPOCH)
+            .map_or(0, |d| d.as_micros() as u64);
+        self.periph
+            .set_signing_clock(signing::timestamp_of_unix_us(unix_us));
+        if force || last.elapsed() >= SIGN_SAVE_EVERY {
+            *last = Instant::now();
+            if let Some(ts) = self.periph.signing_timestamp()
+                && let Err(e) = params::write_atomically(path, format!("{ts}\n").as_bytes())
+            {
+                tracing::warn!("signing timestamp {}: cannot write: {e}", path.display());
+            }
+        }
     }
 
     fn status_line(&mut self, now: TimeUs, feeds: &[Feed]) {
@@ -707,24 +813,126 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let epoch_us = SystemTime::now()
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64);
+    // The parameters: the command line's values, then those set over MAVLink earlier (`--params`).
+    let bits = |m: MessageSet| {
+        u8::from(m.flow) * params::MSG_FLOW
+            + u8::from(m.flow_rad) * params::MSG_FLOW_RAD
+            + u8::from(m.heartbeat) * params::MSG_HEARTBEAT
+    };
+    let mut table = Params::new(&params::Initial {
+        rate_hz: cfg.peripheral.rate_hz,
+        min_quality: cfg.fusion.min_quality,
+        method: cfg.estimator.method,
+        messages: bits(cfg.peripheral.messages),
+        mount_yaws_deg: cfg.mount_yaws_deg.clone(),
+    });
+    let param_file = cfg.params_file.as_deref().map(|path| {
+        let (f, taken, msgs) = ParamFile::load(path, &mut table);
+        for m in msgs {
+            tracing::warn!("{m}");
+        }
+        for s in taken {
+            if let Some(v) = table.value(s) {
+                let name = table.name_of(s);
+                tracing::info!(
+                    "{name} = {v} from {} (set over MAVLink earlier)",
+                    path.display()
+                );
+            }
+        }
+        f
+    });
+    let est_cfg = totflow_core::EstimatorConfig {
+        method: params::method_of_code(
+            table
+                .value(Setting::Method)
+                .unwrap_or(params::method_code(cfg.estimator.method)),
+        ),
+        ..cfg.estimator
+    };
+    let mut fusion_cfg = cfg.fusion;
+    if let Some(q) = table.value(Setting::MinQuality) {
+        fusion_cfg.min_quality = q as u8;
+    }
+    let yaws: Vec<f64> = (0..cfg.mount_yaws_deg.len())
+        .map(|i| {
+            table
+                .value(Setting::MountYaw(i))
+                .unwrap_or(cfg.mount_yaws_deg[i])
+        })
+        .collect();
+    let mut pcfg = cfg.peripheral;
+    pcfg.rate_hz = table.value(Setting::Rate).unwrap_or(pcfg.rate_hz);
+    if let Some(b) = table.value(Setting::Messages) {
+        let b = b as u8;
+        pcfg.messages = MessageSet {
+            flow: b & params::MSG_FLOW != 0,
+            flow_rad: b & params::MSG_FLOW_RAD != 0,
+            heartbeat: b & params::MSG_HEARTBEAT != 0,
+        };
+    }
+    let mut periph = Peripheral::new(pcfg).with_params(table);
+    let mut sign_state = None;
+    if let Some((key, key_path)) = &cfg.signing {
+        let mut ts_path = key_path.clone().into_os_string();
+        ts_path.push(".timestamp");
+        let ts_path = std::path::PathBuf::from(ts_path);
+        let stored = match std::fs::read_to_string(&ts_path) {
+            Ok(t) => match t.trim().parse::<u64>() {
+                Ok(v) => Some(v),
+                Err(_) => {
+                    tracing::warn!(
+                        "signing timestamp {}: not a number; starting from the clock",
+                        ts_path.display()
+                    );
+                    None
+                }
+            },
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => None,
+            Err(e) => {
+                tracing::warn!(
+                    "signing timestamp {}: {e}; starting from the clock",
+                    ts_path.display()
+                );
+                None
+            }
+        };
+        let clock = signing::timestamp_of_unix_us(epoch_us);
+        let floor = stored
+            .map_or(0, |t| t.saturating_add(SIGN_RESTART_STEP))
+            .max(clock);
+        tracing::info!(
+            "MAVLink 2 signing with {} (timestamps from {floor})",
+            key_path.display()
+        );
+        periph = periph.with_signing(
+            Signer::with_floor(key.clone(), 0, floor),
+            Verifier::new(key.clone()),
+        );
+        periph.set_signing_clock(clock);
+        sign_state = Some((ts_path, Instant::now()));
+    }
     let mut p = Pump {
+        est_cfg,
+        param_file,
+        sign_state,
         retinas: (0..feeds.len())
             .map(|_| {
                 Ok(Retina {
-                    est: Estimator::new(cfg.estimator)?,
-                    fusion: Fusion::new(cfg.fusion)?,
+                    est: Estimator::new(est_cfg)?,
+                    fusion: Fusion::new(fusion_cfg)?,
                     slow: None,
                     slow_rot_seen: None,
                 })
             })
             .collect::<anyhow::Result<_>>()?,
-        rig: Rig::new(RigConfig::default(), &cfg.mount_yaws_deg),
+        rig: Rig::new(RigConfig::default(), &yaws),
         estimates: vec![Estimate::default(); feeds.len()],
         slows: vec![None; feeds.len()],
         rate_hist: RateHistory::new(RATE_HISTORY_LEN, RATE_MAX_GAP_US),
         rot_delta: Vec::with_capacity(feeds.len()),
         last_rig: RigEstimate::default(),
-        periph: Peripheral::new(cfg.peripheral),
+        periph,
         links,
         meas_log: cfg
             .measurements
@@ -796,6 +1004,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             p.map = pacer.mapping();
             t0 = Some(now);
         }
+        p.signing_tick(false);
         p.emit_due(now)?;
         p.inbound(now);
         p.status_line(now, &feeds);
@@ -813,6 +1022,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     if p.status.as_ref().is_some_and(|st| st.printed) {
         eprintln!();
     }
+    p.signing_tick(true);
     for l in p.links.iter_mut() {
         if let Err(e) = l.flush() {
             tracing::warn!("{}: {e}", l.describe());
@@ -829,6 +1039,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         sum.common_mode_rejected += s.common_mode_rejected;
     }
     sum.peripheral = p.periph.stats();
+    sum.signing_timestamp = p.periph.signing_timestamp();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();
     sum.sources = feeds
         .iter()

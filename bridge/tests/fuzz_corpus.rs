@@ -95,3 +95,24 @@ fn fuzz_targets_survive_their_seeds_and_mutations() {
         }
     }
 }
+
+/// The inbound seeds reach what they are for: parameters set and refused, signed frames taken,
+/// forged, replayed, stale and unsigned ones refused.
+#[test]
+fn inbound_seeds_reach_parameters_and_signing() {
+    let seed = |n: &str| {
+        std::fs::read(
+            Path::new(env!("CARGO_MANIFEST_DIR"))
+                .join("fuzz/seeds/inbound_mavlink")
+                .join(n),
+        )
+        .unwrap()
+    };
+    let s = fuzzing::inbound_mavlink_stats(&seed("autopilot_mix"));
+    assert_eq!((s.param_sets, s.param_sets_refused), (3, 1), "{s:?}");
+    // The list (6), two reads, four sets answered.
+    assert_eq!(s.param_values_sent, 6 + 2 + 4, "{s:?}");
+    let s = fuzzing::inbound_mavlink_stats(&seed("signing_mix"));
+    assert_eq!((s.param_sets, s.commands), (1, 1), "{s:?}");
+    assert_eq!((s.unsigned_refused, s.bad_signature), (1, 3), "{s:?}");
+}

@@ -265,6 +265,12 @@ impl Fusion {
         })
     }
 
+    /// Changes the lowest quality an estimate is valid with ([`FusionConfig::min_quality`]) from
+    /// the next estimate on.
+    pub fn set_min_quality(&mut self, q: u8) {
+        self.cfg.min_quality = q;
+    }
+
     /// Measurements dropped because the buffer was full.
     pub fn dropped(&self) -> u64 {
         self.dropped

@@ -399,6 +399,16 @@ impl Rig {
         &self.mounts
     }
 
+    /// Re-mounts retina `i` at `yaw_deg` (a mounting changed at run time). Its gyro calibration
+    /// starts again (it relates the retina's frame to the body's); its time-of-travel calibration
+    /// of the slow method is in the retina's own frame and stays. Out of range: nothing.
+    pub fn set_mount_yaw(&mut self, i: usize, yaw_deg: f64) {
+        if let (Some(m), Some(g)) = (self.mounts.get_mut(i), self.gyro.get_mut(i)) {
+            *m = Mount::new(yaw_deg);
+            *g = GyroGain::default();
+        }
+    }
+
     /// The slow method's consistency on retina `i`, once calibrated ([`SlowGain::consistency`]).
     pub fn slow_consistency(&self, i: usize) -> Option<f64> {
         self.gains.get(i).and_then(SlowGain::consistency)

@@ -1,7 +1,7 @@
 //! Peers the end-to-end tests need, found or set up by the tests themselves, so that the README's
 //! test command passes on a fresh machine with nothing installed by hand.
 //!
-//! - [`python`]: a Python with pymavlink — `$TOTFLOW_PYTHON` if set, else `.venv/bin/python`,
+//! - [`python`]: a Python with pymavlink and MAVProxy — `$TOTFLOW_PYTHON` if set, else `.venv/bin/python`,
 //!   created on first use with `python3 -m venv .venv` and `pip install -r
 //!   tests/py/requirements.txt` (said on stderr). Safe when several test processes start at once:
 //!   one creates the venv under a lock file, the others wait for it;
@@ -27,7 +27,8 @@ pub fn root() -> PathBuf {
 fn has_pymavlink(py: &Path) -> bool {
     py.exists()
         && Command::new(py)
-            .args(["-c", "import pymavlink.dialects.v20.common"])
+            // MAVProxy (a real ground station) too: the parameter tests drive it.
+            .args(["-c", "import pymavlink.dialects.v20.common, MAVProxy"])
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .status()
@@ -99,7 +100,7 @@ fn setup_python() -> Result<PathBuf, String> {
             Ok(p)
         } else {
             Err(format!(
-                "$TOTFLOW_PYTHON = {} has no pymavlink: `{} -m pip install -r tests/py/requirements.txt`",
+                "$TOTFLOW_PYTHON = {} lacks pymavlink or MAVProxy: `{} -m pip install -r tests/py/requirements.txt`",
                 p.display(),
                 p.display()
             ))
@@ -117,7 +118,7 @@ fn setup_python() -> Result<PathBuf, String> {
     }
     let fix = "python3 -m venv .venv && .venv/bin/pip install -r tests/py/requirements.txt";
     eprintln!(
-        "totflow tests: no pymavlink found; creating {} with tests/py/requirements.txt (once)",
+        "totflow tests: no pymavlink + MAVProxy found; setting up {} with tests/py/requirements.txt (once)",
         venv.display()
     );
     if !py.exists() {
@@ -146,7 +147,7 @@ fn setup_python() -> Result<PathBuf, String> {
         Ok(py)
     } else {
         Err(format!(
-            "pymavlink still not importable from {}; fix: `{fix}`",
+            "pymavlink or MAVProxy still not importable from {}; fix: `{fix}`",
             py.display()
         ))
     }

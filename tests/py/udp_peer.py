@@ -114,7 +114,7 @@ def listen(port, seconds, commands_at):
                 (mav2.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0),
                 (mav2.MAV_CMD_REQUEST_MESSAGE, 0, 0),
             ]:
-                msg = out.command_long_encode(1, 158, args[0], 0, args[1], args[2], 0, 0, 0, 0, 0)
+                msg = out.command_long_encode(1, 192, args[0], 0, args[1], args[2], 0, 0, 0, 0, 0)
                 s.sendto(msg.pack(out), peer)
     res = summarise(msgs, p.total_receive_errors)
     res["arrivals"] = arrivals

@@ -9,10 +9,7 @@ use std::fs::File;
 use std::io::{BufWriter, Write};
 use std::time::{Duration, Instant};
 
-use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
-
-use super::{Link, LinkError, LinkStats, WarnGate};
+use super::{Inbound, Link, LinkError, LinkStats, WarnGate};
 
 const FLUSH_EVERY: Duration = Duration::from_secs(1);
 
@@ -81,7 +78,7 @@ impl Link for FileLink {
         }
     }
 
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
+    fn try_recv_frame(&mut self) -> Option<Inbound> {
         None
     }
 

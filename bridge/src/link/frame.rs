@@ -9,6 +9,9 @@
 use mavlink::dialects::common::MavMessage;
 use mavlink::{MavHeader, Message};
 
+use super::Inbound;
+use crate::signing::SignatureBlock;
+
 const STX_V1: u8 = 0xFE;
 const STX_V2: u8 = 0xFD;
 const IFLAG_SIGNED: u8 = 0x01;
@@ -151,6 +154,11 @@ impl Framer {
 
     /// The next complete, valid inbound message, if the buffer holds one.
     pub fn next_message(&mut self) -> Option<(MavHeader, MavMessage)> {
+        self.next_frame().map(|i| (i.header, i.msg))
+    }
+
+    /// The same with the frame's signature block, if it is signed.
+    pub fn next_frame(&mut self) -> Option<Inbound> {
         loop {
             // Find a start byte; everything before it is junk.
             match self.buf.iter().position(|&x| x == STX_V1 || x == STX_V2) {
@@ -184,10 +192,15 @@ impl Framer {
                     let mut rd = mavlink::MavlinkReader::with_capacity(len, frame);
                     let parsed = rd.read_any_message::<MavMessage>();
                     match parsed {
-                        Ok(m) => {
+                        Ok((header, msg)) => {
+                            let signature = SignatureBlock::of_frame(frame);
                             self.buf.drain(..len);
                             self.in_junk = false;
-                            return Some(m);
+                            return Some(Inbound {
+                                header,
+                                msg,
+                                signature,
+                            });
                         }
                         // A CRC-valid frame we cannot decode (bad enum value…): skip it whole.
                         Err(_) => self.reject_candidate(len),

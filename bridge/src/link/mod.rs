@@ -33,6 +33,17 @@ pub use serial::SerialLink;
 pub use tcp::{TcpInLink, TcpOutLink};
 pub use udp::UdpLink;
 
+/// One inbound message, with the signature block of its frame when it was signed.
+#[derive(Clone, Debug)]
+pub struct Inbound {
+    /// The header.
+    pub header: MavHeader,
+    /// The message.
+    pub msg: MavMessage,
+    /// The MAVLink 2 signature, if the frame carried one.
+    pub signature: Option<crate::signing::SignatureBlock>,
+}
+
 /// A parsed output address (the `CONN` forms of `cli.md`).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum ConnSpec {
@@ -217,7 +228,11 @@ pub trait Link: Send {
     fn send(&mut self, t_us: u64, frame: &[u8]) -> Result<bool, LinkError>;
     /// Non-blocking: the next complete inbound MAVLink message, if any (v1 or v2).
     /// Garbage/CRC-failing bytes are skipped, counted in `bad_frames`, and parsing resynchronises.
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)>;
+    fn try_recv_frame(&mut self) -> Option<Inbound>;
+    /// [`Link::try_recv_frame`] without the signature.
+    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
+        self.try_recv_frame().map(|i| (i.header, i.msg))
+    }
     /// Human description, e.g. "udpout:127.0.0.1:14550" or "pty /dev/pts/7".
     fn describe(&self) -> String;
     /// The link's counters.

@@ -11,11 +11,8 @@
 
 use std::time::{Duration, Instant};
 
-use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
-
 use super::writer::{PartialWriter, WriteOutcome};
-use super::{Framer, Link, LinkError, LinkStats, WarnGate};
+use super::{Framer, Inbound, Link, LinkError, LinkStats, WarnGate};
 use crate::port::Port;
 
 /// After a write timed out, frames are dropped without trying for this long, so a port nobody
@@ -122,13 +119,13 @@ impl SerialLink {
         }
     }
 
-    fn try_read(&mut self) -> Option<(MavHeader, MavMessage)> {
+    fn try_read(&mut self) -> Option<Inbound> {
         for _ in 0..READS_PER_POLL {
             match self.port.read(&mut self.rx, Duration::ZERO) {
                 Ok(0) => return None,
                 Ok(n) => {
                     self.framer.push(&self.rx[..n]);
-                    if let Some(m) = self.framer.next_message() {
+                    if let Some(m) = self.framer.next_frame() {
                         return Some(m);
                     }
                 }
@@ -191,8 +188,8 @@ impl Link for SerialLink {
         Ok(self.count(outcome, frame.len()))
     }
 
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
-        let m = match self.framer.next_message() {
+    fn try_recv_frame(&mut self) -> Option<Inbound> {
+        let m = match self.framer.next_frame() {
             Some(m) => Some(m),
             None => self.try_read(),
         };
@@ -220,6 +217,7 @@ mod tests {
     use super::*;
     use crate::link::test_util::*;
     use crate::link::{ConnSpec, Opened, open};
+    use mavlink::dialects::common::MavMessage;
     use serialport::{SerialPort, TTYPort};
     use std::io::{Read, Write};
 

@@ -10,11 +10,8 @@ use std::net::{SocketAddr, TcpListener, TcpStream, ToSocketAddrs};
 use std::sync::mpsc::{self, Receiver, TryRecvError};
 use std::time::Duration;
 
-use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
-
 use super::writer::{PartialWriter, WriteOutcome};
-use super::{Backoff, Framer, Link, LinkError, LinkStats, WarnGate};
+use super::{Backoff, Framer, Inbound, Link, LinkError, LinkStats, WarnGate};
 
 /// Clients served at once by tcpin; more are refused.
 const MAX_CLIENTS: usize = 16;
@@ -48,8 +45,8 @@ impl Conn {
 
     /// Next inbound message: from the buffer, else after a few non-blocking reads.
     /// Err = the connection is finished (EOF or error).
-    fn poll_recv(&mut self, buf: &mut [u8]) -> io::Result<Option<(MavHeader, MavMessage)>> {
-        if let Some(m) = self.framer.next_message() {
+    fn poll_recv(&mut self, buf: &mut [u8]) -> io::Result<Option<Inbound>> {
+        if let Some(m) = self.framer.next_frame() {
             return Ok(Some(m));
         }
         for _ in 0..READS_PER_POLL {
@@ -62,7 +59,7 @@ impl Conn {
                 }
                 Ok(n) => {
                     self.framer.push(&buf[..n]);
-                    if let Some(m) = self.framer.next_message() {
+                    if let Some(m) = self.framer.next_frame() {
                         return Ok(Some(m));
                     }
                 }
@@ -184,7 +181,7 @@ impl Link for TcpInLink {
         }
     }
 
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
+    fn try_recv_frame(&mut self) -> Option<Inbound> {
         self.accept_all();
         // Round robin so one chatty client cannot starve the others.
         let n = self.clients.len();
@@ -374,7 +371,7 @@ impl Link for TcpOutLink {
         }
     }
 
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
+    fn try_recv_frame(&mut self) -> Option<Inbound> {
         self.poll_state();
         let OutState::Connected(c) = &mut self.state else {
             return None;
@@ -412,6 +409,8 @@ impl Link for TcpOutLink {
 mod tests {
     use super::*;
     use crate::link::test_util::*;
+    use mavlink::MavHeader;
+    use mavlink::dialects::common::MavMessage;
     use std::io::Write;
     use std::time::Instant;
 

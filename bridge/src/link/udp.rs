@@ -9,10 +9,7 @@ use std::collections::VecDeque;
 use std::io;
 use std::net::{IpAddr, Ipv4Addr, Ipv6Addr, SocketAddr, ToSocketAddrs, UdpSocket};
 
-use mavlink::MavHeader;
-use mavlink::dialects::common::MavMessage;
-
-use super::{Framer, Link, LinkError, LinkStats, WarnGate};
+use super::{Framer, Inbound, Link, LinkError, LinkStats, WarnGate};
 
 /// Inbound messages kept when nobody calls `try_recv` (older ones are dropped).
 const MAX_QUEUED: usize = 256;
@@ -30,7 +27,7 @@ pub struct UdpLink {
     conn: String,
     sock: UdpSocket,
     framer: Framer,
-    queue: VecDeque<(MavHeader, MavMessage)>,
+    queue: VecDeque<Inbound>,
     stats: LinkStats,
     rx: Box<[u8]>,
     warn_send: WarnGate,
@@ -126,7 +123,7 @@ impl UdpLink {
                         *peer = Some(src);
                     }
                     self.framer.push(&self.rx[..n]);
-                    while let Some(m) = self.framer.next_message() {
+                    while let Some(m) = self.framer.next_frame() {
                         if self.queue.len() >= MAX_QUEUED {
                             self.queue.pop_front();
                         }
@@ -182,7 +179,7 @@ impl Link for UdpLink {
         }
     }
 
-    fn try_recv(&mut self) -> Option<(MavHeader, MavMessage)> {
+    fn try_recv_frame(&mut self) -> Option<Inbound> {
         if self.queue.is_empty() {
             self.poll_socket();
         }
@@ -208,6 +205,8 @@ mod tests {
     use super::*;
     use crate::link::test_util::*;
     use crate::link::{ConnSpec, open};
+    use mavlink::MavHeader;
+    use mavlink::dialects::common::MavMessage;
     use std::time::{Duration, Instant};
 
     fn local_udp() -> UdpSocket {

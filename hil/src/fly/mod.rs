@@ -39,6 +39,10 @@ use crate::render::body_flow;
 use crate::rig::{RigSimulator, RigStep};
 use crate::scenario::{RigScenario, SimOptions};
 
+/// The component id `totflow` is started with (its default, named: the stream from the
+/// autopilot tells our OPTICAL_FLOW from ArduPilot's own by it).
+const TOTFLOW_COMPID: u8 = 192;
+
 /// Errors of `fly`.
 #[derive(Debug, thiserror::Error)]
 pub enum FlyError {
@@ -190,6 +194,8 @@ impl SensorRig {
                 &yaws.join(","),
                 "--rate",
                 "100",
+                "--compid",
+                &TOTFLOW_COMPID.to_string(),
                 "--out",
                 out,
             ])
@@ -410,7 +416,7 @@ impl World {
                 }
                 self.texts.push((self.now_s(), text));
             }
-            MavMessage::OPTICAL_FLOW(f) if compid == 158 => {
+            MavMessage::OPTICAL_FLOW(f) if compid == TOTFLOW_COMPID => {
                 if let Some(p) = self.track.last_mut() {
                     p.our_flow = (f64::from(f.flow_rate_x), f64::from(f.flow_rate_y));
                     p.our_quality = f.quality;
