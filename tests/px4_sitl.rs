@@ -61,12 +61,17 @@ struct Run {
     bin: PathBuf,
     px4: Option<Child>,
     totflow: Option<Child>,
+    board: Option<Child>,
     _lock: std::fs::File,
 }
 
 impl Drop for Run {
     fn drop(&mut self) {
-        if let Some(mut c) = self.totflow.take() {
+        for c in [self.totflow.take(), self.board.take()]
+            .into_iter()
+            .flatten()
+        {
+            let mut c = c;
             let _ = c.kill();
             let _ = c.wait();
         }
@@ -136,29 +141,75 @@ fn stream(
     replay: &Path,
     secs: u64,
     name: &str,
+    at: Option<(Duration, &mut dyn FnMut())>,
+) -> Vec<Poll> {
+    let source = format!("replay:{}", replay.display());
+    stream_from(run, work, &source, secs, name, at, None)
+}
+
+/// [`stream`] from any `--source`; with `board`, `source` is `pty` and this board (its
+/// `totflow-hil board` arguments after `--port PATH`) streams into it, started once the pty is
+/// there.
+fn stream_from(
+    run: &mut Run,
+    work: &Path,
+    source: &str,
+    secs: u64,
+    name: &str,
     mut at: Option<(Duration, &mut dyn FnMut())>,
+    board: Option<&[&str]>,
 ) -> Vec<Poll> {
     let log = std::fs::File::create(work.join(format!("totflow-{name}.log"))).unwrap();
-    run.totflow = Some(
-        Command::new("ip")
-            .args(["netns", "exec", &run.netns])
-            .arg(env!("CARGO_BIN_EXE_totflow"))
-            .arg("--source")
-            .arg(format!("replay:{}", replay.display()))
-            .args([
-                "--out",
-                "udpout:127.0.0.1:14580",
-                "--out",
-                "udpin:127.0.0.1:14600",
-                "--messages",
-                "flow_rad,heartbeat",
-            ])
-            .stdin(Stdio::null())
-            .stdout(log.try_clone().unwrap())
-            .stderr(log)
-            .spawn()
-            .expect("totflow starts"),
-    );
+    let mut child = Command::new("ip")
+        .args(["netns", "exec", &run.netns])
+        .arg(env!("CARGO_BIN_EXE_totflow"))
+        .args(["--source", source])
+        .args([
+            "--out",
+            "udpout:127.0.0.1:14580",
+            "--out",
+            "udpin:127.0.0.1:14600",
+            "--messages",
+            "flow_rad,heartbeat",
+        ])
+        .stdin(Stdio::null())
+        .stdout(if board.is_some() {
+            Stdio::piped()
+        } else {
+            log.try_clone().unwrap().into()
+        })
+        .stderr(log.try_clone().unwrap())
+        .spawn()
+        .expect("totflow starts");
+    if let Some(args) = board {
+        // `SOURCE PTY /dev/pts/N` first; the rest of stdout (the summary) goes to the log.
+        let mut rd = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut line = String::new();
+        let pty = loop {
+            line.clear();
+            assert!(
+                std::io::BufRead::read_line(&mut rd, &mut line).unwrap() > 0,
+                "no SOURCE PTY line"
+            );
+            if let Some(p) = line.trim().strip_prefix("SOURCE PTY") {
+                break p.trim().to_string();
+            }
+        };
+        let mut logw = log.try_clone().unwrap();
+        std::thread::spawn(move || std::io::copy(&mut rd, &mut logw));
+        let blog = std::fs::File::create(work.join(format!("board-{name}.log"))).unwrap();
+        run.board = Some(
+            Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+                .args(["board", "--port", &pty])
+                .args(args)
+                .stdin(Stdio::null())
+                .stdout(blog.try_clone().unwrap())
+                .stderr(blog)
+                .spawn()
+                .expect("the board starts"),
+        );
+    }
+    run.totflow = Some(child);
     let start = Instant::now();
     let mut polls = Vec::new();
     while start.elapsed() < Duration::from_secs(secs) {
@@ -176,7 +227,8 @@ fn stream(
             aid: listen(&run.bin, "estimator_aid_src_optical_flow"),
         });
     }
-    if let Some(mut c) = run.totflow.take() {
+    for c in [run.totflow.take(), run.board.take()].into_iter().flatten() {
+        let mut c = c;
         let _ = c.kill();
         let _ = c.wait();
     }
@@ -233,6 +285,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
         bin: bin.clone(),
         px4: None,
         totflow: None,
+        board: None,
         _lock: lock,
     };
     assert!(
@@ -458,6 +511,80 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
     assert!(
         (med - truth).abs() <= 0.01 * truth.abs(),
         "PX4's flow rate {med} rad/s against {truth}: {rates:?}"
+    );
+
+    // 3. A sensor board on a pty (the `still` floor at 1 kHz), unplugged at 8 s for 2 s, then
+    //    back. While it is away we keep sending at the rate with quality 0: PX4's receiver
+    //    takes every interval (10 ms, contiguous), no `fs_bad_optflow_*`; EKF2 fuses our flow
+    //    again within 5 s of the board's return.
+    let board_args = [
+        "--scenario",
+        "still",
+        "--duration",
+        "30",
+        "--disconnect-after",
+        "8",
+        "--reconnect-after",
+        "2",
+    ];
+    let polls = stream_from(&mut run, &work, "pty", 22, "board", None, Some(&board_args));
+    let q = |p: &Poll| -> u32 {
+        field(&p.sensor, "quality")
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0)
+    };
+    let first_valid = polls.iter().position(|p| q(p) > 0).expect("never valid");
+    // The absence: from 6 s on (the board leaves 8 s after it starts), the first run of quality 0
+    // lasting ≥ 0.75 s (three polls) — not a start-up dip.
+    let away = (first_valid..polls.len().saturating_sub(3))
+        .find(|&i| {
+            polls[i].t >= Duration::from_secs(6) && polls[i..i + 4].iter().all(|p| q(p) == 0)
+        })
+        .expect("quality never fell while the board was away");
+    let back = polls[away..]
+        .iter()
+        .position(|p| q(p) > 0)
+        .map(|i| away + i)
+        .expect("quality never came back with the board");
+    let (t_away, t_back) = (polls[away].t, polls[back].t);
+    // Away ≈ 2 s (the board's), seen through 250 ms polls and the estimate's 0.25 s ageing.
+    let gap = t_back.saturating_sub(t_away);
+    assert!(
+        gap >= Duration::from_millis(1000) && gap <= Duration::from_millis(4000),
+        "away {t_away:?} → back {t_back:?}"
+    );
+    let mut dts = Vec::new();
+    for p in &polls[first_valid..] {
+        if let Some(dt) =
+            field(&p.sensor, "integration_timespan_us").and_then(|v| v.parse::<f64>().ok())
+        {
+            assert!(
+                (1_000.0..=30_000.0).contains(&dt),
+                "interval {dt} µs at {:?}",
+                p.t
+            );
+            dts.push(dt);
+        }
+        for name in ["fs_bad_optflow_x", "fs_bad_optflow_y"] {
+            assert_ne!(flag(&p.flags, name), Some(true), "{name} at {:?}", p.t);
+        }
+    }
+    dts.sort_by(f64::total_cmp);
+    assert!((dts[dts.len() / 2] - 10_000.0).abs() <= 1.0, "{dts:?}");
+    let refuse = polls[back..]
+        .iter()
+        .find(|p| fusing(p))
+        .map(|p| p.t - t_back)
+        .unwrap_or_else(|| panic!("EKF2 did not fuse our flow again after the board came back"));
+    assert!(
+        refuse <= Duration::from_secs(5),
+        "fusing again {refuse:?} after the return"
+    );
+    let not_fusing_away = polls[away..back].iter().filter(|p| !fusing(p)).count();
+    eprintln!(
+        "PX4, board unplugged 2 s: quality 0 from {t_away:?} to {t_back:?} (polls), every interval {} µs (median), cs_opt_flow false in {not_fusing_away} of {} polls while away, fusing {refuse:?} after quality came back",
+        dts[dts.len() / 2],
+        back - away
     );
     eprintln!(
         "PX4: EKF2 fusing our flow {fa:?} after our first message, {} polls over {:?} fusing with no rejection (longest without fusing it {worst_us} µs); flow rate {med:.4} rad/s (truth {truth:.4}), median interval {med_dt} µs, then {} µs after SET_MESSAGE_INTERVAL 50 Hz",

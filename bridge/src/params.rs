@@ -280,6 +280,9 @@ impl Params {
     }
 }
 
+/// Longest parameter file read, bytes.
+const MAX_FILE: usize = 64 * 1024;
+
 /// The parameter file (see the module docs).
 #[derive(Debug)]
 pub struct ParamFile {
@@ -295,7 +298,19 @@ impl ParamFile {
             path: path.to_path_buf(),
             corrupt: false,
         };
-        let text = match std::fs::read(path) {
+        // A parameter file is short; something endless (/dev/zero) must not hang us.
+        let read = |path: &Path| -> std::io::Result<Vec<u8>> {
+            use std::io::Read;
+            let mut b = Vec::new();
+            std::fs::File::open(path)?
+                .take(MAX_FILE as u64 + 1)
+                .read_to_end(&mut b)?;
+            if b.len() > MAX_FILE {
+                return Err(std::io::Error::other("longer than 64 KiB"));
+            }
+            Ok(b)
+        };
+        let text = match read(path) {
             Ok(b) => b,
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
                 return (f, Vec::new(), Vec::new());

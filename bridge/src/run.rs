@@ -766,7 +766,7 @@ impl Pump {
             (meas - st.meas_at_last) as f64 / dt,
             (flows - st.flow_at_last) as f64 / dt,
             bad,
-            ps.rejected.total()
+            ps.rejected.total() + ps.unsigned_refused + ps.bad_signature
         );
         eprint!("{waiting}");
         st.printed = true;

@@ -26,6 +26,8 @@ const EPOCH_2015_S: u64 = 1_420_070_400;
 const NEW_STREAM_WINDOW: u64 = 60 * 100_000;
 /// Streams remembered (a stream is a link id, system and component).
 const MAX_STREAMS: usize = 256;
+/// Longest key file read, bytes.
+const MAX_KEY_FILE: usize = 4096;
 /// Largest 48-bit timestamp.
 const TS_MAX: u64 = (1 << 48) - 1;
 
@@ -113,10 +115,22 @@ impl SigningKey {
 
     /// Reads and parses a key file ([`SigningKey::parse`]).
     pub fn load(path: &Path) -> Result<SigningKey, KeyError> {
-        let text = std::fs::read(path).map_err(|e| KeyError::Read {
+        use std::io::Read;
+        let read_err = |e: std::io::Error| KeyError::Read {
             path: path.display().to_string(),
             why: e.to_string(),
-        })?;
+        };
+        // A key file is short; a path to something endless (/dev/zero) must not hang us.
+        let mut text = Vec::new();
+        std::fs::File::open(path)
+            .and_then(|f| f.take(MAX_KEY_FILE as u64 + 1).read_to_end(&mut text))
+            .map_err(read_err)?;
+        if text.len() > MAX_KEY_FILE {
+            return Err(KeyError::Format {
+                path: path.display().to_string(),
+                why: "longer than 4 KiB (expected 64 hex digits or one line of passphrase)",
+            });
+        }
         SigningKey::parse(&text).map_err(|why| KeyError::Format {
             path: path.display().to_string(),
             why,
@@ -358,6 +372,8 @@ mod tests {
         assert!(!format!("{k:?}").contains("11"), "the key is never printed");
         let e = SigningKey::load(Path::new("/nonexistent/key")).unwrap_err();
         assert!(e.to_string().contains("/nonexistent/key"), "{e}");
+        let e = SigningKey::load(Path::new("/dev/zero")).unwrap_err();
+        assert!(e.to_string().contains("longer than 4 KiB"), "{e}");
     }
 
     #[test]
