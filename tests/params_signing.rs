@@ -353,6 +353,29 @@ impl Gcs {
     fn transcript(&self) -> String {
         self.seen.join("\n")
     }
+
+    /// Waits for a line containing `what`; fails the test with the transcript otherwise.
+    #[track_caller]
+    fn expect(&mut self, what: &str, secs: f64) {
+        if self.wait_for(what, secs).is_none() {
+            panic!("no '{what}' within {secs} s:\n{}", self.transcript());
+        }
+    }
+
+    /// `param set NAME V`, then `param show NAME` until MAVProxy shows V (it shows its cached
+    /// value, updated by our PARAM_VALUE).
+    #[track_caller]
+    fn set_and_see(&mut self, name: &str, v: f64) {
+        self.say(&format!("param set {name} {v}"));
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(10) {
+            self.say(&format!("param show {name}"));
+            if self.wait_for(name, 2.0).and_then(|l| shown(&l, name)) == Some(v) {
+                return;
+            }
+        }
+        panic!("{name} never showed {v}:\n{}", self.transcript());
+    }
 }
 
 impl Drop for Gcs {
@@ -398,33 +421,13 @@ fn mavproxy_fetches_shows_and_sets_our_parameters_and_needs_the_key_when_one_is_
     let pf = pfile.to_str().unwrap();
     let (b, pty) = bridge_on_pty(&dir, "a", &["--params", pf]);
     let mut g = Gcs::start(&pty, &[]);
-    assert!(
-        g.wait_for("Detected vehicle 1:192", 30.0).is_some(),
-        "{}",
-        g.transcript()
-    );
+    g.expect("Detected vehicle 1:192", 30.0);
     g.say("param fetch");
-    assert!(
-        g.wait_for("Received 5 parameters", 15.0).is_some(),
-        "{}",
-        g.transcript()
-    );
+    g.expect("Received 5 parameters", 15.0);
     g.say("param show TF_RATE");
     let l = g.wait_for("TF_RATE", 5.0).unwrap_or_default();
     assert_eq!(shown(&l, "TF_RATE"), Some(100.0), "{}", g.transcript());
-    g.say("param set TF_RATE 50");
-    g.say("param show TF_RATE");
-    let mut v = None;
-    let t0 = Instant::now();
-    while v != Some(50.0) && t0.elapsed() < Duration::from_secs(10) {
-        v = g
-            .wait_for("TF_RATE", 2.0)
-            .and_then(|l| shown(&l, "TF_RATE"));
-        if v != Some(50.0) {
-            g.say("param show TF_RATE");
-        }
-    }
-    assert_eq!(v, Some(50.0), "{}", g.transcript());
+    g.set_and_see("TF_RATE", 50.0);
     // `watch OPTICAL_FLOW`: the stream at 50 Hz now, by its own time_usec.
     g.say("watch OPTICAL_FLOW");
     let mut t_us = Vec::new();
@@ -458,11 +461,7 @@ fn mavproxy_fetches_shows_and_sets_our_parameters_and_needs_the_key_when_one_is_
     std::fs::write(&key, "totflow-mavproxy-key\n").unwrap();
     let (b, pty) = bridge_on_pty(&dir, "b", &["--signing-key", key.to_str().unwrap()]);
     let mut g = Gcs::start(&pty, &[]);
-    assert!(
-        g.wait_for("Detected vehicle 1:192", 30.0).is_some(),
-        "{}",
-        g.transcript()
-    );
+    g.expect("Detected vehicle 1:192", 30.0);
     g.say("param fetch");
     assert!(
         g.wait_for("Received 5 parameters", 4.0).is_none(),
@@ -470,31 +469,11 @@ fn mavproxy_fetches_shows_and_sets_our_parameters_and_needs_the_key_when_one_is_
         g.transcript()
     );
     g.say("signing key totflow-mavproxy-key");
-    assert!(
-        g.wait_for("Setup signing key", 5.0).is_some(),
-        "{}",
-        g.transcript()
-    );
+    g.expect("Setup signing key", 5.0);
     g.say("param fetch");
     // Its FTP attempt of the list may still be timing out from before: allow for its retries.
-    assert!(
-        g.wait_for("Received 5 parameters", 30.0).is_some(),
-        "{}",
-        g.transcript()
-    );
-    g.say("param set TF_RATE 25");
-    g.say("param show TF_RATE");
-    let mut v = None;
-    let t0 = Instant::now();
-    while v != Some(25.0) && t0.elapsed() < Duration::from_secs(10) {
-        v = g
-            .wait_for("TF_RATE", 2.0)
-            .and_then(|l| shown(&l, "TF_RATE"));
-        if v != Some(25.0) {
-            g.say("param show TF_RATE");
-        }
-    }
-    assert_eq!(v, Some(25.0), "{}", g.transcript());
+    g.expect("Received 5 parameters", 30.0);
+    g.set_and_see("TF_RATE", 25.0);
     drop(g);
     let (summary, _) = b.stop();
     assert!(summary.contains("1 set"), "{summary}");
