@@ -24,6 +24,13 @@ pub struct BoardFaults {
     pub corrupt_rate: f64,
     /// Probability that a frame is not sent (its sequence number is skipped). \[D\] 0.
     pub drop_rate: f64,
+    /// Probability that each byte put on the line is corrupted (XORed with a random non-zero
+    /// value), independently of the others: line noise, as opposed to [`Self::corrupt_rate`]'s
+    /// one fault per frame. Applied to every byte sent (after the frame-level fault, so garbage
+    /// from `corrupt_rate` can be hit too); a frame with a corrupted byte is lost to its CRC (a
+    /// CRC-16 misses a random multi-byte error with probability 2⁻¹⁶). No random draw is made
+    /// when 0, so the other faults of a seed stay as they were. \[D\] 0.
+    pub byte_corrupt_rate: f64,
     /// Disconnect after this many seconds of connected streaming. \[D\] never.
     pub disconnect_after_s: Option<f64>,
     /// Reconnect this many seconds after a disconnection (then the cycle repeats). \[D\] never: the
@@ -37,6 +44,7 @@ impl BoardFaults {
         for (n, p) in [
             ("corrupt rate", self.corrupt_rate),
             ("drop rate", self.drop_rate),
+            ("byte corrupt rate", self.byte_corrupt_rate),
         ] {
             if !(0.0..=1.0).contains(&p) {
                 return Err(format!("{n} must be in [0, 1], got {p}"));
@@ -83,8 +91,16 @@ pub struct BoardEvent {
 pub struct BoardStats {
     /// Frames handed to the link (corrupted ones included).
     pub frames_sent: u64,
-    /// Frames corrupted on purpose.
+    /// Frames corrupted on purpose by [`BoardFaults::corrupt_rate`] (one fault per frame).
     pub frames_corrupted: u64,
+    /// Frames with at least one byte corrupted by [`BoardFaults::byte_corrupt_rate`] (counting
+    /// garbage [`BoardFaults::corrupt_rate`] put before a frame as the frame's): without
+    /// `corrupt_rate`, exactly the frames a decoder must reject.
+    pub frames_byte_corrupted: u64,
+    /// Bytes corrupted by [`BoardFaults::byte_corrupt_rate`].
+    pub bytes_corrupted: u64,
+    /// Bytes handed to the link (corrupted frames and garbage included).
+    pub bytes_sent: u64,
     /// Frames dropped on purpose.
     pub frames_dropped: u64,
     /// Frames not sent because the link was down.
@@ -229,7 +245,22 @@ impl Board {
                 }
             }
         }
+        if self.faults.byte_corrupt_rate > 0.0 {
+            let mut hit = 0;
+            for b in bytes.iter_mut() {
+                if self.rng.chance(self.faults.byte_corrupt_rate) {
+                    // A non-zero mask: the byte really changes.
+                    *b ^= 1 + self.rng.below(255) as u8;
+                    hit += 1;
+                }
+            }
+            if hit > 0 {
+                self.stats.frames_byte_corrupted += 1;
+                self.stats.bytes_corrupted += hit;
+            }
+        }
         self.stats.frames_sent += 1;
+        self.stats.bytes_sent += bytes.len() as u64;
         Some(bytes)
     }
 }
@@ -380,36 +411,184 @@ pub struct StreamReport {
     pub tx_timeouts: u64,
 }
 
+/// What [`stream_observed`] did to the link, and the wall-clock instant it did it: for a harness
+/// that has to place the board's moments on another clock (a bridge's message times).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum LinkEvent {
+    /// Streaming began: the frame of sample time `t` is due at this instant + `t`.
+    Started(Instant),
+    /// The link was taken down (a device closed) at this instant, at sample time `t_us`.
+    Down {
+        /// When.
+        at: Instant,
+        /// Sample time, µs.
+        t_us: u64,
+    },
+    /// The link is back (a device reopened) at this instant, at sample time `t_us`; the next frame,
+    /// written right after, carries `FLAG_RESTART`.
+    Up {
+        /// When.
+        at: Instant,
+        /// Sample time, µs.
+        t_us: u64,
+    },
+}
+
 /// Stream `board` over `link` in real time (sample time = wall time since the start) until the scenario
 /// ends or `keep_going` returns false; then wait up to 1 s for the peer to read the last frames.
 pub fn stream(
     board: &mut Board,
     link: &mut BoardPort,
+    keep_going: impl FnMut() -> bool,
+) -> Result<StreamReport, BoardError> {
+    stream_observed(board, link, keep_going, |_| {})
+}
+
+/// [`stream`], telling `observe` when it started and when it took the link down and up (each
+/// right after doing it).
+pub fn stream_observed(
+    board: &mut Board,
+    link: &mut BoardPort,
     mut keep_going: impl FnMut() -> bool,
+    mut observe: impl FnMut(LinkEvent),
 ) -> Result<StreamReport, BoardError> {
     let start = Instant::now();
+    observe(LinkEvent::Started(start));
     let mut report = StreamReport::default();
-    while let Some(ev) = board.next_event() {
-        if !keep_going() {
+    // Asked before the next event is made: a frame the board counts as sent is always written.
+    while keep_going() {
+        let Some(ev) = board.next_event() else {
             break;
-        }
+        };
         let due = start + Duration::from_secs_f64(ev.t_s.max(0.0));
         let now = Instant::now();
         if due > now {
             std::thread::sleep(due - now);
         }
+        let t_us = (ev.t_s.max(0.0) * 1e6).round() as u64;
         match ev.action {
             BoardAction::Send(bytes) => {
                 if !link.write_frame(&bytes)? {
                     report.tx_timeouts += 1;
                 }
             }
-            BoardAction::Disconnect => link.disconnect(),
-            BoardAction::Reconnect => link.connect()?,
+            BoardAction::Disconnect => {
+                link.disconnect();
+                observe(LinkEvent::Down {
+                    at: Instant::now(),
+                    t_us,
+                });
+            }
+            BoardAction::Reconnect => {
+                link.connect()?;
+                observe(LinkEvent::Up {
+                    at: Instant::now(),
+                    t_us,
+                });
+            }
             BoardAction::Stop => break,
         }
     }
     link.drain(Duration::from_secs(1));
     report.board = board.stats();
     Ok(report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario::{Scenario, SimOptions};
+    use totflow_core::wire::frame::FrameDecoder;
+
+    fn board(faults: BoardFaults) -> Board {
+        let sim = Scenario::by_name("constant")
+            .unwrap()
+            .simulator(&SimOptions {
+                fe_hz: Some(1000.0),
+                duration_s: Some(4.0),
+                seed: 3,
+                ..SimOptions::default()
+            })
+            .unwrap();
+        Board::new(sim, faults, 3).unwrap()
+    }
+
+    fn sent(b: &mut Board) -> Vec<Vec<u8>> {
+        let mut v = Vec::new();
+        while let Some(ev) = b.next_event() {
+            if let BoardAction::Send(bytes) = ev.action {
+                v.push(bytes);
+            }
+        }
+        v
+    }
+
+    #[test]
+    fn byte_corruption_hits_bytes_at_its_rate_and_the_decoder_loses_exactly_those_frames() {
+        let p = 0.004;
+        let mut clean = board(BoardFaults::default());
+        let mut noisy = board(BoardFaults {
+            byte_corrupt_rate: p,
+            ..BoardFaults::default()
+        });
+        let (a, b) = (sent(&mut clean), sent(&mut noisy));
+        assert_eq!(a.len(), 4000);
+        assert_eq!(a.len(), b.len());
+        // Every byte compared with the clean stream (same seed: same samples).
+        let (mut bytes, mut frames) = (0u64, 0u64);
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!(x.len(), FRAME_LEN);
+            assert_eq!(x.len(), y.len(), "byte corruption keeps the length");
+            let d = x.iter().zip(y).filter(|(u, v)| u != v).count() as u64;
+            bytes += d;
+            frames += u64::from(d > 0);
+        }
+        let st = noisy.stats();
+        assert_eq!(
+            (st.bytes_corrupted, st.frames_byte_corrupted),
+            (bytes, frames)
+        );
+        assert_eq!(st.bytes_sent, 4000 * FRAME_LEN as u64);
+        assert_eq!((st.frames_sent, st.frames_corrupted), (4000, 0));
+        // Binomial: 168 000 bytes at 0.4 % = 672 ± 26 (1 σ); ±5 σ.
+        let expected = p * st.bytes_sent as f64;
+        let sd = (expected * (1.0 - p)).sqrt();
+        assert!(
+            (bytes as f64 - expected).abs() < 5.0 * sd,
+            "{bytes} bytes corrupted, expected {expected:.0} ± {sd:.0}"
+        );
+        // A frame with ≥ 1 corrupted byte has 1 − (1 − p)^42 ≈ 15.5 % chance: more frames than
+        // one per corrupted byte would mean the count is wrong.
+        assert!(frames <= bytes && frames as f64 > 0.8 * expected);
+        // The decoder takes every intact frame, exactly as sent, and nothing else.
+        let mut dec = FrameDecoder::new();
+        let stream: Vec<u8> = b.concat();
+        let got: Vec<_> = stream
+            .chunks(97)
+            .flat_map(|c| dec.frames(c).collect::<Vec<_>>())
+            .collect();
+        let intact: Vec<_> = a
+            .iter()
+            .zip(&b)
+            .filter(|(x, y)| x == y)
+            .map(|(x, _)| Frame::decode(x).unwrap())
+            .collect();
+        assert_eq!(got.len() as u64, st.frames_sent - st.frames_byte_corrupted);
+        assert_eq!(got, intact);
+    }
+
+    #[test]
+    fn byte_corruption_is_validated_and_off_by_default() {
+        for p in [-0.1, 1.5, f64::NAN] {
+            let f = BoardFaults {
+                byte_corrupt_rate: p,
+                ..BoardFaults::default()
+            };
+            assert!(f.validate().is_err(), "{p}");
+        }
+        let mut b = board(BoardFaults::default());
+        let _ = sent(&mut b);
+        let st = b.stats();
+        assert_eq!((st.bytes_corrupted, st.frames_byte_corrupted), (0, 0));
+    }
 }

@@ -43,11 +43,72 @@ enum Command {
     Check(CheckArgs),
     /// Replicate the paper's experiments: PNG plots, CSV data and summary.md with the paper's numbers beside ours.
     Report(ReportArgs),
+    /// Soak test: the virtual board streams into `totflow --source pty --out pty` in real time for
+    /// a long time (30 min by default), leaving every minute and corrupting bytes; prints RSS
+    /// growth, rate error, OPTICAL_FLOW_RAD interval contiguity, reconnect times and samples
+    /// sent vs taken in, and exits 1 when a target is missed.
+    Soak(SoakArgs),
     /// Close the loop with an ArduCopter SITL: render the rig's retinas from the SITL's true state,
     /// feed them as virtual boards to `totflow` (a separate process) whose flow goes to the SITL,
     /// and fly a mission on it (spec/cli.md). Needs root (a private network namespace) unless
     /// --no-netns or --mission none.
     Fly(FlyArgs),
+}
+
+#[derive(Args)]
+#[command(after_help = "\
+Run: cargo run --release --bin totflow-hil -- soak (the issue's 30 min; `cargo test --release \
+--test soak` runs a 60 s version). Figures, all from the messages' own time_usec (never from when they were read): RSS (VmRSS of \
+the totflow process) after the warm-up, at the end, growth and max; the OPTICAL_FLOW rate over \
+the run vs --rate; OPTICAL_FLOW_RAD contiguity (each interval starts where the previous ended; \
+frames lost on the pty, seen as MAVLink sequence jumps, are counted as lost, other gaps are \
+classified as inside a board absence or not); per absence the time from the board's return to \
+the first valid OPTICAL_FLOW, less the run's cold start (the estimator's refill, ≈ 0.6 s at \
+100 °/s); samples the board sent intact vs the bridge's 'samples in'. Targets: RSS growth ≤ 1 \
+MiB, rate error ≤ 0.1 %, no RAD gap outside absences, reconnect ≤ 1 s, every sample accounted \
+for. Ctrl-C stops early and reports what was measured.")]
+struct SoakArgs {
+    /// Run for M minutes of streaming [default: 30].
+    #[arg(long, value_name = "M", conflicts_with = "seconds")]
+    minutes: Option<f64>,
+    /// Run for S seconds of streaming instead of --minutes (extended by 3 s after an absence's
+    /// return so every return is judged).
+    #[arg(long, value_name = "S")]
+    seconds: Option<f64>,
+    /// The board leaves every S seconds (away for --away s before each multiple of S); 0 = never.
+    #[arg(long, value_name = "S", default_value_t = 60.0)]
+    disconnect_every: f64,
+    /// Each absence lasts S seconds (the board closes the bridge's source pty, then reopens it
+    /// and flags its next frame RESTART).
+    #[arg(long, value_name = "S", default_value_t = 2.0)]
+    away: f64,
+    /// Probability that each byte the board sends is corrupted (0.001 = 0.1 %; a 42-byte frame
+    /// is then lost to its CRC with probability ≈ 4.1 %).
+    #[arg(long, value_name = "P", default_value_t = 0.001)]
+    corrupt_bytes: f64,
+    /// totflow --rate: OPTICAL_FLOW and OPTICAL_FLOW_RAD messages per second, Hz.
+    #[arg(long, value_name = "HZ", default_value_t = 100.0)]
+    rate: f64,
+    /// Single-retina scenario the board streams, held in its last state past its own end
+    /// (`constant`: 100 °/s for ever), at its sampling rate (1 kHz).
+    #[arg(long, value_name = "NAME", default_value = "constant")]
+    scenario: String,
+    /// Seed of the simulation and of the corrupted bytes.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// RSS growth counts from the first sample at or after S seconds [default: 60, or a third
+    /// of a run shorter than 3 min].
+    #[arg(long, value_name = "S")]
+    rss_warmup: Option<f64>,
+    /// Target: largest RSS growth after the warm-up, MiB.
+    #[arg(long, value_name = "MIB", default_value_t = 1.0)]
+    max_rss_growth: f64,
+    /// Target: largest |rate error|, percent.
+    #[arg(long, value_name = "PCT", default_value_t = 0.1)]
+    max_rate_error: f64,
+    /// Target: largest reconnect time (return to valid less the cold start), seconds.
+    #[arg(long, value_name = "S", default_value_t = 1.0)]
+    max_reconnect: f64,
 }
 
 #[derive(Args)]
@@ -179,6 +240,10 @@ struct BoardArgs {
     /// Probability that a frame is corrupted (bit flip, garbage before it, or cut).
     #[arg(long, default_value_t = 0.0)]
     corrupt_rate: f64,
+    /// Probability that each byte sent is corrupted (XOR with a random non-zero value), line
+    /// noise independent of --corrupt-rate.
+    #[arg(long, value_name = "P", default_value_t = 0.0)]
+    corrupt_bytes: f64,
     /// Probability that a frame is not sent (sequence gap).
     #[arg(long, default_value_t = 0.0)]
     drop_rate: f64,
@@ -318,6 +383,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Check(a) => check_cmd(a),
         Command::Report(a) => report_cmd(a),
         Command::Fly(a) => fly_cmd(a),
+        Command::Soak(a) => soak_cmd(a),
     }
 }
 
@@ -571,6 +637,7 @@ fn board_cmd(a: BoardArgs) -> Result<ExitCode> {
     let (scenario, opts) = a.scenario.options(FaultConfig::default())?;
     let faults = BoardFaults {
         corrupt_rate: a.corrupt_rate,
+        byte_corrupt_rate: a.corrupt_bytes,
         drop_rate: a.drop_rate,
         disconnect_after_s: a.disconnect_after,
         reconnect_after_s: a.reconnect_after,
@@ -596,15 +663,67 @@ fn board_cmd(a: BoardArgs) -> Result<ExitCode> {
     let report = board::stream(&mut board, &mut link, || true)?;
     let b = report.board;
     eprintln!(
-        "sent {} frames ({} corrupted, {} dropped, {} while disconnected, {} disconnections), {} refused by the port (nobody reading)",
+        "sent {} frames ({} corrupted, {} with corrupted bytes ({} bytes), {} dropped, {} while disconnected, {} disconnections), {} refused by the port (nobody reading)",
         b.frames_sent,
         b.frames_corrupted,
+        b.frames_byte_corrupted,
+        b.bytes_corrupted,
         b.frames_dropped,
         b.frames_while_disconnected,
         b.disconnections,
         report.tx_timeouts
     );
     Ok(ExitCode::SUCCESS)
+}
+
+fn soak_cmd(a: SoakArgs) -> Result<ExitCode> {
+    use crate::soak::{self, SoakOptions, SoakTargets};
+    let duration_s = match (a.minutes, a.seconds) {
+        (_, Some(s)) => s,
+        (Some(m), None) => m * 60.0,
+        (None, None) => 1800.0,
+    };
+    if !(duration_s.is_finite() && duration_s > 0.0) {
+        bail!("--minutes/--seconds must give a duration > 0");
+    }
+    if !(a.max_rss_growth.is_finite() && a.max_rss_growth >= 0.0) {
+        bail!("--max-rss-growth must be ≥ 0 MiB");
+    }
+    let rss_warmup_s = a.rss_warmup.unwrap_or(if duration_s < 180.0 {
+        duration_s / 3.0
+    } else {
+        60.0
+    });
+    let opts = SoakOptions {
+        duration_s,
+        disconnect_every_s: a.disconnect_every,
+        away_s: a.away,
+        corrupt_bytes: a.corrupt_bytes,
+        rate_hz: a.rate,
+        scenario: a.scenario,
+        seed: a.seed,
+        rss_warmup_s,
+        progress_every_s: Some(60.0),
+        targets: SoakTargets {
+            rss_growth_kib: (a.max_rss_growth * 1024.0).round() as u64,
+            rate_error: a.max_rate_error / 100.0,
+            reconnect_s: a.max_reconnect,
+        },
+        ..SoakOptions::new(check::CheckOptions::default_totflow_bin()?)
+    };
+    ctrlc::set_handler(|| soak::STOP.store(true, std::sync::atomic::Ordering::Relaxed))?;
+    let mut out = std::io::stdout().lock();
+    let report = soak::run(&opts, &mut out)?;
+    let failures = report.failures(&opts.targets);
+    if failures.is_empty() {
+        writeln!(out, "soak: all targets met")?;
+        Ok(ExitCode::SUCCESS)
+    } else {
+        for f in &failures {
+            writeln!(out, "soak: MISSED: {f}")?;
+        }
+        Ok(ExitCode::FAILURE)
+    }
 }
 
 fn fly_missions(list: &str) -> Result<Vec<(crate::fly::Mission, crate::fly::Sensor)>> {

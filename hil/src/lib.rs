@@ -22,7 +22,9 @@
 //! Feature `harness` (default; the bridge turns it off and links only the simulator):
 //! - `board`: the virtual sensor board that streams a scenario in real time over a serial port.
 //! - `check`: `totflow-hil check`, the whole chain against the truth; `report`: the paper replica;
-//!   `cli`: the `totflow-hil` command line.
+//!   `cli`: the `totflow-hil` command line; `soak`: `totflow-hil soak`, the bridge for half an hour
+//!   with a board that leaves every minute and corrupts bytes (memory, rate, interval contiguity,
+//!   reconnection, samples accounted for).
 //!
 //! Sign convention (fixed, `retina-and-algorithms.md`): positive OF = the image moves towards +x on the
 //! retina, so p0 sees a contrast before p1.
@@ -51,6 +53,8 @@ pub mod sample;
 pub mod scenario;
 pub mod scene;
 pub mod sim;
+#[cfg(feature = "harness")]
+pub mod soak;
 pub mod trajectory;
 
 pub use pose::{Pose, PoseTrack};

@@ -130,6 +130,7 @@ fn board_faults_are_what_the_decoder_sees() {
         drop_rate: 0.05,
         disconnect_after_s: Some(0.6),
         reconnect_after_s: Some(0.3),
+        ..BoardFaults::default()
     };
     let mut b = Board::new(sim("reverse", 500.0, 2.0, 6), faults, 6).unwrap();
     let mut dec = FrameDecoder::new();

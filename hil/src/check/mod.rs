@@ -76,7 +76,7 @@
 
 mod decode;
 mod output;
-mod process;
+pub(crate) mod process;
 mod rig_stats;
 mod runners;
 mod scenarios;

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use super::{CheckError, io_err};
 
 /// Kills and reaps the child when dropped (no orphans, whatever happens).
-pub(super) struct Reaper {
+pub(crate) struct Reaper {
     pub child: Option<Child>,
 }
 
@@ -49,7 +49,7 @@ impl Drop for Reaper {
 }
 
 /// Stdout lines of a child, read in a thread.
-pub(super) fn line_reader(
+pub(crate) fn line_reader(
     out: impl Read + Send + 'static,
 ) -> (mpsc::Receiver<String>, thread::JoinHandle<()>) {
     let (tx, rx) = mpsc::channel();
@@ -69,7 +69,7 @@ pub(super) fn line_reader(
 }
 
 /// The rest of the first line starting with `prefix`, waiting until `deadline`.
-pub(super) fn wait_prefix(
+pub(crate) fn wait_prefix(
     rx: &mpsc::Receiver<String>,
     prefix: &str,
     deadline: Instant,
