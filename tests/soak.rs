@@ -1,5 +1,6 @@
-//! The soak (`totflow-hil soak`, issue 12) in 60 s: the virtual board at 1 kHz → pty → `totflow`
-//! → pty, away 2 s every 20 s (3 absences), 0.1 % of its bytes corrupted, judged on the wire
+//! The soak (`totflow-hil soak --replug`, issue 12) in 60 s: the virtual board at 1 kHz → a pty
+//! behind a symlink → `totflow` → pty, unplugged for 2 s every 20 s (3 absences: the name goes
+//! away with a hang-up and comes back as a new pty), 0.1 % of its bytes corrupted, judged on the wire
 //! (the messages' own `time_usec`), on the bridge's memory and on its summary. The 30-minute run
 //! is `cargo run --release --bin totflow-hil -- soak`.
 //!
@@ -28,6 +29,9 @@ fn sixty_seconds_of_soak_meet_the_targets() {
         corrupt_bytes: 0.001,
         rate_hz: rate,
         rss_warmup_s: 20.0,
+        // Unplugged for real: the device's name goes away with a hang-up and comes back as a new
+        // pty the bridge must reopen (the pty-silence absence is `bridge_e2e`'s board test).
+        replug: true,
         targets: SoakTargets {
             rss_growth_kib: 2048,
             rate_error: 0.002,

@@ -3,7 +3,7 @@
 //!
 //! - A device (`PATH` at `BAUD`, 8N1, no flow control, opened non-exclusively) that fails with
 //!   anything but a timeout (BrokenPipe/EIO: USB unplugged) is closed, logged once per loss and
-//!   reopened with [`Backoff`] (100 ms → 2 s); each successful reopen counts in
+//!   reopened with [`Backoff`] (100 ms → 0.5 s, [`PORT_BACKOFF_MAX`]); each successful reopen counts in
 //!   [`Port::reconnects`].
 //! - A pty keeps the master *and its own slave handle*: with the slave held open, a peer that
 //!   opens and closes the slave path never hangs the master up, and the slave's termios (raw)
@@ -28,6 +28,8 @@ pub const WRITE_TIMEOUT: Duration = Duration::from_millis(2);
 /// Longest nap of a read while the port is unusable (lost, or pausing after a fault), so a
 /// caller polling with a long wait neither spins nor stalls.
 const IDLE_NAP: Duration = Duration::from_millis(20);
+/// The longest wait between two attempts to reopen a lost device (or open an awaited one).
+pub const PORT_BACKOFF_MAX: Duration = Duration::from_millis(500);
 
 /// How writes reach a device.
 enum Writer {
@@ -126,7 +128,9 @@ impl Port {
     fn with(kind: Kind) -> Port {
         Port {
             kind,
-            backoff: Backoff::new(),
+            // Opening a local device costs nothing: try at least twice a second, so a device
+            // that comes back is read again within 0.5 s (TCP peers keep the 2 s ceiling).
+            backoff: Backoff::with_max(PORT_BACKOFF_MAX),
             lost_logged: false,
             reconnects: 0,
             awaited: false,
@@ -135,7 +139,7 @@ impl Port {
 
     /// As [`Self::open_device`], but a device that is not there yet (no such file or device: a
     /// companion computer that boots before the sensor enumerates) gives a port that waits for
-    /// it: logged once, opened when it appears (tried with the reopen backoff, 100 ms → 2 s), not
+    /// it: logged once, opened when it appears (tried with the reopen backoff, 100 ms → 0.5 s), not
     /// counted as a reconnect. Other failures (permissions, a bad baud rate) still fail.
     pub fn open_device_or_wait(path: &str, baud: u32) -> serialport::Result<Port> {
         match open_tty(path, baud) {
@@ -147,7 +151,7 @@ impl Port {
             })),
             Err(e) if is_missing(&e) => {
                 tracing::warn!(
-                    "serial:{path}:{baud}: {e}: waiting for the device (tried again with backoff up to 2 s; --fail-fast exits instead)"
+                    "serial:{path}:{baud}: {e}: waiting for the device (tried again every 0.5 s at most; --fail-fast exits instead)"
                 );
                 let mut p = Self::with(Kind::Device {
                     path: path.to_string(),
@@ -464,5 +468,54 @@ mod tests {
             assert_eq!(got, b"hello");
         }
         assert_eq!(port.reconnects(), 0);
+    }
+
+    /// A USB adapter pulled out and plugged in again, as udev shows it: the device's name (a
+    /// symlink) goes away with a hang-up, and comes back pointing at a new tty. The port sees the
+    /// loss, reopens the name, and reads the new device.
+    #[test]
+    fn a_device_that_hangs_up_and_comes_back_under_its_name_is_reopened() {
+        let dir = std::env::temp_dir().join(format!("totflow-replug-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let link = dir.join("ttyUSB");
+        let plug = || {
+            let (master, slave) = TTYPort::pair().unwrap();
+            let _ = std::fs::remove_file(&link);
+            std::os::unix::fs::symlink(slave.name().unwrap(), &link).unwrap();
+            (master, slave)
+        };
+        let (mut master, slave) = plug();
+        let mut port = Port::open_device(link.to_str().unwrap(), 921_600).unwrap();
+        let mut buf = [0u8; 64];
+        let mut read_for = |port: &mut Port, secs: f64| {
+            let mut got = Vec::new();
+            let mut errors = 0;
+            let end = Instant::now() + Duration::from_secs_f64(secs);
+            while Instant::now() < end && got.len() < 5 {
+                match port.read(&mut buf, Duration::from_millis(5)) {
+                    Ok(n) => got.extend_from_slice(&buf[..n]),
+                    Err(_) => errors += 1,
+                }
+            }
+            (got, errors)
+        };
+        master.write_all(b"first").unwrap();
+        assert_eq!(read_for(&mut port, 2.0).0, b"first");
+        // Unplugged: the name goes, the tty hangs up.
+        std::fs::remove_file(&link).unwrap();
+        drop((master, slave));
+        let (_, errors) = read_for(&mut port, 0.3);
+        assert!(errors >= 1, "the hang-up was not seen");
+        assert!(!port.is_open());
+        // Plugged in again: a new tty under the same name, found within the backoff.
+        let (mut master, _slave) = plug();
+        let t0 = Instant::now();
+        master.write_all(b"again").unwrap();
+        let (got, _) = read_for(&mut port, 3.0);
+        assert_eq!(got, b"again");
+        assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+        assert_eq!(port.reconnects(), 1);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -296,6 +296,17 @@ pub enum BoardPort {
         /// Slave side, kept open.
         slave: TTYPort,
     },
+    /// A pty behind a symlink, the way udev names a USB serial adapter (`/dev/serial/by-id/…`):
+    /// a disconnection closes the pty — its reader sees a hang-up — and removes the link; a
+    /// reconnection makes a new pty and points the link at it, so the reader must reopen the link's
+    /// path, as after a cable pulled out and plugged in again.
+    Replug {
+        /// The symlink the reader opens.
+        link: PathBuf,
+        /// (master, slave) while plugged in; the slave is kept open so writes never fail for lack
+        /// of a reader.
+        pair: Option<(TTYPort, TTYPort)>,
+    },
     /// An existing serial device, closed on disconnection and reopened on reconnection.
     Device {
         /// Path.
@@ -317,6 +328,13 @@ impl BoardPort {
         Ok(BoardPort::Pty { master, slave })
     }
 
+    /// A replugging pty behind the symlink `link` (see [`BoardPort::Replug`]), plugged in.
+    pub fn replug(link: PathBuf) -> Result<Self, BoardError> {
+        let mut p = BoardPort::Replug { link, pair: None };
+        p.connect()?;
+        Ok(p)
+    }
+
     /// Open an existing serial device (8N1, not exclusive).
     pub fn device(path: PathBuf, baud: u32) -> Result<Self, BoardError> {
         let mut link = BoardPort::Device {
@@ -332,11 +350,34 @@ impl BoardPort {
     pub fn name(&self) -> String {
         match self {
             BoardPort::Pty { slave, .. } => slave.name().unwrap_or_else(|| "?".into()),
-            BoardPort::Device { path, .. } => path.display().to_string(),
+            BoardPort::Device { path, .. } | BoardPort::Replug { link: path, .. } => {
+                path.display().to_string()
+            }
         }
     }
 
     fn connect(&mut self) -> Result<(), BoardError> {
+        if let BoardPort::Replug { link, pair } = self {
+            let name = link.display().to_string();
+            let err = |source| BoardError::Serial {
+                port: name.clone(),
+                source,
+            };
+            let (master, slave) = TTYPort::pair().map_err(err)?;
+            let target = slave.name().unwrap_or_default();
+            // Point the link at the new pty atomically (a reader never sees it half made).
+            let mut tmp = link.clone().into_os_string();
+            tmp.push(".new");
+            let _ = std::fs::remove_file(&tmp);
+            let io = |source: io::Error| BoardError::Io {
+                port: name.clone(),
+                source,
+            };
+            std::os::unix::fs::symlink(&target, &tmp).map_err(io)?;
+            std::fs::rename(&tmp, &*link).map_err(io)?;
+            *pair = Some((master, slave));
+            return Ok(());
+        }
         if let BoardPort::Device { path, baud, port } = self {
             let name = path.display().to_string();
             let p = serialport::new(name.clone(), *baud)
@@ -352,8 +393,14 @@ impl BoardPort {
     }
 
     fn disconnect(&mut self) {
-        if let BoardPort::Device { port, .. } = self {
-            *port = None;
+        match self {
+            BoardPort::Device { port, .. } => *port = None,
+            BoardPort::Replug { link, pair } => {
+                // Unplugged: the name goes first (as udev removes it), then the pty hangs up.
+                let _ = std::fs::remove_file(&*link);
+                *pair = None;
+            }
+            BoardPort::Pty { .. } => {}
         }
     }
 
@@ -362,7 +409,11 @@ impl BoardPort {
     fn drain(&mut self, timeout: Duration) {
         let start = Instant::now();
         match self {
-            BoardPort::Pty { slave, .. } => {
+            BoardPort::Pty { slave, .. }
+            | BoardPort::Replug {
+                pair: Some((_, slave)),
+                ..
+            } => {
                 // Bytes written to the master reach the slave's queue asynchronously, so an empty
                 // queue only counts once it has stayed empty for a few polls.
                 let mut empty_polls = 0;
@@ -377,6 +428,7 @@ impl BoardPort {
                     let _ = p.flush();
                 }
             }
+            BoardPort::Replug { pair: None, .. } => {}
         }
     }
 
@@ -385,6 +437,10 @@ impl BoardPort {
         let name = self.name();
         let w: &mut dyn Write = match self {
             BoardPort::Pty { master, .. } => master,
+            BoardPort::Replug { pair, .. } => match pair {
+                Some((m, _)) => m,
+                None => return Ok(false),
+            },
             BoardPort::Device { port, .. } => match port {
                 Some(p) => p,
                 None => return Ok(false),

@@ -96,6 +96,12 @@ struct SoakArgs {
     /// Seed of the simulation and of the corrupted bytes.
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Unplug the board for real: it is a pty behind a symlink (as udev names a USB adapter) that
+    /// hangs up and disappears when it leaves and comes back as a new pty, which totflow must
+    /// reopen (`--source serial:LINK`). Without it the board writes to totflow's own source pty
+    /// and leaving is silence
+    #[arg(long)]
+    replug: bool,
     /// RSS growth counts from the first sample at or after S seconds [default: 60, or a third
     /// of a run shorter than 3 min].
     #[arg(long, value_name = "S")]
@@ -702,6 +708,7 @@ fn soak_cmd(a: SoakArgs) -> Result<ExitCode> {
         rate_hz: a.rate,
         scenario: a.scenario,
         seed: a.seed,
+        replug: a.replug,
         rss_warmup_s,
         progress_every_s: Some(60.0),
         targets: SoakTargets {

@@ -178,6 +178,11 @@ pub struct SoakOptions {
     pub targets: SoakTargets,
     /// The `totflow` binary.
     pub totflow_bin: PathBuf,
+    /// The board is a pty behind a symlink that goes away when it leaves and points at a new pty
+    /// when it comes back (a USB adapter unplugged: the bridge sees a hang-up and must reopen
+    /// `serial:LINK`, [`BoardPort::Replug`]); otherwise it writes to the bridge's own source pty
+    /// and leaving is silence.
+    pub replug: bool,
 }
 
 impl SoakOptions {
@@ -198,6 +203,7 @@ impl SoakOptions {
             progress_every_s: None,
             targets: SoakTargets::default(),
             totflow_bin,
+            replug: false,
         }
     }
 
@@ -1109,8 +1115,32 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
     )?;
 
     let bin = opts.totflow_bin.display().to_string();
+    // With `replug`, the board's port exists first: the bridge opens it by its link.
+    let replug_dir = std::env::temp_dir().join(format!("totflow-soak-{}", std::process::id()));
+    let mut replug_port = None;
     let mut cmd = Command::new(&opts.totflow_bin);
-    cmd.args(["--source", "pty", "--out", "pty"])
+    /// Removes the board's link directory when the soak ends, however it ends.
+    struct RmDir(PathBuf);
+    impl Drop for RmDir {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+    let _rm = opts.replug.then(|| RmDir(replug_dir.clone()));
+    let replug_link = replug_dir.join("ttyBOARD");
+    if opts.replug {
+        // The bridge starts before the device exists and waits for it (as on a companion
+        // computer that boots before the sensor enumerates); the board's pty is made after the
+        // bridge was spawned, so the bridge never inherits its master (which would keep the pty
+        // from ever hanging up).
+        std::fs::create_dir_all(&replug_dir)
+            .map_err(io_err("making the board's link directory"))?;
+        cmd.arg("--source")
+            .arg(format!("serial:{}:921600", replug_link.display()));
+    } else {
+        cmd.args(["--source", "pty"]);
+    }
+    cmd.args(["--out", "pty"])
         .arg("--rate")
         .arg(format!("{}", opts.rate_hz))
         .args(["--messages", "flow,flow_rad,heartbeat"])
@@ -1133,8 +1163,15 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
     let (lines, h_lines) = line_reader(stdout);
     let (err_lines, h_err) = line_reader(stderr);
     let deadline = Instant::now() + Duration::from_secs(10);
-    let ports = wait_prefix(&lines, "SOURCE PTY", deadline, &bin)
-        .and_then(|s| Ok((s, wait_prefix(&lines, "OUT PTY", deadline, &bin)?)));
+    let ports = if opts.replug {
+        Ok(replug_link.display().to_string())
+    } else {
+        wait_prefix(&lines, "SOURCE PTY", deadline, &bin)
+    }
+    .and_then(|s| Ok((s, wait_prefix(&lines, "OUT PTY", deadline, &bin)?)));
+    if opts.replug {
+        replug_port = Some(BoardPort::replug(replug_link.clone())?);
+    }
     let (src, dst) = match ports {
         Ok(p) => p,
         Err(e) => {
@@ -1174,7 +1211,10 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
         thread::Builder::new()
             .name("soak-board".into())
             .spawn(move || -> BoardRun {
-                let mut link = BoardPort::device(PathBuf::from(&src), 921_600)?;
+                let mut link = match replug_port {
+                    Some(p) => p,
+                    None => BoardPort::device(PathBuf::from(&src), 921_600)?,
+                };
                 let r = board::stream_observed(
                     &mut board,
                     &mut link,

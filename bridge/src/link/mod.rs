@@ -320,11 +320,13 @@ impl WarnGate {
     }
 }
 
-/// Exponential reconnect backoff: 100 ms doubling to 2 s (links, and [`crate::port::Port`]).
+/// Exponential reconnect backoff: 100 ms doubling to 2 s for links ([`Backoff::new`]), to
+/// [`crate::port::PORT_BACKOFF_MAX`] for [`crate::port::Port`]'s devices.
 #[derive(Debug)]
 pub(crate) struct Backoff {
     delay: Duration,
     next: Instant,
+    max: Duration,
 }
 
 pub(crate) const BACKOFF_MIN: Duration = Duration::from_millis(100);
@@ -332,16 +334,22 @@ pub(crate) const BACKOFF_MAX: Duration = Duration::from_secs(2);
 
 impl Backoff {
     pub(crate) fn new() -> Self {
+        Self::with_max(BACKOFF_MAX)
+    }
+
+    /// Doubling from [`BACKOFF_MIN`] up to `max`.
+    pub(crate) fn with_max(max: Duration) -> Self {
         Backoff {
             delay: BACKOFF_MIN,
             next: Instant::now(),
+            max,
         }
     }
 
     /// A failure (or a loss) now: the next attempt waits the current delay, which then doubles.
     pub(crate) fn fail(&mut self) {
         self.next = Instant::now() + self.delay;
-        self.delay = (self.delay * 2).min(BACKOFF_MAX);
+        self.delay = (self.delay * 2).min(self.max);
     }
 
     pub(crate) fn reset(&mut self) {

@@ -1,7 +1,7 @@
 //! Serial devices (`serial:PATH:BAUD`) and pseudo-terminals (`pty`): MAVLink over a
 //! [`Port`], written frame by frame and polled for input with a zero wait.
 //! - The port does the surviving: a device that disappears (BrokenPipe/EIO: USB unplugged) is
-//!   closed, logged once and reopened with backoff (100 ms → 2 s); sends meanwhile are dropped
+//!   closed, logged once and reopened with backoff (100 ms → 0.5 s); sends meanwhile are dropped
 //!   and counted. A pty keeps its own slave handle, so a peer closing it never hangs us up.
 //! - While nobody reads a pty slave, its input queue would fill with stale frames that a later
 //!   peer would receive first; once more than [`PTY_STALE_BYTES`] wait unread, the queue is
