@@ -1068,6 +1068,8 @@ impl Peripheral {
             heartbeat: bits & MSG_HEARTBEAT != 0,
         };
         let rate = self.cfg.rate_hz;
+        // Off now (by TF_MSGS or SET_MESSAGE_INTERVAL −1) and wanted: it comes back.
+        let rad_back = want.flow_rad && self.flow_rad_sched.period_us.is_none();
         for (on, s, hz) in [
             (want.heartbeat, &mut self.heartbeat, 1.0),
             (want.flow, &mut self.flow_sched, rate),
@@ -1077,7 +1079,7 @@ impl Peripheral {
                 s.set_rate(on.then_some(hz), now);
             }
         }
-        if want.flow_rad && !self.cfg.messages.flow_rad {
+        if rad_back {
             // Re-enabled: a fresh, contiguous integration interval from now, on every link.
             self.rad = Some(Interval::new(now));
             self.rad_own.clear();
