@@ -81,6 +81,24 @@ pub struct MessageSet {
     pub heartbeat: bool,
 }
 
+impl MessageSet {
+    /// From `TF_MSGS` bits ([`MSG_FLOW`], [`MSG_FLOW_RAD`], [`MSG_HEARTBEAT`]).
+    pub fn from_bits(bits: u8) -> MessageSet {
+        MessageSet {
+            flow: bits & MSG_FLOW != 0,
+            flow_rad: bits & MSG_FLOW_RAD != 0,
+            heartbeat: bits & MSG_HEARTBEAT != 0,
+        }
+    }
+
+    /// As `TF_MSGS` bits.
+    pub fn bits(&self) -> u8 {
+        u8::from(self.flow) * MSG_FLOW
+            + u8::from(self.flow_rad) * MSG_FLOW_RAD
+            + u8::from(self.heartbeat) * MSG_HEARTBEAT
+    }
+}
+
 /// Peripheral settings.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct PeripheralConfig {
@@ -1062,11 +1080,7 @@ impl Peripheral {
 
     /// `TF_MSGS`: enables and disables messages (enabled ones at their default rate).
     fn apply_messages(&mut self, bits: u8, now: TimeUs) {
-        let want = MessageSet {
-            flow: bits & MSG_FLOW != 0,
-            flow_rad: bits & MSG_FLOW_RAD != 0,
-            heartbeat: bits & MSG_HEARTBEAT != 0,
-        };
+        let want = MessageSet::from_bits(bits);
         let rate = self.cfg.rate_hz;
         // Off now (by TF_MSGS or SET_MESSAGE_INTERVAL −1) and wanted: it comes back.
         let rad_back = want.flow_rad && self.flow_rad_sched.period_us.is_none();
@@ -1325,6 +1339,15 @@ mod tests {
                 _ => None,
             })
             .collect()
+    }
+
+    #[test]
+    fn message_sets_and_their_bits() {
+        for b in 0..8u8 {
+            assert_eq!(MessageSet::from_bits(b).bits(), b);
+        }
+        assert!(MessageSet::from_bits(MSG_FLOW_RAD).flow_rad);
+        assert!(!MessageSet::from_bits(MSG_FLOW_RAD).flow);
     }
 
     #[test]

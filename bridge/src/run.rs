@@ -814,16 +814,11 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         .duration_since(UNIX_EPOCH)
         .map_or(0, |d| d.as_micros() as u64);
     // The parameters: the command line's values, then those set over MAVLink earlier (`--params`).
-    let bits = |m: MessageSet| {
-        u8::from(m.flow) * params::MSG_FLOW
-            + u8::from(m.flow_rad) * params::MSG_FLOW_RAD
-            + u8::from(m.heartbeat) * params::MSG_HEARTBEAT
-    };
     let mut table = Params::new(&params::Initial {
         rate_hz: cfg.peripheral.rate_hz,
         min_quality: cfg.fusion.min_quality,
         method: cfg.estimator.method,
-        messages: bits(cfg.peripheral.messages),
+        messages: cfg.peripheral.messages.bits(),
         mount_yaws_deg: cfg.mount_yaws_deg.clone(),
     });
     let param_file = cfg.params_file.as_deref().map(|path| {
@@ -864,12 +859,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
     let mut pcfg = cfg.peripheral;
     pcfg.rate_hz = table.value(Setting::Rate).unwrap_or(pcfg.rate_hz);
     if let Some(b) = table.value(Setting::Messages) {
-        let b = b as u8;
-        pcfg.messages = MessageSet {
-            flow: b & params::MSG_FLOW != 0,
-            flow_rad: b & params::MSG_FLOW_RAD != 0,
-            heartbeat: b & params::MSG_HEARTBEAT != 0,
-        };
+        pcfg.messages = MessageSet::from_bits(b as u8);
     }
     let mut periph = Peripheral::new(pcfg).with_params(table);
     let mut sign_state = None;
