@@ -100,9 +100,11 @@ fn sixty_seconds_of_soak_meet_the_targets() {
         );
     }
 
-    // Every sample accounted for: the intact frames the board sent are what the bridge took in;
-    // the byte corruption took ≈ 1 − 0.999⁴² ≈ 4.1 % of the frames.
-    assert_eq!(r.samples_unexplained(), 0, "{ctx}");
+    // Every sample accounted for: the intact frames the board sent are what the bridge took in
+    // (less what an unplug threw away unread, when the bridge was descheduled for more than the
+    // board's 150 ms wait right then; the table shows it); the byte corruption took
+    // ≈ 1 − 0.999⁴² ≈ 4.1 % of the frames.
+    assert!(r.samples_accounted(), "{ctx}");
     let b = r.board.board;
     assert_eq!(b.frames_while_disconnected, 6000, "{ctx}");
     assert_eq!(b.frames_sent + b.frames_while_disconnected, 63_000, "{ctx}");

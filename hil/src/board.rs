@@ -404,6 +404,37 @@ impl BoardPort {
         }
     }
 
+    /// Before a [`BoardPort::Replug`] hangs up: wait (up to `timeout`) for the reader to take what
+    /// was written, and return how many bytes it still had not (0 for the other ports, which do
+    /// not lose queued bytes when they go away).
+    fn unread_before_unplug(&mut self, timeout: Duration) -> u64 {
+        let BoardPort::Replug {
+            pair: Some((_, slave)),
+            ..
+        } = self
+        else {
+            return 0;
+        };
+        let start = Instant::now();
+        let mut empty_since: Option<Instant> = None;
+        loop {
+            let queued = slave.bytes_to_read().unwrap_or(0);
+            // Written bytes reach the slave's queue asynchronously (the kernel's flip-buffer
+            // work): empty counts once it has stayed empty for 10 ms.
+            if queued > 0 {
+                empty_since = None;
+            } else if empty_since.get_or_insert_with(Instant::now).elapsed()
+                >= Duration::from_millis(10)
+            {
+                return 0;
+            }
+            if start.elapsed() >= timeout {
+                return u64::from(queued);
+            }
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
     /// Wait (up to `timeout`) until the peer has read everything sent: closing a pty's master throws
     /// away what the slave has not read yet.
     fn drain(&mut self, timeout: Duration) {
@@ -465,7 +496,17 @@ pub struct StreamReport {
     pub board: BoardStats,
     /// Frames the link refused (write timeout: nobody reading).
     pub tx_timeouts: u64,
+    /// Bytes the reader had still not read when a [`BoardPort::Replug`] was unplugged, after
+    /// waiting up to [`UNPLUG_DRAIN`] for it (a hang-up throws them away: lost in the cable).
+    pub bytes_unread_at_unplug: u64,
+    /// Unplugs that left bytes unread.
+    pub unplugs_with_unread: u64,
 }
+
+/// How long an unplug waits for the reader to take what was already written (a reader
+/// descheduled for a few ms on a busy machine would otherwise lose them to the hang-up, which
+/// is the cable's loss, not the reader's).
+pub const UNPLUG_DRAIN: Duration = Duration::from_millis(150);
 
 /// What [`stream_observed`] did to the link, and the wall-clock instant it did it: for a harness
 /// that has to place the board's moments on another clock (a bridge's message times).
@@ -529,6 +570,9 @@ pub fn stream_observed(
                 }
             }
             BoardAction::Disconnect => {
+                let unread = link.unread_before_unplug(UNPLUG_DRAIN);
+                report.bytes_unread_at_unplug += unread;
+                report.unplugs_with_unread += u64::from(unread > 0);
                 link.disconnect();
                 observe(LinkEvent::Down {
                     at: Instant::now(),
@@ -554,6 +598,7 @@ pub fn stream_observed(
 mod tests {
     use super::*;
     use crate::scenario::{Scenario, SimOptions};
+    use std::io::Read;
     use totflow_core::wire::frame::FrameDecoder;
 
     fn board(faults: BoardFaults) -> Board {
@@ -577,6 +622,57 @@ mod tests {
             }
         }
         v
+    }
+
+    fn port_queued(p: &BoardPort) -> u32 {
+        match p {
+            BoardPort::Replug {
+                pair: Some((_, slave)),
+                ..
+            } => slave.bytes_to_read().unwrap(),
+            _ => 0,
+        }
+    }
+
+    #[test]
+    fn an_unplug_counts_the_bytes_its_reader_had_not_read_and_none_once_it_has() {
+        let dir = std::env::temp_dir().join(format!("totflow-board-unplug-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let link = dir.join("ttyBOARD");
+        let mut port = BoardPort::replug(link.clone()).unwrap();
+        let frame = [0x5au8; FRAME_LEN];
+        // Nobody reads: everything written is still queued after the wait.
+        for _ in 0..3 {
+            assert!(port.write_frame(&frame).unwrap());
+        }
+        // (They reach the slave's queue asynchronously.)
+        let t = Instant::now();
+        while port_queued(&port) < 3 * FRAME_LEN as u32 && t.elapsed() < Duration::from_secs(2) {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let t = Instant::now();
+        assert_eq!(
+            port.unread_before_unplug(Duration::from_millis(30)),
+            3 * FRAME_LEN as u64
+        );
+        assert!(t.elapsed() >= Duration::from_millis(30));
+        // A reader that takes it all: nothing is lost, and the wait ends early.
+        let mut reader = serialport::new(link.display().to_string(), 921_600)
+            .timeout(Duration::from_secs(2))
+            .open_native()
+            .unwrap();
+        let mut got = vec![0u8; 3 * FRAME_LEN];
+        reader.read_exact(&mut got).unwrap();
+        assert!(port.write_frame(&frame).unwrap());
+        let mut one = [0u8; FRAME_LEN];
+        reader.read_exact(&mut one).unwrap();
+        let t = Instant::now();
+        assert_eq!(port.unread_before_unplug(Duration::from_secs(5)), 0);
+        assert!(t.elapsed() < Duration::from_secs(1));
+        port.disconnect();
+        assert!(!link.exists(), "the name goes with the unplug");
+        drop(reader);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -55,6 +55,10 @@
 //! - Samples: what the board took (one per sample period), sent (frames written), did not send
 //!   (away), sent with a corrupted byte (rejected by the frame CRC) and the port refused; the
 //!   bridge's `samples in` must be exactly the intact frames sent: the difference is unexplained.
+//!   With `--replug` an unplug hangs the pty up, which throws away what the bridge has not read
+//!   yet; the board first waits up to [`board::UNPLUG_DRAIN`] for it to be read, and the bytes
+//!   still unread then (a bridge descheduled for that long) are counted: they bound how many
+//!   frames the difference may be.
 //! - Valid share while connected: OPTICAL_FLOW messages with `quality > 0`, from the first valid
 //!   message after each connection to the moment the board left.
 
@@ -682,6 +686,22 @@ impl SoakReport {
     pub fn samples_unexplained(&self) -> i64 {
         self.samples_expected() as i64 - self.bridge.samples_in as i64
     }
+    /// The most frames an unplug can have thrown away: the bytes the bridge had not read when the
+    /// pty hung up ([`StreamReport::bytes_unread_at_unplug`], after the board waited for it), as
+    /// whole frames plus one partial frame per such unplug. 0 unless the bridge was descheduled
+    /// for longer than [`board::UNPLUG_DRAIN`] right then.
+    pub fn samples_lost_at_unplug_max(&self) -> u64 {
+        let r = &self.board;
+        r.bytes_unread_at_unplug
+            .div_ceil(totflow_core::wire::frame::FRAME_LEN as u64)
+            + r.unplugs_with_unread
+    }
+    /// Every sample accounted for: the bridge took no more than the intact frames sent, and no
+    /// fewer than those less what unplugs threw away unread.
+    pub fn samples_accounted(&self) -> bool {
+        let u = self.samples_unexplained();
+        u >= 0 && u as u64 <= self.samples_lost_at_unplug_max()
+    }
     /// The reconnect times of the absences that returned, s (`None` entries: never valid again).
     pub fn reconnects(&self) -> Vec<Option<f64>> {
         self.absences
@@ -758,12 +778,14 @@ impl SoakReport {
         if !self.exit_ok {
             f.push(format!("totflow exited with {}", self.exit));
         }
-        let u = self.samples_unexplained();
-        if u != 0 {
+        if !self.samples_accounted() {
             f.push(format!(
-                "{u} sample(s) unexplained: {} intact frames sent, the bridge took {}",
+                "{} sample(s) unexplained: {} intact frames sent, the bridge took {} \
+                 ({} bytes unread at the unplugs)",
+                self.samples_unexplained(),
                 self.samples_expected(),
-                self.bridge.samples_in
+                self.bridge.samples_in,
+                self.board.bytes_unread_at_unplug
             ));
         }
         f
@@ -1003,6 +1025,17 @@ impl SoakReport {
             "",
             None,
         );
+        row(
+            "  unread when unplugged",
+            format!(
+                "{} bytes at {} unplug(s) (≤ {} frames)",
+                self.board.bytes_unread_at_unplug,
+                self.board.unplugs_with_unread,
+                self.samples_lost_at_unplug_max()
+            ),
+            "",
+            None,
+        );
         let u = self.samples_unexplained();
         row(
             "samples: intact sent / bridge in",
@@ -1012,7 +1045,7 @@ impl SoakReport {
                 self.bridge.samples_in
             ),
             "0",
-            Some(u == 0),
+            Some(self.samples_accounted()),
         );
         row(
             "  bridge's bad input skipped",
