@@ -4,6 +4,8 @@
 //! - `base(t)`: keyframes, interpolated log-linearly (two keyframes at the same time make a step);
 //! - bands: bright stripes fixed on the ground/pattern (scene degrees), like daylight through blinds
 //!   (paper §5.2), switched on over a time window; being fixed on the scene they move with the image;
+//!   or shadows (gain < 1) that may also move over the scene at their own speed (a cloud's or a
+//!   walker's shadow: not attached to the texture);
 //! - flicker: fluorescent tubes at 100 Hz (twice the mains frequency). \[D\]
 
 use core::f64::consts::PI;
@@ -23,6 +25,31 @@ pub struct LightBand {
     pub on_s: f64,
     /// Band gone from this time, s.
     pub off_s: f64,
+    /// Speed of the band over the scene, scene degrees per second (0: fixed on the ground, moving
+    /// with the image; `from_deg`/`to_deg` are its place at `on_s`). \[D\] 0.
+    pub speed_dps: f64,
+}
+
+impl LightBand {
+    /// A band fixed on the scene, soft edges of `edge_deg`, present from `on_s` to `off_s`.
+    pub fn fixed(
+        from_deg: f64,
+        to_deg: f64,
+        gain: f64,
+        edge_deg: f64,
+        on_s: f64,
+        off_s: f64,
+    ) -> Self {
+        LightBand {
+            from_deg,
+            to_deg,
+            gain,
+            edge_deg,
+            on_s,
+            off_s,
+            speed_dps: 0.0,
+        }
+    }
 }
 
 /// Irradiance model.
@@ -71,12 +98,14 @@ impl Lighting {
         {
             return Err("flicker depth must be in [0, 1), frequency > 0".into());
         }
-        if self
-            .bands
-            .iter()
-            .any(|b| !(b.gain > 0.0 && b.edge_deg >= 0.0 && b.to_deg >= b.from_deg))
-        {
-            return Err("bands need gain > 0, edge ≥ 0, to ≥ from".into());
+        if self.bands.iter().any(|b| {
+            !(b.gain > 0.0
+                && b.gain.is_finite()
+                && b.edge_deg >= 0.0
+                && b.to_deg >= b.from_deg
+                && b.speed_dps.is_finite())
+        }) {
+            return Err("bands need gain > 0, edge ≥ 0, to ≥ from, a finite speed".into());
         }
         Ok(())
     }
@@ -104,6 +133,8 @@ impl Lighting {
     pub fn band_gain(&self, t_s: f64, xi_deg: f64) -> f64 {
         let mut g = 1.0;
         for b in &self.bands {
+            // In the band's own frame (it moves over the scene at `speed_dps`).
+            let xi_deg = xi_deg - b.speed_dps * (t_s - b.on_s);
             if t_s < b.on_s
                 || t_s >= b.off_s
                 || xi_deg < b.from_deg - b.edge_deg / 2.0
@@ -152,14 +183,7 @@ mod tests {
     #[test]
     fn band_is_on_only_inside_its_window() {
         let l = Lighting {
-            bands: vec![LightBand {
-                from_deg: 10.0,
-                to_deg: 20.0,
-                gain: 100.0,
-                edge_deg: 2.0,
-                on_s: 1.0,
-                off_s: 5.0,
-            }],
+            bands: vec![LightBand::fixed(10.0, 20.0, 100.0, 2.0, 1.0, 5.0)],
             ..Lighting::constant(1e-3)
         };
         assert_eq!(l.band_gain(0.5, 15.0), 1.0);
@@ -167,5 +191,29 @@ mod tests {
         assert_eq!(l.band_gain(2.0, 30.0), 1.0);
         let edge = l.band_gain(2.0, 10.0);
         assert!(edge > 1.0 && edge < 100.0);
+    }
+
+    #[test]
+    fn a_moving_shadow_moves_over_the_scene_at_its_speed() {
+        let l = Lighting {
+            bands: vec![LightBand {
+                speed_dps: -20.0,
+                ..LightBand::fixed(10.0, 20.0, 0.1, 0.0, 1.0, 5.0)
+            }],
+            ..Lighting::constant(1e-3)
+        };
+        // At 1 s it spans 10…20°; at 2 s, 20° further down: −10…0°.
+        assert!((l.band_gain(1.0, 15.0) - 0.1).abs() < 1e-12);
+        assert_eq!(l.band_gain(2.0, 15.0), 1.0);
+        assert!((l.band_gain(2.0, -5.0) - 0.1).abs() < 1e-12);
+        assert_eq!(l.band_gain(5.0, -65.0), 1.0, "gone at off_s");
+        let bad = Lighting {
+            bands: vec![LightBand {
+                speed_dps: f64::NAN,
+                ..LightBand::fixed(10.0, 20.0, 0.1, 0.0, 1.0, 5.0)
+            }],
+            ..Lighting::constant(1e-3)
+        };
+        assert!(bad.validate().is_err());
     }
 }

@@ -133,6 +133,18 @@ pub const SCENARIOS: &[Scenario] = &[
         build: dusk,
     },
     Scenario {
+        name: "shadow-sweep",
+        description: "constant 100 °/s at 7e-4 W/cm² while soft shadows (7× darker, 30° wide, 8° penumbra) sweep over the floor at their own speed, crossing the retina at −60, +30, +160 and +250 °/s in the image (the texture moves at +100) (22 s)",
+        default_fe_hz: 1000,
+        build: shadow_sweep,
+    },
+    Scenario {
+        name: "shadow-still",
+        description: "constant 100 °/s at 7e-4 W/cm² over shadows that stand still on the floor (30° and 10° wide, 7× darker, 8° penumbra), then one standing still in the image over half the retina (the vehicle's own, when the sun comes out) from 12 to 17 s (20 s)",
+        default_fe_hz: 1000,
+        build: shadow_still,
+    },
+    Scenario {
         name: "still",
         description: "no motion (OF 0) under 1e-3 W/cm² with 10 % 100 Hz flicker: an estimator must not invent flow",
         default_fe_hz: 1000,
@@ -320,13 +332,15 @@ fn paper_flight() -> Result<World, String> {
     let bands = [85.0, 35.0, 85.0, 20.0]
         .iter()
         .enumerate()
-        .map(|(i, &gain)| LightBand {
-            from_deg: xi3 + i as f64 * slot,
-            to_deg: xi3 + (i as f64 + 0.6) * slot,
-            gain,
-            edge_deg: 2.0,
-            on_s: 0.0,
-            off_s: 10.0,
+        .map(|(i, &gain)| {
+            LightBand::fixed(
+                xi3 + i as f64 * slot,
+                xi3 + (i as f64 + 0.6) * slot,
+                gain,
+                2.0,
+                0.0,
+                10.0,
+            )
         })
         .collect();
     let lighting = Lighting {
@@ -392,6 +406,82 @@ fn flicker_120() -> Result<World, String> {
 
 fn flicker_pwm() -> Result<World, String> {
     flickering(1005.0)
+}
+
+/// \[D\] A soft shadow on the floor: 7× darker than the light around it (sun and shade outdoors
+/// differ by 5–10×), `width_deg` wide with 8° penumbrae, moving over the floor at `speed_dps`
+/// (scene degrees per second; 0: standing still on it), centred on the retina at `t_c`
+/// (`xi(t)`: the scene position under the retina's centre) and present for ±`half_s` around
+/// it — far enough out that it never appears or vanishes over the retina.
+fn shadow(
+    xi: &dyn Fn(f64) -> f64,
+    t_c: f64,
+    half_s: f64,
+    width_deg: f64,
+    speed_dps: f64,
+) -> LightBand {
+    let on = t_c - half_s;
+    // Where its centre must be at `on` to be under the retina at `t_c`.
+    let centre_on = xi(t_c) - speed_dps * half_s;
+    LightBand {
+        speed_dps,
+        ..LightBand::fixed(
+            centre_on - width_deg / 2.0,
+            centre_on + width_deg / 2.0,
+            1.0 / 7.0,
+            8.0,
+            on,
+            t_c + half_s,
+        )
+    }
+}
+
+/// \[D\] `constant` with shadows that move over the floor at speeds other than the flow: in the
+/// image (where the texture moves at +100 °/s) they cross the retina at −60, +30, +160 and
+/// +250 °/s, one every 4.5 s. A shadow edge is contrast that is not attached to the texture:
+/// time of travel sees it as motion at its own speed.
+fn shadow_sweep() -> Result<World, String> {
+    let motion = Motion::Pattern(OfProfile::new(vec![hold(22.0, 100.0)])?);
+    let centre_deg = crate::optics::OpticsConfig::default().centre_x_deg();
+    let xi = |t: f64| centre_deg - motion.displacement_deg(t, 1e-3);
+    // The scene position under the retina falls at 100 °/s, so a shadow moving over the scene
+    // at u crosses the retina at u + 100 °/s, as the texture (u = 0) does at +100: u = −160,
+    // −70, +60, +150 give −60, +30, +160, +250.
+    let bands = [(4.0, -160.0), (8.5, -70.0), (13.0, 60.0), (17.5, 150.0)]
+        .iter()
+        .map(|&(t_c, u)| shadow(&xi, t_c, 2.2, 30.0, u))
+        .collect();
+    let lighting = Lighting {
+        bands,
+        ..Lighting::constant(7e-4)
+    };
+    Ok(world(motion, lighting, SceneKind::Natural))
+}
+
+/// \[D\] `constant` over shadows standing still on the floor (a wall's, 30° wide, at 4 s; a
+/// pole's, 10° wide, at 8 s: their edges are attached to the ground and move with the texture),
+/// then the vehicle's own shadow standing still in the image over half the retina (it appears
+/// at 12 s, when the sun comes out, and goes at 17 s): half the pixels step down 7× together.
+fn shadow_still() -> Result<World, String> {
+    let motion = Motion::Pattern(OfProfile::new(vec![hold(20.0, 100.0)])?);
+    let centre_deg = crate::optics::OpticsConfig::default().centre_x_deg();
+    let xi = |t: f64| centre_deg - motion.displacement_deg(t, 1e-3);
+    let mut bands = vec![
+        shadow(&xi, 4.0, 1.5, 30.0, 0.0),
+        shadow(&xi, 8.0, 1.5, 10.0, 0.0),
+    ];
+    // Fixed in the image: it moves over the scene as the scene position under the retina does
+    // (−100 °/s), covering the retina's first half (scene positions above its centre).
+    let (on, off) = (12.0, 17.0);
+    bands.push(LightBand {
+        speed_dps: -100.0,
+        ..LightBand::fixed(xi(on), xi(on) + 40.0, 1.0 / 7.0, 8.0, on, off)
+    });
+    let lighting = Lighting {
+        bands,
+        ..Lighting::constant(7e-4)
+    };
+    Ok(world(motion, lighting, SceneKind::Natural))
 }
 
 /// \[D\] a 4-decade fall to the paper's 1e-6 W/cm² floor (§2: 7 decades, down to ≈ 1e-6) and

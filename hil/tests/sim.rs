@@ -565,3 +565,86 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         );
     }
 }
+
+/// The shadow scenarios' physics: a shadow moving over the floor crosses the retina at its own
+/// speed in the image (not the texture's), one standing still on the floor at the texture's,
+/// and the vehicle's own shadow (standing still in the image) darkens only the half of the
+/// retina it covers. Measured on row A against the same world without the shadows: the moment
+/// each pixel's output has fallen by half the pass's largest fall, fitted against its position.
+#[test]
+fn shadows_cross_the_retina_at_their_own_speed_in_the_image() {
+    let optics = OpticsConfig::default();
+    let xs: Vec<f64> = (0..6).map(|k| optics.pixel_direction_deg(k).0).collect();
+    let runs = |name: &str| {
+        let scenario = Scenario::by_name(name).unwrap();
+        let world = scenario.world().unwrap();
+        let cfg = scenario.config(&world, &SimOptions::default());
+        let mut lit = world.clone();
+        lit.lighting.bands.clear();
+        (run(world, cfg.clone()), run(lit, cfg))
+    };
+    // Image speed of the darkening front over row A in [t0, t1], °/s.
+    let front_speed = |shaded: &[SimSample], lit: &[SimSample], t0: f64, t1: f64| {
+        let window: Vec<(f64, Vec<f64>)> = shaded
+            .iter()
+            .zip(lit)
+            .map(|(s, l)| (s.sample.t.as_secs_f64(), s, l))
+            .filter(|(t, _, _)| (t0..t1).contains(t))
+            .map(|(t, s, l)| {
+                let fall = (0..6)
+                    .map(|k| f64::from(l.sample.px[k] - s.sample.px[k]))
+                    .collect();
+                (t, fall)
+            })
+            .collect();
+        let times: Vec<f64> = (0..6)
+            .map(|k| {
+                let top = window.iter().map(|(_, f)| f[k]).fold(0.0, f64::max);
+                assert!(
+                    top > 0.05,
+                    "pixel {k} hardly darkened ({top}) in {t0}…{t1} s"
+                );
+                window.iter().find(|(_, f)| f[k] >= 0.5 * top).unwrap().0
+            })
+            .collect();
+        // Least-squares slope of time against position: s/°, its inverse the speed.
+        let (mx, mt) = (mean(&xs), mean(&times));
+        let sxt: f64 = xs
+            .iter()
+            .zip(&times)
+            .map(|(x, t)| (x - mx) * (t - mt))
+            .sum();
+        let sxx: f64 = xs.iter().map(|x| (x - mx) * (x - mx)).sum();
+        sxx / sxt
+    };
+    let (shaded, lit) = runs("shadow-sweep");
+    for (t_c, speed) in [(4.0, -60.0), (8.5, 30.0), (13.0, 160.0), (17.5, 250.0)] {
+        // The front enters (leading edge) within the second before the shadow is centred.
+        let reach = 40.0 / f64::abs(speed);
+        let v = front_speed(&shaded, &lit, t_c - reach, t_c + 0.05);
+        assert!(
+            (v / speed - 1.0).abs() < 0.15,
+            "pass at {t_c} s: front at {v:.0} °/s, expected {speed}"
+        );
+    }
+    let (shaded, lit) = runs("shadow-still");
+    for t_c in [4.0, 8.0] {
+        let v = front_speed(&shaded, &lit, t_c - 0.4, t_c + 0.05);
+        assert!(
+            (v / 100.0 - 1.0).abs() < 0.15,
+            "floor shadow at {t_c} s: front at {v:.0} °/s, expected the texture's 100"
+        );
+    }
+    // Own shadow, 12–17 s: the retina's upper half (above its centre) dark, the lower lit.
+    let fall = |k: usize| {
+        let d: Vec<f64> = shaded
+            .iter()
+            .zip(&lit)
+            .filter(|(s, _)| (13.0..16.0).contains(&s.sample.t.as_secs_f64()))
+            .map(|(s, l)| f64::from(l.sample.px[k] - s.sample.px[k]))
+            .collect();
+        mean(&d)
+    };
+    // (The lit half reads brighter, not darker: the pixels' shared adaptation follows the mean.)
+    assert!(fall(5) > 0.1 && fall(0) < 0.02, "{} {}", fall(0), fall(5));
+}

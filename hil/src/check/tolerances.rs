@@ -394,6 +394,22 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             t.min_valid =
                 Some((1.0 - (11.0 + chain.startup_s(ctx.fe_hz)) / dur.max(11.0)).max(0.0));
         }
+        "shadow-sweep" | "shadow-still" => {
+            // `constant` under shadows (7× darker, soft) that move over the floor or stand still
+            // on it or in the image. The issue: spurious valid messages (|error| > 30 %) ≤ 2 %,
+            // the bench CV < 0.1 on the valid ones; valid as `constant`, less one pixel-adaptation
+            // τ per shadow edge that steps the light (a moving edge is a partial light step for
+            // the pixels it crosses).
+            let edges = ctx.light_steps as f64;
+            t.min_valid = Some(
+                (1.0 - (chain.startup_s(ctx.fe_hz)
+                    + chain.fusion.window_s
+                    + edges * ctx.pixel_tau_s)
+                    / dur)
+                    .max(0.0),
+            );
+            bench(&mut t, 0.02);
+        }
         "reverse" => {
             // ±150 °/s with a ramp through zero and an instant flip: a bench scenario at the
             // paper-steps irradiance (7e-4 W·cm⁻²), so Fig. 6b's CV < 0.1 applies. Valid: the
