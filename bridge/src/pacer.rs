@@ -56,8 +56,8 @@ pub enum Event {
     Sample(Sample),
     /// The feed's clock restarted.
     Restart,
-    /// Input skipped, with the reason (already counted by the source).
-    Bad(String),
+    /// Input skipped: how many items and the reason (already counted by the source).
+    Bad(u64, String),
     /// Body rates `(p, q)`, rad/s, at `t` on the feed's clock ([`SourceEvent::Rates`]).
     Rates(TimeUs, f64, f64),
 }
@@ -122,7 +122,7 @@ fn fill(i: usize, f: &mut Feed, sink: &mut impl FnMut(usize, Event)) -> Result<(
         match f.source.poll(Duration::ZERO) {
             SourceEvent::Sample(s) => f.head = Some(s),
             SourceEvent::Restart => sink(i, Event::Restart),
-            SourceEvent::Bad(why) => sink(i, Event::Bad(why)),
+            SourceEvent::Bad(n, why) => sink(i, Event::Bad(n, why)),
             SourceEvent::Rates { t, p, q } => sink(i, Event::Rates(t, p, q)),
             SourceEvent::Idle => break,
             SourceEvent::End => f.ended = true,
@@ -251,7 +251,7 @@ impl Pacer {
                         match ev {
                             SourceEvent::Sample(s) => sink(i, Event::Sample(s)),
                             SourceEvent::Restart => sink(i, Event::Restart),
-                            SourceEvent::Bad(why) => sink(i, Event::Bad(why)),
+                            SourceEvent::Bad(n, why) => sink(i, Event::Bad(n, why)),
                             SourceEvent::Rates { t, p, q } => sink(i, Event::Rates(t, p, q)),
                             SourceEvent::Idle => break,
                             SourceEvent::End => {

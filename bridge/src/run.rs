@@ -190,6 +190,15 @@ impl std::fmt::Display for Summary {
         writeln!(f, "totflow summary ({:.2} s)", self.duration_s)?;
         writeln!(f, "  samples in          {}", self.samples)?;
         writeln!(f, "  bad input skipped   {}", self.bad_input)?;
+        for (name, s) in &self.sources {
+            // A board's sequence numbers count the frames that never arrived whole (a corrupt
+            // frame, bytes lost in a cable pulled out) — what "bad input" cannot see.
+            writeln!(
+                f,
+                "  source {name}: {} samples, {} bad skipped, {} frames missing by sequence, reopened {} time(s)",
+                s.samples, s.bad, s.missing, s.reconnects
+            )?;
+        }
         writeln!(
             f,
             "  measurements        {} xcorr, {} threshold",
@@ -383,8 +392,8 @@ impl Pump {
                 self.retinas[i].est.restart_time_base();
                 Ok(())
             }
-            Event::Bad(why) => {
-                self.sum.bad_input += 1;
+            Event::Bad(n, why) => {
+                self.sum.bad_input += n;
                 tracing::debug!("skipped: {why}");
                 Ok(())
             }

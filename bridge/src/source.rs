@@ -132,8 +132,9 @@ pub enum SourceEvent {
     /// The source restarted its clock (a board's `RESTART` flag): the samples that follow are on
     /// a new time base.
     Restart,
-    /// Input that was skipped, with the reason (already counted).
-    Bad(String),
+    /// Input that was skipped: how many items (rows, frames) and the reason (already counted in
+    /// the source's [`SourceStats::bad`]).
+    Bad(u64, String),
     /// The vehicle's body rates `(p, q)` (rad/s, MAVLink body axes) at `t` on this source's
     /// clock: a replay's `gyro_x_dps`/`gyro_y_dps` columns (the recording's gyro). Comes just
     /// before the sample of the same row.
@@ -495,7 +496,7 @@ impl Source for ReplaySource {
                 if self.strict {
                     SourceEvent::Fatal(e.to_string())
                 } else {
-                    SourceEvent::Bad(e.to_string())
+                    SourceEvent::Bad(1, e.to_string())
                 }
             }
             None => SourceEvent::End,
@@ -700,7 +701,7 @@ impl BoardSource {
         if c > self.seen_corrupt {
             let n = c - self.seen_corrupt;
             self.seen_corrupt = c;
-            return SourceEvent::Bad(format!("{n} corrupt sample frame(s) skipped"));
+            return SourceEvent::Bad(n, format!("{n} corrupt sample frame(s) skipped"));
         }
         SourceEvent::Idle
     }

@@ -302,6 +302,8 @@ pub struct BridgeSummary {
     pub stalls_line: String,
     /// The `out pty …` line: frames sent, dropped, send errors.
     pub out: Option<[u64; 3]>,
+    /// The board source's frames missing by sequence (its `source …` line), when printed.
+    pub missing: Option<u64>,
     /// The whole summary.
     pub text: String,
 }
@@ -352,7 +354,15 @@ impl BridgeSummary {
                 [a, b, c, ..] => Some([a as u64, b as u64, c as u64]),
                 _ => None,
             });
+        let missing = text.lines().find_map(|l| {
+            let l = l.trim();
+            let rest = l.strip_prefix("source ")?;
+            let (_, counts) = rest.rsplit_once(": ")?;
+            let (before, _) = counts.split_once(" frames missing by sequence")?;
+            before.rsplit(' ').next()?.parse().ok()
+        });
         Ok(BridgeSummary {
+            missing,
             duration_s,
             samples_in: int("samples in")?,
             bad_input: int("bad input skipped")?,
@@ -1048,6 +1058,14 @@ impl SoakReport {
             Some(self.samples_accounted()),
         );
         row(
+            "  bridge's frames missing (seq.)",
+            self.bridge
+                .missing
+                .map_or_else(|| "-".to_string(), |m| m.to_string()),
+            "",
+            None,
+        );
+        row(
             "  bridge's bad input skipped",
             format!("{}", self.bridge.bad_input),
             "",
@@ -1660,6 +1678,15 @@ mod tests {
         assert_eq!(s.stalls.count, 2.0);
         assert_eq!(s.stalls.cpu_wait_ms, 40.0);
         assert_eq!(s.out, Some([12765, 4, 0]));
+        assert_eq!(s.missing, None);
+        let with_source = text.replace(
+            "  measurements",
+            "  source serial:/tmp/b/ttyBOARD:921600: 57000 samples, 2400 bad skipped, 2420 frames missing by sequence, reopened 3 time(s)\n  measurements",
+        );
+        assert_eq!(
+            BridgeSummary::parse(&with_source).unwrap().missing,
+            Some(2420)
+        );
         let e = BridgeSummary::parse(&text.replace("samples in", "samples")).unwrap_err();
         assert!(e.contains("'samples in'"), "{e}");
         assert!(BridgeSummary::parse("").is_err());
