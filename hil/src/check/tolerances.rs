@@ -397,14 +397,16 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
         "shadow-sweep" | "shadow-still" => {
             // `constant` under shadows (7× darker, soft) that move over the floor or stand still
             // on it or in the image. The issue: spurious valid messages (|error| > 30 %) ≤ 2 %,
-            // the bench CV < 0.1 on the valid ones; valid as `constant`, less one pixel-adaptation
-            // τ per shadow edge that steps the light (a moving edge is a partial light step for
-            // the pixels it crosses).
-            let edges = ctx.light_steps as f64;
+            // the bench CV < 0.1 on the valid ones. Valid as `constant`, less one
+            // pixel-adaptation τ for each time the vehicle's own shadow (`shadow-still`, fixed
+            // in the image over half the retina) appears or goes: a 7× step for half the pixels,
+            // like a light step. A shadow whose edge sweeps over the retina changes each pixel's
+            // light gradually (its penumbra) and costs nothing.
+            let steps = if name == "shadow-still" { 2.0 } else { 0.0 };
             t.min_valid = Some(
                 (1.0 - (chain.startup_s(ctx.fe_hz)
                     + chain.fusion.window_s
-                    + edges * ctx.pixel_tau_s)
+                    + steps * ctx.pixel_tau_s)
                     / dur)
                     .max(0.0),
             );
