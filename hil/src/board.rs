@@ -420,11 +420,12 @@ impl BoardPort {
         loop {
             let queued = slave.bytes_to_read().unwrap_or(0);
             // Written bytes reach the slave's queue asynchronously (the kernel's flip-buffer
-            // work): empty counts once it has stayed empty for 10 ms.
+            // work, a task that may itself wait ~10 ms for a CPU on a busy machine): empty
+            // counts once it has stayed empty for 50 ms, as in `drain`.
             if queued > 0 {
                 empty_since = None;
             } else if empty_since.get_or_insert_with(Instant::now).elapsed()
-                >= Duration::from_millis(10)
+                >= Duration::from_millis(50)
             {
                 return 0;
             }
@@ -501,7 +502,13 @@ pub struct StreamReport {
     pub bytes_unread_at_unplug: u64,
     /// Unplugs that left bytes unread.
     pub unplugs_with_unread: u64,
+    /// Unplugs whose unread count reached [`TTY_BUF_FULL`]: the count is a floor there.
+    pub unplugs_overflowed: u64,
 }
+
+/// An unread count at or above this (Linux's tty read buffer is 4096 bytes, 4095 usable) may
+/// hide more bytes queued behind it.
+pub const TTY_BUF_FULL: u64 = 4000;
 
 /// How long an unplug waits for the reader to take what was already written (a reader
 /// descheduled for a few ms on a busy machine would otherwise lose them to the hang-up, which
@@ -570,14 +577,17 @@ pub fn stream_observed(
                 }
             }
             BoardAction::Disconnect => {
+                // The board stops sending now: that is when it left (the estimate ages from
+                // here), whatever the wait for the reader below.
+                let at = Instant::now();
                 let unread = link.unread_before_unplug(UNPLUG_DRAIN);
                 report.bytes_unread_at_unplug += unread;
                 report.unplugs_with_unread += u64::from(unread > 0);
+                // The tty's read buffer holds 4095 bytes: at or near that, more may have been
+                // waiting behind it (the pty's flip buffer), and the count is only a floor.
+                report.unplugs_overflowed += u64::from(unread >= TTY_BUF_FULL);
                 link.disconnect();
-                observe(LinkEvent::Down {
-                    at: Instant::now(),
-                    t_us,
-                });
+                observe(LinkEvent::Down { at, t_us });
             }
             BoardAction::Reconnect => {
                 link.connect()?;

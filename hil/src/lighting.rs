@@ -10,7 +10,7 @@
 
 use core::f64::consts::PI;
 
-/// A bright band on the scene.
+/// A band of light or shadow on the scene (gain > 1 or < 1), fixed on it or moving over it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LightBand {
     /// Start of the band in scene coordinates ξ, degrees.
@@ -57,7 +57,7 @@ impl LightBand {
 pub struct Lighting {
     /// (time s, irradiance W·cm⁻²) keyframes, non-decreasing in time.
     pub keyframes: Vec<(f64, f64)>,
-    /// Bright bands.
+    /// Bands of light or shadow.
     pub bands: Vec<LightBand>,
     /// Flicker modulation depth m (0 = none). \[D\] 0 unless the scenario has fluorescent light.
     pub flicker_depth: f64,

@@ -244,7 +244,7 @@ impl RigSimulator {
         lighting.validate().map_err(RigError::Config)?;
         if !lighting.bands.is_empty() {
             return Err(RigError::Config(
-                "light bands are fixed in scene degrees (single-retina scenes); the rig takes levels and flicker only".into(),
+                "light bands and shadows are in scene degrees (single-retina scenes); the rig takes levels and flicker only".into(),
             ));
         }
         if mount_yaws_deg.is_empty() {

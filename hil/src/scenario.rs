@@ -471,7 +471,8 @@ fn shadow_still() -> Result<World, String> {
         shadow(&xi, 8.0, 1.5, 10.0, 0.0),
     ];
     // Fixed in the image: it moves over the scene as the scene position under the retina does
-    // (−100 °/s), covering the retina's first half (scene positions above its centre).
+    // (−100 °/s), covering the half of the retina at scene positions above its centre (pixels
+    // 3–5 and 9–11; the penumbra reaches 2 and 8).
     let (on, off) = (12.0, 17.0);
     bands.push(LightBand {
         speed_dps: -100.0,

@@ -707,10 +707,13 @@ impl SoakReport {
             + r.unplugs_with_unread
     }
     /// Every sample accounted for: the bridge took no more than the intact frames sent, and no
-    /// fewer than those less what unplugs threw away unread.
+    /// fewer than those less what unplugs threw away unread (no lower bound when an unplug's
+    /// count reached the tty buffer's size, [`board::TTY_BUF_FULL`]: a bridge descheduled for
+    /// ≳ 0.25 s right then; the table says so).
     pub fn samples_accounted(&self) -> bool {
         let u = self.samples_unexplained();
-        u >= 0 && u as u64 <= self.samples_lost_at_unplug_max()
+        u >= 0
+            && (self.board.unplugs_overflowed > 0 || u as u64 <= self.samples_lost_at_unplug_max())
     }
     /// The reconnect times of the absences that returned, s (`None` entries: never valid again).
     pub fn reconnects(&self) -> Vec<Option<f64>> {
@@ -1038,15 +1041,27 @@ impl SoakReport {
         row(
             "  unread when unplugged",
             format!(
-                "{} bytes at {} unplug(s) (≤ {} frames)",
+                "{} bytes at {} unplug(s) (≤ {} frames{})",
                 self.board.bytes_unread_at_unplug,
                 self.board.unplugs_with_unread,
-                self.samples_lost_at_unplug_max()
+                self.samples_lost_at_unplug_max(),
+                if self.board.unplugs_overflowed > 0 {
+                    format!(
+                        "; {} with the tty buffer full: a floor",
+                        self.board.unplugs_overflowed
+                    )
+                } else {
+                    String::new()
+                }
             ),
             "",
             None,
         );
         let u = self.samples_unexplained();
+        let allowed = match self.samples_lost_at_unplug_max() {
+            0 => "0".to_string(),
+            m => format!("0…{m}"),
+        };
         row(
             "samples: intact sent / bridge in",
             format!(
@@ -1054,7 +1069,7 @@ impl SoakReport {
                 self.samples_expected(),
                 self.bridge.samples_in
             ),
-            "0",
+            &allowed,
             Some(self.samples_accounted()),
         );
         row(
@@ -1666,6 +1681,30 @@ fn analyse(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn samples_are_accounted_within_what_the_unplugs_left_unread() {
+        let mut r = SoakReport::default();
+        r.board.board.frames_sent = 1000;
+        r.board.board.frames_byte_corrupted = 40;
+        r.bridge.samples_in = 960;
+        assert!(r.samples_accounted());
+        // Two frames short with nothing left unread: unexplained.
+        r.bridge.samples_in = 958;
+        assert!(!r.samples_accounted());
+        // 60 bytes unread at one unplug: up to ⌈60/42⌉ + 1 = 3 frames.
+        r.board.bytes_unread_at_unplug = 60;
+        r.board.unplugs_with_unread = 1;
+        assert_eq!(r.samples_lost_at_unplug_max(), 3);
+        assert!(r.samples_accounted());
+        r.bridge.samples_in = 956;
+        assert!(!r.samples_accounted());
+        // A full tty buffer: only a floor, no lower bound; taking more than sent never passes.
+        r.board.unplugs_overflowed = 1;
+        assert!(r.samples_accounted());
+        r.bridge.samples_in = 961;
+        assert!(!r.samples_accounted());
+    }
 
     #[test]
     fn the_summary_parses_and_a_missing_line_is_named() {

@@ -619,7 +619,7 @@ fn shadows_cross_the_retina_at_their_own_speed_in_the_image() {
     };
     let (shaded, lit) = runs("shadow-sweep");
     for (t_c, speed) in [(4.0, -60.0), (8.5, 30.0), (13.0, 160.0), (17.5, 250.0)] {
-        // The front enters (leading edge) within the second before the shadow is centred.
+        // The leading edge enters within 40° of travel before the shadow is centred.
         let reach = 40.0 / f64::abs(speed);
         let v = front_speed(&shaded, &lit, t_c - reach, t_c + 0.05);
         assert!(
@@ -629,7 +629,7 @@ fn shadows_cross_the_retina_at_their_own_speed_in_the_image() {
     }
     let (shaded, lit) = runs("shadow-still");
     for t_c in [4.0, 8.0] {
-        let v = front_speed(&shaded, &lit, t_c - 0.4, t_c + 0.05);
+        let v = front_speed(&shaded, &lit, t_c - 0.4, t_c + 0.15);
         assert!(
             (v / 100.0 - 1.0).abs() < 0.15,
             "floor shadow at {t_c} s: front at {v:.0} °/s, expected the texture's 100"

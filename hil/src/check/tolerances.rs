@@ -400,8 +400,9 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             // the bench CV < 0.1 on the valid ones. Valid as `constant`, less one
             // pixel-adaptation τ for each time the vehicle's own shadow (`shadow-still`, fixed
             // in the image over half the retina) appears or goes: a 7× step for half the pixels,
-            // like a light step. A shadow whose edge sweeps over the retina changes each pixel's
-            // light gradually (its penumbra) and costs nothing.
+            // like a light step. Shadows that sweep over the retina get no allowance: what they
+            // cost is measured against `constant`'s share (each pixel's light changes over its
+            // penumbra's crossing, 30–270 ms, not as one step of the whole array).
             let steps = if name == "shadow-still" { 2.0 } else { 0.0 };
             t.min_valid = Some(
                 (1.0 - (chain.startup_s(ctx.fe_hz)
