@@ -107,27 +107,11 @@ pub enum SoakError {
     /// The virtual board failed.
     #[error("virtual board: {0}")]
     Board(#[from] BoardError),
-    /// File, pipe or process I/O.
-    #[error("{what}: {source}")]
-    Io {
-        /// What we were doing.
-        what: String,
-        /// The error.
-        source: io::Error,
-    },
-    /// The bridge misbehaved: exited early, did not stop, printed no summary.
-    #[error("totflow ({bin}): {why}")]
-    Bridge {
-        /// The binary.
-        bin: String,
-        /// What went wrong.
-        why: String,
-    },
 }
 
 fn io_err(what: impl Into<String>) -> impl FnOnce(io::Error) -> SoakError {
     let what = what.into();
-    move |source| SoakError::Io { what, source }
+    move |source| SoakError::Check(CheckError::Io { what, source })
 }
 
 /// The targets a soak is judged on (issue 12: 30 min at 1 kHz).
@@ -1221,10 +1205,10 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
     let pid = child.as_ref().map_or(0, |c| c.id());
     let pipes = child.map(|c| (c.stdout.take(), c.stderr.take()));
     let Some((Some(stdout), Some(stderr))) = pipes else {
-        return Err(SoakError::Bridge {
+        return Err(SoakError::from(CheckError::Bridge {
             bin,
             why: "no stdout/stderr pipe".into(),
-        });
+        }));
     };
     let (lines, h_lines) = line_reader(stdout);
     let (err_lines, h_err) = line_reader(stderr);
@@ -1243,10 +1227,10 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
         Err(e) => {
             let _ = reaper.finish(Duration::from_millis(500));
             let tail: Vec<String> = err_lines.try_iter().collect();
-            return Err(SoakError::Bridge {
+            return Err(SoakError::from(CheckError::Bridge {
                 bin,
                 why: format!("{e}; stderr: {}", tail.join(" | ")),
-            });
+            }));
         }
     };
 
@@ -1392,10 +1376,10 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
             .status()
             .map_err(io_err("running kill -INT"))?;
         if !sent.success() {
-            return Err(SoakError::Bridge {
+            return Err(SoakError::from(CheckError::Bridge {
                 bin,
                 why: format!("kill -INT {pid} failed ({sent})"),
-            });
+            }));
         }
         exit = reaper.finish(EXIT_WAIT);
     }
@@ -1419,23 +1403,23 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
             .join(" | ")
     };
     if let Some(st) = early_exit {
-        return Err(SoakError::Bridge {
+        return Err(SoakError::from(CheckError::Bridge {
             bin,
             why: format!(
                 "exited with {st} {:.1} s into the soak; stderr: {}",
                 streamed_s,
                 stderr_tail()
             ),
-        });
+        }));
     }
     let Some(exit) = exit else {
-        return Err(SoakError::Bridge {
+        return Err(SoakError::from(CheckError::Bridge {
             bin,
             why: format!(
                 "did not exit within {} s of SIGINT (killed)",
                 EXIT_WAIT.as_secs()
             ),
-        });
+        }));
     };
     let board_report = match board_run {
         Ok(r) => r?,
@@ -1444,12 +1428,14 @@ pub fn run(opts: &SoakOptions, out: &mut dyn Write) -> Result<SoakReport, SoakEr
         }
     };
     let summary_text = stdout_text.join("\n");
-    let bridge = BridgeSummary::parse(&summary_text).map_err(|why| SoakError::Bridge {
-        bin: bin.clone(),
-        why: format!(
-            "{why} (exit {exit}); stdout: {summary_text}; stderr: {}",
-            stderr_tail()
-        ),
+    let bridge = BridgeSummary::parse(&summary_text).map_err(|why| {
+        SoakError::from(CheckError::Bridge {
+            bin: bin.clone(),
+            why: format!(
+                "{why} (exit {exit}); stdout: {summary_text}; stderr: {}",
+                stderr_tail()
+            ),
+        })
     })?;
     let warn: Vec<String> = stderr_text
         .iter()
