@@ -126,6 +126,13 @@ struct FlyArgs {
     /// The ArduCopter SITL binary [default: $ARDUPILOT_SITL, else ../shared/tools/ardupilot/arducopter].
     #[arg(long, value_name = "PATH")]
     ardupilot: Option<PathBuf>,
+    /// Which autopilot flies: ardupilot (ArduCopter SITL) or px4 (PX4 SITL with SIH: hold, box,
+    /// baseline on its GPS, none).
+    #[arg(long, default_value = "ardupilot")]
+    autopilot: String,
+    /// The PX4 SITL tree (bin/px4, etc/) [default: $PX4_SITL, else ../shared/tools/px4].
+    #[arg(long, value_name = "PATH")]
+    px4: Option<PathBuf>,
     /// The rig: one mount yaw per retina, degrees, comma-separated.
     #[arg(
         long = "mount-yaw",
@@ -134,10 +141,12 @@ struct FlyArgs {
         allow_hyphen_values = true
     )]
     mount_yaw: String,
-    /// `none`: the SITL link carrying its true state (e.g. tcpout:127.0.0.1:5763; SIM_STATE is asked for).
+    /// `none`: the SITL link carrying its true state (e.g. tcpout:127.0.0.1:5763; SIM_STATE is
+    /// asked for; PX4: udpin:127.0.0.1:14550, HIL_STATE_QUATERNION).
     #[arg(long, value_name = "CONN")]
     state: Option<String>,
-    /// `none`: where totflow sends the flow (e.g. tcpout:127.0.0.1:5762, a SITL serial port with FLOW_TYPE 5).
+    /// `none`: where totflow sends the flow (e.g. tcpout:127.0.0.1:5762, a SITL serial port with
+    /// FLOW_TYPE 5; PX4: udpout:127.0.0.1:14580, its onboard link).
     #[arg(long, value_name = "CONN")]
     flow: Option<String>,
     /// `hold`: seconds of position hold [default: 60]; `none`: stop after this many seconds [default: never].
@@ -733,21 +742,36 @@ fn soak_cmd(a: SoakArgs) -> Result<ExitCode> {
     }
 }
 
-fn fly_missions(list: &str) -> Result<Vec<(crate::fly::Mission, crate::fly::Sensor)>> {
-    use crate::fly::{Mission as M, Sensor as S};
+fn fly_missions(
+    list: &str,
+    autopilot: crate::fly::Autopilot,
+) -> Result<Vec<(crate::fly::Mission, crate::fly::Sensor)>> {
+    use crate::fly::{Autopilot, Mission as M, Sensor as S};
+    let px4 = autopilot == Autopilot::Px4;
+    // ArduPilot's baseline is SITL's ideal flow sensor; PX4's is its own simulated GPS.
+    let base = if px4 { S::Gps } else { S::Ideal };
     let mut v = Vec::new();
     for m in list.split(',').map(str::trim) {
         match m {
             "hold" => v.push((M::Hold, S::Totflow)),
+            "limits" if px4 => bail!(
+                "--mission limits is ArduPilot's OpticalFlowLimits sequence; --autopilot px4 flies hold, box, baseline, all or none"
+            ),
             "limits" => v.push((M::Limits, S::Totflow)),
             "box" => v.push((M::Box, S::Totflow)),
-            "baseline" => v.extend([(M::Hold, S::Ideal), (M::Box, S::Ideal)]),
+            "baseline" => v.extend([(M::Hold, base), (M::Box, base)]),
+            "all" if px4 => v.extend([
+                (M::Hold, S::Totflow),
+                (M::Box, S::Totflow),
+                (M::Hold, base),
+                (M::Box, base),
+            ]),
             "all" => v.extend([
                 (M::Hold, S::Totflow),
                 (M::Limits, S::Totflow),
                 (M::Box, S::Totflow),
-                (M::Hold, S::Ideal),
-                (M::Box, S::Ideal),
+                (M::Hold, base),
+                (M::Box, base),
             ]),
             "none" => v.push((M::None, S::Totflow)),
             other => {
@@ -762,8 +786,13 @@ fn fly_missions(list: &str) -> Result<Vec<(crate::fly::Mission, crate::fly::Sens
 }
 
 fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
-    use crate::fly::{self, Mission};
-    let missions = fly_missions(&a.mission)?;
+    use crate::fly::{self, Autopilot, Mission};
+    let autopilot = match a.autopilot.as_str() {
+        "ardupilot" => Autopilot::ArduPilot,
+        "px4" => Autopilot::Px4,
+        other => bail!("--autopilot '{other}': expected ardupilot or px4"),
+    };
+    let missions = fly_missions(&a.mission, autopilot)?;
     let mount_yaws_deg: Vec<f64> = a
         .mount_yaw
         .split(',')
@@ -803,6 +832,8 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
         ));
     }
     let opts = fly::FlyOptions {
+        autopilot,
+        px4: a.px4,
         missions,
         ardupilot: a.ardupilot,
         mount_yaws_deg,
@@ -831,4 +862,38 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
     } else {
         ExitCode::FAILURE
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fly_missions;
+    use crate::fly::{Autopilot, Mission as M, Sensor as S};
+
+    #[test]
+    fn each_autopilot_flies_its_own_missions_and_baseline() {
+        let ap = fly_missions("all", Autopilot::ArduPilot).unwrap();
+        assert_eq!(ap.len(), 5);
+        assert!(ap.contains(&(M::Limits, S::Totflow)) && ap.contains(&(M::Box, S::Ideal)));
+        // PX4: no ArduPilot autotest, and its baseline is its own GPS.
+        let px = fly_missions("all", Autopilot::Px4).unwrap();
+        assert_eq!(
+            px,
+            vec![
+                (M::Hold, S::Totflow),
+                (M::Box, S::Totflow),
+                (M::Hold, S::Gps),
+                (M::Box, S::Gps)
+            ]
+        );
+        assert_eq!(
+            fly_missions("baseline", Autopilot::Px4).unwrap(),
+            vec![(M::Hold, S::Gps), (M::Box, S::Gps)]
+        );
+        let e = fly_missions("hold,limits", Autopilot::Px4)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("limits") && e.contains("px4"), "{e}");
+        assert!(fly_missions("none,hold", Autopilot::Px4).is_err());
+        assert!(fly_missions("hover", Autopilot::ArduPilot).is_err());
+    }
 }

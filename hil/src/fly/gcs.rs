@@ -6,7 +6,7 @@
 //! flying thread writes commands, RC overrides and heartbeats.
 
 use std::io::Write;
-use std::net::TcpStream;
+use std::net::{TcpStream, UdpSocket};
 use std::sync::mpsc::{self, Receiver};
 use std::time::{Duration, Instant};
 
@@ -64,9 +64,22 @@ pub enum Inbound {
     Closed(String),
 }
 
-/// One TCP connection to the autopilot.
+/// How the harness writes to the autopilot.
+enum Out {
+    /// ArduPilot's SITL: a TCP serial port.
+    Tcp(TcpStream),
+    /// PX4: its GCS link's UDP port (the socket is connected to it).
+    Udp(UdpSocket),
+}
+
+/// One MAVLink connection to the autopilot (TCP for ArduPilot's SITL, UDP for PX4's).
 pub struct Gcs {
-    out: TcpStream,
+    out: Out,
+    /// Cleared on drop: the UDP reader (which holds the socket) ends at its next read timeout.
+    open: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    /// The UDP reader, joined on drop so that its socket is closed before the next mission binds
+    /// the same port.
+    reader: Option<std::thread::JoinHandle<()>>,
     rx: Receiver<(Instant, Inbound)>,
     seq: u8,
     target: (u8, u8),
@@ -80,6 +93,15 @@ pub mod mode {
     pub const LOITER: u32 = 5;
     /// LAND.
     pub const LAND: u32 = 9;
+}
+
+impl Drop for Gcs {
+    fn drop(&mut self) {
+        self.open.store(false, std::sync::atomic::Ordering::Relaxed);
+        if let Some(r) = self.reader.take() {
+            let _ = r.join();
+        }
+    }
 }
 
 impl Gcs {
@@ -105,28 +127,9 @@ impl Gcs {
             loop {
                 match rd.read_raw_message::<MavMessage>(MavlinkVersion::V2) {
                     Ok(MAVLinkMessageRaw::V2(raw)) => {
-                        let now = Instant::now();
-                        let ev = if raw.message_id() == 193 {
-                            Inbound::Ekf(EkfStatus::parse(raw.payload()))
-                        } else {
-                            match MavMessage::parse(
-                                MavlinkVersion::V2,
-                                raw.message_id(),
-                                raw.payload(),
-                            ) {
-                                Ok(m) => Inbound::Msg(
-                                    MavHeader {
-                                        system_id: raw.system_id(),
-                                        component_id: raw.component_id(),
-                                        sequence: raw.sequence(),
-                                    },
-                                    Box::new(m),
-                                ),
-                                // Ids of ArduPilot's own dialect we do not use.
-                                Err(_) => continue,
-                            }
-                        };
-                        if tx.send((now, ev)).is_err() {
+                        if let Some(ev) = decode(&raw)
+                            && tx.send((Instant::now(), ev)).is_err()
+                        {
                             return;
                         }
                     }
@@ -147,7 +150,91 @@ impl Gcs {
             }
         });
         Ok(Gcs {
-            out: stream,
+            open: Default::default(),
+            reader: None,
+            out: Out::Tcp(stream),
+            rx,
+            seq: 0,
+            target: (1, 1),
+        })
+    }
+
+    /// Binds the UDP address `local` (PX4's GCS link sends to 127.0.0.1:14550), waits up to
+    /// `timeout` for the first datagram and from then on talks to its sender (PX4's link port,
+    /// 18570 for instance 0). Each datagram holds whole frames.
+    pub fn udp(local: &str, timeout: Duration) -> std::io::Result<Gcs> {
+        // The port may still be closing after the previous mission (up to 10 s).
+        let t0 = Instant::now();
+        let sock = loop {
+            match UdpSocket::bind(local) {
+                Ok(s) => break s,
+                Err(e)
+                    if e.kind() == std::io::ErrorKind::AddrInUse
+                        && t0.elapsed() < Duration::from_secs(10) =>
+                {
+                    std::thread::sleep(Duration::from_millis(100));
+                }
+                Err(e) => {
+                    return Err(std::io::Error::new(
+                        e.kind(),
+                        format!("binding UDP {local}: {e}"),
+                    ));
+                }
+            }
+        };
+        sock.set_read_timeout(Some(timeout))?;
+        let mut probe = [0u8; 2048];
+        let (_, peer) = sock.recv_from(&mut probe).map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!("nothing arrived on UDP {local} within {timeout:?} ({e})"),
+            )
+        })?;
+        sock.connect(peer)?;
+        sock.set_read_timeout(Some(Duration::from_millis(200)))?;
+        let reader = sock.try_clone()?;
+        let (tx, rx) = mpsc::channel();
+        let open = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+        let still = open.clone();
+        let reader = std::thread::spawn(move || {
+            let mut buf = vec![0u8; 65536];
+            while still.load(std::sync::atomic::Ordering::Relaxed) {
+                let n = match reader.recv(&mut buf) {
+                    Ok(n) => n,
+                    Err(e)
+                        if matches!(
+                            e.kind(),
+                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                        ) =>
+                    {
+                        continue;
+                    }
+                    // Nobody listens on the peer port yet (ICMP refused): keep waiting.
+                    Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => {
+                        std::thread::sleep(Duration::from_millis(50));
+                        continue;
+                    }
+                    Err(e) => {
+                        let _ = tx.send((Instant::now(), Inbound::Closed(e.to_string())));
+                        return;
+                    }
+                };
+                let now = Instant::now();
+                let mut rd = MavlinkReader::new(std::io::Cursor::new(&buf[..n]));
+                while let Ok(m) = rd.read_raw_message::<MavMessage>(MavlinkVersion::V2) {
+                    if let MAVLinkMessageRaw::V2(raw) = m
+                        && let Some(ev) = decode(&raw)
+                        && tx.send((now, ev)).is_err()
+                    {
+                        return;
+                    }
+                }
+            }
+        });
+        Ok(Gcs {
+            open,
+            reader: Some(reader),
+            out: Out::Udp(sock),
             rx,
             seq: 0,
             target: (1, 1),
@@ -173,7 +260,15 @@ impl Gcs {
         self.seq = self.seq.wrapping_add(1);
         let mut buf = Vec::with_capacity(64);
         mavlink::write_v2_msg(&mut buf, h, msg).map_err(std::io::Error::other)?;
-        self.out.write_all(&buf)
+        match &mut self.out {
+            Out::Tcp(s) => s.write_all(&buf),
+            Out::Udp(s) => match s.send(&buf) {
+                Ok(_) => Ok(()),
+                // The link is not up yet: a datagram lost, as on a radio.
+                Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => Ok(()),
+                Err(e) => Err(e),
+            },
+        }
     }
 
     /// A GCS heartbeat (keeps the autopilot's GCS failsafe quiet).
@@ -245,6 +340,33 @@ impl Gcs {
         ))
     }
 
+    /// PX4 Offboard: a local NED position setpoint (m; yaw rad) — positions only, the rest
+    /// ignored.
+    pub fn position_target(&mut self, n: f32, e: f32, d: f32, yaw: f32) -> std::io::Result<()> {
+        use mavlink::dialects::common::{MavFrame, PositionTargetTypemask as M};
+        let (ts, tc) = self.target;
+        let ignore = M::POSITION_TARGET_TYPEMASK_VX_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_VY_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_VZ_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_AX_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_AY_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_AZ_IGNORE
+            | M::POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE;
+        self.send(&MavMessage::SET_POSITION_TARGET_LOCAL_NED(
+            mavlink::dialects::common::SET_POSITION_TARGET_LOCAL_NED_DATA {
+                x: n,
+                y: e,
+                z: d,
+                yaw,
+                type_mask: ignore,
+                target_system: ts,
+                target_component: tc,
+                coordinate_frame: MavFrame::MAV_FRAME_LOCAL_NED,
+                ..Default::default()
+            },
+        ))
+    }
+
     /// RC overrides: roll, pitch, throttle, yaw (µs); the other channels are left alone.
     pub fn rc(&mut self, roll: u16, pitch: u16, throttle: u16, yaw: u16) -> std::io::Result<()> {
         let (ts, tc) = self.target;
@@ -265,4 +387,24 @@ impl Gcs {
             },
         ))
     }
+}
+
+/// One frame as what the flying thread takes: ArduPilot's EKF_STATUS_REPORT from its payload,
+/// a common-dialect message parsed, anything else (other dialects' ids) `None`.
+fn decode(raw: &mavlink::MAVLinkV2MessageRaw) -> Option<Inbound> {
+    if raw.message_id() == 193 {
+        return Some(Inbound::Ekf(EkfStatus::parse(raw.payload())));
+    }
+    MavMessage::parse(MavlinkVersion::V2, raw.message_id(), raw.payload())
+        .ok()
+        .map(|m| {
+            Inbound::Msg(
+                MavHeader {
+                    system_id: raw.system_id(),
+                    component_id: raw.component_id(),
+                    sequence: raw.sequence(),
+                },
+                Box::new(m),
+            )
+        })
 }

@@ -4,8 +4,9 @@
 use std::time::Duration;
 
 use super::gcs::mode;
+use super::px4::{self, FlagCounts, Px4, find_px4};
 use super::sitl::{self, FLOW_PORT, GCS_PORT, Sitl, TempDir};
-use super::{FlyError, FlyOptions, World, attach, cpu_s, start_sensor};
+use super::{Autopilot, FlyError, FlyOptions, World, attach, attach_px4, cpu_s, start_sensor};
 
 /// A flight.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -39,6 +40,8 @@ pub enum Sensor {
     Totflow,
     /// SITL's ideal flow sensor (`FLOW_TYPE 10`, `SIM_FLOW_ENABLE 1`): the baseline.
     Ideal,
+    /// PX4 on its own simulated GPS, no flow: PX4's baseline.
+    Gps,
 }
 
 impl Sensor {
@@ -47,6 +50,7 @@ impl Sensor {
         match self {
             Sensor::Totflow => "totflow",
             Sensor::Ideal => "ideal",
+            Sensor::Gps => "gps",
         }
     }
 }
@@ -96,6 +100,31 @@ pub struct MissionResult {
 }
 
 impl MissionResult {
+    /// A mission that could not be flown (a peer did not start, a link failed): failed, with why.
+    pub fn failed(mission: Mission, sensor: Sensor, why: String) -> MissionResult {
+        MissionResult {
+            mission,
+            sensor,
+            hold_drift_max_m: None,
+            hold_drift_end_m: None,
+            box_closure_m: None,
+            ekf_error_end_m: None,
+            distance_flown_m: None,
+            max_speed_ms: None,
+            speed_limit_ms: None,
+            speed_violations: 0,
+            max_height_m: None,
+            fusing: false,
+            flow_healthy_share: 0.0,
+            ekf_velocity_ratio_max: None,
+            flow_fit: None,
+            failsafes: Vec::new(),
+            cpu_pct: (0.0, 0.0, 0.0),
+            notes: vec![format!("not flown: {why}")],
+            pass: false,
+        }
+    }
+
     /// Whether it passed.
     pub fn passed(&self) -> bool {
         self.pass
@@ -118,13 +147,15 @@ impl MissionResult {
             self.pass = true;
             return;
         }
+        // PX4's GPS reference flies without flow.
+        let flow = self.sensor != Sensor::Gps;
         fail(
-            self.fusing,
+            !flow || self.fusing,
             "never saw \"fusing optical flow\"".into(),
             &mut notes,
         );
         fail(
-            self.flow_healthy_share >= 0.99,
+            !flow || self.flow_healthy_share >= 0.99,
             format!(
                 "flow healthy {:.1} % < 99 %",
                 100.0 * self.flow_healthy_share
@@ -256,7 +287,7 @@ pub fn summarise(mission: Mission, sensor: Sensor, w: &World) -> MissionResult {
             .reduce(f64::max),
         flow_fit: match sensor {
             Sensor::Totflow => flow_fit(&w.track),
-            Sensor::Ideal => None,
+            Sensor::Ideal | Sensor::Gps => None,
         },
         failsafes: w.failsafes.clone(),
         cpu_pct: (0.0, 0.0, 0.0),
@@ -290,7 +321,8 @@ fn params(sensor: Sensor, flow_delay_ms: f64) -> Vec<(&'static str, f64)> {
             p.push(("FLOW_ORIENT_YAW", 0.0));
             p.push(("EK3_FLOW_DELAY", flow_delay_ms));
         }
-        Sensor::Ideal => {
+        // (PX4's GPS baseline never reaches ArduPilot: `fly_missions` maps baseline to Ideal.)
+        Sensor::Ideal | Sensor::Gps => {
             p.push(("FLOW_TYPE", 10.0));
             p.push(("SIM_FLOW_ENABLE", 1.0));
         }
@@ -367,8 +399,20 @@ fn land(w: &mut World) -> Result<(), FlyError> {
     Ok(())
 }
 
-/// Flies `mission` on `sensor` with a fresh SITL; everything it started is stopped on return.
+/// Flies `mission` on `sensor` with a fresh SITL of `opts.autopilot`; everything it started is
+/// stopped on return.
 pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<MissionResult, FlyError> {
+    match opts.autopilot {
+        Autopilot::ArduPilot => fly_ardupilot(mission, sensor, opts),
+        Autopilot::Px4 => fly_px4(mission, sensor, opts),
+    }
+}
+
+fn fly_ardupilot(
+    mission: Mission,
+    sensor: Sensor,
+    opts: &FlyOptions,
+) -> Result<MissionResult, FlyError> {
     let bin = sitl::find_sitl(opts.ardupilot.as_deref()).ok_or_else(|| {
         FlyError::Option(
             "no ArduCopter SITL binary: give --ardupilot PATH or set $ARDUPILOT_SITL".into(),
@@ -395,41 +439,110 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
     }
     // The EKF aligns on the ground; the sensor gets a few seconds to stream.
     w.wait(6.0)?;
-    let pids = (
-        sitl_pid(&sitl),
-        w.sensor.as_ref().map(|s| s.totflow.id()),
-        std::process::id(),
-    );
-    let cpu0 = (
-        pids.0.and_then(cpu_s),
-        pids.1.and_then(cpu_s),
-        cpu_s(pids.2),
-    );
-    let t_cpu0 = std::time::Instant::now();
+    let cpu = CpuMeter::start(&w, sitl.pid());
     let mut notes = Vec::new();
-    let mut r = match mission {
+    let r = match mission {
         Mission::Hold => hold(&mut w, opts.duration_s.unwrap_or(60.0), &mut notes)?,
         Mission::Limits => limits(&mut w, &mut notes)?,
         Mission::Box => fly_box(&mut w, &mut notes)?,
         Mission::None => Metrics::default(),
     };
-    let el = t_cpu0.elapsed().as_secs_f64().max(1e-3);
-    let cpu1 = (
-        pids.0.and_then(cpu_s),
-        pids.1.and_then(cpu_s),
-        cpu_s(pids.2),
-    );
-    let pct = |a: Option<f64>, b: Option<f64>| match (a, b) {
-        (Some(a), Some(b)) => 100.0 * (b - a) / el,
-        _ => 0.0,
-    };
+    let cpu_pct = cpu.finish();
     if !sitl.alive() {
         notes.push(format!("the SITL died; its log:\n{}", sitl.log_tail(20)));
     }
+    let res = finish(
+        mission,
+        sensor,
+        opts,
+        w,
+        r,
+        notes,
+        cpu_pct,
+        tmp.path(),
+        None,
+    )?;
+    drop(sitl);
+    Ok(res)
+}
+
+/// CPU use of the peers over a mission (% of one core): autopilot, totflow, the harness.
+struct CpuMeter {
+    pids: (Option<u32>, Option<u32>, u32),
+    at: (Option<f64>, Option<f64>, Option<f64>),
+    t0: std::time::Instant,
+}
+
+impl CpuMeter {
+    fn start(w: &World, autopilot_pid: Option<u32>) -> CpuMeter {
+        let pids = (
+            autopilot_pid,
+            w.sensor.as_ref().map(|s| s.totflow.id()),
+            std::process::id(),
+        );
+        CpuMeter {
+            at: (
+                pids.0.and_then(cpu_s),
+                pids.1.and_then(cpu_s),
+                cpu_s(pids.2),
+            ),
+            pids,
+            t0: std::time::Instant::now(),
+        }
+    }
+
+    fn finish(&self) -> (f64, f64, f64) {
+        let el = self.t0.elapsed().as_secs_f64().max(1e-3);
+        let pct = |a: Option<f64>, b: Option<f64>| match (a, b) {
+            (Some(a), Some(b)) => 100.0 * (b - a) / el,
+            _ => 0.0,
+        };
+        (
+            pct(self.at.0, self.pids.0.and_then(cpu_s)),
+            pct(self.at.1, self.pids.1.and_then(cpu_s)),
+            pct(self.at.2, cpu_s(self.pids.2)),
+        )
+    }
+}
+
+/// The result of a flown mission: what the world recorded, the mission's metrics, the plots;
+/// stops `totflow` (dropping the world) and keeps what its summary says. `px4_flags`: PX4's
+/// own estimator flags, which stand in for ArduPilot's "fusing optical flow" and flow health.
+#[allow(clippy::too_many_arguments)]
+fn finish(
+    mission: Mission,
+    sensor: Sensor,
+    opts: &FlyOptions,
+    mut w: World,
+    mut r: Metrics,
+    mut notes: Vec<String>,
+    cpu_pct: (f64, f64, f64),
+    tmp: &std::path::Path,
+    px4_flags: Option<FlagCounts>,
+) -> Result<MissionResult, FlyError> {
     if !w.sensor_alive() {
         notes.push(format!("totflow died; its log:\n{}", w.sensor_log()));
     }
     let mut res = summarise(mission, sensor, &w);
+    if let Some(f) = px4_flags {
+        res.fusing = f.fusing > 0;
+        res.flow_healthy_share = if f.polls > 0 {
+            (f.fusing.saturating_sub(f.rejecting)) as f64 / f.polls as f64
+        } else {
+            0.0
+        };
+        notes.push(format!(
+            "PX4 estimator_status_flags: {} polls, cs_opt_flow {} , with a flow rejection {}{}",
+            f.polls,
+            f.fusing,
+            f.rejecting,
+            if f.rejections.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", f.rejections.join(", "))
+            }
+        ));
+    }
     res.hold_drift_max_m = r.drift_max.take();
     res.hold_drift_end_m = r.drift_end.take();
     res.box_closure_m = r.closure.take();
@@ -438,11 +551,7 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
     res.max_speed_ms = r.max_speed.take();
     res.speed_limit_ms = r.speed_limit.take();
     res.speed_violations = r.violations;
-    res.cpu_pct = (
-        pct(cpu0.0, cpu1.0),
-        pct(cpu0.1, cpu1.1),
-        pct(cpu0.2, cpu1.2),
-    );
+    res.cpu_pct = cpu_pct;
     if let Some([x, y]) = res.flow_fit {
         notes.push(format!(
             "flow vs truth (quality > 0, above 1 m): x gain {:.2} r {:.2} sign {:.2}, y gain {:.2} r {:.2} sign {:.2}",
@@ -450,27 +559,247 @@ pub fn fly(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
         ));
     }
     res.notes = notes;
+    let name = format!(
+        "{}-{}-{}",
+        opts.autopilot.name(),
+        mission.name(),
+        sensor.name()
+    );
+    let name = match opts.autopilot {
+        // ArduPilot's files keep their names (docs/ shows them).
+        Autopilot::ArduPilot => format!("{}-{}", mission.name(), sensor.name()),
+        Autopilot::Px4 => name,
+    };
     if let Some(dir) = &opts.report {
-        let name = format!("{}-{}", mission.name(), sensor.name());
         super::plot::write(dir, &name, &w)?;
     }
+    let texts = std::mem::take(&mut w.texts);
     drop(w);
-    drop(sitl);
     // totflow prints its summary (slow-method gains included) when it stops.
-    let log = std::fs::read_to_string(tmp.path().join("totflow.log")).unwrap_or_default();
+    let log = std::fs::read_to_string(tmp.join("totflow.log")).unwrap_or_default();
     for l in log.lines().filter(|l| l.contains("slow method gain")) {
         res.notes.push(format!("totflow: {}", l.trim()));
     }
     if let Some(dir) = &opts.report {
-        let name = format!("{}-{}", mission.name(), sensor.name());
         let _ = std::fs::write(dir.join(format!("{name}-totflow.log")), &log);
+        let texts: String = texts
+            .iter()
+            .map(|(t, m)| format!("{t:8.2} {m}\n"))
+            .collect();
+        let _ = std::fs::write(dir.join(format!("{name}-statustext.txt")), texts);
     }
     res.judge();
     Ok(res)
 }
 
-fn sitl_pid(s: &Sitl) -> Option<u32> {
-    s.pid()
+/// PX4 parameters of a mission: on our flow, GPS off (its simulated receiver and EKF2's use of
+/// it), flow fusion on with our latency as its delay, range from SIH's distance sensor; on its
+/// GPS (the reference), the airframe's defaults.
+fn px4_params(sensor: Sensor, flow_delay_ms: f64) -> Vec<(&'static str, f64)> {
+    match sensor {
+        Sensor::Totflow => vec![
+            ("SENS_EN_GPSSIM", 0.0),
+            ("EKF2_GPS_CTRL", 0.0),
+            ("EKF2_OF_CTRL", 1.0),
+            ("EKF2_OF_DELAY", flow_delay_ms),
+            ("EKF2_RNG_CTRL", 1.0),
+            ("COM_ARM_WO_GPS", 1.0),
+        ],
+        Sensor::Ideal | Sensor::Gps => Vec::new(),
+    }
+}
+
+fn fly_px4(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<MissionResult, FlyError> {
+    if matches!(mission, Mission::Limits) || sensor == Sensor::Ideal {
+        return Err(FlyError::Option(format!(
+            "--autopilot px4 flies hold, box and baseline (on its GPS); not {} on {}",
+            mission.name(),
+            sensor.name()
+        )));
+    }
+    let tree = find_px4(opts.px4.as_deref()).ok_or_else(|| {
+        FlyError::Option(
+            "no PX4 SITL tree: give --px4 PATH or set $PX4_SITL (a tree with bin/px4 and etc/)"
+                .into(),
+        )
+    })?;
+    let tmp = TempDir::new("fly")?;
+    let mut px4 = Px4::start(&tree, &px4_params(sensor, opts.flow_delay_ms))?;
+    let mut w = attach_px4(&format!("127.0.0.1:{}", px4::GCS_LOCAL_PORT))
+        .map_err(|e| FlyError::Link(format!("{e}; PX4 log:\n{}", px4.log_tail(20))))?;
+    if sensor == Sensor::Totflow {
+        start_sensor(
+            &mut w,
+            opts,
+            &format!("udpout:127.0.0.1:{}", px4::ONBOARD_PORT),
+            tmp.path(),
+        )?;
+    }
+    let flags = px4.watch_flags(Duration::from_millis(500));
+    let mut notes_early = Vec::new();
+    // EKF2 aligns on the ground: a local position, and then on our flow `cs_opt_flow`; on its
+    // GPS an absolute horizontal position.
+    let _ = w.until(30.0, |w| w.ekf.is_some())?;
+    let ready = match sensor {
+        Sensor::Totflow => w.until(30.0, |_| flags.counts().fusing > 0)?,
+        // ESTIMATOR_STATUS_FLAGS: ESTIMATOR_POS_HORIZ_ABS (16), a GPS position.
+        _ => w.until(40.0, |w| {
+            w.ekf_status.last().is_some_and(|e| e.flags & 16 != 0)
+        })?,
+    };
+    if !ready {
+        notes_early.push("EKF2 not ready (no cs_opt_flow / GPS position) in 30–40 s".into());
+    }
+    w.wait(2.0)?;
+    let cpu = CpuMeter::start(&w, Some(px4.pid()));
+    let mut notes = notes_early;
+    let r = match mission {
+        Mission::Hold => px4_hold(&mut w, &flags, opts.duration_s.unwrap_or(60.0), &mut notes)?,
+        Mission::Box => px4_box(&mut w, &flags, &mut notes)?,
+        Mission::Limits | Mission::None => Metrics::default(),
+    };
+    let cpu_pct = cpu.finish();
+    if !px4.alive() {
+        notes.push(format!("PX4 died; its log:\n{}", px4.log_tail(20)));
+    }
+    let counts = (sensor == Sensor::Totflow).then(|| flags.counts());
+    drop(flags);
+    let res = finish(
+        mission,
+        sensor,
+        opts,
+        w,
+        r,
+        notes,
+        cpu_pct,
+        tmp.path(),
+        counts,
+    )?;
+    drop(px4);
+    Ok(res)
+}
+
+/// Offboard: stream a setpoint `height_m` above where the EKF is, switch to Offboard, arm,
+/// climb; health and failsafes are judged from the moment it got there.
+fn px4_takeoff(
+    w: &mut World,
+    flags: &super::px4::FlagWatch,
+    height_m: f64,
+    notes: &mut Vec<String>,
+) -> Result<bool, FlyError> {
+    if !w.until(30.0, |w| w.ekf.is_some() && w.truth.is_some())? {
+        notes.push("no LOCAL_POSITION_NED from PX4 (EKF2 has no local position)".into());
+        return Ok(false);
+    }
+    let (Some((n, e, d)), Some(p)) = (w.ekf, w.truth) else {
+        return Ok(false);
+    };
+    w.setpoint = Some([n as f32, e as f32, (d - height_m) as f32, p.yaw as f32]);
+    // PX4 takes Offboard only once setpoints stream.
+    w.wait(1.5)?;
+    for _ in 0..5 {
+        w.gcs().set_mode(px4::mode::OFFBOARD >> 16)?;
+        if w.until(2.0, |w| px4::mode::main(w.mode) == 6)? {
+            break;
+        }
+    }
+    if px4::mode::main(w.mode) != 6 {
+        notes.push(format!("Offboard refused (mode {:#x})", w.mode));
+        return Ok(false);
+    }
+    for _ in 0..5 {
+        w.gcs().arm()?;
+        if w.until(2.0, |w| w.armed)? {
+            break;
+        }
+    }
+    if !w.armed {
+        notes.push("did not arm".into());
+        return Ok(false);
+    }
+    let up = w.until(40.0, |w| {
+        w.truth.is_some_and(|p| p.height_m >= height_m - 0.3)
+    })?;
+    if !up {
+        notes.push(format!("did not climb to {height_m} m"));
+        return Ok(false);
+    }
+    w.wait(5.0)?;
+    w.flow_health = (0, 0);
+    w.ekf_status.clear();
+    w.failsafes.clear();
+    flags.reset();
+    Ok(true)
+}
+
+fn px4_land(w: &mut World) -> Result<(), FlyError> {
+    w.gcs().command(
+        mavlink::dialects::common::MavCmd::MAV_CMD_NAV_LAND,
+        [0.0, 0.0, 0.0, f32::NAN, f32::NAN, f32::NAN, f32::NAN],
+    )?;
+    let _ = w.until(25.0, |w| w.truth.is_some_and(|p| p.height_m < 0.3))?;
+    Ok(())
+}
+
+fn px4_hold(
+    w: &mut World,
+    flags: &super::px4::FlagWatch,
+    secs: f64,
+    notes: &mut Vec<String>,
+) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
+    if !px4_takeoff(w, flags, 3.0, notes)? {
+        return Ok(m);
+    }
+    let (Some(start), e0) = (horiz(w), ekf_ne(w)) else {
+        return Ok(m);
+    };
+    let t0 = w.now_s();
+    let mut max_d: f64 = 0.0;
+    let end = std::time::Instant::now() + Duration::from_secs_f64(secs);
+    while std::time::Instant::now() < end {
+        w.step()?;
+        if let Some(p) = horiz(w) {
+            max_d = max_d.max(dist(p, start));
+        }
+    }
+    m.drift_max = Some(max_d);
+    m.drift_end = horiz(w).map(|p| dist(p, start));
+    m.ekf_err = ekf_error(w, start, e0);
+    m.flown = Some(path_length(w, t0));
+    px4_land(w)?;
+    Ok(m)
+}
+
+/// A 4 m × 4 m box of Offboard setpoints in EKF2's local frame (north, east, back, home): what
+/// the EKF believes is a closed box; the truth says how closed it is.
+fn px4_box(
+    w: &mut World,
+    flags: &super::px4::FlagWatch,
+    notes: &mut Vec<String>,
+) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
+    if !px4_takeoff(w, flags, 3.0, notes)? {
+        return Ok(m);
+    }
+    let (Some(start), Some(e0), Some([_, _, d, yaw])) = (horiz(w), ekf_ne(w), w.setpoint) else {
+        return Ok(m);
+    };
+    let t0 = w.now_s();
+    for (dn, de) in [(4.0, 0.0), (4.0, 4.0), (0.0, 4.0), (0.0, 0.0)] {
+        let target = (e0.0 + dn, e0.1 + de);
+        w.setpoint = Some([target.0 as f32, target.1 as f32, d, yaw]);
+        let reached = w.until(25.0, |w| ekf_ne(w).is_some_and(|e| dist(e, target) < 0.3))?;
+        if !reached {
+            notes.push("a box leg did not reach its setpoint in 25 s".into());
+        }
+        w.wait(4.0)?;
+    }
+    m.closure = horiz(w).map(|p| dist(p, start));
+    m.ekf_err = ekf_error(w, start, Some(e0));
+    m.flown = Some(path_length(w, t0));
+    px4_land(w)?;
+    Ok(m)
 }
 
 #[derive(Debug, Default)]

@@ -20,10 +20,12 @@
 mod gcs;
 mod mission;
 mod plot;
+mod px4;
 mod sitl;
 
 pub use gcs::{EkfStatus, Gcs, Inbound};
 pub use mission::{Mission, MissionResult, Sensor};
+pub use px4::{FlagCounts, Px4, find_px4};
 pub use sitl::{NETNS_ENV, Netns, PeerError, Sitl, find_sitl, reexec_in_netns};
 
 use std::path::PathBuf;
@@ -72,9 +74,33 @@ impl From<std::io::Error> for FlyError {
     }
 }
 
+/// Which autopilot flies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Autopilot {
+    /// ArduCopter SITL (truth `SIM_STATE`, TCP links, RC overrides, `OPTICAL_FLOW`).
+    ArduPilot,
+    /// PX4 SITL with SIH (truth `HIL_STATE_QUATERNION`, UDP links, Offboard position setpoints,
+    /// `OPTICAL_FLOW_RAD`).
+    Px4,
+}
+
+impl Autopilot {
+    /// Its name on the command line and in the table.
+    pub fn name(self) -> &'static str {
+        match self {
+            Autopilot::ArduPilot => "ardupilot",
+            Autopilot::Px4 => "px4",
+        }
+    }
+}
+
 /// What `fly` is asked to do.
 #[derive(Debug, Clone)]
 pub struct FlyOptions {
+    /// The autopilot.
+    pub autopilot: Autopilot,
+    /// The PX4 tree (None: [`find_px4`]).
+    pub px4: Option<PathBuf>,
     /// Missions and the sensor each flies on, in order.
     pub missions: Vec<(Mission, Sensor)>,
     /// The SITL binary (None: [`find_sitl`]).
@@ -100,6 +126,12 @@ pub struct FlyOptions {
 /// Everything the harness knows during a flight.
 pub struct World {
     gcs: Gcs,
+    /// Who flies: what the truth message is, and how the harness pilots.
+    pub autopilot: Autopilot,
+    /// PX4 Offboard: the local NED position setpoint (m) and yaw (rad) kept alive by
+    /// [`World::step`] at 10 Hz.
+    pub setpoint: Option<[f32; 4]>,
+    last_sp: Instant,
     t0: Instant,
     /// First SIM_STATE (lat_int, lon_int, alt): the origin of the true north/east and of height.
     origin: Option<(i32, i32, f64)>,
@@ -199,6 +231,11 @@ impl SensorRig {
                 "--out",
                 out,
             ])
+            // PX4 reads OPTICAL_FLOW_RAD only.
+            .args(match opts.autopilot {
+                Autopilot::ArduPilot => &[][..],
+                Autopilot::Px4 => &["--messages", "flow_rad,heartbeat"][..],
+            })
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(
@@ -258,9 +295,12 @@ pub static STOP: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::
 const EARTH_R_M: f64 = 6_378_137.0;
 
 impl World {
-    fn new(gcs: Gcs) -> World {
+    fn new(gcs: Gcs, autopilot: Autopilot) -> World {
         World {
             gcs,
+            autopilot,
+            setpoint: None,
+            last_sp: Instant::now(),
             t0: Instant::now(),
             origin: None,
             truth: None,
@@ -297,28 +337,64 @@ impl World {
     }
 
     fn pose_from(&mut self, at: Instant, s: &mavlink::dialects::common::SIM_STATE_DATA) -> Pose {
-        let origin = *self
-            .origin
-            .get_or_insert((s.lat_int, s.lon_int, f64::from(s.alt)));
+        self.pose_at(
+            at,
+            (s.lat_int, s.lon_int, f64::from(s.alt)),
+            [s.roll, s.pitch, s.yaw].map(f64::from),
+            [s.xgyro, s.ygyro, s.zgyro].map(f64::from),
+            [s.vn, s.ve, s.vd].map(f64::from),
+        )
+    }
+
+    /// PX4 SIH's ground truth (`HIL_STATE_QUATERNION`: attitude quaternion w, x, y, z; body
+    /// rates rad/s; lat/lon 1e-7°; alt mm MSL; NED velocity cm/s). Its `time_usec` is 0, so the
+    /// arrival time stamps it, as for ArduPilot's `SIM_STATE`.
+    fn pose_from_hil(
+        &mut self,
+        at: Instant,
+        h: &mavlink::dialects::common::HIL_STATE_QUATERNION_DATA,
+    ) -> Pose {
+        let [qw, qx, qy, qz] = h.attitude_quaternion.map(f64::from);
+        let (roll, pitch, yaw) = quat_to_euler(qw, qx, qy, qz);
+        self.pose_at(
+            at,
+            (h.lat, h.lon, f64::from(h.alt) * 1e-3),
+            [roll, pitch, yaw],
+            [h.rollspeed, h.pitchspeed, h.yawspeed].map(f64::from),
+            [h.vx, h.vy, h.vz].map(|v| f64::from(v) * 0.01),
+        )
+    }
+
+    /// A pose from a geodetic position (lat/lon in 1e-7°, altitude m), Euler angles (rad), body
+    /// rates (rad/s) and NED velocity (m/s); north/east/height are from the first one.
+    fn pose_at(
+        &mut self,
+        at: Instant,
+        (lat, lon, alt): (i32, i32, f64),
+        [roll, pitch, yaw]: [f64; 3],
+        [p, q, r]: [f64; 3],
+        [vel_n, vel_e, vel_d]: [f64; 3],
+    ) -> Pose {
+        let origin = *self.origin.get_or_insert((lat, lon, alt));
         let lat0 = f64::from(origin.0) * 1e-7;
-        let dlat = f64::from(s.lat_int.wrapping_sub(origin.0)) * 1e-7;
-        let dlon = f64::from(s.lon_int.wrapping_sub(origin.1)) * 1e-7;
+        let dlat = f64::from(lat.wrapping_sub(origin.0)) * 1e-7;
+        let dlon = f64::from(lon.wrapping_sub(origin.1)) * 1e-7;
         // The vehicle's origin sits ≈ 0.1 m above the ground on its landing gear.
-        let height = (f64::from(s.alt) - origin.2 + 0.1).max(0.05);
+        let height = (alt - origin.2 + 0.1).max(0.05);
         Pose {
             t_s: at.saturating_duration_since(self.t0).as_secs_f64(),
             north_m: dlat.to_radians() * EARTH_R_M,
             east_m: dlon.to_radians() * EARTH_R_M * lat0.to_radians().cos(),
             height_m: height,
-            roll: f64::from(s.roll),
-            pitch: f64::from(s.pitch),
-            yaw: f64::from(s.yaw),
-            p: f64::from(s.xgyro),
-            q: f64::from(s.ygyro),
-            r: f64::from(s.zgyro),
-            vel_n: f64::from(s.vn),
-            vel_e: f64::from(s.ve),
-            vel_d: f64::from(s.vd),
+            roll,
+            pitch,
+            yaw,
+            p,
+            q,
+            r,
+            vel_n,
+            vel_e,
+            vel_d,
         }
     }
 
@@ -327,10 +403,18 @@ impl World {
         if STOP.load(std::sync::atomic::Ordering::Relaxed) {
             return Err(FlyError::Option("stopped by a signal".into()));
         }
-        if self.last_rc.elapsed() >= Duration::from_millis(100) {
+        if self.autopilot == Autopilot::ArduPilot
+            && self.last_rc.elapsed() >= Duration::from_millis(100)
+        {
             let (r, p, t, y) = self.rc;
             self.gcs.rc(r, p, t, y)?;
             self.last_rc = Instant::now();
+        }
+        if let Some([n, e, d, yaw]) = self.setpoint
+            && self.last_sp.elapsed() >= Duration::from_millis(100)
+        {
+            self.gcs.position_target(n, e, d, yaw)?;
+            self.last_sp = Instant::now();
         }
         if self.last_hb.elapsed() >= Duration::from_secs(1) {
             self.gcs.heartbeat()?;
@@ -359,29 +443,34 @@ impl World {
 
     fn take(&mut self, at: Instant, compid: u8, m: MavMessage) -> Result<(), FlyError> {
         match m {
-            MavMessage::SIM_STATE(s) => {
+            MavMessage::SIM_STATE(s) if self.autopilot == Autopilot::ArduPilot => {
                 let pose = self.pose_from(at, &s);
-                self.truth = Some(pose);
-                if let Some(rig) = &mut self.sensor {
-                    rig.feed(pose)?;
+                self.truth_arrived(pose)?;
+            }
+            MavMessage::HIL_STATE_QUATERNION(h) if self.autopilot == Autopilot::Px4 => {
+                let pose = self.pose_from_hil(at, &h);
+                self.truth_arrived(pose)?;
+            }
+            MavMessage::ESTIMATOR_STATUS(e) => self.ekf_status.push(EkfStatus {
+                velocity: e.vel_ratio,
+                pos_horiz: e.pos_horiz_ratio,
+                pos_vert: e.pos_vert_ratio,
+                compass: e.mag_ratio,
+                terrain: e.hagl_ratio,
+                flags: e.flags.bits(),
+            }),
+            // PX4's own view of the flow it takes (its vehicle_optical_flow, rotation included).
+            MavMessage::OPTICAL_FLOW_RAD(f)
+                if self.autopilot == Autopilot::Px4 && compid == 1 && f.integration_time_us > 0 =>
+            {
+                if let Some(p) = self.track.last_mut() {
+                    let dt = f64::from(f.integration_time_us) * 1e-6;
+                    p.our_flow = (
+                        f64::from(f.integrated_x) / dt,
+                        f64::from(f.integrated_y) / dt,
+                    );
+                    p.our_quality = f.quality;
                 }
-                let f = body_flow(&pose);
-                let (ours, q) = self
-                    .track
-                    .last()
-                    .map_or(((f64::NAN, f64::NAN), 0), |p| (p.our_flow, p.our_quality));
-                let (en, ee) = self.ekf.map_or((f64::NAN, f64::NAN), |e| (e.0, e.1));
-                self.track.push(TrackPoint {
-                    t_s: pose.t_s,
-                    north_m: pose.north_m,
-                    east_m: pose.east_m,
-                    height_m: pose.height_m,
-                    ekf_north_m: en,
-                    ekf_east_m: ee,
-                    true_flow: (f.flow_rate_x, f.flow_rate_y),
-                    our_flow: ours,
-                    our_quality: q,
-                });
             }
             MavMessage::LOCAL_POSITION_NED(l) => {
                 self.ekf = Some((f64::from(l.x), f64::from(l.y), f64::from(l.z)));
@@ -424,6 +513,31 @@ impl World {
             }
             _ => {}
         }
+        Ok(())
+    }
+
+    fn truth_arrived(&mut self, pose: Pose) -> Result<(), FlyError> {
+        self.truth = Some(pose);
+        if let Some(rig) = &mut self.sensor {
+            rig.feed(pose)?;
+        }
+        let f = body_flow(&pose);
+        let (ours, q) = self
+            .track
+            .last()
+            .map_or(((f64::NAN, f64::NAN), 0), |p| (p.our_flow, p.our_quality));
+        let (en, ee) = self.ekf.map_or((f64::NAN, f64::NAN), |e| (e.0, e.1));
+        self.track.push(TrackPoint {
+            t_s: pose.t_s,
+            north_m: pose.north_m,
+            east_m: pose.east_m,
+            height_m: pose.height_m,
+            ekf_north_m: en,
+            ekf_east_m: ee,
+            true_flow: (f.flow_rate_x, f.flow_rate_y),
+            our_flow: ours,
+            our_quality: q,
+        });
         Ok(())
     }
 
@@ -505,7 +619,57 @@ pub fn attach(addr: &str) -> Result<World, FlyError> {
     ] {
         gcs.interval(id, us)?;
     }
-    Ok(World::new(gcs))
+    Ok(World::new(gcs, Autopilot::ArduPilot))
+}
+
+/// Listens for a PX4 GCS link on the UDP address `local` (PX4 sends to 127.0.0.1:14550) and asks
+/// for the streams the harness records: its SIH ground truth (`HIL_STATE_QUATERNION`) at 100 Hz,
+/// `LOCAL_POSITION_NED`, `ESTIMATOR_STATUS`, `SYS_STATUS` and its own `OPTICAL_FLOW_RAD`.
+pub fn attach_px4(local: &str) -> Result<World, FlyError> {
+    let mut gcs = Gcs::udp(local, Duration::from_secs(60))?;
+    let t0 = Instant::now();
+    let mut got = false;
+    while t0.elapsed() < Duration::from_secs(30) && !got {
+        got = matches!(gcs.recv_timeout(Duration::from_millis(200)), Some((_, Inbound::Msg(h, m))) if h.component_id == 1 && matches!(*m, MavMessage::HEARTBEAT(_)));
+        gcs.heartbeat()?;
+    }
+    if !got {
+        return Err(FlyError::Link(format!(
+            "no autopilot heartbeat on UDP {local} within 30 s"
+        )));
+    }
+    for (id, us) in [
+        (115, 10_000.0),  // HIL_STATE_QUATERNION: the truth
+        (32, 50_000.0),   // LOCAL_POSITION_NED
+        (230, 100_000.0), // ESTIMATOR_STATUS
+        (1, 200_000.0),   // SYS_STATUS
+        (106, 50_000.0),  // its OPTICAL_FLOW_RAD (what it took from us)
+    ] {
+        gcs.interval(id, us)?;
+    }
+    Ok(World::new(gcs, Autopilot::Px4))
+}
+
+/// Roll, pitch, yaw (rad, aerospace ZYX) of the unit quaternion (w, x, y, z).
+pub fn quat_to_euler(w: f64, x: f64, y: f64, z: f64) -> (f64, f64, f64) {
+    let roll = (2.0 * (w * x + y * z)).atan2(1.0 - 2.0 * (x * x + y * y));
+    let pitch = (2.0 * (w * y - z * x)).clamp(-1.0, 1.0).asin();
+    let yaw = (2.0 * (w * z + x * y)).atan2(1.0 - 2.0 * (y * y + z * z));
+    (roll, pitch, yaw)
+}
+
+/// Parses `udpin:HOST:PORT` (or `HOST:PORT`) into `HOST:PORT` (where PX4's GCS link sends).
+pub fn udp_addr(conn: &str) -> Result<String, FlyError> {
+    let a = conn.strip_prefix("udpin:").unwrap_or(conn);
+    if a.rsplit_once(':')
+        .is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok())
+    {
+        Ok(a.to_string())
+    } else {
+        Err(FlyError::Option(format!(
+            "'{conn}': expected udpin:HOST:PORT (where PX4's GCS link sends, e.g. udpin:127.0.0.1:14550)"
+        )))
+    }
 }
 
 /// Parses `tcpout:HOST:PORT` (or `HOST:PORT`) into `HOST:PORT`.
@@ -533,11 +697,17 @@ pub fn start_sensor(
     Ok(())
 }
 
-/// Runs every mission of `opts` (starting a SITL for each) and returns their results.
+/// Runs every mission of `opts` (starting a SITL for each) and returns their results; a mission
+/// that could not be flown is a failed row saying why.
 pub fn run(opts: &FlyOptions) -> Result<Vec<MissionResult>, FlyError> {
     let mut out = Vec::new();
     for &(m, s) in &opts.missions {
-        out.push(mission::fly(m, s, opts)?);
+        match mission::fly(m, s, opts) {
+            Ok(r) => out.push(r),
+            // A signal ends the run; anything else fails this mission and the next one flies.
+            Err(e) if STOP.load(std::sync::atomic::Ordering::Relaxed) => return Err(e),
+            Err(e) => out.push(MissionResult::failed(m, s, e.to_string())),
+        }
     }
     Ok(out)
 }
@@ -590,14 +760,15 @@ pub fn attach_only(
         .as_deref()
         .ok_or_else(|| FlyError::Option("--mission none needs --flow CONN".into()))?;
     let tmp = sitl::TempDir::new("fly")?;
-    let mut w = attach(&tcp_addr(state)?)?;
-    // Someone else flies: no RC overrides from us.
-    start_sensor(
-        &mut w,
-        opts,
-        &format!("tcpout:{}", tcp_addr(flow)?),
-        tmp.path(),
-    )?;
+    // Someone else flies: no RC overrides or setpoints from us.
+    let (mut w, out) = match opts.autopilot {
+        Autopilot::ArduPilot => (
+            attach(&tcp_addr(state)?)?,
+            format!("tcpout:{}", tcp_addr(flow)?),
+        ),
+        Autopilot::Px4 => (attach_px4(&udp_addr(state)?)?, flow.to_string()),
+    };
+    start_sensor(&mut w, opts, &out, tmp.path())?;
     let end = opts
         .duration_s
         .map(|d| Instant::now() + Duration::from_secs_f64(d));
@@ -623,4 +794,85 @@ pub fn attach_only(
     let mut r = mission::summarise(Mission::None, Sensor::Totflow, &w);
     r.judge();
     Ok(r)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quaternions_give_the_euler_angles_they_were_built_from() {
+        // ZYX: q = qz(yaw) · qy(pitch) · qx(roll).
+        for &(roll, pitch, yaw) in &[
+            (0.0, 0.0, 0.0),
+            (0.1, -0.2, 0.3),
+            (-0.5, 0.4, -2.9),
+            (0.02, 0.01, 3.1),
+        ] {
+            let (cr, sr) = ((roll / 2.0_f64).cos(), (roll / 2.0_f64).sin());
+            let (cp, sp) = ((pitch / 2.0_f64).cos(), (pitch / 2.0_f64).sin());
+            let (cy, sy) = ((yaw / 2.0_f64).cos(), (yaw / 2.0_f64).sin());
+            let w = cr * cp * cy + sr * sp * sy;
+            let x = sr * cp * cy - cr * sp * sy;
+            let y = cr * sp * cy + sr * cp * sy;
+            let z = cr * cp * sy - sr * sp * cy;
+            let (r, p, yw) = quat_to_euler(w, x, y, z);
+            assert!((r - roll).abs() < 1e-12, "roll {r} vs {roll}");
+            assert!((p - pitch).abs() < 1e-12, "pitch {p} vs {pitch}");
+            assert!((yw - yaw).abs() < 1e-12, "yaw {yw} vs {yaw}");
+        }
+        // A slightly denormalised quaternion at gimbal lock stays finite.
+        let (_, p, _) = quat_to_euler(0.7072, 0.0, 0.7072, 0.0);
+        assert!((p - std::f64::consts::FRAC_PI_2).abs() < 1e-6);
+    }
+
+    #[test]
+    fn link_addresses_name_what_was_wrong() {
+        assert_eq!(
+            udp_addr("udpin:127.0.0.1:14550").unwrap(),
+            "127.0.0.1:14550"
+        );
+        assert_eq!(udp_addr("127.0.0.1:14550").unwrap(), "127.0.0.1:14550");
+        let e = udp_addr("udpin:127.0.0.1").unwrap_err().to_string();
+        assert!(e.contains("udpin:HOST:PORT"), "{e}");
+        assert_eq!(tcp_addr("tcpout:127.0.0.1:5763").unwrap(), "127.0.0.1:5763");
+        assert!(tcp_addr("tcpout::5763").is_err());
+    }
+
+    /// PX4's HIL_STATE_QUATERNION units: alt mm, velocity cm/s, the origin at the first one.
+    #[test]
+    fn px4_ground_truth_becomes_a_pose_in_metres() {
+        // A free port, then a Gcs on it, which waits for a first datagram: `peer` sends one.
+        let port = {
+            let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+            s.local_addr().unwrap().port()
+        };
+        let peer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        let addr = format!("127.0.0.1:{port}");
+        let h = std::thread::spawn(move || Gcs::udp(&addr, Duration::from_secs(5)));
+        std::thread::sleep(Duration::from_millis(100));
+        peer.send_to(&[0xfd], ("127.0.0.1", port)).unwrap();
+        let gcs = h.join().unwrap().unwrap();
+        let mut w = World::new(gcs, Autopilot::Px4);
+        let mut d = mavlink::dialects::common::HIL_STATE_QUATERNION_DATA {
+            attitude_quaternion: [1.0, 0.0, 0.0, 0.0],
+            lat: 473_977_432,
+            lon: 85_455_942,
+            alt: 489_400,
+            ..Default::default()
+        };
+        let t = Instant::now();
+        let p0 = w.pose_from_hil(t, &d);
+        assert!((p0.height_m - 0.1).abs() < 1e-9 && p0.north_m == 0.0 && p0.east_m == 0.0);
+        d.alt += 2_500; // 2.5 m up
+        d.lat += 90; // 9e-6° north ≈ 1.0 m
+        d.vx = 150; // 1.5 m/s north
+        d.vz = -20;
+        d.yawspeed = 0.25;
+        let p = w.pose_from_hil(t, &d);
+        assert!((p.height_m - 2.6).abs() < 1e-9, "{}", p.height_m);
+        assert!((p.north_m - 1.0018).abs() < 1e-3, "{}", p.north_m);
+        assert!((p.vel_n - 1.5).abs() < 1e-12 && (p.vel_d + 0.2).abs() < 1e-12);
+        assert!((p.r - 0.25).abs() < 1e-7);
+    }
 }

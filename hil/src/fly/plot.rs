@@ -103,7 +103,10 @@ pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
             .map_err(err)?;
         c.draw_series(LineSeries::new(truth.iter().copied(), BLUE.stroke_width(2)))
             .map_err(err)?
-            .label("true track (SIM_STATE)")
+            .label(match w.autopilot {
+                super::Autopilot::ArduPilot => "true track (SIM_STATE)",
+                super::Autopilot::Px4 => "true track (HIL_STATE_QUATERNION)",
+            })
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE));
         c.draw_series(LineSeries::new(ekf.iter().copied(), RED))
             .map_err(err)?
@@ -157,7 +160,14 @@ pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
             .legend(|(x, y)| PathElement::new([(x, y), (x + 20, y)], BLUE));
         c.draw_series(ours.into_iter().map(|p| Circle::new(p, 1, RED.filled())))
             .map_err(err)?
-            .label("totflow (as the autopilot forwarded it, quality > 0)")
+            .label(match w.autopilot {
+                super::Autopilot::ArduPilot => {
+                    "totflow (as the autopilot forwarded it, quality > 0)"
+                }
+                super::Autopilot::Px4 => {
+                    "totflow (as PX4 took it: its OPTICAL_FLOW_RAD, quality > 0)"
+                }
+            })
             .legend(|(x, y)| Circle::new((x + 10, y), 2, RED.filled()));
         draw_legend(&mut c)?;
     }
