@@ -206,3 +206,84 @@ fn board_binary_prints_the_pty_path_and_streams_frames() {
     assert_eq!(dec.stats().seq_gaps, 0);
     assert_eq!(dec.stats().corrupt, 0);
 }
+
+/// `sim --poses`: a flight recorded by `fly --report` (here: a 2 s straight line at 1 m/s,
+/// 3 m up, written in the same pose CSV) rendered again offline over a rig scenario's ground.
+#[test]
+fn sim_renders_a_recorded_pose_track_for_every_retina() {
+    use totflow_hil::pose::{POSE_CSV_HEADER, Pose};
+    let mut text = format!("# a test flight\n{POSE_CSV_HEADER}\n");
+    for k in 0..=200 {
+        let t = 5.0 + 0.01 * f64::from(k);
+        let p = Pose {
+            t_s: t,
+            north_m: t - 5.0,
+            vel_n: 1.0,
+            ..Pose::hover(t, 3.0)
+        };
+        text.push_str(&p.csv_row());
+        text.push('\n');
+    }
+    let poses = tmp("poses.csv");
+    std::fs::write(&poses, text).unwrap();
+    let (r0, r1, truth) = (tmp("p0.csv"), tmp("p1.csv"), tmp("pt.csv"));
+    let out = bin()
+        .args(["sim", "--scenario", "hover", "--poses"])
+        .arg(&poses)
+        .arg("--out")
+        .arg(&r0)
+        .arg("--out")
+        .arg(&r1)
+        .arg("--truth")
+        .arg(&truth)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for r in [&r0, &r1] {
+        let mut rows = 0;
+        for row in ReplayReader::open(r).unwrap().strict(true) {
+            row.unwrap();
+            rows += 1;
+        }
+        // 2 s at 1 kHz from the first pose to the last.
+        assert!(
+            (1999..=2001).contains(&rows),
+            "{rows} rows in {}",
+            r.display()
+        );
+    }
+    // The truth follows the poses, on their clock (from 5 s): 1 m/s at 3 m is 1/3 rad/s of body
+    // flow (its sign is the spec's, tested with the renderer; here only the magnitude).
+    let t = std::fs::read_to_string(&truth).unwrap();
+    let rows: Vec<Vec<String>> = t
+        .lines()
+        .filter(|l| !l.starts_with('#') && !l.starts_with("t_s"))
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect();
+    let first: f64 = rows[0][0].parse().unwrap();
+    assert!((first - 5.0).abs() < 1e-3, "{first}");
+    let mid = &rows[rows.len() / 2];
+    let (fx, fy): (f64, f64) = (mid[1].parse().unwrap(), mid[2].parse().unwrap());
+    assert!(
+        (fx.hypot(fy) - 1.0 / 3.0).abs() < 0.01,
+        "flow {fx} {fy} rad/s for 1 m/s at 3 m"
+    );
+    // A bad file names what was wrong.
+    std::fs::write(&poses, format!("{POSE_CSV_HEADER}\n1,2\n")).unwrap();
+    let out = bin()
+        .args(["sim", "--scenario", "hover", "--poses"])
+        .arg(&poses)
+        .arg("--out")
+        .arg(&r0)
+        .arg("--out")
+        .arg(&r1)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(e.contains("line 2: 2 fields, expected 13"), "{e}");
+}

@@ -240,6 +240,11 @@ struct SimArgs {
     /// Probability that a sample has a glitched pixel (NaN, > 1, < 0).
     #[arg(long, default_value_t = 0.0)]
     glitch_rate: f64,
+    /// Rig scenarios only: fly these poses (a pose CSV, e.g. `fly --report`'s `*-poses.csv`)
+    /// over the scenario's ground and light instead of its scripted flight, from the first pose to
+    /// the last (`--duration` shortens it).
+    #[arg(long, value_name = "FILE")]
+    poses: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -406,9 +411,9 @@ fn sim(a: SimArgs) -> Result<ExitCode> {
     if let Some(rig) = RigScenario::find(&a.scenario.scenario) {
         return rig_sim(rig, a);
     }
-    if a.mount_yaw.is_some() {
+    if a.mount_yaw.is_some() || a.poses.is_some() {
         bail!(
-            "--mount-yaw is for rig scenarios (see `totflow-hil scenarios`); {} has a single retina",
+            "--mount-yaw and --poses are for rig scenarios (see `totflow-hil scenarios`); {} has a single retina",
             a.scenario.scenario
         );
     }
@@ -536,11 +541,38 @@ fn rig_sim(rig: &'static RigScenario, a: SimArgs) -> Result<ExitCode> {
     }
     let opts = a.scenario.sim_options(FaultConfig::default())?;
     let wall = Instant::now();
-    let mut sim = rig.simulator(&opts, &yaws)?;
+    let mut pose_span = None;
+    let mut sim = match &a.poses {
+        None => rig.simulator(&opts, &yaws)?,
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading --poses {}", path.display()))?;
+            let poses = crate::pose::read_pose_csv(&text)
+                .map_err(|e| anyhow::anyhow!("--poses {}: {e}", path.display()))?;
+            if poses.len() < 2 {
+                bail!(
+                    "--poses {}: {} pose(s); a flight needs at least two",
+                    path.display(),
+                    poses.len()
+                );
+            }
+            pose_span = Some(poses[poses.len() - 1].t_s - poses[0].t_s);
+            let mut sim = rig.track_simulator(&opts, &yaws)?;
+            for (i, p) in poses.into_iter().enumerate() {
+                sim.push_pose(p).map_err(|e| {
+                    anyhow::anyhow!("--poses {}: pose {}: {e}", path.display(), i + 1)
+                })?;
+            }
+            sim
+        }
+    };
     let cfg = sim.config().clone();
-    let duration_s = cfg.duration_s.unwrap_or(0.0);
+    let duration_s = match (cfg.duration_s, pose_span) {
+        (Some(d), Some(span)) => d.min(span),
+        (d, span) => d.or(span).unwrap_or(0.0),
+    };
     let scene = opts.scene.map(SceneKind::name).unwrap_or("default");
-    let common = vec![
+    let mut common = vec![
         format!("totflow-hil {} sim", env!("CARGO_PKG_VERSION")),
         format!(
             "scenario={} fe_hz={} seed={} duration_s={duration_s} scene={scene} mount_yaw_deg={}",
@@ -551,6 +583,12 @@ fn rig_sim(rig: &'static RigScenario, a: SimArgs) -> Result<ExitCode> {
         ),
         rig.description.to_string(),
     ];
+    if let Some(p) = &a.poses {
+        common.push(format!(
+            "poses={} (the scenario's ground and light, these poses instead of its flight)",
+            p.display()
+        ));
+    }
     let extra: &[&str] = if a.truth_columns {
         &[
             "of_true_dps",
@@ -604,7 +642,11 @@ fn rig_sim(rig: &'static RigScenario, a: SimArgs) -> Result<ExitCode> {
         t.finish().context("writing the truth file")?;
     }
     let secs = wall.elapsed().as_secs_f64();
-    let simulated = duration_s.min(last_t + 1.0 / cfg.fe_hz);
+    let simulated = match pose_span {
+        // The track's clock starts at its first pose.
+        Some(_) => duration_s,
+        None => duration_s.min(last_t + 1.0 / cfg.fe_hz),
+    };
     eprintln!(
         "{}: {n} instants × {} retinas, {simulated:.3} s simulated at {} Hz in {secs:.3} s wall ({:.0}× real time) -> {}",
         rig.name,

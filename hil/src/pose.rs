@@ -102,6 +102,81 @@ pub enum PoseError {
     },
 }
 
+/// Header of the pose CSV ([`Pose::csv_row`], [`read_pose_csv`]): the fields of [`Pose`] in
+/// order, SI units (m, rad, rad/s, m/s).
+pub const POSE_CSV_HEADER: &str =
+    "t_s,north_m,east_m,height_m,roll,pitch,yaw,p,q,r,vel_n,vel_e,vel_d";
+
+/// Reads a pose CSV (`fly --report`'s `*-poses.csv`, or any file with [`POSE_CSV_HEADER`]'s
+/// columns): `#` comments and the header line are skipped; every other line is 13 numbers.
+/// A bad line is an error naming its number and what was wrong; so is a pose refused by
+/// [`Pose::validate`].
+pub fn read_pose_csv(text: &str) -> Result<Vec<Pose>, String> {
+    let mut out = Vec::new();
+    let mut header = false;
+    for (i, line) in text.lines().enumerate() {
+        let l = line.trim();
+        if l.is_empty() || l.starts_with('#') {
+            continue;
+        }
+        if !header {
+            if l != POSE_CSV_HEADER {
+                return Err(format!(
+                    "line {}: expected the header '{POSE_CSV_HEADER}', got '{l}'",
+                    i + 1
+                ));
+            }
+            header = true;
+            continue;
+        }
+        let v: Vec<f64> = l
+            .split(',')
+            .map(|f| f.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| format!("line {}: {e} in '{l}'", i + 1))?;
+        let [
+            t_s,
+            north_m,
+            east_m,
+            height_m,
+            roll,
+            pitch,
+            yaw,
+            p,
+            q,
+            r,
+            vel_n,
+            vel_e,
+            vel_d,
+        ] = v[..]
+        else {
+            return Err(format!("line {}: {} fields, expected 13", i + 1, v.len()));
+        };
+        let pose = Pose {
+            t_s,
+            north_m,
+            east_m,
+            height_m,
+            roll,
+            pitch,
+            yaw,
+            p,
+            q,
+            r,
+            vel_n,
+            vel_e,
+            vel_d,
+        };
+        pose.validate()
+            .map_err(|e| format!("line {}: {e}", i + 1))?;
+        out.push(pose);
+    }
+    if !header {
+        return Err(format!("no header '{POSE_CSV_HEADER}' and no poses"));
+    }
+    Ok(out)
+}
+
 impl Pose {
     /// A level, motionless pose at `height_m` over the origin at time `t_s`.
     pub fn hover(t_s: f64, height_m: f64) -> Pose {
@@ -110,6 +185,28 @@ impl Pose {
             height_m,
             ..Pose::default()
         }
+    }
+
+    /// This pose as one line of the pose CSV ([`POSE_CSV_HEADER`]), without the newline; full
+    /// precision, so that [`read_pose_csv`] gives it back exactly.
+    pub fn csv_row(&self) -> String {
+        [
+            self.t_s,
+            self.north_m,
+            self.east_m,
+            self.height_m,
+            self.roll,
+            self.pitch,
+            self.yaw,
+            self.p,
+            self.q,
+            self.r,
+            self.vel_n,
+            self.vel_e,
+            self.vel_d,
+        ]
+        .map(|v| v.to_string())
+        .join(",")
     }
 
     /// Checks that every field is finite and the height positive (the renderer divides by it).
@@ -272,6 +369,54 @@ impl PoseTrack {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn pose_csv_rows_read_back_exactly_and_bad_lines_are_named() {
+        let a = Pose {
+            t_s: 12.016138475,
+            north_m: -1.25,
+            east_m: 3.0e-7,
+            height_m: 2.9,
+            roll: 0.01,
+            pitch: -0.02,
+            yaw: 3.1,
+            p: 0.3,
+            q: -0.1,
+            r: 1e-9,
+            vel_n: 0.5,
+            vel_e: -0.25,
+            vel_d: 0.0,
+        };
+        let b = Pose { t_s: 12.03, ..a };
+        let text = format!(
+            "# a comment\n{POSE_CSV_HEADER}\n{}\n\n{}\n",
+            a.csv_row(),
+            b.csv_row()
+        );
+        assert_eq!(read_pose_csv(&text).unwrap(), vec![a, b]);
+        let bad = |t: &str| read_pose_csv(t).unwrap_err();
+        assert!(bad("t_s,x\n").contains("line 1: expected the header"));
+        assert!(bad("# only a comment\n").contains("no header"));
+        let e = bad(&format!("{POSE_CSV_HEADER}\n1,2,3\n"));
+        assert!(e.contains("line 2: 3 fields, expected 13"), "{e}");
+        let e = bad(&format!(
+            "{POSE_CSV_HEADER}\n{}\n",
+            a.csv_row().replacen("2.9", "x", 1)
+        ));
+        assert!(e.starts_with("line 2: invalid float"), "{e}");
+        let e = bad(&format!(
+            "{POSE_CSV_HEADER}\n{}\n",
+            Pose {
+                height_m: -1.0,
+                ..a
+            }
+            .csv_row()
+        ));
+        assert!(
+            e.contains("line 2") && e.contains("not above the ground"),
+            "{e}"
+        );
+    }
     use super::*;
 
     fn close(a: f64, b: f64, tol: f64) -> bool {

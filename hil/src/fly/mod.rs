@@ -155,6 +155,9 @@ pub struct World {
     pub mode: u32,
     /// Time series for the report.
     pub track: Vec<TrackPoint>,
+    /// Every true pose, as the retinas were rendered from it (`--report`'s `*-poses.csv`:
+    /// `totflow-hil sim --poses` renders the same flight again offline).
+    pub poses: Vec<Pose>,
     sensor: Option<SensorRig>,
     rc: (u16, u16, u16, u16),
     last_rc: Instant,
@@ -313,6 +316,7 @@ impl World {
             armed: false,
             mode: 0,
             track: Vec::new(),
+            poses: Vec::new(),
             sensor: None,
             rc: (1500, 1500, 1000, 1500),
             last_rc: Instant::now(),
@@ -518,6 +522,7 @@ impl World {
 
     fn truth_arrived(&mut self, pose: Pose) -> Result<(), FlyError> {
         self.truth = Some(pose);
+        self.poses.push(pose);
         if let Some(rig) = &mut self.sensor {
             rig.feed(pose)?;
         }

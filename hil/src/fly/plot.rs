@@ -49,6 +49,15 @@ pub fn write(dir: &Path, name: &str, w: &World) -> Result<(), FlyError> {
         );
     }
     std::fs::write(dir.join(format!("{name}.csv")), csv).map_err(err)?;
+    let mut poses = format!(
+        "# {name}: the true poses the retinas were rendered from (totflow-hil sim --poses)\n{}\n",
+        crate::pose::POSE_CSV_HEADER
+    );
+    for p in &w.poses {
+        poses.push_str(&p.csv_row());
+        poses.push('\n');
+    }
+    std::fs::write(dir.join(format!("{name}-poses.csv")), poses).map_err(err)?;
     if t.is_empty() {
         return Ok(());
     }
