@@ -81,31 +81,17 @@ fn px4_flies_offboard_on_totflow_flow() {
     );
     assert_eq!(row[13], "0", "failsafes: {stdout}");
     // Our flow, as PX4 took it (its own OPTICAL_FLOW_RAD stream), is signed like the true body
-    // flow on both axes: measured (`totflow-hil fly --autopilot px4 --mission hold,box`, 4 runs)
-    // 0.80–0.84 on x and 0.84–0.93 on y; with the mounts given to totflow rotated by 180° 0.08
-    // on x (that run drifted 269 m and PX4 raised a failsafe).
-    let fit = stdout
-        .lines()
-        .find_map(|l| {
-            l.trim()
-                .strip_prefix("hold: flow vs truth (quality > 0, above 1 m): ")
-        })
-        .unwrap_or_else(|| panic!("no flow fit note: {stdout}"));
-    let sign: Vec<f64> = fit
-        .split(", ")
-        .map(|axis| {
-            let w: Vec<&str> = axis.split_whitespace().collect();
-            assert_eq!((w[1], w[3], w[5]), ("gain", "r", "sign"), "{fit}");
-            w[6].parse().unwrap()
-        })
-        .collect();
+    // flow on both axes: measured (`totflow-hil fly --autopilot px4 --mission hold|box|all`, 9
+    // flights) 0.80–0.86 on x and 0.84–0.93 on y; with the mounts given to totflow rotated by
+    // 180° 0.08 on x (that run drifted 269 m and PX4 raised a failsafe).
+    let sign = common::fly_flow_signs(&stdout, "hold");
     assert!(
         sign.len() == 2 && sign.iter().all(|&s| s >= 0.7),
-        "flow vs truth: {fit}"
+        "flow vs truth sign shares: {sign:?}"
     );
     // It held position on our flow alone, within a bound that catches a broken loop: the
-    // issue's target is 0.5 m and the README gives the measured figures (correct runs: 4.6–11.5 m
-    // at most; PX4 on its own GPS 1.1 m); the sign-flipped run above drifted 269 m.
+    // issue's target is 0.5 m and the README gives the measured figures (correct 20–60 s holds:
+    // 2.1–11.5 m at most; PX4 on its own GPS 1.1–1.5 m); the sign-flipped run drifted 269 m.
     let drift = num(2);
     assert!(drift < 30.0, "hold drift {drift} m: {stdout}");
     assert!(report.join("px4-hold-totflow-top.png").exists());

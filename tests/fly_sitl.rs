@@ -76,24 +76,10 @@ fn arducopter_holds_position_on_totflow_flow() {
     // each axis — also in the two where wild messages dragged the correlation r down to
     // 0.18–0.31; with the mounts given to totflow rotated by 180° (both signs wrong) 0.48 / 0.07,
     // by 90° the other way (axes swapped) 0.47 / 0.32.
-    let fit = stdout
-        .lines()
-        .find_map(|l| {
-            l.trim()
-                .strip_prefix("hold: flow vs truth (quality > 0, above 1 m): ")
-        })
-        .unwrap_or_else(|| panic!("no flow fit note: {stdout}"));
-    let sign: Vec<f64> = fit
-        .split(", ")
-        .map(|axis| {
-            let w: Vec<&str> = axis.split_whitespace().collect();
-            assert_eq!((w[1], w[3], w[5]), ("gain", "r", "sign"), "{fit}");
-            w[6].parse().unwrap()
-        })
-        .collect();
+    let sign = common::fly_flow_signs(&stdout, "hold");
     assert!(
         sign.len() == 2 && sign.iter().all(|&s| s >= 0.7),
-        "flow vs truth: {fit}"
+        "flow vs truth sign shares: {sign:?}"
     );
     // It held position in LOITER on our flow alone. The issue's target is 0.5 m (SITL's ideal
     // sensor: 0.2–0.35 m) and the README and the closing note give the measured figure; this

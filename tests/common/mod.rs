@@ -188,3 +188,21 @@ pub fn can_make_netns() -> bool {
     }
     ok
 }
+
+/// The per-axis sign shares of `totflow-hil fly`'s `MISSION: flow vs truth …` note in `stdout`
+/// (x, y): of the samples where the true flow on an axis is ≥ 0.1 rad/s, the share ours signs
+/// alike. Panics naming what is missing.
+pub fn fly_flow_signs(stdout: &str, mission: &str) -> Vec<f64> {
+    let prefix = format!("{mission}: flow vs truth (quality > 0, above 1 m): ");
+    let fit = stdout
+        .lines()
+        .find_map(|l| l.trim().strip_prefix(prefix.as_str()))
+        .unwrap_or_else(|| panic!("no flow fit note: {stdout}"));
+    fit.split(", ")
+        .map(|axis| {
+            let w: Vec<&str> = axis.split_whitespace().collect();
+            assert_eq!((w[1], w[3], w[5]), ("gain", "r", "sign"), "{fit}");
+            w[6].parse().unwrap()
+        })
+        .collect()
+}

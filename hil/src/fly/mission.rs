@@ -747,26 +747,10 @@ fn px4_hold(
     secs: f64,
     notes: &mut Vec<String>,
 ) -> Result<Metrics, FlyError> {
-    let mut m = Metrics::default();
     if !px4_takeoff(w, flags, 3.0, notes)? {
-        return Ok(m);
+        return Ok(Metrics::default());
     }
-    let (Some(start), e0) = (horiz(w), ekf_ne(w)) else {
-        return Ok(m);
-    };
-    let t0 = w.now_s();
-    let mut max_d: f64 = 0.0;
-    let end = std::time::Instant::now() + Duration::from_secs_f64(secs);
-    while std::time::Instant::now() < end {
-        w.step()?;
-        if let Some(p) = horiz(w) {
-            max_d = max_d.max(dist(p, start));
-        }
-    }
-    m.drift_max = Some(max_d);
-    m.drift_end = horiz(w).map(|p| dist(p, start));
-    m.ekf_err = ekf_error(w, start, e0);
-    m.flown = Some(path_length(w, t0));
+    let m = hold_here(w, secs)?;
     px4_land(w)?;
     Ok(m)
 }
@@ -831,10 +815,18 @@ fn path_length(w: &World, from_s: f64) -> f64 {
 }
 
 fn hold(w: &mut World, secs: f64, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
-    let mut m = Metrics::default();
     if !takeoff(w, 3.0, notes)? || !loiter(w, notes)? {
-        return Ok(m);
+        return Ok(Metrics::default());
     }
+    let m = hold_here(w, secs)?;
+    land(w)?;
+    Ok(m)
+}
+
+/// Holds for `secs` from where the vehicle is (the autopilot keeps it there), measuring the
+/// true drift from that point, the EKF's error and the path flown.
+fn hold_here(w: &mut World, secs: f64) -> Result<Metrics, FlyError> {
+    let mut m = Metrics::default();
     let (Some(start), e0) = (horiz(w), ekf_ne(w)) else {
         return Ok(m);
     };
@@ -851,7 +843,6 @@ fn hold(w: &mut World, secs: f64, notes: &mut Vec<String>) -> Result<Metrics, Fl
     m.drift_end = horiz(w).map(|p| dist(p, start));
     m.ekf_err = ekf_error(w, start, e0);
     m.flown = Some(path_length(w, t0));
-    land(w)?;
     Ok(m)
 }
 
