@@ -70,13 +70,13 @@ fn px4_flies_offboard_on_totflow_flow() {
             .unwrap_or_else(|_| panic!("column {i}: {row:?}"))
     };
     // The loop closes: EKF2 fuses our flow (`cs_opt_flow` in its estimator_status_flags) and
-    // PX4 raises no failsafe. "healthy" is the share of polls fusing with no flow rejection:
-    // measured 86–100 % in correct runs (PX4 rejects a few of our hover samples), so this only
-    // asks that it fuses most of the time.
+    // PX4 raises no failsafe. "healthy" is the share of polls fusing with no flow rejection
+    // (landing excluded): measured 86–100 % in correct runs (PX4 rejects a few of our hover
+    // samples), so this only asks that it fuses, unrejected, most of the time.
     assert_eq!(row[10], "yes", "cs_opt_flow never seen: {stdout}");
     assert!(
         num(11) >= 50.0,
-        "flow fused {}% of polls: {stdout}",
+        "flow healthy (fused, not rejected) {}% of polls: {stdout}",
         row[11]
     );
     assert_eq!(row[13], "0", "failsafes: {stdout}");

@@ -158,7 +158,8 @@ struct FlyArgs {
     /// The rig scenario whose ground and light the retinas see.
     #[arg(long, default_value = "hover")]
     ground: String,
-    /// EK3_FLOW_DELAY given to the SITL, ms (totflow's latency).
+    /// The flow delay given to the autopilot, ms (totflow's latency): ArduPilot's
+    /// EK3_FLOW_DELAY, PX4's EKF2_OF_DELAY.
     #[arg(long = "flow-delay-ms", default_value_t = 150.0)]
     flow_delay_ms: f64,
     /// Run the SITL on the host's loopback instead of a private network namespace (it binds ports

@@ -163,7 +163,8 @@ impl Gcs {
     /// `timeout` for the first datagram and from then on talks to its sender (PX4's link port,
     /// 18570 for instance 0). Each datagram holds whole frames.
     pub fn udp(local: &str, timeout: Duration) -> std::io::Result<Gcs> {
-        // The port may still be closing after the previous mission (up to 10 s).
+        // The previous mission's socket may not be closed yet (its reader is joined on drop,
+        // but a run elsewhere may hold the port for a moment): retry for up to 10 s.
         let t0 = Instant::now();
         let sock = loop {
             match UdpSocket::bind(local) {
@@ -204,7 +205,9 @@ impl Gcs {
                     Err(e)
                         if matches!(
                             e.kind(),
-                            std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            std::io::ErrorKind::WouldBlock
+                                | std::io::ErrorKind::TimedOut
+                                | std::io::ErrorKind::Interrupted
                         ) =>
                     {
                         continue;
@@ -323,6 +326,14 @@ impl Gcs {
         self.command(
             MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
             [1.0, 21196.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        )
+    }
+
+    /// Arms through the autopilot's pre-arm checks (PX4: they must pass on flow and range).
+    pub fn arm_checked(&mut self) -> std::io::Result<()> {
+        self.command(
+            MavCmd::MAV_CMD_COMPONENT_ARM_DISARM,
+            [1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0],
         )
     }
 

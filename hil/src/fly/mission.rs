@@ -151,7 +151,8 @@ impl MissionResult {
         let flow = self.sensor != Sensor::Gps;
         fail(
             !flow || self.fusing,
-            "never saw \"fusing optical flow\"".into(),
+            "the EKF never fused our flow (ArduPilot's \"fusing optical flow\", PX4's cs_opt_flow)"
+                .into(),
             &mut notes,
         );
         fail(
@@ -527,7 +528,7 @@ fn finish(
     if let Some(f) = px4_flags {
         res.fusing = f.fusing > 0;
         res.flow_healthy_share = if f.polls > 0 {
-            (f.fusing.saturating_sub(f.rejecting)) as f64 / f.polls as f64
+            f.clean as f64 / f.polls as f64
         } else {
             0.0
         };
@@ -636,7 +637,6 @@ fn fly_px4(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
         )?;
     }
     let flags = px4.watch_flags(Duration::from_millis(500));
-    let mut notes_early = Vec::new();
     // EKF2 aligns on the ground: a local position, and then on our flow `cs_opt_flow`; on its
     // GPS an absolute horizontal position.
     let _ = w.until(30.0, |w| w.ekf.is_some())?;
@@ -647,22 +647,36 @@ fn fly_px4(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
             w.ekf_status.last().is_some_and(|e| e.flags & 16 != 0)
         })?,
     };
-    if !ready {
-        notes_early.push("EKF2 not ready (no cs_opt_flow / GPS position) in 30–40 s".into());
-    }
     w.wait(2.0)?;
     let cpu = CpuMeter::start(&w, Some(px4.pid()));
-    let mut notes = notes_early;
-    let r = match mission {
-        Mission::Hold => px4_hold(&mut w, &flags, opts.duration_s.unwrap_or(60.0), &mut notes)?,
-        Mission::Box => px4_box(&mut w, &flags, &mut notes)?,
-        Mission::Limits | Mission::None => Metrics::default(),
+    let mut notes = Vec::new();
+    let r = if !ready {
+        notes.push(match sensor {
+            Sensor::Totflow => {
+                "EKF2 never fused our flow on the ground (no cs_opt_flow in 30 s): not flown".into()
+            }
+            _ => "EKF2 had no GPS position in 40 s: not flown".into(),
+        });
+        Metrics::default()
+    } else {
+        match mission {
+            Mission::Hold => px4_hold(&mut w, &flags, opts.duration_s.unwrap_or(60.0), &mut notes)?,
+            Mission::Box => px4_box(&mut w, &flags, &mut notes)?,
+            Mission::Limits | Mission::None => Metrics::default(),
+        }
     };
+    // Health and test ratios are judged up to here: the landing (touch-down, where EKF2 rightly
+    // doubts the flow) is flown after.
+    let counts = (sensor == Sensor::Totflow).then(|| flags.counts());
+    let judged = w.ekf_status.len();
+    if w.armed {
+        px4_land(&mut w)?;
+    }
+    w.ekf_status.truncate(judged);
     let cpu_pct = cpu.finish();
     if !px4.alive() {
         notes.push(format!("PX4 died; its log:\n{}", px4.log_tail(20)));
     }
-    let counts = (sensor == Sensor::Totflow).then(|| flags.counts());
     drop(flags);
     let res = finish(
         mission,
@@ -707,14 +721,17 @@ fn px4_takeoff(
         notes.push(format!("Offboard refused (mode {:#x})", w.mode));
         return Ok(false);
     }
+    let texts_before = w.texts.len();
     for _ in 0..5 {
-        w.gcs().arm()?;
+        // Through PX4's pre-arm checks: they must pass on flow and range alone.
+        w.gcs().arm_checked()?;
         if w.until(2.0, |w| w.armed)? {
             break;
         }
     }
     if !w.armed {
-        notes.push("did not arm".into());
+        let said: Vec<&str> = w.texts[texts_before..].iter().map(|t| t.1.trim()).collect();
+        notes.push(format!("PX4 refused to arm; it said: {}", said.join("; ")));
         return Ok(false);
     }
     let up = w.until(40.0, |w| {
@@ -750,9 +767,7 @@ fn px4_hold(
     if !px4_takeoff(w, flags, 3.0, notes)? {
         return Ok(Metrics::default());
     }
-    let m = hold_here(w, secs)?;
-    px4_land(w)?;
-    Ok(m)
+    hold_here(w, secs)
 }
 
 /// A 4 m × 4 m box of Offboard setpoints in EKF2's local frame (north, east, back, home): what
@@ -782,7 +797,6 @@ fn px4_box(
     m.closure = horiz(w).map(|p| dist(p, start));
     m.ekf_err = ekf_error(w, start, Some(e0));
     m.flown = Some(path_length(w, t0));
-    px4_land(w)?;
     Ok(m)
 }
 

@@ -123,6 +123,94 @@ pub struct FlyOptions {
     pub flow_delay_ms: f64,
 }
 
+/// The true state's frame: the first message's position is the origin of north/east/height,
+/// times are on the harness's clock from `t0`.
+#[derive(Debug, Clone, Copy)]
+pub struct TruthFrame {
+    t0: Instant,
+    /// First (lat 1e-7°, lon 1e-7°, alt m).
+    origin: Option<(i32, i32, f64)>,
+}
+
+impl TruthFrame {
+    /// A frame whose clock starts at `t0`.
+    pub fn new(t0: Instant) -> TruthFrame {
+        TruthFrame { t0, origin: None }
+    }
+
+    /// ArduPilot's `SIM_STATE` (lat/lon 1e-7°, alt m, Euler rad, rates rad/s, NED m/s). Its
+    /// vehicle's origin sits ≈ 0.1 m above the ground on its landing gear.
+    pub fn sim_state(
+        &mut self,
+        at: Instant,
+        s: &mavlink::dialects::common::SIM_STATE_DATA,
+    ) -> Pose {
+        self.pose(
+            at,
+            (s.lat_int, s.lon_int, f64::from(s.alt)),
+            0.1,
+            [s.roll, s.pitch, s.yaw].map(f64::from),
+            [s.xgyro, s.ygyro, s.zgyro].map(f64::from),
+            [s.vn, s.ve, s.vd].map(f64::from),
+        )
+    }
+
+    /// PX4 SIH's ground truth (`HIL_STATE_QUATERNION`: attitude quaternion w, x, y, z; body
+    /// rates rad/s; lat/lon 1e-7°; alt mm MSL; NED velocity cm/s). Its `time_usec` is 0 on the
+    /// shared build (measured), so the arrival time stamps it, as for ArduPilot's `SIM_STATE`.
+    /// SIH's vehicle origin is on the ground at rest (its range sensor reads the height of that
+    /// origin), so no gear offset.
+    pub fn hil_state(
+        &mut self,
+        at: Instant,
+        h: &mavlink::dialects::common::HIL_STATE_QUATERNION_DATA,
+    ) -> Pose {
+        let [qw, qx, qy, qz] = h.attitude_quaternion.map(f64::from);
+        let (roll, pitch, yaw) = quat_to_euler(qw, qx, qy, qz);
+        self.pose(
+            at,
+            (h.lat, h.lon, f64::from(h.alt) * 1e-3),
+            0.0,
+            [roll, pitch, yaw],
+            [h.rollspeed, h.pitchspeed, h.yawspeed].map(f64::from),
+            [h.vx, h.vy, h.vz].map(|v| f64::from(v) * 0.01),
+        )
+    }
+
+    /// A pose from a geodetic position (lat/lon 1e-7°, altitude m), the height of the retinas
+    /// above the vehicle's origin at rest (`gear_m`), Euler angles (rad), body rates (rad/s)
+    /// and NED velocity (m/s). The renderer needs a height above 0: at least 5 cm.
+    fn pose(
+        &mut self,
+        at: Instant,
+        (lat, lon, alt): (i32, i32, f64),
+        gear_m: f64,
+        [roll, pitch, yaw]: [f64; 3],
+        [p, q, r]: [f64; 3],
+        [vel_n, vel_e, vel_d]: [f64; 3],
+    ) -> Pose {
+        let origin = *self.origin.get_or_insert((lat, lon, alt));
+        let lat0 = f64::from(origin.0) * 1e-7;
+        let dlat = f64::from(lat.wrapping_sub(origin.0)) * 1e-7;
+        let dlon = f64::from(lon.wrapping_sub(origin.1)) * 1e-7;
+        Pose {
+            t_s: at.saturating_duration_since(self.t0).as_secs_f64(),
+            north_m: dlat.to_radians() * EARTH_R_M,
+            east_m: dlon.to_radians() * EARTH_R_M * lat0.to_radians().cos(),
+            height_m: (alt - origin.2 + gear_m).max(0.05),
+            roll,
+            pitch,
+            yaw,
+            p,
+            q,
+            r,
+            vel_n,
+            vel_e,
+            vel_d,
+        }
+    }
+}
+
 /// Everything the harness knows during a flight.
 pub struct World {
     gcs: Gcs,
@@ -133,8 +221,8 @@ pub struct World {
     pub setpoint: Option<[f32; 4]>,
     last_sp: Instant,
     t0: Instant,
-    /// First SIM_STATE (lat_int, lon_int, alt): the origin of the true north/east and of height.
-    origin: Option<(i32, i32, f64)>,
+    /// The origin and clock of the true poses.
+    frame: TruthFrame,
     /// The newest true pose.
     pub truth: Option<Pose>,
     /// The newest EKF position (LOCAL_POSITION_NED north, east, down).
@@ -299,13 +387,14 @@ const EARTH_R_M: f64 = 6_378_137.0;
 
 impl World {
     fn new(gcs: Gcs, autopilot: Autopilot) -> World {
+        let t0 = Instant::now();
         World {
             gcs,
             autopilot,
             setpoint: None,
             last_sp: Instant::now(),
-            t0: Instant::now(),
-            origin: None,
+            t0,
+            frame: TruthFrame::new(t0),
             truth: None,
             ekf: None,
             flow_health: (0, 0),
@@ -338,68 +427,6 @@ impl World {
     /// The GCS link.
     pub fn gcs(&mut self) -> &mut Gcs {
         &mut self.gcs
-    }
-
-    fn pose_from(&mut self, at: Instant, s: &mavlink::dialects::common::SIM_STATE_DATA) -> Pose {
-        self.pose_at(
-            at,
-            (s.lat_int, s.lon_int, f64::from(s.alt)),
-            [s.roll, s.pitch, s.yaw].map(f64::from),
-            [s.xgyro, s.ygyro, s.zgyro].map(f64::from),
-            [s.vn, s.ve, s.vd].map(f64::from),
-        )
-    }
-
-    /// PX4 SIH's ground truth (`HIL_STATE_QUATERNION`: attitude quaternion w, x, y, z; body
-    /// rates rad/s; lat/lon 1e-7°; alt mm MSL; NED velocity cm/s). Its `time_usec` is 0, so the
-    /// arrival time stamps it, as for ArduPilot's `SIM_STATE`.
-    fn pose_from_hil(
-        &mut self,
-        at: Instant,
-        h: &mavlink::dialects::common::HIL_STATE_QUATERNION_DATA,
-    ) -> Pose {
-        let [qw, qx, qy, qz] = h.attitude_quaternion.map(f64::from);
-        let (roll, pitch, yaw) = quat_to_euler(qw, qx, qy, qz);
-        self.pose_at(
-            at,
-            (h.lat, h.lon, f64::from(h.alt) * 1e-3),
-            [roll, pitch, yaw],
-            [h.rollspeed, h.pitchspeed, h.yawspeed].map(f64::from),
-            [h.vx, h.vy, h.vz].map(|v| f64::from(v) * 0.01),
-        )
-    }
-
-    /// A pose from a geodetic position (lat/lon in 1e-7°, altitude m), Euler angles (rad), body
-    /// rates (rad/s) and NED velocity (m/s); north/east/height are from the first one.
-    fn pose_at(
-        &mut self,
-        at: Instant,
-        (lat, lon, alt): (i32, i32, f64),
-        [roll, pitch, yaw]: [f64; 3],
-        [p, q, r]: [f64; 3],
-        [vel_n, vel_e, vel_d]: [f64; 3],
-    ) -> Pose {
-        let origin = *self.origin.get_or_insert((lat, lon, alt));
-        let lat0 = f64::from(origin.0) * 1e-7;
-        let dlat = f64::from(lat.wrapping_sub(origin.0)) * 1e-7;
-        let dlon = f64::from(lon.wrapping_sub(origin.1)) * 1e-7;
-        // The vehicle's origin sits ≈ 0.1 m above the ground on its landing gear.
-        let height = (alt - origin.2 + 0.1).max(0.05);
-        Pose {
-            t_s: at.saturating_duration_since(self.t0).as_secs_f64(),
-            north_m: dlat.to_radians() * EARTH_R_M,
-            east_m: dlon.to_radians() * EARTH_R_M * lat0.to_radians().cos(),
-            height_m: height,
-            roll,
-            pitch,
-            yaw,
-            p,
-            q,
-            r,
-            vel_n,
-            vel_e,
-            vel_d,
-        }
     }
 
     /// Takes in everything that arrived, feeds the sensor, keeps RC and heartbeats alive.
@@ -448,11 +475,11 @@ impl World {
     fn take(&mut self, at: Instant, compid: u8, m: MavMessage) -> Result<(), FlyError> {
         match m {
             MavMessage::SIM_STATE(s) if self.autopilot == Autopilot::ArduPilot => {
-                let pose = self.pose_from(at, &s);
+                let pose = self.frame.sim_state(at, &s);
                 self.truth_arrived(pose)?;
             }
             MavMessage::HIL_STATE_QUATERNION(h) if self.autopilot == Autopilot::Px4 => {
-                let pose = self.pose_from_hil(at, &h);
+                let pose = self.frame.hil_state(at, &h);
                 self.truth_arrived(pose)?;
             }
             MavMessage::ESTIMATOR_STATUS(e) => self.ekf_status.push(EkfStatus {
@@ -522,7 +549,11 @@ impl World {
 
     fn truth_arrived(&mut self, pose: Pose) -> Result<(), FlyError> {
         self.truth = Some(pose);
-        self.poses.push(pose);
+        // The pose file keeps strictly increasing times, as `sim --poses` (and the renderer)
+        // takes them; two frames of one datagram share an arrival time.
+        if self.poses.last().is_none_or(|l| pose.t_s > l.t_s) {
+            self.poses.push(pose);
+        }
         if let Some(rig) = &mut self.sensor {
             rig.feed(pose)?;
         }
@@ -667,7 +698,7 @@ pub fn quat_to_euler(w: f64, x: f64, y: f64, z: f64) -> (f64, f64, f64) {
 pub fn udp_addr(conn: &str) -> Result<String, FlyError> {
     let a = conn.strip_prefix("udpin:").unwrap_or(conn);
     if a.rsplit_once(':')
-        .is_some_and(|(h, p)| !h.is_empty() && p.parse::<u16>().is_ok())
+        .is_some_and(|(h, p)| !h.is_empty() && !h.contains(':') && p.parse::<u16>().is_ok())
     {
         Ok(a.to_string())
     } else {
@@ -840,25 +871,18 @@ mod tests {
         assert_eq!(udp_addr("127.0.0.1:14550").unwrap(), "127.0.0.1:14550");
         let e = udp_addr("udpin:127.0.0.1").unwrap_err().to_string();
         assert!(e.contains("udpin:HOST:PORT"), "{e}");
+        // The harness listens: udpout/tcpout are the other side's.
+        assert!(udp_addr("udpout:127.0.0.1:14550").is_err());
         assert_eq!(tcp_addr("tcpout:127.0.0.1:5763").unwrap(), "127.0.0.1:5763");
         assert!(tcp_addr("tcpout::5763").is_err());
     }
 
-    /// PX4's HIL_STATE_QUATERNION units: alt mm, velocity cm/s, the origin at the first one.
+    /// PX4's HIL_STATE_QUATERNION units: alt mm, velocity cm/s, the origin at the first one,
+    /// no gear offset (SIH's origin is on the ground); ArduPilot's origin sits 0.1 m up.
     #[test]
     fn px4_ground_truth_becomes_a_pose_in_metres() {
-        // A free port, then a Gcs on it, which waits for a first datagram: `peer` sends one.
-        let port = {
-            let s = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-            s.local_addr().unwrap().port()
-        };
-        let peer = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
-        let addr = format!("127.0.0.1:{port}");
-        let h = std::thread::spawn(move || Gcs::udp(&addr, Duration::from_secs(5)));
-        std::thread::sleep(Duration::from_millis(100));
-        peer.send_to(&[0xfd], ("127.0.0.1", port)).unwrap();
-        let gcs = h.join().unwrap().unwrap();
-        let mut w = World::new(gcs, Autopilot::Px4);
+        let t = Instant::now();
+        let mut w = TruthFrame::new(t);
         let mut d = mavlink::dialects::common::HIL_STATE_QUATERNION_DATA {
             attitude_quaternion: [1.0, 0.0, 0.0, 0.0],
             lat: 473_977_432,
@@ -866,18 +890,24 @@ mod tests {
             alt: 489_400,
             ..Default::default()
         };
-        let t = Instant::now();
-        let p0 = w.pose_from_hil(t, &d);
-        assert!((p0.height_m - 0.1).abs() < 1e-9 && p0.north_m == 0.0 && p0.east_m == 0.0);
+        let p0 = w.hil_state(t, &d);
+        // On the ground: the renderer's floor of 5 cm.
+        assert!((p0.height_m - 0.05).abs() < 1e-9 && p0.north_m == 0.0 && p0.east_m == 0.0);
         d.alt += 2_500; // 2.5 m up
         d.lat += 90; // 9e-6° north ≈ 1.0 m
         d.vx = 150; // 1.5 m/s north
         d.vz = -20;
         d.yawspeed = 0.25;
-        let p = w.pose_from_hil(t, &d);
-        assert!((p.height_m - 2.6).abs() < 1e-9, "{}", p.height_m);
+        let p = w.hil_state(t, &d);
+        assert!((p.height_m - 2.5).abs() < 1e-9, "{}", p.height_m);
         assert!((p.north_m - 1.0018).abs() < 1e-3, "{}", p.north_m);
         assert!((p.vel_n - 1.5).abs() < 1e-12 && (p.vel_d + 0.2).abs() < 1e-12);
         assert!((p.r - 0.25).abs() < 1e-7);
+        let mut a = TruthFrame::new(t);
+        let s = mavlink::dialects::common::SIM_STATE_DATA {
+            alt: 584.0,
+            ..Default::default()
+        };
+        assert!((a.sim_state(t, &s).height_m - 0.1).abs() < 1e-9);
     }
 }

@@ -99,24 +99,34 @@ pub struct Px4 {
 impl Px4 {
     /// Starts the tree's `px4` in a fresh working directory with `params` (given as
     /// `PX4_PARAM_*` environment, which its startup script applies after the airframe's
-    /// defaults). Waits for instance 0's lock first (up to 120 s).
+    /// defaults). Waits for instance 0's lock first (up to 15 min, or until a signal).
     pub fn start(tree: &Path, params: &[(&str, f64)]) -> Result<Px4, PeerError> {
         let lock_path = std::env::temp_dir().join(INSTANCE_LOCK);
         let lock = fs::File::create(&lock_path).map_err(io(&lock_path))?;
         let t0 = Instant::now();
+        let patience = Duration::from_secs(900);
         loop {
             match lock.try_lock() {
                 Ok(()) => break,
-                Err(fs::TryLockError::WouldBlock) if t0.elapsed() < Duration::from_secs(120) => {
+                Err(fs::TryLockError::WouldBlock)
+                    if t0.elapsed() < patience
+                        && !super::STOP.load(std::sync::atomic::Ordering::Relaxed) =>
+                {
                     std::thread::sleep(Duration::from_millis(200));
                 }
-                Err(e) => {
+                Err(fs::TryLockError::WouldBlock) => {
                     return Err(PeerError::Command {
-                        what: format!(
-                            "taking {} (one PX4 instance 0 per machine)",
-                            lock_path.display()
+                        what: format!("waiting for {}", lock_path.display()),
+                        why: format!(
+                            "another PX4 instance 0 of this project (a test or a fly run) held it for {:.0} s; one instance 0 per machine",
+                            t0.elapsed().as_secs_f64()
                         ),
-                        why: e.to_string(),
+                    });
+                }
+                Err(fs::TryLockError::Error(e)) => {
+                    return Err(PeerError::Io {
+                        path: lock_path.display().to_string(),
+                        source: e,
                     });
                 }
             }
@@ -183,7 +193,7 @@ impl Px4 {
         let shared = Arc::new(Mutex::new(FlagCounts::default()));
         let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
         let (s, st, bin) = (shared.clone(), stop.clone(), self.bin.clone());
-        std::thread::spawn(move || {
+        let thread = std::thread::spawn(move || {
             while !st.load(std::sync::atomic::Ordering::Relaxed) {
                 let fields = listen(&bin, "estimator_status_flags");
                 if !fields.is_empty() {
@@ -193,16 +203,20 @@ impl Px4 {
                 std::thread::sleep(every);
             }
         });
-        FlagWatch { shared, stop }
+        FlagWatch {
+            shared,
+            stop,
+            thread: Some(thread),
+        }
     }
 }
 
 impl Drop for Px4 {
     fn drop(&mut self) {
-        let _ = Command::new(self.bin.join("px4-shutdown"))
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status();
+        let _ = run_bounded(
+            Command::new(self.bin.join("px4-shutdown")),
+            Duration::from_secs(3),
+        );
         let t0 = Instant::now();
         while t0.elapsed() < Duration::from_secs(5) {
             if matches!(self.child.try_wait(), Ok(Some(_))) {
@@ -216,15 +230,43 @@ impl Drop for Px4 {
 
 /// One `listener TOPIC -n 1` print as (field, value) pairs (empty when it printed nothing).
 pub fn listen(bin: &Path, topic: &str) -> Vec<(String, String)> {
-    let Ok(out) = Command::new(bin.join("px4-listener"))
-        .args([topic, "-n", "1"])
+    let mut cmd = Command::new(bin.join("px4-listener"));
+    cmd.args([topic, "-n", "1"]);
+    run_bounded(cmd, Duration::from_secs(5))
+        .map(|out| parse_listener(&out))
+        .unwrap_or_default()
+}
+
+/// Runs `cmd` (stdin closed, stderr dropped) and returns its stdout, or `None` when it could not
+/// start or did not finish within `deadline` (then it is killed): a wedged PX4 server must not
+/// hang the harness.
+fn run_bounded(mut cmd: Command, deadline: Duration) -> Option<String> {
+    use std::io::Read;
+    let mut child = cmd
         .stdin(Stdio::null())
+        .stdout(Stdio::piped())
         .stderr(Stdio::null())
-        .output()
-    else {
-        return Vec::new();
-    };
-    parse_listener(&String::from_utf8_lossy(&out.stdout))
+        .spawn()
+        .ok()?;
+    let mut stdout = child.stdout.take()?;
+    let reader = std::thread::spawn(move || {
+        let mut s = String::new();
+        let _ = stdout.read_to_string(&mut s);
+        s
+    });
+    let t0 = Instant::now();
+    loop {
+        match child.try_wait() {
+            Ok(Some(_)) => break,
+            Ok(None) if t0.elapsed() < deadline => std::thread::sleep(Duration::from_millis(20)),
+            _ => {
+                let _ = child.kill();
+                let _ = child.wait();
+                return None;
+            }
+        }
+    }
+    reader.join().ok()
 }
 
 /// `name: value` lines of a `listener` print.
@@ -247,6 +289,8 @@ pub struct FlagCounts {
     pub fusing: u64,
     /// Polls with a `reject_optflow_*` or `fs_bad_optflow_*` flag set.
     pub rejecting: u64,
+    /// Polls fusing with no such flag: the flow sensor healthy.
+    pub clean: u64,
     /// Those flags' names, once each.
     pub rejections: Vec<String>,
 }
@@ -256,7 +300,8 @@ impl FlagCounts {
     pub fn take(&mut self, fields: &[(String, String)]) {
         self.polls += 1;
         let is = |v: &str| v.eq_ignore_ascii_case("true");
-        if fields.iter().any(|(k, v)| k == "cs_opt_flow" && is(v)) {
+        let fusing = fields.iter().any(|(k, v)| k == "cs_opt_flow" && is(v));
+        if fusing {
             self.fusing += 1;
         }
         let bad: Vec<&String> = fields
@@ -268,6 +313,8 @@ impl FlagCounts {
             .collect();
         if !bad.is_empty() {
             self.rejecting += 1;
+        } else if fusing {
+            self.clean += 1;
         }
         for k in bad {
             if !self.rejections.contains(k) {
@@ -281,6 +328,7 @@ impl FlagCounts {
 pub struct FlagWatch {
     shared: Arc<Mutex<FlagCounts>>,
     stop: Arc<std::sync::atomic::AtomicBool>,
+    thread: Option<std::thread::JoinHandle<()>>,
 }
 
 impl FlagWatch {
@@ -301,6 +349,10 @@ impl FlagWatch {
 impl Drop for FlagWatch {
     fn drop(&mut self) {
         self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        // At most one bounded `listener` run and one poll interval.
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
     }
 }
 
@@ -321,6 +373,12 @@ mod tests {
         assert_eq!(c.polls, 2);
         assert_eq!(c.fusing, 1);
         assert_eq!(c.rejecting, 1);
+        // The first poll fused but with a rejection, the second did not fuse: none clean.
+        assert_eq!(c.clean, 0);
+        c.take(&parse_listener(
+            "    cs_opt_flow: True\n    reject_optflow_y: False\n",
+        ));
+        assert_eq!((c.polls, c.fusing, c.clean), (3, 2, 1));
         assert_eq!(c.rejections, vec!["fs_bad_optflow_x".to_string()]);
     }
 
