@@ -2185,7 +2185,21 @@ mod inbound_properties {
                 }
                 t += 7_000;
             }
-            prop_assert!(n_flow > 0 || t < 10_000);
+            // OPTICAL_FLOW must have gone out by the last step once its first slot (10 ms at
+            // the configured 100 Hz) has passed, unless an inbound message changed what is sent
+            // or when: TF_RATE / TF_MSGS, or SET_MESSAGE_INTERVAL.
+            let last_t = t - 7_000;
+            let rescheduled = msgs.iter().any(|(m, _)| match m {
+                MavMessage::PARAM_SET(ps) => {
+                    matches!(ps.param_id.to_str().unwrap_or(""), "TF_RATE" | "TF_MSGS")
+                }
+                MavMessage::COMMAND_LONG(c) => c.command == MavCmd::MAV_CMD_SET_MESSAGE_INTERVAL,
+                _ => false,
+            });
+            prop_assert!(
+                n_flow > 0 || last_t < 10_000 || rescheduled,
+                "no OPTICAL_FLOW by {last_t} µs at 100 Hz"
+            );
         }
     }
 }
