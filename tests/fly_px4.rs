@@ -9,60 +9,26 @@
 
 mod common;
 
-use std::path::PathBuf;
-use std::process::Command;
-
-fn px4() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("PX4_SITL") {
-        return Some(PathBuf::from(p));
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/px4");
-    p.join("bin/px4").exists().then_some(p)
-}
-
 #[test]
 fn px4_flies_offboard_on_totflow_flow() {
-    let Some(tree) = px4() else {
-        eprintln!(
-            "SKIPPED: no PX4 SITL tree (set $PX4_SITL, or put it at ../shared/tools/px4 with bin/px4 and etc/)"
-        );
+    let Some(tree) = common::px4_tree_or_skip() else {
         return;
     };
-    if !common::can_make_netns() {
-        eprintln!(
-            "SKIPPED: `ip netns add` failed (PX4 runs in a private network namespace: needs root and iproute2)"
-        );
-        return;
-    }
     let report = std::env::temp_dir().join(format!("totflow-fly-px4-{}", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args([
-            "fly",
-            "--autopilot",
-            "px4",
-            "--mission",
-            "hold",
-            "--duration",
-            "30",
-            "--px4",
-        ])
-        .arg(&tree)
-        .arg("--report")
-        .arg(&report)
-        .env("TOTFLOW_BIN", env!("CARGO_BIN_EXE_totflow"))
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    eprintln!("{stdout}");
-    let row: Vec<&str> = stdout
-        .lines()
-        .find(|l| l.starts_with("hold "))
-        .unwrap_or_else(|| panic!("no hold row:\n{stdout}\n{stderr}"))
-        .split_whitespace()
-        .collect();
-    // mission sensor drift_max drift_end closure ekf_err flown max_v v_lim max_h fusing healthy%
-    // vel_ratio failsafes cpu result
+    let (stdout, row) = common::fly_row(
+        &[
+            "--autopilot".as_ref(),
+            "px4".as_ref(),
+            "--mission".as_ref(),
+            "hold".as_ref(),
+            "--duration".as_ref(),
+            "30".as_ref(),
+            "--px4".as_ref(),
+            tree.as_os_str(),
+        ],
+        &report,
+        "hold",
+    );
     assert_eq!(row[1], "totflow");
     let num = |i: usize| {
         row[i]
@@ -81,7 +47,7 @@ fn px4_flies_offboard_on_totflow_flow() {
     );
     assert_eq!(row[13], "0", "failsafes: {stdout}");
     // Our flow, as PX4 took it (its own OPTICAL_FLOW_RAD stream), is signed like the true body
-    // flow on both axes: measured (`totflow-hil fly --autopilot px4 --mission hold|box|all`, 9
+    // flow on both axes: measured (`totflow-hil fly --autopilot px4 --mission hold|box|all`, 12
     // flights) 0.80–0.86 on x and 0.84–0.93 on y; with the mounts given to totflow rotated by
     // 180° 0.08 on x (that run drifted 269 m and PX4 raised a failsafe).
     let sign = common::fly_flow_signs(&stdout, "hold");

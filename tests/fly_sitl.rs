@@ -8,58 +8,24 @@
 
 mod common;
 
-use std::path::PathBuf;
-use std::process::Command;
-
-fn sitl() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("ARDUPILOT_SITL") {
-        return Some(PathBuf::from(p));
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/ardupilot/arducopter");
-    p.exists().then_some(p)
-}
-
 #[test]
 fn arducopter_holds_position_on_totflow_flow() {
-    let Some(bin) = sitl() else {
-        eprintln!(
-            "SKIPPED: no ArduCopter SITL binary (set $ARDUPILOT_SITL, or put it at ../shared/tools/ardupilot/arducopter)"
-        );
+    let Some(bin) = common::ardupilot_or_skip() else {
         return;
     };
-    if !common::can_make_netns() {
-        eprintln!(
-            "SKIPPED: `ip netns add` failed (the SITL runs in a private network namespace: needs root and iproute2)"
-        );
-        return;
-    }
     let report = std::env::temp_dir().join(format!("totflow-fly-{}", std::process::id()));
-    let out = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args([
-            "fly",
-            "--mission",
-            "hold",
-            "--duration",
-            "30",
-            "--ardupilot",
-        ])
-        .arg(&bin)
-        .arg("--report")
-        .arg(&report)
-        .env("TOTFLOW_BIN", env!("CARGO_BIN_EXE_totflow"))
-        .output()
-        .unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    let stderr = String::from_utf8_lossy(&out.stderr).to_string();
-    eprintln!("{stdout}");
-    let row: Vec<&str> = stdout
-        .lines()
-        .find(|l| l.starts_with("hold "))
-        .unwrap_or_else(|| panic!("no hold row:\n{stdout}\n{stderr}"))
-        .split_whitespace()
-        .collect();
-    // mission sensor drift_max drift_end closure ekf_err flown max_v v_lim max_h fusing healthy%
-    // vel_ratio failsafes cpu result
+    let (stdout, row) = common::fly_row(
+        &[
+            "--mission".as_ref(),
+            "hold".as_ref(),
+            "--duration".as_ref(),
+            "30".as_ref(),
+            "--ardupilot".as_ref(),
+            bin.as_os_str(),
+        ],
+        &report,
+        "hold",
+    );
     assert_eq!(row[1], "totflow");
     let num = |i: usize| {
         row[i]

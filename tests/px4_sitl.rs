@@ -21,14 +21,6 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
 
-fn px4_dir() -> Option<PathBuf> {
-    if let Some(p) = std::env::var_os("PX4_SITL") {
-        return Some(PathBuf::from(p));
-    }
-    let p = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../shared/tools/px4");
-    p.join("bin/px4").exists().then_some(p)
-}
-
 /// PX4's module commands (`px4-listener`, `px4-param`, …) are links to the one `px4` binary,
 /// which dispatches on its name; a tree copied without links has 3-byte files saying "px4"
 /// instead. Build a `bin/` of real links in `work`.
@@ -260,18 +252,9 @@ fn replay(work: &Path, scenario: &str, secs: &str) -> PathBuf {
 
 #[test]
 fn px4_ekf2_fuses_totflow_optical_flow_rad() {
-    let Some(px4) = px4_dir() else {
-        eprintln!(
-            "SKIPPED: no PX4 SITL tree (set $PX4_SITL, or put it at ../shared/tools/px4 with bin/px4 and etc/)"
-        );
+    let Some(px4) = common::px4_tree_or_skip() else {
         return;
     };
-    if !common::can_make_netns() {
-        eprintln!(
-            "SKIPPED: `ip netns add` failed (PX4 runs in a private network namespace: needs root and iproute2)"
-        );
-        return;
-    }
     let lock = std::fs::File::create(std::env::temp_dir().join("totflow-px4-instance0.lock"))
         .expect("lock file");
     lock.lock().expect("lock");

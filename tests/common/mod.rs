@@ -206,3 +206,76 @@ pub fn fly_flow_signs(stdout: &str, mission: &str) -> Vec<f64> {
         })
         .collect()
 }
+
+/// The PX4 SITL tree (`$PX4_SITL`, else `../shared/tools/px4` beside the checkout when it holds
+/// `bin/px4`), with root for its private network namespace; `None` after saying on stderr why
+/// the test skips.
+pub fn px4_tree_or_skip() -> Option<PathBuf> {
+    let tree = std::env::var_os("PX4_SITL").map(PathBuf::from).or_else(|| {
+        let p = root().join("../shared/tools/px4");
+        p.join("bin/px4").exists().then_some(p)
+    });
+    let Some(tree) = tree else {
+        eprintln!(
+            "SKIPPED: no PX4 SITL tree (set $PX4_SITL, or put it at ../shared/tools/px4 with bin/px4 and etc/)"
+        );
+        return None;
+    };
+    if !can_make_netns() {
+        eprintln!(
+            "SKIPPED: `ip netns add` failed (PX4 runs in a private network namespace: needs root and iproute2)"
+        );
+        return None;
+    }
+    Some(tree)
+}
+
+/// The ArduCopter SITL binary (`$ARDUPILOT_SITL`, else `../shared/tools/ardupilot/arducopter`),
+/// with root for its private network namespace; `None` after saying on stderr why the test skips.
+pub fn ardupilot_or_skip() -> Option<PathBuf> {
+    let bin = std::env::var_os("ARDUPILOT_SITL")
+        .map(PathBuf::from)
+        .or_else(|| {
+            let p = root().join("../shared/tools/ardupilot/arducopter");
+            p.exists().then_some(p)
+        });
+    let Some(bin) = bin else {
+        eprintln!(
+            "SKIPPED: no ArduCopter SITL binary (set $ARDUPILOT_SITL, or put it at ../shared/tools/ardupilot/arducopter)"
+        );
+        return None;
+    };
+    if !can_make_netns() {
+        eprintln!(
+            "SKIPPED: `ip netns add` failed (the SITL runs in a private network namespace: needs root and iproute2)"
+        );
+        return None;
+    }
+    Some(bin)
+}
+
+/// Runs `totflow-hil fly ARGS --report REPORT` (with this build's `totflow`), echoes its table,
+/// and returns its stdout and the columns of the first row of `mission`:
+/// mission sensor drift_max drift_end closure ekf_err flown max_v v_lim max_h fusing healthy%
+/// vel_ratio failsafes cpu result.
+pub fn fly_row(args: &[&std::ffi::OsStr], report: &Path, mission: &str) -> (String, Vec<String>) {
+    let out = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .arg("fly")
+        .args(args)
+        .arg("--report")
+        .arg(report)
+        .env("TOTFLOW_BIN", env!("CARGO_BIN_EXE_totflow"))
+        .output()
+        .expect("totflow-hil runs");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    eprintln!("{stdout}");
+    let row = stdout
+        .lines()
+        .find(|l| l.starts_with(&format!("{mission} ")))
+        .unwrap_or_else(|| panic!("no {mission} row:\n{stdout}\n{stderr}"))
+        .split_whitespace()
+        .map(str::to_string)
+        .collect();
+    (stdout, row)
+}

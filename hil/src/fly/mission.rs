@@ -103,6 +103,14 @@ impl MissionResult {
     /// A mission that could not be flown (a peer did not start, a link failed): failed, with why.
     pub fn failed(mission: Mission, sensor: Sensor, why: String) -> MissionResult {
         MissionResult {
+            notes: vec![format!("not flown: {why}")],
+            ..MissionResult::blank(mission, sensor)
+        }
+    }
+
+    /// Nothing measured yet, not passed.
+    fn blank(mission: Mission, sensor: Sensor) -> MissionResult {
+        MissionResult {
             mission,
             sensor,
             hold_drift_max_m: None,
@@ -120,7 +128,7 @@ impl MissionResult {
             flow_fit: None,
             failsafes: Vec::new(),
             cpu_pct: (0.0, 0.0, 0.0),
-            notes: vec![format!("not flown: {why}")],
+            notes: Vec::new(),
             pass: false,
         }
     }
@@ -264,16 +272,6 @@ fn metres(v: Option<f64>) -> String {
 /// The result skeleton from what the world recorded.
 pub fn summarise(mission: Mission, sensor: Sensor, w: &World) -> MissionResult {
     MissionResult {
-        mission,
-        sensor,
-        hold_drift_max_m: None,
-        hold_drift_end_m: None,
-        box_closure_m: None,
-        ekf_error_end_m: None,
-        distance_flown_m: None,
-        max_speed_ms: None,
-        speed_limit_ms: None,
-        speed_violations: 0,
         max_height_m: w.track.iter().map(|p| p.height_m).reduce(f64::max),
         fusing: w.fusing,
         flow_healthy_share: if w.flow_health.0 > 0 {
@@ -291,9 +289,7 @@ pub fn summarise(mission: Mission, sensor: Sensor, w: &World) -> MissionResult {
             Sensor::Ideal | Sensor::Gps => None,
         },
         failsafes: w.failsafes.clone(),
-        cpu_pct: (0.0, 0.0, 0.0),
-        notes: Vec::new(),
-        pass: false,
+        ..MissionResult::blank(mission, sensor)
     }
 }
 

@@ -37,24 +37,12 @@ pub mod mode {
 /// The PX4 tree: `explicit`, else `$PX4_SITL`, else `../shared/tools/px4` relative to the working
 /// directory or to the executable's workspace, when it holds `bin/px4` and `etc/`.
 pub fn find_px4(explicit: Option<&Path>) -> Option<PathBuf> {
-    let abs = |p: PathBuf| fs::canonicalize(&p).unwrap_or(p);
-    if let Some(p) = explicit {
-        return Some(abs(p.to_path_buf()));
-    }
-    if let Some(p) = std::env::var_os("PX4_SITL") {
-        return Some(abs(PathBuf::from(p)));
-    }
-    let rel = Path::new("../shared/tools/px4");
-    let mut candidates = vec![rel.to_path_buf()];
-    if let Ok(exe) = std::env::current_exe()
-        && let Some(root) = exe.ancestors().nth(3)
-    {
-        candidates.push(root.join(rel));
-    }
-    candidates
-        .into_iter()
-        .find(|p| p.join("bin/px4").exists() && p.join("etc").is_dir())
-        .map(abs)
+    super::sitl::find_peer(
+        explicit,
+        "PX4_SITL",
+        Path::new("../shared/tools/px4"),
+        |p| p.join("bin/px4").exists() && p.join("etc").is_dir(),
+    )
 }
 
 fn io(path: &Path) -> impl FnOnce(std::io::Error) -> PeerError + '_ {

@@ -288,21 +288,36 @@ impl Drop for Sitl {
 /// The SITL binary: `explicit`, else `$ARDUPILOT_SITL`, else `../shared/tools/ardupilot/arducopter`
 /// relative to the working directory or to the executable's workspace, when present.
 pub fn find_sitl(explicit: Option<&Path>) -> Option<PathBuf> {
-    // Absolute: the SITL runs in its own working directory.
+    find_peer(
+        explicit,
+        "ARDUPILOT_SITL",
+        Path::new("../shared/tools/ardupilot/arducopter"),
+        Path::exists,
+    )
+}
+
+/// A peer's path, absolute (peers run in their own working directories): `explicit`, else the
+/// environment variable `env`, else `rel` relative to the working directory or to the
+/// executable's workspace when `usable` says it is there.
+pub fn find_peer(
+    explicit: Option<&Path>,
+    env: &str,
+    rel: &Path,
+    usable: fn(&Path) -> bool,
+) -> Option<PathBuf> {
     let abs = |p: PathBuf| fs::canonicalize(&p).unwrap_or(p);
     if let Some(p) = explicit {
         return Some(abs(p.to_path_buf()));
     }
-    if let Some(p) = std::env::var_os("ARDUPILOT_SITL") {
+    if let Some(p) = std::env::var_os(env) {
         return Some(abs(PathBuf::from(p)));
     }
-    let rel = Path::new("../shared/tools/ardupilot/arducopter");
     let mut candidates = vec![rel.to_path_buf()];
-    if let Ok(exe) = std::env::current_exe() {
-        // target/release/totflow-hil → the workspace root is three levels up.
-        if let Some(root) = exe.ancestors().nth(3) {
-            candidates.push(root.join(rel));
-        }
+    // target/release/totflow-hil → the workspace root is three levels up.
+    if let Ok(exe) = std::env::current_exe()
+        && let Some(root) = exe.ancestors().nth(3)
+    {
+        candidates.push(root.join(rel));
     }
-    candidates.into_iter().find(|p| p.exists()).map(abs)
+    candidates.into_iter().find(|p| usable(p)).map(abs)
 }
