@@ -152,6 +152,12 @@ pub struct Summary {
     pub light_gated: u64,
     /// Samples whose common mode was subtracted (all retinas).
     pub common_mode_rejected: u64,
+    /// Cross-correlation argmaxes dropped as ambiguous or without a distinct peak (all
+    /// retinas; `XcorrConfig::reject_ambiguous`, `min_peak_contrast`).
+    pub xcorr_no_peak: u64,
+    /// Flow messages in which the slow method vetoed a retina's time of travel
+    /// (`RigConfig::slow_veto_ratio`), summed over retinas.
+    pub slow_vetoes: u64,
     /// Messages sent, by type, and inbound counters.
     pub peripheral: PeripheralStats,
     /// Per output: description and counters.
@@ -209,6 +215,20 @@ impl std::fmt::Display for Summary {
                 f,
                 "  common mode removed {} samples",
                 self.common_mode_rejected
+            )?;
+        }
+        if self.xcorr_no_peak > 0 {
+            writeln!(
+                f,
+                "  xcorr no clear peak {} argmaxes dropped (ambiguous, or no better than no delay)",
+                self.xcorr_no_peak
+            )?;
+        }
+        if self.slow_vetoes > 0 {
+            writeln!(
+                f,
+                "  slow-method veto    {} retina-ticks of time of travel overruled",
+                self.slow_vetoes
             )?;
         }
         if self.light_gated > 0 {
@@ -549,6 +569,7 @@ impl Pump {
                     .estimate_compensated(&self.estimates, &self.slows, rates, &self.rot_delta);
             let em = self.periph.handle_timeout(due, &rig.flow);
             self.last_est = self.estimates[0];
+            self.sum.slow_vetoes += u64::from(rig.vetoed);
             self.last_rig = rig;
             self.account(due, &em)?;
             self.transmit(due);
@@ -1036,6 +1057,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         sum.bad_input += s.bad_values + s.clock.rejected;
         sum.light_gated += s.light_gated;
         sum.common_mode_rejected += s.common_mode_rejected;
+        sum.xcorr_no_peak += s.xcorr_ambiguous + s.xcorr_flat_peak;
     }
     sum.peripheral = p.periph.stats();
     sum.signing_timestamp = p.periph.signing_timestamp();

@@ -99,6 +99,15 @@ pub struct XcorrConfig {
     /// (Cortex-M4F), where it makes the sliding sums integer adds and multiplies and forms each
     /// lag's N·Σuv − Σu·Σv exactly before one conversion. [D] false.
     pub integer_sums: bool,
+    /// Drops an argmax when the other direction's best ρ passes ρ_min too
+    /// ([`crate::xcorr::Hit::ambiguous`]). [D] true.
+    pub reject_ambiguous: bool,
+    /// Smallest peak contrast `(1 − ρ₀)/(1 − ρ)` of a hit: how much better the delay fits than
+    /// no delay at all ([`crate::xcorr::Hit::rho_zero`]). [D] 3: measured on every `check`
+    /// scenario's per-LMS measurements, it drops ≤ 0.1 % of those within 30 % of the truth
+    /// (paper-steps' 1000 °/s, whose delay is 4 samples: 0.08 %) and 22 % of the wrong ones in
+    /// two SITL holds replayed offline (ArduCopter, PX4). 0 disables it.
+    pub min_peak_contrast: f64,
 }
 
 impl Default for XcorrConfig {
@@ -113,6 +122,8 @@ impl Default for XcorrConfig {
             hybrid_min_rate_hz: 250.0,
             min_std: 0.004,
             integer_sums: false,
+            reject_ambiguous: true,
+            min_peak_contrast: 3.0,
         }
     }
 }
@@ -396,6 +407,12 @@ impl EstimatorConfig {
             "xcorr.min_std",
             x.min_std,
             "0 ≤ min_std < 0.5 (fraction of full scale)",
+        )?;
+        check(
+            x.min_peak_contrast.is_finite() && (0.0..=1000.0).contains(&x.min_peak_contrast),
+            "xcorr.min_peak_contrast",
+            x.min_peak_contrast,
+            "0 ≤ contrast ≤ 1000 (0 = off)",
         )?;
         if let Some(d) = x.decimation {
             check(

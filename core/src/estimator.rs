@@ -106,6 +106,12 @@ pub struct EstimatorStats {
     pub xcorr_edge: u64,
     /// Cross-correlation evaluations on a flat window.
     pub xcorr_flat: u64,
+    /// Cross-correlation argmaxes dropped as ambiguous: both directions passed ρ_min
+    /// ([`crate::xcorr::Hit::ambiguous`], [`crate::XcorrConfig::reject_ambiguous`]).
+    pub xcorr_ambiguous: u64,
+    /// Cross-correlation argmaxes dropped for a peak that does not stand out of the zero-lag
+    /// correlation ([`crate::XcorrConfig::min_peak_contrast`]).
+    pub xcorr_flat_peak: u64,
     /// Cross-correlation measurements emitted.
     pub xcorr_measurements: u64,
     /// Samples whose common mode was subtracted ([`EstimatorConfig::common_mode_ratio`]).
@@ -607,6 +613,15 @@ impl Estimator {
                             * self.decimation as f64 =>
                 {
                     self.stats.light_gated += 1;
+                }
+                Ok(hit) if hit.ambiguous && self.cfg.xcorr.reject_ambiguous => {
+                    self.stats.xcorr_ambiguous += 1;
+                }
+                Ok(hit)
+                    if self.cfg.xcorr.min_peak_contrast > 0.0
+                        && !hit.stands_out(self.cfg.xcorr.min_peak_contrast) =>
+                {
+                    self.stats.xcorr_flat_peak += 1;
                 }
                 Ok(hit) => {
                     self.stats.xcorr_measurements += 1;

@@ -159,6 +159,18 @@ pub struct RigConfig {
     /// Variance inflation of the calibration's standard error for correlated estimates (the
     /// slow method's 50 Hz estimates overlap through its 0.15 s window). [D] 8.
     pub gyro_se_inflation: f64,
+    /// The slow method vetoes its retina's time of travel when that reads more than this many
+    /// times the speed the slow method allows, `|v| + slow_veto_sigmas·σ` (its measured
+    /// estimate, valid or not, before its gain is divided out): a time-of-travel match the
+    /// image's brightness changes cannot account for. In hover and slow flight the band-passed
+    /// signals are slow ramps that two pixels of a row follow at some delay by chance (ρ > 0.99
+    /// at −430 °/s while the slow method reads 12 ± 17 °/s: measured in the ArduCopter SITL's
+    /// hold). [D] 3; measured on every `check` scenario (`hil`) and two SITL holds replayed
+    /// offline, it drops no time-of-travel estimate within 30 % of the truth and half of the
+    /// wrong ones in the holds. 0 disables it.
+    pub slow_veto_ratio: f64,
+    /// σ multiplier of that speed bound. [D] 2.
+    pub slow_veto_sigmas: f64,
 }
 
 impl Default for RigConfig {
@@ -178,6 +190,8 @@ impl Default for RigConfig {
             gyro_highpass_hz: 0.3,
             gyro_memory_s: 30.0,
             gyro_max_rel_se: 0.1,
+            slow_veto_ratio: 3.0,
+            slow_veto_sigmas: 2.0,
             use_gyro_gain: false,
             gyro_max_speed_dps: 15.0,
             gyro_se_inflation: 8.0,
@@ -219,6 +233,8 @@ pub struct RigEstimate {
     pub rejected: u8,
     /// Directions measured: 0, 1 (the other filled from the body rates) or 2.
     pub axes: u8,
+    /// Retinas whose time of travel the slow method vetoed ([`RigConfig::slow_veto_ratio`]).
+    pub vetoed: u8,
 }
 
 /// The slow method's gain on one retina, calibrated against time of travel: forgetful sums of
@@ -604,9 +620,15 @@ impl Rig {
     ) -> RigEstimate {
         let mut obs = [None; MAX_OBS];
         let mut n = 0;
+        let mut vetoed = [false; MAX_OBS];
         let delta = |i: usize| rot_delta.get(i).copied().unwrap_or((None, None));
         for (i, e) in estimates.iter().enumerate() {
+            let veto = self.vetoes(e, slow.get(i).copied().flatten());
+            if let Some(v) = vetoed.get_mut(i) {
+                *v = veto;
+            }
             if n < MAX_OBS
+                && !veto
                 && let Some(mut o) = self.observe(i, e)
             {
                 if let (Some(d), Observation::Along { u, value, .. }) = (delta(i).0, &mut o) {
@@ -617,9 +639,10 @@ impl Rig {
             }
         }
         for (i, e) in slow.iter().enumerate() {
-            let fast = estimates.get(i).is_some_and(|t| {
-                t.valid && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
-            });
+            let fast = !vetoed.get(i).copied().unwrap_or(false)
+                && estimates.get(i).is_some_and(|t| {
+                    t.valid && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+                });
             if n < MAX_OBS
                 && !fast
                 && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
@@ -631,7 +654,24 @@ impl Rig {
                 n += 1;
             }
         }
-        self.solve(&obs, rates)
+        let mut est = self.solve(&obs, rates);
+        est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
+        est
+    }
+
+    /// Whether the slow estimate `s` of a retina vetoes its time-of-travel estimate `e`
+    /// ([`RigConfig::slow_veto_ratio`]).
+    pub fn vetoes(&self, e: &Estimate, s: Option<SlowEstimate>) -> bool {
+        let Some(s) = s else {
+            return false;
+        };
+        if self.cfg.slow_veto_ratio <= 0.0 || !e.valid || !s.measured {
+            return false;
+        }
+        let [vx, vy] = s.v_dps;
+        let sigma = libm::sqrt(libm::fmax(s.cov_dps2[0][0] + s.cov_dps2[1][1], 0.0));
+        let bound = libm::sqrt(vx * vx + vy * vy) + self.cfg.slow_veto_sigmas * sigma;
+        bound.is_finite() && libm::fabs(f64::from(e.of_dps)) > self.cfg.slow_veto_ratio * bound
     }
 
     /// Weighted least squares over `obs` (see the module docs).
@@ -739,6 +779,7 @@ impl Rig {
                 used,
                 rejected: 0,
                 axes: 2,
+                vetoed: 0,
             });
         }
         // One direction measured (e1): its component from the data, the other from the rates.
@@ -758,6 +799,7 @@ impl Rig {
             used,
             rejected: 0,
             axes: 1,
+            vetoed: 0,
         })
     }
 }
@@ -1220,6 +1262,49 @@ mod tests {
             rig.calibrate_gyro(0, &e, ((k % 5) as f64 * 0.01, 0.0));
         }
         assert!(rig.gyro_gain_raw(0).is_none());
+    }
+
+    #[test]
+    fn the_slow_method_vetoes_a_time_of_travel_match_it_cannot_account_for() {
+        let slow = |vx: f64, vy: f64, s: f64, measured: bool| SlowEstimate {
+            v_dps: [vx, vy],
+            cov_dps2: [[s * s, 0.0], [0.0, s * s]],
+            valid: true,
+            measured,
+            ..Default::default()
+        };
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        // Hover: retina 0's rows report −430 °/s (a chance match on slow ramps) while its slow
+        // method reads (3, −2) ± 4 °/s: 430 > 3 × (3.6 + 2 × 5.7). The slow method is used
+        // instead, on both retinas.
+        let fast = est(-430.0, 150);
+        let s0 = slow(3.0, -2.0, 4.0, true);
+        let s1 = slow(-1.0, 2.0, 4.0, true);
+        assert!(rig.vetoes(&fast, Some(s0)));
+        let r = rig.estimate_with_slow(&[fast, Estimate::default()], &[Some(s0), Some(s1)], None);
+        assert_eq!(r.vetoed, 1);
+        assert_eq!(r.axes, 2);
+        assert!(r.flow.x_rad_s.to_degrees().abs() < 4.0, "{r:?}");
+        assert!(r.flow.y_rad_s.to_degrees().abs() < 4.0, "{r:?}");
+        // Without the veto the match takes retina 0 (≥ the hand-over speed, its slow estimate is
+        // left out) and, against retina 1's slow estimate, pulls the flow 7 °/s off.
+        let off = Rig::new(
+            RigConfig {
+                slow_veto_ratio: 0.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        );
+        let r = off.estimate_with_slow(&[fast, Estimate::default()], &[Some(s0), Some(s1)], None);
+        assert_eq!(r.vetoed, 0);
+        assert!(r.flow.y_rad_s.to_degrees() > 5.0, "{r:?}");
+        // A speed the slow method allows is not vetoed: 60 °/s while it reads 20 ± 6 (its model
+        // error grows with the speed) — 60 < 3 × (20 + 2 × 8.5).
+        assert!(!rig.vetoes(&est(60.0, 150), Some(slow(20.0, 0.0, 6.0, true))));
+        // Nor is anything when the slow method did not measure, or time of travel is invalid.
+        assert!(!rig.vetoes(&fast, Some(slow(3.0, -2.0, 4.0, false))));
+        assert!(!rig.vetoes(&fast, None));
+        assert!(!rig.vetoes(&Estimate::default(), Some(s0)));
     }
 
     #[test]

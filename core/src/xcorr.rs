@@ -273,6 +273,27 @@ pub struct Hit {
     pub delay_samples: f64,
     /// Pearson ρ at the argmax.
     pub rho: f64,
+    /// The other direction's best ρ also exceeds ρ_min: both `b(t) ≈ a(t − Δt₁)` and
+    /// `a(t) ≈ b(t − Δt₂)` fit. Real motion does not do that (the mirror delay's ρ is the
+    /// signals' autocorrelation at Δt₁ + Δt₂, low for anything the band-pass lets through at
+    /// the delays of the grid); signals too slow for the window (a hover's wobble, ramps) do,
+    /// and their argmax is then set by noise. The estimator drops such hits
+    /// ([`crate::XcorrConfig::reject_ambiguous`]).
+    pub ambiguous: bool,
+    /// Pearson ρ of the two signals over the window with no delay. A real delay Δt makes the
+    /// peak stand out of it: `1 − ρ₀` is the signals' decorrelation over Δt, many times the
+    /// peak's `1 − ρ`. Signals too slow for the window correlate almost as well at every small
+    /// lag, and the argmax among them is noise ([`crate::XcorrConfig::min_peak_contrast`]).
+    pub rho_zero: f64,
+}
+
+impl Hit {
+    /// Whether the peak stands out of the zero-lag correlation by `min_contrast`:
+    /// `1 − ρ₀ ≥ min_contrast·(1 − ρ)` ([`Hit::rho_zero`]). A NaN ρ₀ does not.
+    pub fn stands_out(&self, min_contrast: f64) -> bool {
+        let decorrelation = 1.0 - self.rho_zero;
+        decorrelation >= min_contrast * (1.0 - self.rho)
+    }
 }
 
 /// Why an evaluation produced no output (for statistics).
@@ -365,7 +386,14 @@ impl<T: Copy + Default> History<T> {
 
 /// Picks the best grid point from (g, ρ) candidates with the paper's rules.
 #[inline]
-fn select(grid: &Grid, best: Option<(usize, f64)>, rho_min: f64) -> Result<Hit, Miss> {
+fn select(grid: &Grid, per_dir: [Option<(usize, f64)>; 2], rho_min: f64) -> Result<Hit, Miss> {
+    let best = match per_dir {
+        [Some(a), Some(b)] => Some(if b.1 > a.1 { b } else { a }),
+        [a, b] => a.or(b),
+    };
+    let ambiguous = per_dir
+        .iter()
+        .all(|d| d.is_some_and(|(_, rho)| rho > rho_min));
     match best {
         None => Err(Miss::LowRho),
         Some((g, rho)) => {
@@ -379,6 +407,8 @@ fn select(grid: &Grid, best: Option<(usize, f64)>, rho_min: f64) -> Result<Hit, 
                     g,
                     delay_samples: sign * grid.delay[g],
                     rho,
+                    ambiguous,
+                    rho_zero: f64::NAN,
                 })
             }
         }
@@ -468,20 +498,45 @@ impl DirectXcorr {
         if self.h.len < grid.history {
             return Err(Miss::Warmup);
         }
-        let mut best: Option<(usize, f64)> = None;
+        let mut best: [Option<(usize, f64)>; 2] = [None; 2];
         let mut any = false;
         for g in 0..grid.len() {
             if let Some(r) = self.rho(grid, g) {
                 any = true;
-                if best.is_none_or(|(_, b)| r > b) {
-                    best = Some((g, r));
+                let d = &mut best[usize::from(grid.of_dps[g] > 0.0)];
+                if d.is_none_or(|(_, b)| r > b) {
+                    *d = Some((g, r));
                 }
             }
         }
         if !any {
             return Err(Miss::Flat);
         }
-        select(grid, best, rho_min)
+        select(grid, best, rho_min).map(|mut hit| {
+            hit.rho_zero = self.rho_zero(grid.n);
+            hit
+        })
+    }
+
+    /// Pearson ρ of both signals over the newest window, no delay (two-pass).
+    fn rho_zero(&self, n: usize) -> f64 {
+        let start = self.h.n.wrapping_sub(n - 1);
+        let at = |r: &Ring, k: usize| r.at(start.wrapping_add(k));
+        let (mut ma, mut mb) = (0.0, 0.0);
+        for k in 0..n {
+            ma += at(&self.h.a, k);
+            mb += at(&self.h.b, k);
+        }
+        ma /= n as f64;
+        mb /= n as f64;
+        let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+        for k in 0..n {
+            let (da, db) = (at(&self.h.a, k) - ma, at(&self.h.b, k) - mb);
+            sab += da * db;
+            saa += da * da;
+            sbb += db * db;
+        }
+        sab / libm::sqrt(saa * sbb)
     }
 }
 
@@ -614,6 +669,8 @@ pub struct RunningXcorr<A = f64> {
     wb: WindowSums<A>,
     /// dirs[0]: positive OF (u = b, v = a delayed); dirs[1]: negative (u = a, v = b).
     dirs: [Direction<A>; 2],
+    /// Exact sliding Σ a·b over the window (zero lag).
+    c0: A,
     n: usize,
 }
 
@@ -627,6 +684,7 @@ impl<A: Acc> RunningXcorr<A> {
             wa: WindowSums::new(history),
             wb: WindowSums::new(history),
             dirs: [Direction::with_capacity(cap), Direction::with_capacity(cap)],
+            c0: A::default(),
             n: 0,
         }
     }
@@ -646,6 +704,7 @@ impl<A: Acc> RunningXcorr<A> {
         self.h.reset();
         self.wa.reset();
         self.wb.reset();
+        self.c0 = A::default();
         for d in &mut self.dirs {
             d.c.iter_mut().for_each(|x| *x = A::default());
         }
@@ -661,6 +720,7 @@ impl<A: Acc> RunningXcorr<A> {
         self.wb.slide(&self.h.b, n, w);
         let old = n.wrapping_sub(w);
         let (ha, hb) = (&self.h.a, &self.h.b);
+        self.c0 = self.c0 + (ha.at(n) * hb.at(n) - ha.at(old) * hb.at(old));
         let (un, uo) = (hb.at(n), hb.at(old));
         slide_lags(&mut self.dirs[0], un, uo, ha, n, old);
         let (un, uo) = (ha.at(n), ha.at(old));
@@ -674,7 +734,7 @@ impl<A: Acc> RunningXcorr<A> {
         }
         let na = A::from_count(self.n);
         let thr = rho_min * rho_min;
-        let mut best: Option<(usize, f64)> = None;
+        let mut best: [Option<(usize, f64)>; 2] = [None; 2];
         let mut any = false;
         let n = self.h.n;
         for (di, (u, v)) in [(&self.wb, &self.wa), (&self.wa, &self.wb)]
@@ -721,8 +781,8 @@ impl<A: Acc> RunningXcorr<A> {
                     let varv = v0 + f * (b + f * c);
                     if (cov > 0.0) & (cov * cov > tv * varv) & (varv >= grid.min_var) {
                         let rho = cov / libm::sqrt(varu * varv);
-                        if best.is_none_or(|(_, b)| rho > b) {
-                            best = Some((d.g0 + j0 + j, rho));
+                        if best[di].is_none_or(|(_, b)| rho > b) {
+                            best[di] = Some((d.g0 + j0 + j, rho));
                         }
                     }
                 }
@@ -731,7 +791,12 @@ impl<A: Acc> RunningXcorr<A> {
         if !any {
             return Err(Miss::Flat);
         }
-        select(grid, best, rho_min)
+        select(grid, best, rho_min).map(|mut hit| {
+            let va = A::det(na, self.wa.s2, self.wa.s1, self.wa.s1);
+            let vb = A::det(na, self.wb.s2, self.wb.s1, self.wb.s1);
+            hit.rho_zero = A::det(na, self.c0, self.wa.s1, self.wb.s1) / libm::sqrt(va * vb);
+            hit
+        })
     }
 
     /// ρ of every grid point (NaN where undefined), from the running sums;
@@ -898,6 +963,8 @@ mod tests {
                     (Ok(x), Ok(y)) => {
                         assert_eq!(x.g, y.g, "sample {i}");
                         assert!((x.rho - y.rho).abs() < 1e-12, "sample {i}");
+                        assert!((x.rho_zero - y.rho_zero).abs() < 1e-12, "sample {i}");
+                        assert_eq!(x.ambiguous, y.ambiguous, "sample {i}");
                     }
                     (x, y) => assert_eq!(x, y, "sample {i}"),
                 }
@@ -907,6 +974,12 @@ mod tests {
                         (Ok(x), Ok(y)) => {
                             assert_eq!(x.g, y.g);
                             assert!((x.rho - y.rho).abs() < 1e-9);
+                            assert!((x.rho_zero - y.rho_zero).abs() < 1e-9);
+                            assert_eq!(x.ambiguous, y.ambiguous);
+                            // A real delay: the peak stands far out of the zero-lag ρ, and
+                            // the other direction does not fit.
+                            assert!(!x.ambiguous);
+                            assert!(x.stands_out(10.0), "{x:?}");
                             let of = 4.3 / (x.delay_samples * 1e-3);
                             assert!(
                                 (of - sign * 4300.0 / delay as f64).abs()
@@ -931,6 +1004,50 @@ mod tests {
             assert!(r.sums_are_exact());
             assert!(ri.sums_are_exact());
         }
+    }
+
+    /// A hover's band-passed signals: two slow, nearly identical ramps (a wobble far slower
+    /// than the window) with a little independent noise. Some delay may pass ρ_min, but it
+    /// does not stand out of the zero-lag ρ: the peak-contrast test catches it.
+    #[test]
+    fn slow_ramps_give_no_distinct_peak() {
+        let g = grid(1000.0);
+        let mut r = RunningXcorr::<f64>::new(g.history, g.len());
+        r.configure(&g);
+        let mut d = DirectXcorr::new(g.history);
+        let mut s = 99u64;
+        let mut noise = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 11) as f64 / (1u64 << 53) as f64 - 0.5
+        };
+        let (mut hits, mut flat_peaks) = (0, 0);
+        for i in 0..3000 {
+            // A 1.5 Hz wobble: over the 140 ms window, a ramp; pixel b 0.5 ms behind a.
+            let w = |t: f64| 0.02 * libm::sin(2.0 * core::f64::consts::PI * 1.5 * t);
+            let t = i as f64 * 1e-3;
+            let a = quantise(w(t) + 2e-4 * noise());
+            let b = quantise(w(t - 5e-4) + 2e-4 * noise());
+            r.push(a, b);
+            d.push(a, b);
+            if let Ok(h) = r.evaluate(&g, 0.99) {
+                hits += 1;
+                let hd = d.evaluate(&g, 0.99).expect("direct agrees");
+                assert!((h.rho_zero - hd.rho_zero).abs() < 1e-9);
+                if !h.stands_out(3.0) || h.ambiguous {
+                    flat_peaks += 1;
+                }
+            }
+        }
+        assert!(
+            hits >= 10,
+            "the trap must be there to be caught: {hits} hits"
+        );
+        assert_eq!(
+            flat_peaks, hits,
+            "every such hit is ambiguous or has no distinct peak"
+        );
     }
 
     #[test]

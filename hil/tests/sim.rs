@@ -512,11 +512,22 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         .map(|w| w[0].0)
         .collect();
     assert!(steps.len() >= 4, "{steps:?}");
-    let measure = |ratio: f64, common_mode: f64| {
+    // `peaks`: the cross-correlation's peak tests (ambiguity, peak contrast) on or off.
+    let measure = |ratio: f64, common_mode: f64, peaks: bool| {
+        let d = EstimatorConfig::default();
         let mut est = Estimator::new(EstimatorConfig {
             light_gate_ratio: ratio,
             common_mode_ratio: common_mode,
-            ..EstimatorConfig::default()
+            xcorr: totflow_core::XcorrConfig {
+                reject_ambiguous: peaks && d.xcorr.reject_ambiguous,
+                min_peak_contrast: if peaks {
+                    d.xcorr.min_peak_contrast
+                } else {
+                    0.0
+                },
+                ..d.xcorr
+            },
+            ..d
         })
         .unwrap();
         let (mut n, mut wrong) = (0usize, 0usize);
@@ -538,11 +549,16 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         }
         (n, wrong, first_after, est.stats())
     };
-    // The gate alone (common-mode rejection off), then both as by default.
+    // Without any of them, the gate alone (common-mode rejection and the peak tests off), the
+    // peak tests alone, then everything as by default.
     let d = EstimatorConfig::default();
-    let (n_off, wrong_off, _, _) = measure(0.0, 0.0);
-    let (n_on, wrong_on, first_after, stats) = measure(d.light_gate_ratio, 0.0);
-    let (n_def, wrong_def, first_def, _) = measure(d.light_gate_ratio, d.common_mode_ratio);
+    let (n_off, wrong_off, _, _) = measure(0.0, 0.0, false);
+    let (n_on, wrong_on, first_after, stats) = measure(d.light_gate_ratio, 0.0, false);
+    let (n_peaks, wrong_peaks, _, _) = measure(0.0, 0.0, true);
+    let (n_def, wrong_def, first_def, _) = measure(d.light_gate_ratio, d.common_mode_ratio, true);
+    eprintln!(
+        "wrong/n: off {wrong_off}/{n_off}, gate {wrong_on}/{n_on}, peaks {wrong_peaks}/{n_peaks}, defaults {wrong_def}/{n_def}"
+    );
     assert!(n_off > 10_000 && n_on * 10 > n_off * 9, "{n_on} of {n_off}");
     assert!(
         stats.light_change_samples > 0 && stats.light_gated > 0,
@@ -553,7 +569,14 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         wrong_on * 200 <= n_on && wrong_on * 10 < wrong_off,
         "wrong: {wrong_on} of {n_on} gated, {wrong_off} of {n_off} without the gate"
     );
-    // With the common-mode rejection too (the defaults): measured 66 of 124 075 (0.05 %).
+    // The peak tests alone catch most of them too: the adaptation's recovery after a step is
+    // common to all pixels, a slow transient that two pixels follow at any small delay.
+    // Measured: 276 of 140 405 (0.2 %).
+    assert!(
+        wrong_peaks * 200 <= n_peaks && wrong_peaks * 5 < wrong_off && n_peaks * 10 > n_off * 9,
+        "wrong: {wrong_peaks} of {n_peaks} with the peak tests, {wrong_off} of {n_off} without"
+    );
+    // With the common-mode rejection too (the defaults): measured 55 of 124 020 (0.04 %).
     assert!(
         n_def * 10 > n_off * 8 && wrong_def * 1000 <= 2 * n_def,
         "wrong: {wrong_def} of {n_def} with the defaults"
