@@ -7,7 +7,9 @@
 //! linear interpolation between samples); for a negative OF the roles swap.
 //! The delay with the largest Pearson ρ is the output when ρ > ρ_min (0.99)
 //! and it does not sit on an edge of the grid; at most one output per LMS
-//! per sample.
+//! per sample. Each output also says whether the other direction passed ρ_min
+//! too ([`Hit::ambiguous`]) and the zero-lag ρ ([`Hit::rho_zero`]), for the
+//! estimator's tests of a peak that is a delay.
 //!
 //! Two implementations with the same inputs and outputs:
 //! - [`DirectXcorr`]: the paper's computation, every ρ over the whole window
@@ -856,7 +858,12 @@ impl<A: Acc> RunningXcorr<A> {
                 ok &= c == d.c[l];
             }
         }
-        ok
+        let mut c0 = A::default();
+        for k in 0..w {
+            let i = n.wrapping_sub(k);
+            c0 = c0 + self.h.a.at(i) * self.h.b.at(i);
+        }
+        ok && c0 == self.c0
     }
 }
 
