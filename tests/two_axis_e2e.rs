@@ -211,3 +211,124 @@ fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
         median(ey)
     );
 }
+
+/// A real closed-loop hover, replayed: 30 s of an ArduCopter SITL's LOITER hold on totflow's flow
+/// (its true poses, `tests/data/arducopter-hold-poses.csv`, recorded by `fly --report`), rendered
+/// again by `sim --poses` over the `hover` ground and read by `totflow` from the two replay files.
+/// The vehicle wobbles by ≈ 7 °/s of flow at 3.5 m: time of travel is blind, and its band-passed
+/// signals are slow ramps on which a row pair finds ρ > 0.99 at some delay by chance (−430,
+/// −85, +60 °/s in this flight). Those matches must not reach the output: the flow follows the
+/// truth on both axes, and no valid message is far off it.
+#[test]
+fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
+    let poses = common::root().join("tests/data/arducopter-hold-poses.csv");
+    let (a, b, truth, fused) = (
+        tmp("hold-fwd.csv"),
+        tmp("hold-right.csv"),
+        tmp("hold-truth.csv"),
+        tmp("hold-fused.csv"),
+    );
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["sim", "--scenario", "hover", "--poses"])
+        .arg(&poses)
+        .arg("--out")
+        .arg(&a)
+        .arg("--out")
+        .arg(&b)
+        .arg("--truth")
+        .arg(&truth)
+        .arg("--truth-columns")
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
+        .arg("--source")
+        .arg(format!("replay:{}", a.display()))
+        .arg("--source")
+        .arg(format!("replay:{}", b.display()))
+        .args(["--mount-yaw", "0,90", "--speed", "max", "--fused"])
+        .arg(&fused)
+        .args(["--out", "file:/dev/null"])
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let truth = rig_truth(&truth);
+    let at = |t: f64| {
+        let i = truth.partition_point(|r| r.0 < t).clamp(1, truth.len() - 1);
+        let (p, q) = (truth[i - 1], truth[i]);
+        let w = ((t - p.0) / (q.0 - p.0)).clamp(0.0, 1.0);
+        (p.1 + w * (q.1 - p.1), p.2 + w * (q.2 - p.2))
+    };
+    // The fused log (files.md): …, flow_rate_x, flow_rate_y, flow_quality, axes.
+    let text = std::fs::read_to_string(&fused).unwrap();
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let col = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (ct, cx, cy, cq) = (
+        col("t_s"),
+        col("flow_rate_x"),
+        col("flow_rate_y"),
+        col("flow_quality"),
+    );
+    // From 2 s in (the filters and the slow method's window have settled).
+    let t0 = truth[0].0 + 2.0;
+    let (mut n, mut valid, mut far, mut wild) = (0usize, 0usize, 0usize, 0usize);
+    let mut pairs = [Vec::new(), Vec::new()];
+    for l in lines {
+        let f: Vec<f64> = l.split(',').map(|x| x.parse().unwrap()).collect();
+        if f[ct] < t0 {
+            continue;
+        }
+        n += 1;
+        if f[cq] == 0.0 {
+            continue;
+        }
+        valid += 1;
+        let (tx, ty) = at(f[ct]);
+        for (k, (got, want)) in [(f[cx], tx), (f[cy], ty)].into_iter().enumerate() {
+            pairs[k].push((got, want));
+            far += usize::from((got - want).abs() > 0.5);
+            wild += usize::from((got - want).abs() > 1.0);
+        }
+    }
+    // Measured (deterministic: seeded simulation, `--speed max`), b10d625 with the slow
+    // method's σ bound at 20 °/s: valid 2767 of 2799 messages; 26 axis values more than
+    // 0.5 rad/s off, 2 more than 1 rad/s; x r 0.74, error rms 0.126 rad/s; y 0.75, 0.130 (true
+    // flow 0.18 rad/s rms). The estimator before the peak tests, the veto and that bound: valid
+    // 2324, 112 and 72 such values, x r 0.35 and rms 0.80, y 0.28 and 0.37.
+    assert!(n > 2500, "{n} messages");
+    assert!(valid * 10 > n * 9, "valid {valid} of {n}");
+    assert!(
+        far * 50 <= valid,
+        "{far} axis values > 0.5 rad/s off, of {valid}"
+    );
+    assert!(
+        wild * 500 <= valid,
+        "{wild} axis values > 1 rad/s off, of {valid}"
+    );
+    for (k, p) in pairs.iter().enumerate() {
+        let m = p.len() as f64;
+        let (mg, mw) = (
+            p.iter().map(|x| x.0).sum::<f64>() / m,
+            p.iter().map(|x| x.1).sum::<f64>() / m,
+        );
+        let (mut sgw, mut sgg, mut sww, mut see) = (0.0, 0.0, 0.0, 0.0);
+        for (g, w) in p {
+            sgw += (g - mg) * (w - mw);
+            sgg += (g - mg) * (g - mg);
+            sww += (w - mw) * (w - mw);
+            see += (g - w) * (g - w);
+        }
+        let r = sgw / (sgg * sww).sqrt();
+        let rms = (see / m).sqrt();
+        eprintln!(
+            "axis {k}: r {r:.2}, error rms {rms:.3} rad/s, truth rms {:.3}",
+            (sww / m).sqrt()
+        );
+        assert!(
+            r > 0.6 && rms < 0.2,
+            "axis {k}: r {r:.2}, error rms {rms:.3} rad/s"
+        );
+    }
+}

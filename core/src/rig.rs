@@ -166,8 +166,9 @@ pub struct RigConfig {
     /// signals are slow ramps that two pixels of a row follow at some delay by chance (ρ > 0.99
     /// at −430 °/s while the slow method reads 12 ± 17 °/s: measured in the ArduCopter SITL's
     /// hold). [D] 3; measured on every `check` scenario (`hil`) and two SITL holds replayed
-    /// offline, it drops no time-of-travel estimate within 30 % of the truth and half of the
-    /// wrong ones in the holds. 0 disables it.
+    /// offline, it drops no time-of-travel estimate within 30 % of the truth and 35–54 % of the
+    /// wrong ones in the holds (at 2 it would drop 3.5 % of `shadow-still`'s good ones, where
+    /// shadows standing on the floor hold the slow method's reading down). 0 disables it.
     pub slow_veto_ratio: f64,
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,

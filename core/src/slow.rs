@@ -49,7 +49,14 @@ pub struct SlowConfig {
     /// (9 ADC codes between neighbours): natural floors give ≈ 0.01–0.03, the 1 % gain
     /// mismatch of the pixels ≈ 0.0008.
     pub min_gradient_fs_per_deg: f64,
-    /// Largest σ (either axis) of a valid estimate, °/s. [D] 12 °/s.
+    /// Largest σ (either axis) of a valid estimate, °/s. [D] 20 °/s. At 12 °/s (the default
+    /// before) a hover drifting at 15–25 °/s — where σ grows with the model term and time of
+    /// travel is still blind, worst along the diagonals — lost its flow: in one ArduCopter SITL
+    /// hold the flow went invalid, EKF3 stopped aiding and the vehicle flew 50 m away (replayed
+    /// offline: valid 70 % → 100 % of that window at 20). Measured by `check`: `square` valid
+    /// 83 → 96 %, `circle` 64 → 93 %, `diagonal` 44 → 56 %, `hover-dark` and `hover-blank` still
+    /// 0 %, the 1-D scenarios unchanged; the SITL holds replayed offline valid 89–94 → 98 % with
+    /// lower errors. A larger σ is a lower quality, not a wrong value.
     pub max_sigma_dps: f64,
     /// Largest speed it answers for, °/s. [D] 30 °/s: beyond, the image moves more than the
     /// blur per step and the gradients' errors leak into the other axis (≈ 12 % measured).
@@ -94,7 +101,7 @@ impl SlowConfig {
         window_s: 0.15,
         output_hz: 50.0,
         min_gradient_fs_per_deg: 0.002,
-        max_sigma_dps: 12.0,
+        max_sigma_dps: 20.0,
         min_smoothness: 0.0,
         gradient: Gradient::Kriging,
         blur_sigma_deg: 3.0 / 2.354_820_045,
