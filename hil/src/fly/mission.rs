@@ -214,7 +214,6 @@ impl MissionResult {
     }
 }
 
-/// A distance for a message: two decimals, or "(not measured)".
 /// One axis of [`MissionResult::flow_fit`].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FlowFit {
@@ -265,6 +264,7 @@ pub fn flow_fit(track: &[super::TrackPoint]) -> Option<[FlowFit; 2]> {
     }))
 }
 
+/// A distance for a message: two decimals, or "(not measured)".
 fn metres(v: Option<f64>) -> String {
     v.map_or_else(|| "(not measured)".to_owned(), |v| format!("{v:.2}"))
 }
