@@ -221,12 +221,67 @@ fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
 /// truth on both axes, and no valid message is far off it.
 #[test]
 fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
+    let (n, valid, far, wild, axes) = replay_recorded_hold("", &[]);
+    // Measured (deterministic: seeded simulation, `--speed max`), b10d625 with the slow
+    // method's σ bound at 20 °/s: valid 2767 of 2799 messages; 26 axis values more than
+    // 0.5 rad/s off, 2 more than 1 rad/s; x r 0.74, error rms 0.126 rad/s; y 0.75, 0.130 (true
+    // flow 0.18 rad/s rms). The estimator before the peak tests, the veto and that bound: valid
+    // 2324, 112 and 72 such values, x r 0.35 and rms 0.80, y 0.28 and 0.37.
+    assert!(n > 2500, "{n} messages");
+    assert!(valid * 10 > n * 9, "valid {valid} of {n}");
+    assert!(
+        far * 50 <= valid,
+        "{far} axis values > 0.5 rad/s off, of {valid}"
+    );
+    assert!(
+        wild * 500 <= valid,
+        "{wild} axis values > 1 rad/s off, of {valid}"
+    );
+    for (k, (r, rms, _)) in axes.iter().enumerate() {
+        assert!(
+            *r > 0.6 && *rms < 0.2,
+            "axis {k}: r {r:.2}, error rms {rms:.3} rad/s"
+        );
+    }
+}
+
+/// The same hold with the lattice time of travel (`--lattice`): the flow's gain comes to ≈ 1
+/// where the slow method alone reads 0.55–0.8 of it.
+#[test]
+fn the_lattice_track_brings_the_recorded_hovers_gain_to_one() {
+    let (_, _, _, _, off) = replay_recorded_hold("-off", &[]);
+    let (n, valid, far, wild, on) = replay_recorded_hold("-lattice", &["--lattice"]);
+    assert!(valid * 10 > n * 9, "valid {valid} of {n}");
+    assert!(
+        far * 50 <= valid && wild * 500 <= valid,
+        "{far} / {wild} of {valid}"
+    );
+    for k in 0..2 {
+        let ((r0, rms0, g0), (r1, rms1, g1)) = (off[k], on[k]);
+        assert!(
+            (0.8..1.25).contains(&g1) && g1 > g0 + 0.05,
+            "axis {k}: gain {g0:.2} → {g1:.2}"
+        );
+        assert!(
+            r1 > r0 && rms1 < rms0,
+            "axis {k}: r {r0:.2} → {r1:.2}, rms {rms0:.3} → {rms1:.3}"
+        );
+    }
+}
+
+/// (messages, valid, axis values > 0.5 rad/s off, > 1 rad/s off, per axis (r, error rms, gain)).
+type HoldStats = (usize, usize, usize, usize, [(f64, f64, f64); 2]);
+
+/// Replays the recorded ArduCopter SITL hold (`tests/data`) through the simulator and
+/// `totflow` (with `extra` arguments). Returns (messages, valid, axis values > 0.5 rad/s off,
+/// > 1 rad/s off, per axis (r, error rms, gain through the origin)).
+fn replay_recorded_hold(tag: &str, extra: &[&str]) -> HoldStats {
     let poses = common::root().join("tests/data/arducopter-hold-poses.csv");
     let (a, b, truth, fused) = (
-        tmp("hold-fwd.csv"),
-        tmp("hold-right.csv"),
-        tmp("hold-truth.csv"),
-        tmp("hold-fused.csv"),
+        tmp(&format!("hold-fwd{tag}.csv")),
+        tmp(&format!("hold-right{tag}.csv")),
+        tmp(&format!("hold-truth{tag}.csv")),
+        tmp(&format!("hold-fused{tag}.csv")),
     );
     let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
         .args(["sim", "--scenario", "hover", "--poses"])
@@ -250,6 +305,7 @@ fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
         .args(["--mount-yaw", "0,90", "--speed", "max", "--fused"])
         .arg(&fused)
         .args(["--out", "file:/dev/null"])
+        .args(extra)
         .output()
         .unwrap();
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
@@ -292,21 +348,7 @@ fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
             wild += usize::from((got - want).abs() > 1.0);
         }
     }
-    // Measured (deterministic: seeded simulation, `--speed max`), b10d625 with the slow
-    // method's σ bound at 20 °/s: valid 2767 of 2799 messages; 26 axis values more than
-    // 0.5 rad/s off, 2 more than 1 rad/s; x r 0.74, error rms 0.126 rad/s; y 0.75, 0.130 (true
-    // flow 0.18 rad/s rms). The estimator before the peak tests, the veto and that bound: valid
-    // 2324, 112 and 72 such values, x r 0.35 and rms 0.80, y 0.28 and 0.37.
-    assert!(n > 2500, "{n} messages");
-    assert!(valid * 10 > n * 9, "valid {valid} of {n}");
-    assert!(
-        far * 50 <= valid,
-        "{far} axis values > 0.5 rad/s off, of {valid}"
-    );
-    assert!(
-        wild * 500 <= valid,
-        "{wild} axis values > 1 rad/s off, of {valid}"
-    );
+    let mut axes = [(0.0, 0.0, 0.0); 2];
     for (k, p) in pairs.iter().enumerate() {
         let m = p.len() as f64;
         let (mg, mw) = (
@@ -322,13 +364,13 @@ fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
         }
         let r = sgw / (sgg * sww).sqrt();
         let rms = (see / m).sqrt();
+        let gain =
+            p.iter().map(|x| x.0 * x.1).sum::<f64>() / p.iter().map(|x| x.1 * x.1).sum::<f64>();
         eprintln!(
-            "axis {k}: r {r:.2}, error rms {rms:.3} rad/s, truth rms {:.3}",
+            "{tag} axis {k}: r {r:.2}, error rms {rms:.3} rad/s, gain {gain:.2}, truth rms {:.3}",
             (sww / m).sqrt()
         );
-        assert!(
-            r > 0.6 && rms < 0.2,
-            "axis {k}: r {r:.2}, error rms {rms:.3} rad/s"
-        );
+        axes[k] = (r, rms, gain);
     }
+    (n, valid, far, wild, axes)
 }

@@ -71,6 +71,10 @@ pub struct Args {
     /// it to appear (a sensor that enumerates after the companion computer boots)
     #[arg(long = "fail-fast")]
     pub fail_fast: bool,
+    /// Lattice time of travel (experimental, off by default): track the hover's translation
+    /// from the moments the image has moved by exactly one inter-pixel vector, and fuse it
+    #[arg(long)]
+    pub lattice: bool,
     /// Lowest fused quality sent as valid (0…255, 0 = no gate); below it the message carries quality 0 [default: 20]
     #[arg(long = "min-quality", value_name = "Q")]
     pub min_quality: Option<u32>,
@@ -124,6 +128,7 @@ pub struct FileConfig {
     fused: Option<PathBuf>,
     strict: Option<bool>,
     fail_fast: Option<bool>,
+    lattice: Option<bool>,
     min_quality: Option<u32>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
@@ -417,10 +422,11 @@ impl RunConfig {
         let min_quality = args.min_quality.or(file.min_quality).unwrap_or(20);
         let min_quality = u8::try_from(min_quality)
             .map_err(|_| invalid(format!("--min-quality {min_quality}: expected 0…255")))?;
-        let estimator = EstimatorConfig {
+        let mut estimator = EstimatorConfig {
             method,
             ..Default::default()
         };
+        estimator.slow.lattice.enabled = args.lattice || file.lattice.unwrap_or(false);
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
         let signing = match args.signing_key.clone().or(file.signing_key) {
             Some(p) => Some((

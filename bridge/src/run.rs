@@ -158,6 +158,11 @@ pub struct Summary {
     /// Flow messages in which the slow method vetoed a retina's time of travel
     /// (`RigConfig::slow_veto_ratio`), summed over retinas.
     pub slow_vetoes: u64,
+    /// Lattice time-of-travel events (`totflow_core::lattice`): taken by the rig's translation
+    /// track, and gated out as chance matches.
+    pub lattice_accepted: u64,
+    /// See `lattice_accepted`.
+    pub lattice_gated: u64,
     /// Messages sent, by type, and inbound counters.
     pub peripheral: PeripheralStats,
     /// Per output: description and counters.
@@ -229,6 +234,13 @@ impl std::fmt::Display for Summary {
                 f,
                 "  slow-method veto    {} retina-ticks of time of travel overruled",
                 self.slow_vetoes
+            )?;
+        }
+        if self.lattice_accepted + self.lattice_gated > 0 {
+            writeln!(
+                f,
+                "  lattice events      {} taken, {} gated out (hover translation track)",
+                self.lattice_accepted, self.lattice_gated
             )?;
         }
         if self.light_gated > 0 {
@@ -469,6 +481,17 @@ impl Pump {
                 .map_or(f64::NAN, |(p, q)| u.dot(&Vector2::new(p, q)).to_degrees());
             self.retinas[i].fusion.push_with_rotation(&fm, rot);
         }
+        while let Some(mut l) = self.retinas[i].est.poll_lattice() {
+            if let Some(h) = host {
+                // Board time → host time, as for the measurements (the event's frame lies a
+                // little before the sample that completed it).
+                l.t = h + -(s.t - l.t);
+            }
+            // The rotation over the event's lag, to leave the translation.
+            let tau_us = (l.tau_s * 1e6).round() as i64;
+            let rot = self.rate_hist.mean_between(l.t + -tau_us, l.t);
+            self.rig.lattice_event(i, &l, rot);
+        }
         if let Some(mut e) = self.retinas[i].est.poll_slow() {
             if let Some(h) = host {
                 e.described = h + -(e.t - e.described);
@@ -564,6 +587,7 @@ impl Pump {
                     self.rot_delta.push((tot, slow));
                 }
             }
+            self.rig.advance(due, &self.estimates, &self.slows);
             let rig =
                 self.rig
                     .estimate_compensated(&self.estimates, &self.slows, rates, &self.rot_delta);
@@ -1059,6 +1083,8 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         sum.common_mode_rejected += s.common_mode_rejected;
         sum.xcorr_no_peak += s.xcorr_ambiguous + s.xcorr_flat_peak;
     }
+    sum.lattice_accepted = p.rig.lattice().accepted;
+    sum.lattice_gated = p.rig.lattice().gated;
     sum.peripheral = p.periph.stats();
     sum.signing_timestamp = p.periph.signing_timestamp();
     sum.links = p.links.iter().map(|l| (l.describe(), l.stats())).collect();

@@ -428,6 +428,12 @@ impl Estimator {
         self.slow_queue.take()
     }
 
+    /// The oldest lattice time-of-travel event not yet taken ([`crate::lattice`], found on the
+    /// slow method's frames).
+    pub fn poll_lattice(&mut self) -> Option<crate::lattice::LatticeEvent> {
+        self.slow.as_mut().and_then(SlowLk::poll_lattice)
+    }
+
     /// The oldest queued measurement. Each call removes it from the queue;
     /// the queue holds the measurements of the last 64 samples at least.
     #[must_use]

@@ -38,6 +38,7 @@ pub mod clock;
 pub mod config;
 pub mod estimator;
 pub mod fusion;
+pub mod lattice;
 pub mod median;
 pub mod rates;
 pub mod retina;

@@ -109,6 +109,51 @@ impl RateHistory {
 }
 
 impl RateHistory {
+    /// The mean rates over `[t0, t1]`: the integral of the interpolated rates (trapezoids
+    /// between the samples, [`RateHistory::at`] at the ends) over the interval's length — the
+    /// rotation over a lattice event's lag ([`crate::rig::Rig::lattice_event`]). `None` when an
+    /// end is not covered or a gap lies within; `t0 = t1` gives the rates there.
+    pub fn mean_between(&self, t0: TimeUs, t1: TimeUs) -> Option<(f64, f64)> {
+        if t1 < t0 {
+            return None;
+        }
+        let a = self.at(t0)?;
+        let b = self.at(t1)?;
+        if t1 == t0 {
+            return Some(a);
+        }
+        // The samples strictly inside (t0, t1), in order.
+        let (mut lo, mut hi) = (0usize, self.len);
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if self.get(mid).0 <= t0 {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
+        let (mut sp, mut sq) = (0.0, 0.0);
+        let mut prev = (t0, a.0, a.1);
+        for k in lo..self.len {
+            let s = self.get(k);
+            if s.0 >= t1 {
+                break;
+            }
+            if s.0 - prev.0 > self.max_gap_us {
+                return None;
+            }
+            let dt = (s.0 - prev.0) as f64;
+            sp += 0.5 * (prev.1 + s.1) * dt;
+            sq += 0.5 * (prev.2 + s.2) * dt;
+            prev = s;
+        }
+        let dt = (t1 - prev.0) as f64;
+        sp += 0.5 * (prev.1 + b.0) * dt;
+        sq += 0.5 * (prev.2 + b.1) * dt;
+        let span = (t1 - t0) as f64;
+        Some((sp / span, sq / span))
+    }
+
     /// The rates as seen through an exponential window of time constant `tau_us` ending at
     /// `t_end`: `∫ r(t)·e^{−(t_end − t)/τ} dt / ∫ e^{−(t_end − t)/τ} dt` over the samples within
     /// 5τ (each weighted by the time it stands for). The slow method's forgetting window sees
@@ -219,5 +264,34 @@ mod tests {
         // Not covered: the window starts before the history.
         assert!(h.window_mean(TimeUs(500_000), 150_000).is_none());
         assert!(h.window_mean(TimeUs(3_100_000), 150_000).is_none());
+    }
+
+    #[test]
+    fn the_mean_between_two_moments_integrates_the_rates() {
+        // A ramp p = t (s), q = 2 − t, sampled every 10 ms: its mean over [0.105, 0.505] is the
+        // value at the middle, exactly (the trapezoids integrate a line exactly).
+        let mut h = RateHistory::new(256, 20_000);
+        for k in 0..100 {
+            let t = k as f64 * 0.01;
+            h.push(TimeUs(k * 10_000), t, 2.0 - t);
+        }
+        let (p, q) = h.mean_between(TimeUs(105_000), TimeUs(505_000)).unwrap();
+        assert!(
+            (p - 0.305).abs() < 1e-12 && (q - 1.695).abs() < 1e-12,
+            "{p} {q}"
+        );
+        assert_eq!(
+            h.mean_between(TimeUs(200_000), TimeUs(200_000)),
+            h.at(TimeUs(200_000))
+        );
+        // Before the oldest, backwards, or across a gap: nothing.
+        assert!(h.mean_between(TimeUs(-10_000), TimeUs(100_000)).is_none());
+        assert!(h.mean_between(TimeUs(300_000), TimeUs(200_000)).is_none());
+        let mut g = RateHistory::new(16, 20_000);
+        for t in [0, 10_000, 20_000, 100_000, 110_000] {
+            g.push(TimeUs(t), 1.0, 1.0);
+        }
+        assert!(g.mean_between(TimeUs(5_000), TimeUs(105_000)).is_none());
+        assert_eq!(g.mean_between(TimeUs(0), TimeUs(15_000)), Some((1.0, 1.0)));
     }
 }

@@ -29,9 +29,10 @@
 //! relative-precision scale; the rig's quality applies the same map to its weaker measured axis.
 //! So one retina keeps its quality, and two orthogonal retinas report the weaker one's.
 
-use nalgebra::{Matrix2, Rotation2, Vector2};
+use nalgebra::{Matrix2, Matrix4, Rotation2, Vector2, Vector4};
 
 use crate::fusion::Estimate;
+use crate::lattice::LatticeEvent;
 use crate::slow::SlowEstimate;
 use crate::time::TimeUs;
 
@@ -172,6 +173,32 @@ pub struct RigConfig {
     pub slow_veto_ratio: f64,
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,
+    /// Track the translation from the retinas' lattice time-of-travel events
+    /// ([`crate::lattice`], [`LatticeFlow`]) and fuse it. [D] on.
+    pub use_lattice: bool,
+    /// White-noise change of the translational flow's rate between events, rad/s² per √s.
+    /// [D] 0.15: a hover's translation changes over about a second (0.1–0.5 measured on two SITL
+    /// holds replayed offline: 0.15 fitted both best).
+    pub lattice_q: f64,
+    /// σ of an event's displacement, degrees. [D] 0.8° (measured on the SITL hold: median error
+    /// 0.2–0.35° along the rows, 0.3–0.65° on the diagonals; σ 0.6–1° gave the same fit there).
+    pub lattice_sigma_deg: f64,
+    /// An event whose innovation exceeds this many σ is dropped (a chance match). [D] 3
+    /// (measured on the SITL hold: 4 let enough chance matches through to pull the track away
+    /// for seconds).
+    pub lattice_gate_sigmas: f64,
+    /// The track is offered to the fusion while its last accepted event is at most this old, s;
+    /// after 3× as long it starts again. [D] 1.5 s.
+    pub lattice_max_age_s: f64,
+    /// Events a new track must take before it is offered (one chance match must not start a
+    /// wrong one). [D] 3.
+    pub lattice_confirm: u32,
+    /// How far past its last event the track extrapolates with its rate, s (then it holds).
+    /// [D] 0.25 s.
+    pub lattice_max_extrapolation_s: f64,
+    /// σ of a new track's rate of change, rad/s². [D] 0.5 (a 20° tilt accelerates 3.6 m/s²,
+    /// 1 rad/s² of flow at 3.5 m; a hover's, a tenth of that).
+    pub lattice_rate_sigma0: f64,
 }
 
 impl Default for RigConfig {
@@ -196,6 +223,14 @@ impl Default for RigConfig {
             use_gyro_gain: false,
             gyro_max_speed_dps: 15.0,
             gyro_se_inflation: 8.0,
+            use_lattice: true,
+            lattice_q: 0.15,
+            lattice_sigma_deg: 0.8,
+            lattice_gate_sigmas: 3.0,
+            lattice_max_age_s: 1.5,
+            lattice_confirm: 3,
+            lattice_max_extrapolation_s: 0.25,
+            lattice_rate_sigma0: 0.5,
         }
     }
 }
@@ -364,6 +399,199 @@ impl GyroGain {
     }
 }
 
+/// The vehicle's translational flow (body frame, rad/s) tracked from the retinas' lattice
+/// time-of-travel events ([`crate::lattice`]). An event says the image moved by one lattice
+/// vector `L` in `τ`: its mean flow over `[t − τ, t]` was `L/τ`. The rotation over the same
+/// interval (the body rates' mean, [`crate::rates::RateHistory::mean_between`]) is taken out,
+/// which leaves the mean translation over the lag. The translation changes slowly (a hover's
+/// drift, the vehicle's inertia), so a Kalman filter tracks it with its rate of change — state
+/// `(f, ḟ)` per axis, a white-noise rate change ([`RigConfig::lattice_q`]) decaying over 1 s
+/// (an axis without events holds instead of running off along its last rate) — and each event
+/// observes `u·(f − ḟ·τ/2)` along the directions it measured: the mean over the lag is the value
+/// at its middle, half a lag back, so the lag is modelled and not a delay of the output. The
+/// flow offered to the fusion is the track at the present moment plus the body rates now.
+///
+/// An event whose innovation exceeds [`RigConfig::lattice_gate_sigmas`] is dropped (a chance
+/// match). A track that drops [`LatticeFlow::LOST_AFTER`] events in a row has lost the motion
+/// (it followed a run of chance matches, or the motion changed faster than the model allows)
+/// and starts again from the next event.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct LatticeFlow {
+    x: Vector4<f64>,
+    p: Matrix4<f64>,
+    last: Option<TimeUs>,
+    last_accepted: Option<TimeUs>,
+    gated_in_row: u32,
+    since_restart: u32,
+    /// Events accepted.
+    pub accepted: u64,
+    /// Events dropped by the gate.
+    pub gated: u64,
+    /// Times the track was lost and started again.
+    pub restarts: u64,
+}
+
+impl Default for LatticeFlow {
+    fn default() -> Self {
+        LatticeFlow {
+            x: Vector4::zeros(),
+            p: Self::p0(RigConfig::default().lattice_rate_sigma0),
+            last: None,
+            last_accepted: None,
+            gated_in_row: 0,
+            since_restart: 0,
+            accepted: 0,
+            gated: 0,
+            restarts: 0,
+        }
+    }
+}
+
+impl LatticeFlow {
+    /// Dropped events in a row after which the track starts again.
+    pub const LOST_AFTER: u32 = 8;
+
+    /// Covariance of a new track: 0.5 rad/s (29 °/s) on the flow, `rate_sigma` on its rate.
+    fn p0(rate_sigma: f64) -> Matrix4<f64> {
+        let r2 = rate_sigma * rate_sigma;
+        Matrix4::from_diagonal(&Vector4::new(0.25, 0.25, r2, r2))
+    }
+
+    fn restart(&mut self, cfg: &RigConfig) {
+        self.x = Vector4::zeros();
+        self.p = Self::p0(cfg.lattice_rate_sigma0);
+        self.last = None;
+        self.last_accepted = None;
+        self.gated_in_row = 0;
+        self.since_restart = 0;
+    }
+
+    /// Time constant with which the rate of change decays between events, s: an axis no event
+    /// has measured for a while holds its value instead of running off along its last rate.
+    const RATE_TAU_S: f64 = 1.0;
+
+    /// Transition and process noise over `dt` seconds.
+    fn transition(dt: f64, q: f64) -> (Matrix4<f64>, Matrix4<f64>) {
+        let mut f = Matrix4::identity();
+        let decay = libm::exp(-dt / Self::RATE_TAU_S);
+        let reach = Self::RATE_TAU_S * (1.0 - decay);
+        f[(0, 2)] = reach;
+        f[(1, 3)] = reach;
+        f[(2, 2)] = decay;
+        f[(3, 3)] = decay;
+        let q2 = q * q;
+        let (a, b, c) = (q2 * dt * dt * dt / 3.0, q2 * dt * dt / 2.0, q2 * dt);
+        let qm = Matrix4::new(
+            a, 0.0, b, 0.0, //
+            0.0, a, 0.0, b, //
+            b, 0.0, c, 0.0, //
+            0.0, b, 0.0, c,
+        );
+        (f, qm)
+    }
+
+    fn predict(&mut self, t: TimeUs, cfg: &RigConfig) {
+        if let Some(l) = self.last {
+            let dt = (t - l) as f64 * 1e-6;
+            if dt > 0.0 {
+                let (f, q) = Self::transition(dt, cfg.lattice_q);
+                self.x = f * self.x;
+                self.p = f * self.p * f.transpose() + q;
+                self.last = Some(t);
+            }
+        } else {
+            self.last = Some(t);
+        }
+    }
+
+    /// Whether the scalar observation `h·x = z` (variance `r2`) passes the gate.
+    fn passes(&self, h: &Vector4<f64>, z: f64, r2: f64, gate: f64) -> bool {
+        let s = h.dot(&(self.p * h)) + r2;
+        let nu = z - h.dot(&self.x);
+        s > 0.0 && nu.is_finite() && nu * nu <= gate * gate * s
+    }
+
+    /// Applies the scalar observation `h·x = z` with variance `r2`.
+    fn update(&mut self, h: &Vector4<f64>, z: f64, r2: f64) {
+        let ph = self.p * h;
+        let s = h.dot(&ph) + r2;
+        let nu = z - h.dot(&self.x);
+        let k = ph / s;
+        self.x += k * nu;
+        self.p -= k * ph.transpose();
+        // Keep it symmetric against rounding over hours of updates.
+        self.p = (self.p + self.p.transpose()) * 0.5;
+    }
+
+    /// The raw state (translational flow, its rate, the flow's covariance, last accepted
+    /// event).
+    pub fn state(&self) -> (Vector2<f64>, Vector2<f64>, Matrix2<f64>, Option<TimeUs>) {
+        (
+            Vector2::new(self.x[0], self.x[1]),
+            Vector2::new(self.x[2], self.x[3]),
+            self.p.fixed_view::<2, 2>(0, 0).into_owned(),
+            self.last_accepted,
+        )
+    }
+
+    /// The track at `now` (translational flow, its covariance) if it is fresh.
+    pub fn at(&self, now: TimeUs, cfg: &RigConfig) -> Option<(Vector2<f64>, Matrix2<f64>)> {
+        let age = (now - self.last_accepted?) as f64 * 1e-6;
+        if age > cfg.lattice_max_age_s {
+            return None;
+        }
+        let dt = self
+            .last
+            .map_or(0.0, |l| ((now - l) as f64 * 1e-6).max(0.0));
+        let (f, q) = Self::transition(dt, cfg.lattice_q);
+        let x = f * self.x;
+        let p = f * self.p * f.transpose() + q;
+        Some((
+            Vector2::new(x[0], x[1]),
+            p.fixed_view::<2, 2>(0, 0).into_owned(),
+        ))
+    }
+
+    /// One event's observations: `(direction u, mean flow along u)` for up to two directions,
+    /// at `t` over the lag `tau_s`, each with variance `r2`. Returns whether it was taken.
+    fn observe(
+        &mut self,
+        t: TimeUs,
+        tau_s: f64,
+        obs: &[(Vector2<f64>, f64)],
+        r2: f64,
+        cfg: &RigConfig,
+    ) -> bool {
+        if let Some(l) = self.last_accepted
+            && (t - l) as f64 * 1e-6 > 3.0 * cfg.lattice_max_age_s
+        {
+            self.restart(cfg);
+        }
+        self.predict(t, cfg);
+        let h = |u: &Vector2<f64>| Vector4::new(u.x, u.y, -0.5 * tau_s * u.x, -0.5 * tau_s * u.y);
+        let ok = obs
+            .iter()
+            .all(|(u, z)| self.passes(&h(u), *z, r2, cfg.lattice_gate_sigmas));
+        if ok {
+            for (u, z) in obs {
+                self.update(&h(u), *z, r2);
+            }
+            self.accepted += 1;
+            self.last_accepted = Some(t);
+            self.gated_in_row = 0;
+            self.since_restart = self.since_restart.saturating_add(1);
+        } else {
+            self.gated += 1;
+            self.gated_in_row += 1;
+            if self.gated_in_row >= Self::LOST_AFTER {
+                self.restarts += 1;
+                self.restart(cfg);
+            }
+        }
+        ok
+    }
+}
+
 /// Several retinas mounted on one vehicle (see the module docs).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Rig {
@@ -371,6 +599,11 @@ pub struct Rig {
     mounts: alloc::vec::Vec<Mount>,
     gains: alloc::vec::Vec<SlowGain>,
     gyro: alloc::vec::Vec<GyroGain>,
+    lattice: LatticeFlow,
+    /// The moment the next estimate is for ([`Rig::advance`]).
+    now: Option<TimeUs>,
+    /// The last moment time of travel measured fast flow (≥ `slow_handover_dps`).
+    last_fast: Option<TimeUs>,
 }
 
 const MAX_OBS: usize = 16;
@@ -408,6 +641,9 @@ impl Rig {
             mounts: yaws_deg.iter().map(|&y| Mount::new(y)).collect(),
             gains: alloc::vec![SlowGain::default(); yaws_deg.len()],
             gyro: alloc::vec![GyroGain::default(); yaws_deg.len()],
+            lattice: LatticeFlow::default(),
+            now: None,
+            last_fast: None,
         }
     }
 
@@ -424,6 +660,88 @@ impl Rig {
             *m = Mount::new(yaw_deg);
             *g = GyroGain::default();
         }
+    }
+
+    /// The lattice track ([`LatticeFlow`]).
+    pub fn lattice(&self) -> &LatticeFlow {
+        &self.lattice
+    }
+
+    /// Feeds retina `i`'s lattice event ([`crate::lattice`]) with `rot_mean`, the body rates'
+    /// mean `(p, q)` (rad/s) over the event's interval `[t − τ, t]`. Without rates the rotation
+    /// cannot be taken out and the event is not used.
+    pub fn lattice_event(&mut self, i: usize, ev: &LatticeEvent, rot_mean: Option<(f64, f64)>) {
+        let (Some(m), Some((p, q)), true) = (self.mounts.get(i), rot_mean, self.cfg.use_lattice)
+        else {
+            return;
+        };
+        if !(ev.tau_s > 0.0 && ev.tau_s.is_finite()) {
+            return;
+        }
+        // Fast flow measured lately: a match now is chance (the frames a lag apart are
+        // unrelated), not the hover's translation.
+        if self.fast_lately(ev.t) {
+            let cfg = self.cfg;
+            self.lattice.restart(&cfg);
+            return;
+        }
+        let cfg = self.cfg;
+        let rot = Vector2::new(p, q);
+        // Retina frame → body: f = u·v_x + u⊥·v_y (rad/s).
+        let v = [
+            ev.disp_deg[0].to_radians() / ev.tau_s,
+            ev.disp_deg[1].to_radians() / ev.tau_s,
+        ];
+        let sigma = cfg.lattice_sigma_deg.to_radians() / ev.tau_s;
+        let obs = [
+            (m.axis(), v[0] - m.axis().dot(&rot)),
+            (m.perpendicular(), v[1] - m.perpendicular().dot(&rot)),
+        ];
+        // A row's event says nothing across the rows (its vector has no component there).
+        let n = if ev.disp_deg[1] == 0.0 { 1 } else { 2 };
+        self.lattice
+            .observe(ev.t, ev.tau_s, &obs[..n], sigma * sigma, &cfg);
+    }
+
+    /// Sets the moment the next [`Rig::estimate_compensated`] is for (the lattice track is
+    /// offered as it stands then), with the retinas' fused time-of-travel and slow estimates
+    /// then: a time-of-travel estimate measuring fast flow
+    /// (≥ [`RigConfig::slow_handover_dps`]) and not vetoed keeps the lattice track out for a
+    /// while ([`Rig::lattice_event`]).
+    pub fn advance(&mut self, now: TimeUs, estimates: &[Estimate], slow: &[Option<SlowEstimate>]) {
+        self.now = Some(now);
+        let fast = estimates.iter().enumerate().any(|(i, t)| {
+            t.valid
+                && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+                && !self.vetoes(t, slow.get(i).copied().flatten())
+        });
+        if fast {
+            self.last_fast = Some(now);
+        }
+    }
+
+    /// Whether time of travel measured fast flow within 2 × [`RigConfig::lattice_max_age_s`]
+    /// before `t`.
+    fn fast_lately(&self, t: TimeUs) -> bool {
+        self.last_fast
+            .is_some_and(|f| (t - f) as f64 * 1e-6 <= 2.0 * self.cfg.lattice_max_age_s)
+    }
+
+    /// The lattice track as an observation of the body flow at the present moment: the
+    /// translation plus the body rates now. `None` when stale, unused or without rates.
+    pub fn observe_lattice(&self, rates: Option<(f64, f64)>) -> Option<Observation> {
+        let (true, Some(now), Some((p, q))) = (self.cfg.use_lattice, self.now, rates) else {
+            return None;
+        };
+        if self.fast_lately(now) {
+            return None;
+        }
+        let (x, cov) = self.lattice.at(now, &self.cfg)?;
+        let floor = self.cfg.min_sigma_dps.to_radians();
+        Some(Observation::Full {
+            value: x + Vector2::new(p, q),
+            cov: cov + Matrix2::identity() * (floor * floor),
+        })
     }
 
     /// The slow method's consistency on retina `i`, once calibrated ([`SlowGain::consistency`]).
@@ -654,6 +972,19 @@ impl Rig {
                 obs[n] = Some(o);
                 n += 1;
             }
+        }
+        // As the slow method's, the lattice track stands down once time of travel measures
+        // fast flow (≥ `slow_handover_dps`) on any retina.
+        let fast = estimates.iter().enumerate().any(|(i, t)| {
+            !vetoed.get(i).copied().unwrap_or(false)
+                && t.valid
+                && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+        });
+        if n < MAX_OBS
+            && !fast
+            && let Some(o) = self.observe_lattice(rates)
+        {
+            obs[n] = Some(o);
         }
         let mut est = self.solve(&obs, rates);
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
@@ -1387,5 +1718,211 @@ mod tests {
         bad.valid = false;
         let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(bad)], None);
         assert!(!r.flow.valid);
+    }
+
+    /// Lattice events of a vehicle translating at `trans(t)` (body flow, rad/s) while rotating
+    /// at `rot(t)`: every `every_s`, retina `k % 2` reports the moment its rows' image has moved
+    /// by one Δφ (the lag found by fixed-point iteration on the true mean flow along its rows).
+    /// Returns (event, the rates' true mean over its lag).
+    fn lattice_events(
+        rig: &Rig,
+        t0: f64,
+        t1: f64,
+        every_s: f64,
+        trans: &dyn Fn(f64) -> Vector2<f64>,
+        rot: &dyn Fn(f64) -> Vector2<f64>,
+    ) -> alloc::vec::Vec<(usize, LatticeEvent, (f64, f64))> {
+        let dphi = 4.3f64;
+        let mean = |f: &dyn Fn(f64) -> Vector2<f64>, a: f64, b: f64| {
+            let n = 200;
+            (0..n).fold(Vector2::zeros(), |acc, k| {
+                acc + f(a + (b - a) * (k as f64 + 0.5) / n as f64)
+            }) / n as f64
+        };
+        let mut out = alloc::vec::Vec::new();
+        let mut k = 0usize;
+        let mut t = t0;
+        while t < t1 {
+            let i = k % 2;
+            let u = rig.mounts()[i].axis();
+            let mut tau = 0.5;
+            let mut ok = true;
+            for _ in 0..30 {
+                let v = u
+                    .dot(&(mean(trans, t - tau, t) + mean(rot, t - tau, t)))
+                    .to_degrees();
+                if v.abs() < 1.0 {
+                    ok = false;
+                    break;
+                }
+                tau = (dphi / v.abs()).clamp(0.05, 2.0);
+            }
+            let v = u
+                .dot(&(mean(trans, t - tau, t) + mean(rot, t - tau, t)))
+                .to_degrees();
+            if ok && tau < 1.0 && (v * tau - dphi * v.signum()).abs() < 0.01 {
+                let r = mean(rot, t - tau, t);
+                out.push((
+                    i,
+                    LatticeEvent {
+                        t: TimeUs::from_secs_f64(t),
+                        tau_s: tau,
+                        disp_deg: [dphi * v.signum(), 0.0],
+                        mismatch: 0.01,
+                    },
+                    (r.x, r.y),
+                ));
+            }
+            k += 1;
+            t += every_s;
+        }
+        out
+    }
+
+    fn track_at(rig: &mut Rig, t: f64, rates: Vector2<f64>) -> Option<Vector2<f64>> {
+        rig.advance(TimeUs::from_secs_f64(t), &[], &[]);
+        match rig.observe_lattice(Some((rates.x, rates.y)))? {
+            Observation::Full { value, .. } => Some(value - rates),
+            Observation::Along { .. } => None,
+        }
+    }
+
+    #[test]
+    fn the_lattice_track_follows_the_translation_and_takes_the_rotation_out() {
+        let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        // Drifting (0.12, −0.09) rad/s, slowly changing, under a ±0.15 rad/s wobble at 0.7 Hz.
+        let trans = |t: f64| {
+            Vector2::new(
+                0.12 + 0.03 * libm::sin(0.5 * t),
+                -0.09 + 0.02 * libm::cos(0.3 * t),
+            )
+        };
+        let rot = |t: f64| {
+            let w = core::f64::consts::TAU * 0.7;
+            Vector2::new(0.15 * libm::sin(w * t), 0.1 * libm::cos(w * t))
+        };
+        let evs = lattice_events(&rig, 1.0, 12.0, 0.02, &trans, &rot);
+        assert!(evs.len() > 200, "{} events", evs.len());
+        let mut worst: f64 = 0.0;
+        for (i, ev, r) in &evs {
+            rig.lattice_event(*i, ev, Some(*r));
+            let t = ev.t.as_secs_f64();
+            if t > 4.0
+                && let Some(x) = track_at(&mut rig, t, rot(t))
+            {
+                worst = worst.max((x - trans(t)).norm());
+            }
+        }
+        assert_eq!(rig.lattice().gated, 0);
+        // Within 0.01 rad/s (0.6 °/s) of the translation once settled.
+        assert!(worst < 0.01, "worst error {worst} rad/s");
+        // Without the rates the rotation cannot be taken out: nothing is offered.
+        rig.advance(TimeUs::from_secs_f64(12.0), &[], &[]);
+        assert!(rig.observe_lattice(None).is_none());
+        // Stale after lattice_max_age_s without an event.
+        assert!(track_at(&mut rig, 11.98 + 1.6, Vector2::zeros()).is_none());
+    }
+
+    #[test]
+    fn a_chance_match_is_gated_and_a_lost_track_starts_again() {
+        let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let a = |_: f64| Vector2::new(0.1, 0.08);
+        let b = |_: f64| Vector2::new(-0.12, -0.1);
+        let still = |_: f64| Vector2::zeros();
+        for (i, ev, r) in lattice_events(&rig, 1.0, 4.0, 0.02, &a, &still) {
+            rig.lattice_event(i, &ev, Some(r));
+        }
+        let before = track_at(&mut rig, 4.0, Vector2::zeros()).unwrap();
+        assert!((before - a(0.0)).norm() < 0.005, "{before:?}");
+        // One event of the opposite motion: a chance match, dropped; the track stands.
+        let evs_b = lattice_events(&rig, 4.02, 8.0, 0.02, &b, &still);
+        let (i, ev, r) = evs_b[0];
+        rig.lattice_event(i, &ev, Some(r));
+        assert_eq!(rig.lattice().gated, 1);
+        let after = track_at(&mut rig, 4.03, Vector2::zeros()).unwrap();
+        assert!((after - before).norm() < 1e-3, "{after:?}");
+        // The motion really changed: after LOST_AFTER dropped events in a row the track starts
+        // again and follows the new motion.
+        for (i, ev, r) in evs_b.iter().skip(1) {
+            rig.lattice_event(*i, ev, Some(*r));
+        }
+        assert_eq!(rig.lattice().restarts, 1);
+        let now = track_at(&mut rig, 8.0, Vector2::zeros()).unwrap();
+        assert!((now - b(0.0)).norm() < 0.005, "{now:?}");
+    }
+
+    #[test]
+    fn fast_time_of_travel_keeps_the_lattice_track_out() {
+        let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let a = |_: f64| Vector2::new(0.1, 0.08);
+        let still = |_: f64| Vector2::zeros();
+        let evs = lattice_events(&rig, 1.0, 9.0, 0.02, &a, &still);
+        let (first, rest): (alloc::vec::Vec<_>, alloc::vec::Vec<_>) = evs
+            .into_iter()
+            .partition(|(_, e, _)| e.t.as_secs_f64() < 3.0);
+        for (i, ev, r) in first {
+            rig.lattice_event(i, &ev, Some(r));
+        }
+        assert!(track_at(&mut rig, 3.0, Vector2::zeros()).is_some());
+        // Retina 0's time of travel measures 80 °/s (≥ the hand-over): a match now is chance.
+        rig.advance(TimeUs::from_secs_f64(3.0), &[est(80.0, 200)], &[]);
+        assert!(rig.observe_lattice(Some((0.0, 0.0))).is_none());
+        let accepted = rig.lattice().accepted;
+        for (i, ev, r) in rest.iter().filter(|(_, e, _)| e.t.as_secs_f64() <= 6.0) {
+            rig.lattice_event(*i, ev, Some(*r));
+        }
+        assert_eq!(rig.lattice().accepted, accepted, "events taken while fast");
+        // Once time of travel has been slow for 2 × lattice_max_age_s, the track comes back.
+        for (i, ev, r) in rest.iter().filter(|(_, e, _)| e.t.as_secs_f64() > 6.0) {
+            rig.lattice_event(*i, ev, Some(*r));
+        }
+        assert!(rig.lattice().accepted > accepted + 50);
+        let x = track_at(&mut rig, 9.0, Vector2::zeros()).expect("back");
+        assert!((x - a(0.0)).norm() < 0.005, "{x:?}");
+    }
+
+    #[test]
+    fn an_hour_of_lattice_events_keeps_the_track_sound() {
+        // 20 events/s for an hour: the covariance stays symmetric, positive and bounded, the
+        // track on the motion (no drift of the filter's arithmetic).
+        let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let cfg = RigConfig::default();
+        let u = [rig.mounts()[0].axis(), rig.mounts()[1].axis()];
+        let dphi: f64 = 4.3;
+        let truth = |t: f64| {
+            Vector2::new(
+                0.2 + 0.1 * libm::sin(0.05 * t),
+                -0.15 + 0.08 * libm::cos(0.04 * t),
+            )
+        };
+        let mut worst: f64 = 0.0;
+        for k in 0..72_000u64 {
+            let t = 1.0 + k as f64 * 0.05;
+            let i = (k % 2) as usize;
+            let v = u[i].dot(&truth(t)).to_degrees();
+            if v.abs() < 5.0 {
+                continue;
+            }
+            let tau = dphi / v.abs();
+            // The mean over the lag, to first order the value half a lag back.
+            let vm = u[i].dot(&truth(t - 0.5 * tau)).to_degrees();
+            let ev = LatticeEvent {
+                t: TimeUs::from_secs_f64(t),
+                tau_s: dphi / vm.abs(),
+                disp_deg: [dphi * vm.signum(), 0.0],
+                mismatch: 0.01,
+            };
+            rig.lattice_event(i, &ev, Some((0.0, 0.0)));
+            if k % 1000 == 999
+                && let Some((x, p)) = rig.lattice().at(ev.t, &cfg)
+            {
+                worst = worst.max((x - truth(t)).norm());
+                assert!((p[(0, 1)] - p[(1, 0)]).abs() < 1e-15);
+                assert!(p[(0, 0)] > 0.0 && p[(1, 1)] > 0.0 && p[(0, 0)] < 0.01);
+                assert!(p[(0, 0)] * p[(1, 1)] >= p[(0, 1)] * p[(0, 1)]);
+            }
+        }
+        assert!(worst < 0.02, "worst {worst}, {:?}", rig.lattice());
+        assert_eq!(rig.lattice().restarts, 0);
     }
 }

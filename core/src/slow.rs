@@ -26,6 +26,7 @@
 use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
 
 use crate::config::ConfigError;
+use crate::lattice::{LatticeConfig, LatticeEvent, LatticeMatcher};
 use crate::retina::N_PIXELS;
 use crate::time::TimeUs;
 
@@ -84,6 +85,9 @@ pub struct SlowConfig {
     /// A pixel at or above `1 − saturation_margin` (or at or below it) within the window makes
     /// the estimate invalid. [D] 0.01.
     pub saturation_margin: f64,
+    /// Lattice time of travel on the same frames ([`crate::lattice`]): displacement events that
+    /// the rig turns into the hover's translation.
+    pub lattice: LatticeConfig,
 }
 
 impl Default for SlowConfig {
@@ -110,6 +114,7 @@ impl SlowConfig {
         correlation_inflation: 8.0,
         model_rel_sigma: 0.3,
         saturation_margin: 0.01,
+        lattice: LatticeConfig::DEFAULT,
     };
 
     /// Checks every field.
@@ -163,6 +168,7 @@ impl SlowConfig {
                 "0 ≤ margin < 0.5",
             );
         }
+        self.lattice.validate()?;
         Ok(())
     }
 }
@@ -361,6 +367,9 @@ fn kriging_weights(delta_phi_deg: f64, sigma: f64, alpha: f64) -> [[[f64; N_PIXE
     out
 }
 
+/// Lattice events held for the caller (a few steps' worth).
+const PENDING: usize = 8;
+
 /// Pixel `k`'s position in the retina frame, degrees (`two-axis.md`).
 pub fn pixel_position_deg(k: usize, delta_phi_deg: f64) -> (f64, f64) {
     if k < 6 {
@@ -403,6 +412,20 @@ pub struct SlowLk {
     saturated_s: f64,
     step_s: f64,
     latest: Option<SlowEstimate>,
+    /// Boxed: 13 KB of frames that a disabled matcher does not take.
+    matcher: Option<alloc::boxed::Box<LatticeMatcher>>,
+    /// Events not yet taken ([`SlowLk::poll_lattice`]), oldest first; the oldest is dropped
+    /// when full.
+    pending: [LatticeEvent; PENDING],
+    n_pending: usize,
+    /// The frames' delay behind the sample that completes them (half a step and the low-pass).
+    frame_delay_us: i64,
+    /// Σ (raw − low-passed)² over the step's samples and pixels: the noise above the low-pass.
+    hf_acc: f64,
+    /// Leaky mean of the raw samples' noise variance (per pixel, full scale²).
+    noise_raw: f64,
+    /// The fraction of white noise power the low-pass keeps (2·ENBW/fs).
+    lp_noise_gain: f64,
 }
 
 impl SlowLk {
@@ -450,6 +473,16 @@ impl SlowLk {
             saturated_s: f64::INFINITY,
             step_s: 0.0,
             latest: None,
+            matcher: cfg
+                .lattice
+                .enabled
+                .then(|| alloc::boxed::Box::new(LatticeMatcher::new(cfg.lattice, delta_phi_deg))),
+            pending: [LatticeEvent::default(); PENDING],
+            n_pending: 0,
+            frame_delay_us: 0,
+            hf_acc: 0.0,
+            noise_raw: f64::NAN,
+            lp_noise_gain: 0.0,
         })
     }
 
@@ -478,6 +511,34 @@ impl SlowLk {
         self.d2 = 0.0;
         self.saturated_s = f64::INFINITY;
         self.latest = None;
+        self.n_pending = 0;
+        let lp_fc = c.lowpass_hz.min(0.45 * fe_hz);
+        let delay_s = 0.5 * self.step_s + libm::sqrt(2.0) / (core::f64::consts::TAU * lp_fc);
+        self.frame_delay_us = libm::round(delay_s * 1e6) as i64;
+        // A 2nd-order Butterworth's equivalent noise bandwidth is fc·(π/4)/sin(π/4).
+        let enbw = lp_fc * core::f64::consts::FRAC_PI_4 / core::f64::consts::FRAC_1_SQRT_2;
+        self.lp_noise_gain = (2.0 * enbw / fe_hz).min(1.0);
+        self.hf_acc = 0.0;
+        self.noise_raw = f64::NAN;
+        if let Some(m) = &mut self.matcher {
+            m.restart(self.step_s);
+        }
+    }
+
+    /// The oldest lattice event ([`crate::lattice`]) not yet taken.
+    pub fn poll_lattice(&mut self) -> Option<LatticeEvent> {
+        if self.n_pending == 0 {
+            return None;
+        }
+        let e = self.pending[0];
+        self.pending.copy_within(1..self.n_pending, 0);
+        self.n_pending -= 1;
+        Some(e)
+    }
+
+    /// Lattice events found since construction.
+    pub fn lattice_events(&self) -> u64 {
+        self.matcher.as_ref().map_or(0, |m| m.events())
     }
 
     /// The newest estimate, if any (taking it does not remove it).
@@ -499,7 +560,10 @@ impl SlowLk {
             if fresh {
                 s.prime(f64::from(v));
             }
-            self.block[k] += s.step(&self.lp, f64::from(v));
+            let y = s.step(&self.lp, f64::from(v));
+            self.block[k] += y;
+            let hf = f64::from(v) - y;
+            self.hf_acc += hf * hf;
         }
         self.phase += 1;
         if self.phase < self.decim {
@@ -512,8 +576,39 @@ impl SlowLk {
             *fk = *bk / self.phase as f64;
             *bk = 0.0;
         }
+        // The raw samples' noise (what lies above the low-pass: for the slow motions the
+        // lattice matches, all of it is noise), a leaky mean over ≈ 10 steps; the frame keeps
+        // the low-pass's share of it (an upper bound: the step's average removes more).
+        let raw = self.hf_acc / (N_PIXELS as f64 * self.phase as f64);
+        self.hf_acc = 0.0;
+        self.noise_raw = if self.noise_raw.is_finite() {
+            0.9 * self.noise_raw + 0.1 * raw
+        } else {
+            raw
+        };
+        let noise_frame = self.noise_raw * self.lp_noise_gain;
         self.phase = 0;
         self.saturated_s += self.step_s;
+        // The lattice matches only while this method sees the texture above the noise: its
+        // latest estimate measured, with σ within its bound (in the dark the frames match by
+        // noise; measured on `check`'s hover at 1e-6 W·cm⁻²).
+        let sees = self.latest.is_some_and(|e| {
+            e.measured
+                && libm::fmax(e.cov_dps2[0][0], e.cov_dps2[1][1])
+                    <= self.cfg.max_sigma_dps * self.cfg.max_sigma_dps
+        });
+        if let Some(m) = &mut self.matcher
+            && let Some(ev) = m.push(t + -self.frame_delay_us, &f, noise_frame)
+            && self.saturated_s > 2.0 * self.step_s
+            && sees
+        {
+            if self.n_pending == PENDING {
+                self.pending.copy_within(1.., 0);
+                self.n_pending -= 1;
+            }
+            self.pending[self.n_pending] = ev;
+            self.n_pending += 1;
+        }
         let prev = self.prev.replace(f)?;
         self.accumulate(&prev, &f);
         self.out_phase += 1;

@@ -162,6 +162,9 @@ struct FlyArgs {
     /// EK3_FLOW_DELAY, PX4's EKF2_OF_DELAY.
     #[arg(long = "flow-delay-ms", default_value_t = 150.0)]
     flow_delay_ms: f64,
+    /// One more argument for the `totflow` process, repeatable (e.g. `--totflow-arg=--lattice`).
+    #[arg(long = "totflow-arg", value_name = "ARG", allow_hyphen_values = true)]
+    totflow_arg: Vec<String>,
     /// Run the SITL on the host's loopback instead of a private network namespace (it binds ports
     /// on every interface).
     #[arg(long)]
@@ -887,6 +890,7 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
         totflow_bin: check::CheckOptions::default_totflow_bin()?,
         ground: a.ground,
         flow_delay_ms: a.flow_delay_ms,
+        totflow_args: a.totflow_arg,
     };
     ctrlc::set_handler(|| fly::STOP.store(true, std::sync::atomic::Ordering::Relaxed))?;
     let results = if none {

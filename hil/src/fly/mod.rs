@@ -121,6 +121,8 @@ pub struct FlyOptions {
     pub ground: String,
     /// `EK3_FLOW_DELAY` given to the SITL, ms (our measured latency).
     pub flow_delay_ms: f64,
+    /// More arguments for the `totflow` process (after the harness's own).
+    pub totflow_args: Vec<String>,
 }
 
 /// The true state's frame: the first message's position is the origin of north/east/height,
@@ -327,6 +329,7 @@ impl SensorRig {
                 Autopilot::ArduPilot => &[][..],
                 Autopilot::Px4 => &["--messages", "flow_rad,heartbeat"][..],
             })
+            .args(&opts.totflow_args)
             .env("RUST_LOG", "warn")
             .stdin(Stdio::null())
             .stdout(
