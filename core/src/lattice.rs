@@ -28,11 +28,12 @@
 //! hover's wobble. Off the lattice's directions the frames never match exactly and the tests
 //! drop most such moments (`hex-lms.md`: ρ falls off-axis).
 //!
-//! Measured on a 30 s ArduCopter SITL hold replayed offline (`tests/data`), both retinas: 19–23
-//! events/s, event speed ÷ true speed median 1.00 (IQR 0.91–1.11), median displacement error
-//! 0.5–0.8° of Δφ = 4.3°; about 5 % are false matches (≥ 3° off), which the rig's filter gates
-//! ([`crate::rig`]). The cost: 6 vectors × ≈ 100 lags × 5–6 pairs per frame, ≈ 3 k
-//! multiply-adds at 100 Hz per retina.
+//! Measured on a 30 s ArduCopter SITL hold replayed offline (`tests/data`, `totflow --lattice`):
+//! 1042 events on the two retinas (≈ 17/s each), 100 of them gated out by the rig's filter
+//! ([`crate::rig`]); along the rows 2–3 % are ≥ 3° off the true displacement, on the diagonals
+//! 14–32 %. A first prototype (stricter thresholds, no two-frame rule) read event speed ÷ true
+//! speed median 1.00 (IQR 0.91–1.11). The cost, counted (not benchmarked): 6 vectors × ≈ 90
+//! lags × 5–10 pairs, ≈ 4 k multiply-adds per frame, 100 frames/s per retina.
 
 use crate::retina::N_PIXELS;
 use crate::time::TimeUs;

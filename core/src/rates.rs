@@ -109,6 +109,21 @@ impl RateHistory {
 }
 
 impl RateHistory {
+    /// The index of the first sample whose time is not `before` (binary search; `before` true
+    /// for a prefix of the samples).
+    fn partition_point(&self, before: impl Fn(TimeUs) -> bool) -> usize {
+        let (mut lo, mut hi) = (0usize, self.len);
+        while lo < hi {
+            let mid = (lo + hi) / 2;
+            if before(self.get(mid).0) {
+                lo = mid + 1;
+            } else {
+                hi = mid;
+            }
+        }
+        lo
+    }
+
     /// The mean rates over `[t0, t1]`: the integral of the interpolated rates (trapezoids
     /// between the samples, [`RateHistory::at`] at the ends) over the interval's length — the
     /// rotation over a lattice event's lag ([`crate::rig::Rig::lattice_event`]). `None` when an
@@ -123,15 +138,7 @@ impl RateHistory {
             return Some(a);
         }
         // The samples strictly inside (t0, t1), in order.
-        let (mut lo, mut hi) = (0usize, self.len);
-        while lo < hi {
-            let mid = (lo + hi) / 2;
-            if self.get(mid).0 <= t0 {
-                lo = mid + 1;
-            } else {
-                hi = mid;
-            }
-        }
+        let lo = self.partition_point(|t| t <= t0);
         let (mut sp, mut sq) = (0.0, 0.0);
         let mut prev = (t0, a.0, a.1);
         for k in lo..self.len {
@@ -169,16 +176,8 @@ impl RateHistory {
         if t_end - newest > self.max_gap_us || self.get(0).0 - start > self.max_gap_us {
             return None;
         }
-        // The first sample at or after `start` (binary search), then only the window's samples.
-        let (mut lo, mut hi) = (0usize, self.len);
-        while lo < hi {
-            let mid = (lo + hi) / 2;
-            if self.get(mid).0 < start {
-                lo = mid + 1;
-            } else {
-                hi = mid;
-            }
-        }
+        // The first sample at or after `start`, then only the window's samples.
+        let lo = self.partition_point(|t| t < start);
         let (mut sw, mut sp, mut sq) = (0.0, 0.0, 0.0);
         let mut prev: Option<TimeUs> = lo.checked_sub(1).map(|k| self.get(k).0);
         for k in lo..self.len {

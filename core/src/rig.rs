@@ -191,13 +191,15 @@ pub struct RigConfig {
     /// after 3× as long it starts again. [D] 1.5 s.
     pub lattice_max_age_s: f64,
     /// Events a new track must take before it is offered (one chance match must not start a
-    /// wrong one). [D] 3.
+    /// wrong one). [D] 3 (a guard, not tuned: 1 gave the same flow on the two SITL holds
+    /// replayed offline, where restarts are rare).
     pub lattice_confirm: u32,
     /// How far past its last event the track extrapolates with its rate, s (then it holds).
-    /// [D] 0.25 s.
+    /// [D] 0.25 s (a guard: 0.1 and 0.5 gave the same flow on the two SITL holds, whose events
+    /// come every few tens of ms).
     pub lattice_max_extrapolation_s: f64,
     /// σ of a new track's rate of change, rad/s². [D] 0.5 (a 20° tilt accelerates 3.6 m/s²,
-    /// 1 rad/s² of flow at 3.5 m; a hover's, a tenth of that).
+    /// 1 rad/s² of flow at 3.5 m; 0.2 fitted the two SITL holds worse).
     pub lattice_rate_sigma0: f64,
 }
 
@@ -521,17 +523,6 @@ impl LatticeFlow {
         self.p -= k * ph.transpose();
         // Keep it symmetric against rounding over hours of updates.
         self.p = (self.p + self.p.transpose()) * 0.5;
-    }
-
-    /// The raw state (translational flow, its rate, the flow's covariance, last accepted
-    /// event).
-    pub fn state(&self) -> (Vector2<f64>, Vector2<f64>, Matrix2<f64>, Option<TimeUs>) {
-        (
-            Vector2::new(self.x[0], self.x[1]),
-            Vector2::new(self.x[2], self.x[3]),
-            self.p.fixed_view::<2, 2>(0, 0).into_owned(),
-            self.last_accepted,
-        )
     }
 
     /// The track at `now` (translational flow, its covariance) if it is fresh.
@@ -974,14 +965,8 @@ impl Rig {
             }
         }
         // As the slow method's, the lattice track stands down once time of travel measures
-        // fast flow (≥ `slow_handover_dps`) on any retina.
-        let fast = estimates.iter().enumerate().any(|(i, t)| {
-            !vetoed.get(i).copied().unwrap_or(false)
-                && t.valid
-                && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
-        });
+        // fast flow on any retina ([`Rig::advance`] marks it, [`Rig::observe_lattice`] checks).
         if n < MAX_OBS
-            && !fast
             && let Some(o) = self.observe_lattice(rates)
         {
             obs[n] = Some(o);

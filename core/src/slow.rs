@@ -536,11 +536,6 @@ impl SlowLk {
         Some(e)
     }
 
-    /// Lattice events found since construction.
-    pub fn lattice_events(&self) -> u64 {
-        self.matcher.as_ref().map_or(0, |m| m.events())
-    }
-
     /// The newest estimate, if any (taking it does not remove it).
     pub fn latest(&self) -> Option<SlowEstimate> {
         self.latest
@@ -556,14 +551,18 @@ impl SlowLk {
         if px.iter().any(|&v| v >= 1.0 - margin || v <= margin) {
             self.saturated_s = 0.0;
         }
+        // The noise above the low-pass is only the lattice matcher's.
+        let lattice = self.matcher.is_some();
         for (k, (s, &v)) in self.lp_state.iter_mut().zip(px).enumerate() {
             if fresh {
                 s.prime(f64::from(v));
             }
             let y = s.step(&self.lp, f64::from(v));
             self.block[k] += y;
-            let hf = f64::from(v) - y;
-            self.hf_acc += hf * hf;
+            if lattice {
+                let hf = f64::from(v) - y;
+                self.hf_acc += hf * hf;
+            }
         }
         self.phase += 1;
         if self.phase < self.decim {
@@ -576,38 +575,40 @@ impl SlowLk {
             *fk = *bk / self.phase as f64;
             *bk = 0.0;
         }
-        // The raw samples' noise (what lies above the low-pass: for the slow motions the
-        // lattice matches, all of it is noise), a leaky mean over ≈ 10 steps; the frame keeps
-        // the low-pass's share of it (an upper bound: the step's average removes more).
-        let raw = self.hf_acc / (N_PIXELS as f64 * self.phase as f64);
-        self.hf_acc = 0.0;
-        self.noise_raw = if self.noise_raw.is_finite() {
-            0.9 * self.noise_raw + 0.1 * raw
-        } else {
-            raw
-        };
-        let noise_frame = self.noise_raw * self.lp_noise_gain;
+        let n_step = self.phase;
         self.phase = 0;
         self.saturated_s += self.step_s;
-        // The lattice matches only while this method sees the texture above the noise: its
-        // latest estimate measured, with σ within its bound (in the dark the frames match by
-        // noise; measured on `check`'s hover at 1e-6 W·cm⁻²).
-        let sees = self.latest.is_some_and(|e| {
-            e.measured
-                && libm::fmax(e.cov_dps2[0][0], e.cov_dps2[1][1])
-                    <= self.cfg.max_sigma_dps * self.cfg.max_sigma_dps
-        });
-        if let Some(m) = &mut self.matcher
-            && let Some(ev) = m.push(t + -self.frame_delay_us, &f, noise_frame)
-            && self.saturated_s > 2.0 * self.step_s
-            && sees
-        {
-            if self.n_pending == PENDING {
-                self.pending.copy_within(1.., 0);
-                self.n_pending -= 1;
+        if let Some(m) = &mut self.matcher {
+            // The raw samples' noise (what lies above the low-pass: for the slow motions the
+            // lattice matches, all of it is noise), a leaky mean over ≈ 10 steps; the frame
+            // keeps the low-pass's share of it (an upper bound: the step's average removes more).
+            let raw = self.hf_acc / (N_PIXELS as f64 * n_step as f64);
+            self.hf_acc = 0.0;
+            self.noise_raw = if self.noise_raw.is_finite() {
+                0.9 * self.noise_raw + 0.1 * raw
+            } else {
+                raw
+            };
+            let noise_frame = self.noise_raw * self.lp_noise_gain;
+            // The lattice matches only while this method sees the texture above the noise: its
+            // latest estimate measured, with σ within its bound (in the dark the frames match
+            // by noise; measured on `check`'s hover at 1e-6 W·cm⁻²).
+            let sees = self.latest.is_some_and(|e| {
+                e.measured
+                    && libm::fmax(e.cov_dps2[0][0], e.cov_dps2[1][1])
+                        <= self.cfg.max_sigma_dps * self.cfg.max_sigma_dps
+            });
+            if let Some(ev) = m.push(t + -self.frame_delay_us, &f, noise_frame)
+                && self.saturated_s > 2.0 * self.step_s
+                && sees
+            {
+                if self.n_pending == PENDING {
+                    self.pending.copy_within(1.., 0);
+                    self.n_pending -= 1;
+                }
+                self.pending[self.n_pending] = ev;
+                self.n_pending += 1;
             }
-            self.pending[self.n_pending] = ev;
-            self.n_pending += 1;
         }
         let prev = self.prev.replace(f)?;
         self.accumulate(&prev, &f);
