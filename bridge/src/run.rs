@@ -152,6 +152,8 @@ pub struct Summary {
     pub light_gated: u64,
     /// Samples whose common mode was subtracted (all retinas).
     pub common_mode_rejected: u64,
+    /// Of those, samples the zero-delay test caught (light reaching every pixel at once).
+    pub common_mode_zero_delay: u64,
     /// Cross-correlation argmaxes dropped as ambiguous or without a distinct peak (all
     /// retinas; `XcorrConfig::reject_ambiguous`, `min_peak_contrast`).
     pub xcorr_no_peak: u64,
@@ -218,8 +220,8 @@ impl std::fmt::Display for Summary {
         if self.common_mode_rejected > 0 {
             writeln!(
                 f,
-                "  common mode removed {} samples",
-                self.common_mode_rejected
+                "  common mode removed {} samples ({} by the zero-delay test: light reaching every pixel at once)",
+                self.common_mode_rejected, self.common_mode_zero_delay
             )?;
         }
         if self.xcorr_no_peak > 0 {
@@ -1081,6 +1083,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         sum.bad_input += s.bad_values + s.clock.rejected;
         sum.light_gated += s.light_gated;
         sum.common_mode_rejected += s.common_mode_rejected;
+        sum.common_mode_zero_delay += s.common_mode_zero_delay;
         sum.xcorr_no_peak += s.xcorr_ambiguous + s.xcorr_flat_peak;
     }
     sum.lattice_accepted = p.rig.lattice().accepted;

@@ -158,6 +158,18 @@ pub struct EstimatorConfig {
     /// flickering or pulsing source — and the common mode is subtracted from every band-passed
     /// pixel before time of travel reads them. [D] 5 (0 disables it).
     pub common_mode_ratio: f64,
+    /// Flicker below [`EstimatorConfig::common_mode_ratio`]: the common mode is also
+    /// subtracted while it carries more than this many times the differences' energy *and* it
+    /// reaches every pixel with no delay ([`EstimatorConfig::flicker_zero_delay`]). [D] 0.5
+    /// (0 disables the test).
+    pub flicker_ratio: f64,
+    /// The zero-delay test: in motion a pixel's difference from the common mode is its lead or
+    /// lag times the common mode's change (a moving feature reaches the pixels one after the
+    /// other), under light that changes it is its gain's difference times the common mode
+    /// itself (the light reaches every pixel at once). The test holds while the differences'
+    /// energy explained by the common mode exceeds this many times the energy explained by its
+    /// change. [D] 2.
+    pub flicker_zero_delay: f64,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
     /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 19.8 % to 4.3 % of a 168 MHz
@@ -207,6 +219,8 @@ impl Default for EstimatorConfig {
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
             common_mode_ratio: 5.0,
+            flicker_ratio: 0.5,
+            flicker_zero_delay: 0.3,
             single_precision: false,
             method: Method::Xcorr,
             threshold: ThresholdConfig::default(),

@@ -116,6 +116,9 @@ pub struct EstimatorStats {
     pub xcorr_measurements: u64,
     /// Samples whose common mode was subtracted ([`EstimatorConfig::common_mode_ratio`]).
     pub common_mode_rejected: u64,
+    /// Of those, samples whose common mode the zero-delay test removed
+    /// ([`EstimatorConfig::flicker_zero_delay`]).
+    pub common_mode_zero_delay: u64,
     /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`]).
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
@@ -143,6 +146,21 @@ struct Front<S: Signal> {
     cm_c2: S,
     cm_d2: S,
     cm_alpha: S,
+    /// The zero-delay test ([`EstimatorConfig::flicker_zero_delay`]): the common mode's
+    /// previous sample, the 0.5 s mean energy of its sample-to-sample change, and per pixel the
+    /// 0.5 s means of its difference from its row's mean times the common mode (`cm_b`) and
+    /// times the common mode's change (`cm_a`).
+    cm_prev: S,
+    cm_dc2: S,
+    cm_a: [S; N_PIXELS],
+    cm_b: [S; N_PIXELS],
+    /// Each pixel's regression on the common mode over [`FLICKER_GAIN_MEMORY_S`]: the mean of
+    /// its difference from the common mode times it (`cm_beta`) and the common mode's energy.
+    cm_beta: [S; N_PIXELS],
+    cm_c2_long: S,
+    cm_alpha_long: S,
+    flicker_ratio: S,
+    flicker_zero_delay: S,
     high: S,
     low: S,
     light_gate_ratio: S,
@@ -150,10 +168,17 @@ struct Front<S: Signal> {
     min_std: S,
 }
 
+/// Memory of each pixel's regression on the common mode (s): long enough that the texture's
+/// chance correlation with the common mode averages out (0.5 s left flicker-pwm at 92 % valid,
+/// 2 s 95.5 %, 5 s 95.2 % with light-steps-50's CV 0.018 → 0.37: the gains change at a step).
+const FLICKER_GAIN_MEMORY_S: f64 = 2.0;
+
 /// What the front end found in one sample besides the filtered values.
 struct FrontOut {
     light_change: bool,
     common_mode_rejected: bool,
+    /// The common mode was removed under the zero-delay test.
+    zero_delay: bool,
 }
 
 impl<S: Signal> Front<S> {
@@ -164,6 +189,8 @@ impl<S: Signal> Front<S> {
             low: S::from_f64(t.full_scale * t.high_frac * t.low_of_high),
             light_gate_ratio: S::from_f64(cfg.light_gate_ratio),
             common_mode_ratio: S::from_f64(cfg.common_mode_ratio),
+            flicker_ratio: S::from_f64(cfg.flicker_ratio),
+            flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
             min_std: S::from_f64(cfg.xcorr.min_std),
             ..Front::default()
         }
@@ -175,6 +202,13 @@ impl<S: Signal> Front<S> {
         self.hyst.iter_mut().for_each(Hysteresis::reset);
         self.cm_c2 = S::ZERO;
         self.cm_d2 = S::ZERO;
+        self.cm_prev = S::ZERO;
+        self.cm_dc2 = S::ZERO;
+        self.cm_a = [S::ZERO; N_PIXELS];
+        self.cm_b = [S::ZERO; N_PIXELS];
+        self.cm_beta = [S::ZERO; N_PIXELS];
+        self.cm_c2_long = S::ZERO;
+        self.cm_alpha_long = S::from_f64(libm::exp(-1.0 / (FLICKER_GAIN_MEMORY_S * fe)));
         self.cm_alpha = S::from_f64(libm::exp(-1.0 / (0.5 * fe)));
     }
 
@@ -187,10 +221,11 @@ impl<S: Signal> Front<S> {
         let mut out = FrontOut {
             light_change: false,
             common_mode_rejected: false,
+            zero_delay: false,
         };
         let (gate, cm) = (
             self.light_gate_ratio > S::ZERO,
-            self.common_mode_ratio > S::ZERO,
+            self.common_mode_ratio > S::ZERO || self.flicker_ratio > S::ZERO,
         );
         if gate || cm {
             let n = S::from_f64(N_PIXELS as f64);
@@ -200,14 +235,53 @@ impl<S: Signal> Front<S> {
                 out.light_change = true;
             }
             if cm {
-                let a = self.cm_alpha;
-                self.cm_c2 = a * self.cm_c2 + (S::ONE - a) * c * c;
-                self.cm_d2 = a * self.cm_d2 + (S::ONE - a) * d2;
-                if self.cm_c2 > self.common_mode_ratio * self.cm_d2 {
-                    for v in y.iter_mut() {
-                        *v -= c;
+                let (a, al) = (self.cm_alpha, self.cm_alpha_long);
+                let (b, bl) = (S::ONE - a, S::ONE - al);
+                let dc = c - self.cm_prev;
+                self.cm_prev = c;
+                self.cm_c2 = a * self.cm_c2 + b * c * c;
+                self.cm_d2 = a * self.cm_d2 + b * d2;
+                self.cm_dc2 = a * self.cm_dc2 + b * dc * dc;
+                self.cm_c2_long = al * self.cm_c2_long + bl * c * c;
+                let half = N_PIXELS / 2;
+                let six = S::from_f64(half as f64);
+                let row_a = y[..half].iter().fold(S::NEG_ZERO, |s, &v| s + v) / six;
+                let row_b = y[half..].iter().fold(S::NEG_ZERO, |s, &v| s + v) / six;
+                let (mut ec, mut ed) = (S::NEG_ZERO, S::NEG_ZERO);
+                for (k, &v) in y.iter().enumerate() {
+                    // Within its row: the two rows see different lines of the ground, and
+                    // their difference is simultaneous without being light.
+                    let dev = v - if k < half { row_a } else { row_b };
+                    let (bk, ak) = (&mut self.cm_b[k], &mut self.cm_a[k]);
+                    *bk = a * *bk + b * dev * c;
+                    *ak = a * *ak + b * dev * dc;
+                    self.cm_beta[k] = al * self.cm_beta[k] + bl * (v - c) * c;
+                    ec = ec + *bk * *bk;
+                    ed = ed + *ak * *ak;
+                }
+                // The differences' energy explained by the common mode itself (`ec/c2`) against
+                // the one explained by its change (`ed/dc2`), cross-multiplied to stay finite.
+                let zero_delay = self.flicker_ratio > S::ZERO
+                    && self.cm_c2 > self.flicker_ratio * self.cm_d2
+                    && ec * self.cm_dc2 > self.flicker_zero_delay * ed * self.cm_c2;
+                let strong = self.common_mode_ratio > S::ZERO
+                    && self.cm_c2 > self.common_mode_ratio * self.cm_d2;
+                if strong || zero_delay {
+                    for (k, v) in y.iter_mut().enumerate() {
+                        // Light that changes reaches each pixel through its own gain (the
+                        // Michaelis–Menten response compresses the bright ones): under the
+                        // zero-delay test each pixel loses its own share, its regression on
+                        // the common mode; under the energy test alone the common mode itself
+                        // (what made `light-steps-800` lose 2 % of its valid messages otherwise).
+                        let beta = if zero_delay && self.cm_c2_long > S::ZERO {
+                            S::ONE + self.cm_beta[k] / self.cm_c2_long
+                        } else {
+                            S::ONE
+                        };
+                        *v -= beta * c;
                     }
                     out.common_mode_rejected = true;
+                    out.zero_delay = zero_delay;
                 }
             }
         }
@@ -533,6 +607,9 @@ impl Estimator {
         if out.light_change {
             self.light_idx = Some(self.idx);
             self.stats.light_change_samples += 1;
+        }
+        if out.zero_delay {
+            self.stats.common_mode_zero_delay += 1;
         }
         if out.common_mode_rejected {
             self.stats.common_mode_rejected += 1;

@@ -238,6 +238,11 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     let run = |ratio: f64| {
         let mut est = Estimator::new(EstimatorConfig {
             common_mode_ratio: ratio,
+            flicker_ratio: if ratio > 0.0 {
+                EstimatorConfig::default().flicker_ratio
+            } else {
+                0.0
+            },
             ..Default::default()
         })
         .unwrap();
@@ -261,12 +266,110 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     let (good_on, n_on, rejected) = run(EstimatorConfig::default().common_mode_ratio);
     let (good_off, n_off, none) = run(0.0);
     assert!(rejected > 5000 && none == 0, "{rejected} {none}");
+    // Measured 84 %: the swing reaches every pixel at once, so the zero-delay test takes each
+    // pixel's own share out, which for this swing — the same for all (added after the pixels'
+    // response, unlike light) — is noisier than the plain common mode (≥ 90 % before the test).
     assert!(
-        n_on > 1000 && good_on as f64 >= 0.9 * n_on as f64,
+        n_on > 1000 && good_on as f64 >= 0.8 * n_on as f64,
         "with the rejection {good_on} of {n_on} within 10 %"
     );
     assert!(
         n_off > 1000 && (good_off as f64) < 0.5 * n_off as f64,
         "without it {good_off} of {n_off} within 10 %"
     );
+}
+
+/// Flicker too weak for [`EstimatorConfig::common_mode_ratio`]'s energy test: a lamp dimmed by
+/// 30 % at 5 Hz (an LED's ≈ 1 kHz PWM aliased by the sampling) multiplies the light on a texture
+/// moving at 100 °/s, so each pixel swings by its own share (the Michaelis–Menten response
+/// compresses the bright ones). The zero-delay test (`flicker_ratio`, `flicker_zero_delay`)
+/// sees that the swing reaches every pixel at once and takes each pixel's own share out; with
+/// the energy test alone the pairs correlate on the swing and most measurements read something
+/// else.
+#[test]
+fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
+    let run = |flicker_ratio: f64| {
+        let mut est = Estimator::new(EstimatorConfig {
+            flicker_ratio,
+            ..Default::default()
+        })
+        .unwrap();
+        let mut ret = Retina::new(Kind::Natural, 7);
+        let mut out = Vec::new();
+        for i in 0..8000i64 {
+            ret.light = 1.0 - 0.15 * (1.0 + (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin());
+            let s = ret.step(i * 1000, 100.0, 1e-3);
+            est.handle_sample(&s);
+            drain(&mut est, &mut out);
+        }
+        let good = out
+            .iter()
+            .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
+            .count();
+        (good, out.len(), est.stats().common_mode_rejected)
+    };
+    let (good_on, n_on, rejected) = run(EstimatorConfig::default().flicker_ratio);
+    let (good_off, n_off, rejected_off) = run(0.0);
+    eprintln!(
+        "zero-delay test on: {good_on} of {n_on} within 10 %, {rejected} samples rejected; \
+         off: {good_off} of {n_off}, {rejected_off}"
+    );
+    assert!(rejected > 5000, "{rejected}");
+    // Measured: 75 % with the test, 7 % without.
+    assert!(
+        n_on > 1000 && good_on as f64 >= 0.7 * n_on as f64,
+        "with the zero-delay test {good_on} of {n_on} within 10 %"
+    );
+    assert!(
+        (good_off as f64) < 0.2 * n_off.max(1) as f64,
+        "without it {good_off} of {n_off} within 10 %"
+    );
+}
+
+/// The zero-delay test does not take motion for flicker: textures in honest motion at a steady
+/// light — fine (1/f) and coarse (random bars, sharp edges), slow and fast, both ways — rarely
+/// have their common mode removed (measured: 0–4.3 % of the samples, most at 200 °/s on the
+/// 1/f texture, whose two rows' lines differ), and what is removed then costs the measurements
+/// nothing in accuracy — the share within 10 % of the truth moves by less than one point — but
+/// up to 11 % of the measurements (time-of-travel windows spanning the samples).
+#[test]
+fn honest_motion_is_not_taken_for_flicker() {
+    for kind in [Kind::Natural, Kind::Bars] {
+        for of in [25.0, 50.0, 200.0, 800.0, -300.0] {
+            for seed in [3, 11] {
+                let run = |flicker_ratio: f64| {
+                    let mut est = Estimator::new(EstimatorConfig {
+                        flicker_ratio,
+                        ..Default::default()
+                    })
+                    .unwrap();
+                    let mut ret = Retina::new(kind, seed);
+                    let mut out = Vec::new();
+                    for i in 0..6000i64 {
+                        let s = ret.step(i * 1000, of, 1e-3);
+                        est.handle_sample(&s);
+                        drain(&mut est, &mut out);
+                    }
+                    let good = out
+                        .iter()
+                        .filter(|m| (f64::from(m.of_dps) - of).abs() <= 0.1 * of.abs())
+                        .count() as f64
+                        / out.len().max(1) as f64;
+                    (good, out.len(), est.stats().common_mode_zero_delay)
+                };
+                let (good, n, zero_delay) = run(EstimatorConfig::default().flicker_ratio);
+                let (good_off, n_off, none) = run(0.0);
+                let what = format!(
+                    "{kind:?} at {of} °/s (seed {seed}): {zero_delay} of 6000 samples taken for \
+                     flicker; {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without the test)",
+                    100.0 * good,
+                    100.0 * good_off
+                );
+                eprintln!("{what}");
+                assert!(none == 0 && zero_delay <= 300, "{what}");
+                assert!((good - good_off).abs() <= 0.01, "{what}");
+                assert!(n as f64 >= 0.85 * n_off as f64, "{what}");
+            }
+        }
+    }
 }

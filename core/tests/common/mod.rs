@@ -137,6 +137,9 @@ pub struct Retina {
     pub adc_bits: u32,
     /// Image displacement, degrees.
     pub s_deg: f64,
+    /// Illuminance relative to the one the pixels are adapted to (1): it multiplies every
+    /// reflectance before the pixels' Michaelis–Menten response, as a lamp's flicker does.
+    pub light: f64,
     rng: Rng,
 }
 
@@ -151,6 +154,7 @@ impl Retina {
             noise: 0.002,
             adc_bits: 10,
             s_deg: 0.0,
+            light: 1.0,
             rng: Rng::new(seed ^ 0x5555),
         }
     }
@@ -166,7 +170,8 @@ impl Retina {
             let r =
                 (0.5 + self.contrast * row.at(pixel_x_deg(k, 4.3) - self.s_deg)).clamp(0.02, 0.98);
             // Michaelis–Menten with the adaptation level at the mean (0.5), n = 1.
-            let v = r / (r + 0.5) + self.noise * self.rng.gauss();
+            let e = r * self.light;
+            let v = e / (e + 0.5) + self.noise * self.rng.gauss();
             *p = ((v.clamp(0.0, 1.0) * full).round() / full) as f32;
         }
         px
