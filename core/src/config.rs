@@ -163,16 +163,18 @@ pub struct EstimatorConfig {
     /// reaches every pixel with no delay ([`EstimatorConfig::flicker_zero_delay`]). [D] 0.5
     /// (0 disables the test).
     pub flicker_ratio: f64,
-    /// The zero-delay test: in motion a pixel's difference from the common mode is its lead or
-    /// lag times the common mode's change (a moving feature reaches the pixels one after the
-    /// other), under light that changes it is its gain's difference times the common mode
-    /// itself (the light reaches every pixel at once). The test holds while the differences'
-    /// energy explained by the common mode exceeds this many times the energy explained by its
-    /// change. [D] 2.
+    /// The zero-delay test: in motion a pixel's difference from its row's mean is its lead or
+    /// lag times the mean's change (a moving feature reaches the pixels one after the other),
+    /// under light that changes it is its gain's difference times the mean itself (the light
+    /// reaches every pixel at once). The test holds while the differences' energy explained by
+    /// the rows' means (0.5 s) exceeds this many times the energy explained by their change.
+    /// [D] 0.3 (`check --scenario all`: 0.15–0.3 read alike — 0.15 takes `shadow-sweep` to
+    /// 2.0 % wrong but costs `light-steps-200` 1.4 points of valid share; at 0.5 `flicker-pwm`
+    /// falls from 95.5 to 93.0 % valid, at 1.0 to 33 % with 63 % wrong).
     pub flicker_zero_delay: f64,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
-    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 19.8 % to 4.3 % of a 168 MHz
+    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 30.1 % to 4.5 % of a 168 MHz
     /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
     /// cross-correlation's exact integer sums stay `f64`. [D] false (`f64`, the reference every
     /// figure of the README is measured with).

@@ -146,12 +146,13 @@ struct Front<S: Signal> {
     cm_c2: S,
     cm_d2: S,
     cm_alpha: S,
-    /// The zero-delay test ([`EstimatorConfig::flicker_zero_delay`]): the common mode's
-    /// previous sample, the 0.5 s mean energy of its sample-to-sample change, and per pixel the
-    /// 0.5 s means of its difference from its row's mean times the common mode (`cm_b`) and
-    /// times the common mode's change (`cm_a`).
-    cm_prev: S,
-    cm_dc2: S,
+    /// The zero-delay test ([`EstimatorConfig::flicker_zero_delay`]), per row: the row mean's
+    /// previous sample and the 0.5 s mean energies of the row mean and of its sample-to-sample
+    /// change; per pixel the 0.5 s means of its difference from its row's mean times that mean
+    /// (`cm_b`) and times its change (`cm_a`).
+    cm_prev: [S; 2],
+    cm_row_c2: [S; 2],
+    cm_row_dc2: [S; 2],
     cm_a: [S; N_PIXELS],
     cm_b: [S; N_PIXELS],
     /// Each pixel's regression on the common mode over [`FLICKER_GAIN_MEMORY_S`]: the mean of
@@ -202,8 +203,9 @@ impl<S: Signal> Front<S> {
         self.hyst.iter_mut().for_each(Hysteresis::reset);
         self.cm_c2 = S::ZERO;
         self.cm_d2 = S::ZERO;
-        self.cm_prev = S::ZERO;
-        self.cm_dc2 = S::ZERO;
+        self.cm_prev = [S::ZERO; 2];
+        self.cm_row_c2 = [S::ZERO; 2];
+        self.cm_row_dc2 = [S::ZERO; 2];
         self.cm_a = [S::ZERO; N_PIXELS];
         self.cm_b = [S::ZERO; N_PIXELS];
         self.cm_beta = [S::ZERO; N_PIXELS];
@@ -237,33 +239,42 @@ impl<S: Signal> Front<S> {
             if cm {
                 let (a, al) = (self.cm_alpha, self.cm_alpha_long);
                 let (b, bl) = (S::ONE - a, S::ONE - al);
-                let dc = c - self.cm_prev;
-                self.cm_prev = c;
                 self.cm_c2 = a * self.cm_c2 + b * c * c;
                 self.cm_d2 = a * self.cm_d2 + b * d2;
-                self.cm_dc2 = a * self.cm_dc2 + b * dc * dc;
                 self.cm_c2_long = al * self.cm_c2_long + bl * c * c;
+                // Per row (the two rows see different lines of the ground, and what differs
+                // between them is simultaneous without being light): its mean, its change,
+                // and each pixel's difference from its row's mean against both.
                 let half = N_PIXELS / 2;
                 let six = S::from_f64(half as f64);
-                let row_a = y[..half].iter().fold(S::NEG_ZERO, |s, &v| s + v) / six;
-                let row_b = y[half..].iter().fold(S::NEG_ZERO, |s, &v| s + v) / six;
                 let (mut ec, mut ed) = (S::NEG_ZERO, S::NEG_ZERO);
-                for (k, &v) in y.iter().enumerate() {
-                    // Within its row: the two rows see different lines of the ground, and
-                    // their difference is simultaneous without being light.
-                    let dev = v - if k < half { row_a } else { row_b };
-                    let (bk, ak) = (&mut self.cm_b[k], &mut self.cm_a[k]);
-                    *bk = a * *bk + b * dev * c;
-                    *ak = a * *ak + b * dev * dc;
-                    self.cm_beta[k] = al * self.cm_beta[k] + bl * (v - c) * c;
-                    ec = ec + *bk * *bk;
-                    ed = ed + *ak * *ak;
+                for (r, row) in y.chunks_exact(half).enumerate() {
+                    let cr = row.iter().fold(S::NEG_ZERO, |s, &v| s + v) / six;
+                    let dcr = cr - self.cm_prev[r];
+                    self.cm_prev[r] = cr;
+                    self.cm_row_c2[r] = a * self.cm_row_c2[r] + b * cr * cr;
+                    self.cm_row_dc2[r] = a * self.cm_row_dc2[r] + b * dcr * dcr;
+                    let (mut er, mut dr) = (S::NEG_ZERO, S::NEG_ZERO);
+                    for (j, &v) in row.iter().enumerate() {
+                        let k = r * half + j;
+                        let dev = v - cr;
+                        let (bk, ak) = (&mut self.cm_b[k], &mut self.cm_a[k]);
+                        *bk = a * *bk + b * dev * cr;
+                        *ak = a * *ak + b * dev * dcr;
+                        self.cm_beta[k] = al * self.cm_beta[k] + bl * (v - c) * c;
+                        er = er + *bk * *bk;
+                        dr = dr + *ak * *ak;
+                    }
+                    // The differences' energy explained by the row's mean itself and by its
+                    // change.
+                    if self.cm_row_c2[r] > S::ZERO && self.cm_row_dc2[r] > S::ZERO {
+                        ec = ec + er / self.cm_row_c2[r];
+                        ed = ed + dr / self.cm_row_dc2[r];
+                    }
                 }
-                // The differences' energy explained by the common mode itself (`ec/c2`) against
-                // the one explained by its change (`ed/dc2`), cross-multiplied to stay finite.
                 let zero_delay = self.flicker_ratio > S::ZERO
                     && self.cm_c2 > self.flicker_ratio * self.cm_d2
-                    && ec * self.cm_dc2 > self.flicker_zero_delay * ed * self.cm_c2;
+                    && ec > self.flicker_zero_delay * ed;
                 let strong = self.common_mode_ratio > S::ZERO
                     && self.cm_c2 > self.common_mode_ratio * self.cm_d2;
                 if strong || zero_delay {

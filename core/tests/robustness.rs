@@ -328,8 +328,8 @@ fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
 
 /// The zero-delay test does not take motion for flicker: textures in honest motion at a steady
 /// light — fine (1/f) and coarse (random bars, sharp edges), slow and fast, both ways — rarely
-/// have their common mode removed (measured: 0–4.3 % of the samples, most at 200 °/s on the
-/// 1/f texture, whose two rows' lines differ), and what is removed then costs the measurements
+/// have their common mode removed (measured: 0–1.4 % of the samples, most at 200 °/s on the
+/// 1/f texture), and what is removed then costs the measurements
 /// nothing in accuracy — the share within 10 % of the truth moves by less than one point — but
 /// up to 11 % of the measurements (time-of-travel windows spanning the samples).
 #[test]

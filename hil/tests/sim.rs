@@ -598,8 +598,8 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         wrong_peaks * 200 <= n_peaks && wrong_peaks * 5 < wrong_off && n_peaks * 10 > n_off * 9,
         "wrong: {wrong_peaks} of {n_peaks} with the peak tests, {wrong_off} of {n_off} without"
     );
-    // With the common-mode rejection and its zero-delay test too (the defaults): measured 88 of
-    // 98 678 (0.09 %; 55 of 124 020 before the zero-delay test, which takes each pixel's share of
+    // With the common-mode rejection and its zero-delay test too (the defaults): measured 90 of
+    // 97 518 (0.09 %; 55 of 124 020 before the zero-delay test, which takes each pixel's share of
     // the adaptation's recovery out for ≈ 0.5 s after a step and costs those windows' pairs —
     // the messages' valid share is the same, 93.3 against 93.4 %, `check --scenario light-step`).
     assert!(
