@@ -38,7 +38,7 @@ fn num(s: &str) -> f64 {
 fn fast_subset_holds_its_tolerances() {
     let (out, stdout, took) = check(&[
         "--scenario",
-        "reverse,paper-steps,accel,still,shadow-still",
+        "reverse,paper-steps,accel,still,shadow-still,flicker-pwm,light-steps-50",
         "--speed",
         "max",
     ]);
@@ -48,7 +48,15 @@ fn fast_subset_holds_its_tolerances() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("check: all tolerances held"), "{stdout}");
-    for name in ["reverse", "paper-steps", "accel", "still", "shadow-still"] {
+    for name in [
+        "reverse",
+        "paper-steps",
+        "accel",
+        "still",
+        "shadow-still",
+        "flicker-pwm",
+        "light-steps-50",
+    ] {
         let c = row(&stdout, name);
         assert_eq!(c[1], "xcorr");
         assert_eq!(c[15], "PASS", "{stdout}");

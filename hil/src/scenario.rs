@@ -127,6 +127,24 @@ pub const SCENARIOS: &[Scenario] = &[
         build: flicker_pwm,
     },
     Scenario {
+        name: "flicker-100-10",
+        description: "constant 100 °/s at 7e-4 W/cm² under 10 % flicker at 100 Hz (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_100_10,
+    },
+    Scenario {
+        name: "flicker-120-10",
+        description: "constant 100 °/s at 7e-4 W/cm² under 10 % flicker at 120 Hz (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_120_10,
+    },
+    Scenario {
+        name: "flicker-pwm-10",
+        description: "constant 100 °/s at 7e-4 W/cm² under 10 % flicker at 1005 Hz (an LED dimmer's PWM aliased to 5 Hz) (20 s)",
+        default_fe_hz: 1000,
+        build: flicker_pwm_10,
+    },
+    Scenario {
         name: "dusk",
         description: "constant 100 °/s while the light falls 4 decades (1e-2 → 1e-6 W/cm², the paper's floor) over 14 s, stays 4 s and comes back (36 s)",
         default_fe_hz: 1000,
@@ -385,10 +403,14 @@ fn constant() -> Result<World, String> {
 
 /// \[D\] `constant` under flicker of depth 0.3 at `hz` (the 10–30 %: the deepest).
 fn flickering(hz: f64) -> Result<World, String> {
+    flickering_at(hz, 0.3)
+}
+
+fn flickering_at(hz: f64, depth: f64) -> Result<World, String> {
     Ok(world(
         Motion::Pattern(OfProfile::new(vec![hold(20.0, 100.0)])?),
         Lighting {
-            flicker_depth: 0.3,
+            flicker_depth: depth,
             flicker_hz: hz,
             ..Lighting::constant(7e-4)
         },
@@ -406,6 +428,18 @@ fn flicker_120() -> Result<World, String> {
 
 fn flicker_pwm() -> Result<World, String> {
     flickering(1005.0)
+}
+
+fn flicker_100_10() -> Result<World, String> {
+    flickering_at(100.0, 0.1)
+}
+
+fn flicker_120_10() -> Result<World, String> {
+    flickering_at(120.0, 0.1)
+}
+
+fn flicker_pwm_10() -> Result<World, String> {
+    flickering_at(1005.0, 0.1)
 }
 
 /// \[D\] A soft shadow on the floor: 7× darker than the light around it (sun and shade outdoors
