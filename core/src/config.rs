@@ -156,12 +156,19 @@ pub struct EstimatorConfig {
     /// is not motion moves all pixels together for longer than a light step does — flicker
     /// aliased into the band (an LED's ≈ 1 kHz PWM sampled at 1 kHz lands at a few Hz), a
     /// flickering or pulsing source — and the common mode is subtracted from every band-passed
-    /// pixel before time of travel reads them. [D] 5 (0 disables it).
+    /// pixel before time of travel reads them. [D] 0 (off): since the zero-delay test
+    /// ([`EstimatorConfig::flicker_ratio`]) it only ever acts where that test finds the common
+    /// mode's structure to be motion's — large features moving, e.g. after a light step at
+    /// 800 °/s — and removes the signal there (`check`: with it at 5, `light-steps-800` valid
+    /// 96.5 → 87.1 %, CV 0.004 → 0.027, every other scenario the same). Its energy ratio as
+    /// measured: 130–800 for ≈ 0.2 s after a 2–3-decade step, ≤ 47 for the paper's printed
+    /// pattern in honest motion.
     pub common_mode_ratio: f64,
-    /// Flicker below [`EstimatorConfig::common_mode_ratio`]: the common mode is also
-    /// subtracted while it carries more than this many times the differences' energy *and* it
-    /// reaches every pixel with no delay ([`EstimatorConfig::flicker_zero_delay`]). [D] 0.5
-    /// (0 disables the test).
+    /// Light that changes — flicker aliased into the band, a pulsing source, the adaptation's
+    /// recovery after a step: the common mode is subtracted (each pixel its own share, its
+    /// regression on it) while it carries more than this many times the differences' energy
+    /// on a 0.5 s average *and* it reaches every pixel with no delay
+    /// ([`EstimatorConfig::flicker_zero_delay`]). [D] 0.5 (0 disables the test).
     pub flicker_ratio: f64,
     /// The zero-delay test: in motion a pixel's difference from its row's mean is its lead or
     /// lag times the mean's change (a moving feature reaches the pixels one after the other),
@@ -220,7 +227,7 @@ impl Default for EstimatorConfig {
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
-            common_mode_ratio: 5.0,
+            common_mode_ratio: 0.0,
             flicker_ratio: 0.5,
             flicker_zero_delay: 0.3,
             single_precision: false,
@@ -277,6 +284,26 @@ impl EstimatorConfig {
             "light_gate_ratio",
             self.light_gate_ratio,
             "0 (off) or a ratio ≤ 1e6",
+        )?;
+        for (ok, name, v) in [
+            (
+                (0.0..=1e6).contains(&self.common_mode_ratio),
+                "common_mode_ratio",
+                self.common_mode_ratio,
+            ),
+            (
+                (0.0..=1e6).contains(&self.flicker_ratio),
+                "flicker_ratio",
+                self.flicker_ratio,
+            ),
+        ] {
+            check(ok, name, v, "0 (off) or a ratio ≤ 1e6")?;
+        }
+        check(
+            self.flicker_zero_delay > 0.0 && self.flicker_zero_delay <= 1e6,
+            "flicker_zero_delay",
+            self.flicker_zero_delay,
+            "a ratio in (0, 1e6]",
         )?;
         let t = &self.threshold;
         let x = &self.xcorr;

@@ -169,6 +169,10 @@ struct Front<S: Signal> {
     min_std: S,
 }
 
+/// Memory of the front end's common-mode statistics (their leaky means), s: the energy tests and
+/// the zero-delay test need about this long to tell light that changes from motion.
+pub const COMMON_MODE_MEMORY_S: f64 = 0.5;
+
 /// Memory of each pixel's regression on the common mode (s): long enough that the texture's
 /// chance correlation with the common mode averages out (0.5 s left flicker-pwm at 92 % valid,
 /// 2 s 95.5 %, 5 s 95.2 % with light-steps-50's CV 0.018 → 0.37: the gains change at a step).
@@ -211,7 +215,7 @@ impl<S: Signal> Front<S> {
         self.cm_beta = [S::ZERO; N_PIXELS];
         self.cm_c2_long = S::ZERO;
         self.cm_alpha_long = S::from_f64(libm::exp(-1.0 / (FLICKER_GAIN_MEMORY_S * fe)));
-        self.cm_alpha = S::from_f64(libm::exp(-1.0 / (0.5 * fe)));
+        self.cm_alpha = S::from_f64(libm::exp(-1.0 / (COMMON_MODE_MEMORY_S * fe)));
     }
 
     /// Band-pass, light-change gate and common-mode rejection of one sample into `y`.

@@ -228,21 +228,17 @@ proptest! {
     }
 }
 
-/// Common-mode rejection (`EstimatorConfig::common_mode_ratio`): a texture moving at 100 °/s under
-/// a light that swings all 12 pixels together at 5 Hz (an LED's PWM aliased by the sampling).
-/// With the rejection the swing is taken out of every pixel before time of travel reads them and
-/// the measurements read the motion; without it, the pairs correlate on the shared swing too and
-/// many read something else.
+/// Common-mode rejection: a texture moving at 100 °/s under a swing of all 12 pixels together at
+/// 5 Hz (an LED's PWM aliased by the sampling), by the zero-delay test (the default) and by the
+/// energy test alone (`common_mode_ratio` 5, off by default). With either the swing is taken out
+/// of every pixel before time of travel reads them and the measurements read the motion; with
+/// neither, the pairs correlate on the shared swing too and many read something else.
 #[test]
 fn a_common_swing_of_all_pixels_is_removed_not_measured() {
-    let run = |ratio: f64| {
+    let run = |common_mode_ratio: f64, flicker_ratio: f64| {
         let mut est = Estimator::new(EstimatorConfig {
-            common_mode_ratio: ratio,
-            flicker_ratio: if ratio > 0.0 {
-                EstimatorConfig::default().flicker_ratio
-            } else {
-                0.0
-            },
+            common_mode_ratio,
+            flicker_ratio,
             ..Default::default()
         })
         .unwrap();
@@ -263,9 +259,17 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
             .count();
         (good, out.len(), est.stats().common_mode_rejected)
     };
-    let (good_on, n_on, rejected) = run(EstimatorConfig::default().common_mode_ratio);
-    let (good_off, n_off, none) = run(0.0);
-    assert!(rejected > 5000 && none == 0, "{rejected} {none}");
+    let (good_on, n_on, rejected) = run(0.0, EstimatorConfig::default().flicker_ratio);
+    let (good_energy, n_energy, rejected_energy) = run(5.0, 0.0);
+    let (good_off, n_off, none) = run(0.0, 0.0);
+    assert!(
+        rejected > 5000 && rejected_energy > 5000 && none == 0,
+        "{rejected} {rejected_energy} {none}"
+    );
+    assert!(
+        n_energy > 1000 && good_energy as f64 >= 0.9 * n_energy as f64,
+        "with the energy test {good_energy} of {n_energy} within 10 %"
+    );
     // Measured 84 %: the swing reaches every pixel at once, so the zero-delay test takes each
     // pixel's own share out, which for this swing — the same for all (added after the pixels'
     // response, unlike light) — is noisier than the plain common mode (≥ 90 % before the test).
@@ -279,7 +283,7 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     );
 }
 
-/// Flicker too weak for [`EstimatorConfig::common_mode_ratio`]'s energy test: a lamp dimmed by
+/// Flicker too weak for the energy test (`common_mode_ratio` 5): a lamp dimmed by
 /// 30 % at 5 Hz (an LED's ≈ 1 kHz PWM aliased by the sampling) multiplies the light on a texture
 /// moving at 100 °/s, so each pixel swings by its own share (the Michaelis–Menten response
 /// compresses the bright ones). The zero-delay test (`flicker_ratio`, `flicker_zero_delay`)
@@ -288,8 +292,9 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
 /// else.
 #[test]
 fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
-    let run = |flicker_ratio: f64| {
+    let run = |common_mode_ratio: f64, flicker_ratio: f64| {
         let mut est = Estimator::new(EstimatorConfig {
+            common_mode_ratio,
             flicker_ratio,
             ..Default::default()
         })
@@ -306,15 +311,25 @@ fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
             .iter()
             .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
             .count();
-        (good, out.len(), est.stats().common_mode_rejected)
+        (
+            good,
+            out.len(),
+            est.stats().common_mode_zero_delay,
+            est.stats().common_mode_rejected,
+        )
     };
-    let (good_on, n_on, rejected) = run(EstimatorConfig::default().flicker_ratio);
-    let (good_off, n_off, rejected_off) = run(0.0);
+    let (good_on, n_on, rejected, _) = run(0.0, EstimatorConfig::default().flicker_ratio);
+    let (good_off, n_off, _, rejected_off) = run(5.0, 0.0);
     eprintln!(
         "zero-delay test on: {good_on} of {n_on} within 10 %, {rejected} samples rejected; \
          off: {good_off} of {n_off}, {rejected_off}"
     );
-    assert!(rejected > 5000, "{rejected}");
+    // Caught by the zero-delay test on nearly every sample (7862 of 8000), by the energy test
+    // alone on few (284).
+    assert!(
+        rejected > 5000 && rejected_off < 1000,
+        "{rejected} {rejected_off}"
+    );
     // Measured: 75 % with the test, 7 % without.
     assert!(
         n_on > 1000 && good_on as f64 >= 0.7 * n_on as f64,
@@ -331,7 +346,8 @@ fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
 /// have their common mode removed (measured: 0–1.4 % of the samples, most at 200 °/s on the
 /// 1/f texture), and what is removed then costs the measurements
 /// nothing in accuracy — the share within 10 % of the truth moves by less than one point — but
-/// up to 11 % of the measurements (time-of-travel windows spanning the samples).
+/// up to 11 % of the measurements (the subtraction changes those samples for every
+/// cross-correlation window that holds them, and some then miss ρ > 0.99).
 #[test]
 fn honest_motion_is_not_taken_for_flicker() {
     for kind in [Kind::Natural, Kind::Bars] {
@@ -358,7 +374,7 @@ fn honest_motion_is_not_taken_for_flicker() {
                     (good, out.len(), est.stats().common_mode_zero_delay)
                 };
                 let (good, n, zero_delay) = run(EstimatorConfig::default().flicker_ratio);
-                let (good_off, n_off, none) = run(0.0);
+                let (good_off, n_off, _) = run(0.0);
                 let what = format!(
                     "{kind:?} at {of} °/s (seed {seed}): {zero_delay} of 6000 samples taken for \
                      flicker; {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without the test)",
@@ -366,7 +382,7 @@ fn honest_motion_is_not_taken_for_flicker() {
                     100.0 * good_off
                 );
                 eprintln!("{what}");
-                assert!(none == 0 && zero_delay <= 300, "{what}");
+                assert!(n_off > 50 && zero_delay <= 300, "{what}");
                 assert!((good - good_off).abs() <= 0.01, "{what}");
                 assert!(n as f64 >= 0.85 * n_off as f64, "{what}");
             }

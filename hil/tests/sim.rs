@@ -512,18 +512,18 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         .map(|w| w[0].0)
         .collect();
     assert!(steps.len() >= 4, "{steps:?}");
-    // `peaks`: the cross-correlation's peak tests (ambiguity, peak contrast) on or off.
-    let measure = |ratio: f64, common_mode: f64, peaks: bool| {
+    // `peaks`: the cross-correlation's peak tests (ambiguity, peak contrast) on or off;
+    // `common_mode`: the common-mode rejection as by default (the zero-delay test) or off.
+    let measure = |ratio: f64, common_mode: bool, peaks: bool| {
         let d = EstimatorConfig::default();
         let mut est = Estimator::new(EstimatorConfig {
             light_gate_ratio: ratio,
-            common_mode_ratio: common_mode,
-            // The zero-delay test goes with the common-mode rejection it extends.
-            flicker_ratio: if common_mode > 0.0 {
-                d.flicker_ratio
+            common_mode_ratio: if common_mode {
+                d.common_mode_ratio
             } else {
                 0.0
             },
+            flicker_ratio: if common_mode { d.flicker_ratio } else { 0.0 },
             xcorr: totflow_core::XcorrConfig {
                 reject_ambiguous: peaks && d.xcorr.reject_ambiguous,
                 min_peak_contrast: if peaks {
@@ -574,10 +574,10 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
     // Without any of them, the gate alone (common-mode rejection and the peak tests off), the
     // peak tests alone, then everything as by default.
     let d = EstimatorConfig::default();
-    let (n_off, wrong_off, _, _) = measure(0.0, 0.0, false);
-    let (n_on, wrong_on, first_after, stats) = measure(d.light_gate_ratio, 0.0, false);
-    let (n_peaks, wrong_peaks, first_peaks, _) = measure(0.0, 0.0, true);
-    let (n_def, wrong_def, first_def, _) = measure(d.light_gate_ratio, d.common_mode_ratio, true);
+    let (n_off, wrong_off, _, _) = measure(0.0, false, false);
+    let (n_on, wrong_on, first_after, stats) = measure(d.light_gate_ratio, false, false);
+    let (n_peaks, wrong_peaks, first_peaks, _) = measure(0.0, false, true);
+    let (n_def, wrong_def, first_def, _) = measure(d.light_gate_ratio, true, true);
     eprintln!(
         "wrong/n: off {wrong_off}/{n_off}, gate {wrong_on}/{n_on}, peaks {wrong_peaks}/{n_peaks}, defaults {wrong_def}/{n_def}; first after each step: gate {first_after:.3?}, peaks {first_peaks:.3?}, defaults {first_def:.3?} s"
     );
@@ -613,7 +613,7 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
     for (ts, (d, dd)) in steps.iter().zip(first_after.iter().zip(&first_def)) {
         assert!(
             *d < 0.5 && *dd < 0.55,
-            "no measurement within 0.5 s of the step at {ts} s ({d} s, {dd} s)"
+            "no measurement within 0.5 s (gate alone) / 0.55 s (defaults) of the step at {ts} s ({d} s, {dd} s)"
         );
     }
 }

@@ -82,12 +82,8 @@ impl Chain {
     }
 }
 
-/// The memory of the estimator front end's common-mode statistics (its 0.5 s leaky means).
-const COMMON_MODE_MEMORY_S: f64 = 0.5;
-
 /// Limits a scenario must hold. `None`: not checked (the reason is in [`tolerances`]).
 #[derive(Debug, Clone, Default, PartialEq)]
-
 pub struct Tolerances {
     /// Printed, never failing.
     pub informational: bool,
@@ -379,15 +375,22 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
                 Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
             bench(&mut t, 0.05);
         }
-        "flicker-100" | "flicker-120" | "flicker-pwm" | "flicker-100-10" | "flicker-120-10"
-        | "flicker-pwm-10" => {
-            // `constant` under 30 % (10 %) flicker: the same bench limits (Fig. 6b's CV < 0.1,
-            // 5 % outliers — a flicker-locked value, e.g. ±215/±430 °/s at 100 Hz, would be an
-            // outlier) and valid share, the start-up lengthened by the 0.5 s the front end's
-            // common-mode statistics need before they can tell flicker from motion (their
-            // memory, `EstimatorConfig::flicker_zero_delay`).
+        "flicker-100" | "flicker-120" | "flicker-100-10" | "flicker-120-10" => {
+            // `constant` under 30 % (10 %) mains flicker: the same bench limits (Fig. 6b's
+            // CV < 0.1, 5 % outliers — a flicker-locked value, e.g. ±215/±430 °/s at 100 Hz,
+            // would be an outlier) and valid share (the band-pass takes 100/120 Hz out).
+            t.min_valid =
+                Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
+            bench(&mut t, 0.05);
+        }
+        "flicker-pwm" | "flicker-pwm-10" => {
+            // The same under an LED's PWM aliased to 5 Hz, inside the band: the start-up is
+            // lengthened by the memory of the front end's common-mode statistics, which must
+            // see the swing before they can tell it from motion (`COMMON_MODE_MEMORY_S`).
             t.min_valid = Some(
-                (1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s + COMMON_MODE_MEMORY_S)
+                (1.0 - (chain.startup_s(ctx.fe_hz)
+                    + chain.fusion.window_s
+                    + totflow_core::estimator::COMMON_MODE_MEMORY_S)
                     / dur)
                     .max(0.0),
             );
