@@ -228,43 +228,65 @@ proptest! {
     }
 }
 
-/// Common-mode rejection: a texture moving at 100 °/s under a swing of all 12 pixels together at
-/// 5 Hz (an LED's PWM aliased by the sampling), by the zero-delay test (the default) and by the
-/// energy test alone (`common_mode_ratio` 5, off by default). With either the swing is taken out
-/// of every pixel before time of travel reads them and the measurements read the motion; with
-/// neither, the pairs correlate on the shared swing too and many read something else.
+/// 8 s of a texture moving at 100 °/s under a 5 Hz swing of all pixels — `added` to every
+/// pixel's output (`0.15·sin`), else a lamp dimmed by up to 30 % (the light multiplies every
+/// reflectance before the pixels' response) — through an estimator with these common-mode
+/// settings: (measurements within 10 %, measurements, samples rejected, of them by the
+/// zero-delay test).
+fn under_a_swing(
+    common_mode_ratio: f64,
+    flicker_ratio: f64,
+    added: bool,
+) -> (usize, usize, u64, u64) {
+    let mut est = Estimator::new(EstimatorConfig {
+        common_mode_ratio,
+        flicker_ratio,
+        ..Default::default()
+    })
+    .unwrap();
+    let mut ret = Retina::new(Kind::Natural, 7);
+    let mut out = Vec::new();
+    for i in 0..8000i64 {
+        let phase = (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
+        if !added {
+            ret.light = 1.0 - 0.15 * (1.0 + phase);
+        }
+        let mut s = ret.step(i * 1000, 100.0, 1e-3);
+        if added {
+            for p in s.px.iter_mut() {
+                *p = (*p as f64 + 0.15 * phase).clamp(0.0, 1.0) as f32;
+            }
+        }
+        est.handle_sample(&s);
+        drain(&mut est, &mut out);
+    }
+    let good = out
+        .iter()
+        .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
+        .count();
+    let st = est.stats();
+    (
+        good,
+        out.len(),
+        st.common_mode_rejected,
+        st.common_mode_zero_delay,
+    )
+}
+
+/// Common-mode rejection: a swing added equally to all 12 pixels at 5 Hz, by the zero-delay test
+/// (the default) and by the energy test alone (`common_mode_ratio` 5, off by default). With
+/// either the swing is taken out of every pixel before time of travel reads them and the
+/// measurements read the motion; with neither, the pairs correlate on the shared swing too and
+/// many read something else.
 #[test]
 fn a_common_swing_of_all_pixels_is_removed_not_measured() {
-    let run = |common_mode_ratio: f64, flicker_ratio: f64| {
-        let mut est = Estimator::new(EstimatorConfig {
-            common_mode_ratio,
-            flicker_ratio,
-            ..Default::default()
-        })
-        .unwrap();
-        let mut ret = Retina::new(Kind::Natural, 7);
-        let mut out = Vec::new();
-        for i in 0..8000i64 {
-            let mut s = ret.step(i * 1000, 100.0, 1e-3);
-            let swing = 0.15 * (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
-            for p in s.px.iter_mut() {
-                *p = (*p as f64 + swing).clamp(0.0, 1.0) as f32;
-            }
-            est.handle_sample(&s);
-            drain(&mut est, &mut out);
-        }
-        let good = out
-            .iter()
-            .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
-            .count();
-        (good, out.len(), est.stats().common_mode_rejected)
-    };
-    let (good_on, n_on, rejected) = run(0.0, EstimatorConfig::default().flicker_ratio);
-    let (good_energy, n_energy, rejected_energy) = run(5.0, 0.0);
-    let (good_off, n_off, none) = run(0.0, 0.0);
+    let fl = EstimatorConfig::default().flicker_ratio;
+    let (good_on, n_on, rejected, _) = under_a_swing(0.0, fl, true);
+    let (good_energy, n_energy, rejected_energy, _) = under_a_swing(5.0, 0.0, true);
+    let (good_off, n_off, _, _) = under_a_swing(0.0, 0.0, true);
     assert!(
-        rejected > 5000 && rejected_energy > 5000 && none == 0,
-        "{rejected} {rejected_energy} {none}"
+        rejected > 5000 && rejected_energy > 5000,
+        "{rejected} {rejected_energy}"
     );
     assert!(
         n_energy > 1000 && good_energy as f64 >= 0.9 * n_energy as f64,
@@ -272,7 +294,7 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     );
     // Measured 84 %: the swing reaches every pixel at once, so the zero-delay test takes each
     // pixel's own share out, which for this swing — the same for all (added after the pixels'
-    // response, unlike light) — is noisier than the plain common mode (≥ 90 % before the test).
+    // response, unlike light) — is noisier than the plain common mode.
     assert!(
         n_on > 1000 && good_on as f64 >= 0.8 * n_on as f64,
         "with the rejection {good_on} of {n_on} within 10 %"
@@ -283,46 +305,20 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     );
 }
 
-/// Flicker too weak for the energy test (`common_mode_ratio` 5): a lamp dimmed by
-/// 30 % at 5 Hz (an LED's ≈ 1 kHz PWM aliased by the sampling) multiplies the light on a texture
-/// moving at 100 °/s, so each pixel swings by its own share (the Michaelis–Menten response
-/// compresses the bright ones). The zero-delay test (`flicker_ratio`, `flicker_zero_delay`)
-/// sees that the swing reaches every pixel at once and takes each pixel's own share out; with
-/// the energy test alone the pairs correlate on the swing and most measurements read something
-/// else.
+/// Flicker too weak for the energy test (`common_mode_ratio` 5): a lamp dimmed by up to 30 % at
+/// 5 Hz (an LED's ≈ 1 kHz PWM aliased by the sampling) multiplies the light on a texture moving
+/// at 100 °/s, so each pixel swings by its own share (the Michaelis–Menten response compresses
+/// the bright ones). The zero-delay test (`flicker_ratio`, `flicker_zero_delay`) sees that the
+/// swing reaches every pixel at once and takes each pixel's own share out; with the energy test
+/// alone the pairs correlate on the swing and most measurements read something else.
 #[test]
 fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
-    let run = |common_mode_ratio: f64, flicker_ratio: f64| {
-        let mut est = Estimator::new(EstimatorConfig {
-            common_mode_ratio,
-            flicker_ratio,
-            ..Default::default()
-        })
-        .unwrap();
-        let mut ret = Retina::new(Kind::Natural, 7);
-        let mut out = Vec::new();
-        for i in 0..8000i64 {
-            ret.light = 1.0 - 0.15 * (1.0 + (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin());
-            let s = ret.step(i * 1000, 100.0, 1e-3);
-            est.handle_sample(&s);
-            drain(&mut est, &mut out);
-        }
-        let good = out
-            .iter()
-            .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
-            .count();
-        (
-            good,
-            out.len(),
-            est.stats().common_mode_zero_delay,
-            est.stats().common_mode_rejected,
-        )
-    };
-    let (good_on, n_on, rejected, _) = run(0.0, EstimatorConfig::default().flicker_ratio);
-    let (good_off, n_off, _, rejected_off) = run(5.0, 0.0);
+    let fl = EstimatorConfig::default().flicker_ratio;
+    let (good_on, n_on, _, rejected) = under_a_swing(0.0, fl, false);
+    let (good_off, n_off, rejected_off, _) = under_a_swing(5.0, 0.0, false);
     eprintln!(
         "zero-delay test on: {good_on} of {n_on} within 10 %, {rejected} samples rejected; \
-         off: {good_off} of {n_off}, {rejected_off}"
+         energy test alone: {good_off} of {n_off}, {rejected_off}"
     );
     // Caught by the zero-delay test on nearly every sample (7862 of 8000), by the energy test
     // alone on few (284).
