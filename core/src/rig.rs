@@ -20,7 +20,11 @@
 //! `hex-lms.md`; 2× the component at 45°), which is linear in `w = f/|f|²`: when the retinas'
 //! time of travel alone spans both axes, closed form, then Gauss–Newton with the slow method's
 //! (linear) observations, residuals on `1/OF` with σ `σ/OF²`. Along a retina's axis the two
-//! agree; with one retina's rows the projection stands. With three or more observations spanning both axes, the one
+//! agree; with one retina's rows the projection stands — unless, on a rig of two or more
+//! retinas, the slow method (even beyond the speed and σ it is valid at) puts the motion off
+//! that retina's axis: its rows then read no projection, and the slow method gives both axes
+//! alone (as when time of travel measures nothing; [`RigConfig::slow_direction_max_dps`]).
+//! With three or more observations spanning both axes, the one
 //! with the largest normalised residual beyond [`RigConfig::reject_sigma`] is dropped (one
 //! outlier retina cannot drag the flow) and the rest solved again.
 //!
@@ -173,6 +177,32 @@ pub struct RigConfig {
     pub slow_veto_ratio: f64,
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,
+    /// When time of travel measures one direction only (one retina's rows), or nothing, on a
+    /// rig of two or more retinas, the slow method's estimates that saw the texture but were
+    /// left out (time of travel's hand-over, or invalid for their speed or σ) are taken up to
+    /// this speed, °/s (0: off, as for one retina: the other direction is the body rates'
+    /// rotation). A row LMS reads `|f|²/(u·f)`, not the projection `u·f` (2× at 45°), and one
+    /// that answers ρ > 0.99 off its axis sees locally one-dimensional structure: without the
+    /// slow method a lone retina's reading of an oblique motion was sent 1.4–2× too large, the
+    /// other axis as no translation. When those estimates put the motion off the measured
+    /// direction ([`RigConfig::slow_direction_min_deg`]) they give both axes alone; when time
+    /// of travel measures nothing, too. [D] 80 °/s (the slow method's direction error at 15–60
+    /// °/s on the simulator's floor: median 8°, 90th percentile 30°; `check`: `diagonal` valid
+    /// 56 → 97 %, 91 % with 60 °/s).
+    pub slow_direction_max_dps: f64,
+    /// Relative σ added to those estimates' covariance, of their speed (beyond the slow
+    /// method's own model term). [D] 0.3 (0.5 gave `check` the same figures within 1 point).
+    pub slow_direction_rel_sigma: f64,
+    /// The slow method's direction counts as oblique when it is more than this far off time of
+    /// travel's one direction, degrees, and its perpendicular component differs from the body
+    /// rates' fill by more than its σ. [D] 20° (10° gave the same `check` figures; without the
+    /// σ test `square`, motion along the rows, lost 1–3 points of accuracy).
+    pub slow_direction_min_deg: f64,
+    /// Only estimates whose σ from the residuals alone ([`SlowEstimate::noise_sigma_dps`]) is
+    /// at most this or the speed they read, °/s: the linearisation's residuals grow with the
+    /// speed, the dark's noise does not (measured, `hover-dark`: 30–56 °/s at 2–15 °/s read;
+    /// `diagonal`: 14–30 °/s at 8–60 °/s). [D] 20 (the slow method's own σ bound).
+    pub slow_direction_max_noise_dps: f64,
     /// Track the translation from the retinas' lattice time-of-travel events
     /// ([`crate::lattice`], [`LatticeFlow`]) and fuse it. [D] on.
     pub use_lattice: bool,
@@ -222,6 +252,10 @@ impl Default for RigConfig {
             gyro_max_rel_se: 0.1,
             slow_veto_ratio: 3.0,
             slow_veto_sigmas: 2.0,
+            slow_direction_max_dps: 80.0,
+            slow_direction_rel_sigma: 0.3,
+            slow_direction_min_deg: 20.0,
+            slow_direction_max_noise_dps: 20.0,
             use_gyro_gain: false,
             gyro_max_speed_dps: 15.0,
             gyro_se_inflation: 8.0,
@@ -859,6 +893,44 @@ impl Rig {
         })
     }
 
+    /// The observation of retina `i`'s slow-method estimate when time of travel measures one
+    /// direction or none ([`RigConfig::slow_direction_max_dps`]): one left out (time of
+    /// travel's hand-over, or invalid for its speed or σ) but that saw the texture, up to that
+    /// speed and with noise below [`RigConfig::slow_direction_max_noise_dps`], its covariance
+    /// inflated by [`RigConfig::slow_direction_rel_sigma`], its gain divided out as in
+    /// [`Rig::observe_slow`].
+    pub fn observe_slow_direction(&self, i: usize, e: &SlowEstimate) -> Option<Observation> {
+        let speed = e.v().norm();
+        let noise_max = libm::fmax(self.cfg.slow_direction_max_noise_dps, speed);
+        if !e.measured
+            || !speed.is_finite()
+            || speed > self.cfg.slow_direction_max_dps
+            || !e.noise_sigma_dps.is_finite()
+            || e.noise_sigma_dps > noise_max
+        {
+            return None;
+        }
+        let (g, source) = self.slow_gain(i);
+        let consistent = source == GainSource::Gyro
+            || self
+                .gains
+                .get(i)
+                .and_then(SlowGain::consistency)
+                .is_none_or(|c| c >= self.cfg.slow_min_consistency);
+        if g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
+            return None;
+        }
+        let m = self.mounts.get(i)?;
+        let rot = Matrix2::from_columns(&[m.axis(), m.perpendicular()]);
+        let k = core::f64::consts::PI / 180.0 / g;
+        let extra = self.cfg.slow_direction_rel_sigma * speed;
+        Some(Observation::Full {
+            value: rot * e.v() * k,
+            cov: (rot * e.cov() * rot.transpose() + Matrix2::identity() * (extra * extra))
+                * (k * k),
+        })
+    }
+
     /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]), comparing
     /// its reading with what it would read of the slow method's motion under its law (oblique
     /// motion reads `|v|²/v_x`, more than `v_x`). A pair counts only while the slow method itself sees motion (≥ 5 °/s) in roughly the same amount
@@ -931,6 +1003,7 @@ impl Rig {
         let mut obs = [None; MAX_OBS];
         let mut n = 0;
         let mut vetoed = [false; MAX_OBS];
+        let mut slow_in = [false; MAX_OBS];
         let delta = |i: usize| rot_delta.get(i).copied().unwrap_or((None, None));
         for (i, e) in estimates.iter().enumerate() {
             let veto = self.vetoes(e, slow.get(i).copied().flatten());
@@ -962,6 +1035,9 @@ impl Rig {
                 }
                 obs[n] = Some(o);
                 n += 1;
+                if let Some(s) = slow_in.get_mut(i) {
+                    *s = true;
+                }
             }
         }
         // As the slow method's, the lattice track stands down once time of travel measures
@@ -972,8 +1048,71 @@ impl Rig {
             obs[n] = Some(o);
         }
         let mut est = self.solve(&obs, rates);
+        if est.axes < 2 && self.mounts.len() >= 2 && self.cfg.slow_direction_max_dps > 0.0 {
+            // Time of travel measures one direction, or nothing: the slow estimates left out
+            // (fast, or invalid for their speed or σ) may still give both.
+            // `more`: every observation and those; `only`: the slow method's alone.
+            let (mut more, mut only) = (obs, [None; MAX_OBS]);
+            let mut k = 0;
+            for o in obs.iter().flatten() {
+                if matches!(o, Observation::Full { .. }) {
+                    only[k] = Some(*o);
+                    k += 1;
+                }
+            }
+            let mut added = 0;
+            for (i, e) in slow.iter().enumerate() {
+                if n < MAX_OBS
+                    && k < MAX_OBS
+                    && !slow_in.get(i).copied().unwrap_or(true)
+                    && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow_direction(i, e))
+                {
+                    if let (Some(d), Observation::Full { value, .. }) = (delta(i).1, &mut o) {
+                        *value += d;
+                    }
+                    (more[n], only[k]) = (Some(o), Some(o));
+                    (n, k, added) = (n + 1, k + 1, added + 1);
+                }
+            }
+            if added > 0 {
+                // With time of travel's one direction, the slow method decides whether the
+                // motion is along it (then the reading stands, the body rates fill the other
+                // axis) or oblique: then a lone retina's rows read no projection (a row LMS
+                // that answers ρ > 0.99 off its axis sees locally one-dimensional structure
+                // and reads its normal flow), and the slow method alone gives both axes.
+                let oblique = est.axes == 0 || {
+                    let alt = self.solve(&more, rates);
+                    alt.axes == 2 && self.oblique(&est, &alt)
+                };
+                if oblique {
+                    let alone = self.solve(&only, rates);
+                    if alone.axes == 2 {
+                        est = alone;
+                    }
+                }
+            }
+        }
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
         est
+    }
+
+    /// Whether `alt` (solved with the slow method's direction) leaves the one direction `one`
+    /// measured by more than [`RigConfig::slow_direction_min_deg`]: a motion along a retina's
+    /// rows reads its projection, and the body rates fill the other axis better than the slow
+    /// method's noisier reading.
+    fn oblique(&self, one: &RigEstimate, alt: &RigEstimate) -> bool {
+        let (l1, _, e1) = eig2(&one.cov);
+        if l1.is_nan() || l1 <= 0.0 {
+            return false;
+        }
+        let e2 = Vector2::new(-e1.y, e1.x);
+        let f = Vector2::new(alt.flow.x_rad_s, alt.flow.y_rad_s);
+        let f1 = Vector2::new(one.flow.x_rad_s, one.flow.y_rad_s);
+        let off_axis = libm::fabs(e2.dot(&f))
+            > libm::fabs(e1.dot(&f)) * libm::tan(self.cfg.slow_direction_min_deg.to_radians());
+        // The perpendicular it gives, against the body rates' fill, beyond its own σ.
+        let sigma = libm::sqrt(libm::fmax(e2.dot(&(alt.cov * e2)), 0.0));
+        off_axis && libm::fabs(e2.dot(&(f - f1))) > sigma
     }
 
     /// Whether the slow estimate `s` of a retina vetoes its time-of-travel estimate `e`
@@ -1285,6 +1424,96 @@ mod tests {
             valid: true,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn a_lone_retinas_reading_of_an_oblique_motion_gives_way_to_the_slow_method() {
+        // Slow estimates beyond the speed the slow method is valid at (45 °/s > 30): they saw
+        // the texture, their σ is the model's 0.3·|v| and their noise σ 15 °/s.
+        let fast_slow = |vx: f64, vy: f64, noise: f64| {
+            let s = 0.3 * libm::sqrt(vx * vx + vy * vy);
+            SlowEstimate {
+                v_dps: [vx, vy],
+                cov_dps2: [[s * s + noise * noise, 0.0], [0.0, s * s + noise * noise]],
+                noise_sigma_dps: noise,
+                measured: true,
+                valid: false,
+                ..Default::default()
+            }
+        };
+        let deg = |r: &RigEstimate| (r.flow.x_rad_s.to_degrees(), r.flow.y_rad_s.to_degrees());
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let off = Rig::new(
+            RigConfig {
+                slow_direction_max_dps: 0.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        );
+        // Body flow (32, 32) °/s, at 45° to both retinas. Retina 0 (u = (0, −1)) sees
+        // v = (−32, 32) and its rows read |f|²/(u·f) = −64; retina 1's rows nothing. The slow
+        // estimates read it 10 % low and 5° off.
+        let (a, b) = (29.0 * libm::cos(0.087), 29.0 * libm::sin(0.087));
+        let s0 = fast_slow(-(a - b), a + b, 15.0);
+        let s1 = fast_slow(a + b, a - b, 15.0);
+        let tt = [est(-64.0, 150), Estimate::default()];
+        let r = rig.estimate_with_slow(&tt, &[Some(s0), Some(s1)], None);
+        let (x, y) = deg(&r);
+        assert_eq!(r.axes, 2);
+        assert!((x - 32.0).abs() < 6.0 && (y - 32.0).abs() < 6.0, "{r:?}");
+        assert!(r.flow.quality > 0);
+        // Without it, the reading is taken as the projection: y 2× too large, x "no translation".
+        let r = off.estimate_with_slow(&tt, &[Some(s0), Some(s1)], None);
+        assert_eq!(r.axes, 1);
+        assert!(
+            ((deg(&r).1) - 64.0).abs() < 1e-9 && deg(&r).0 == 0.0,
+            "{r:?}"
+        );
+        // Along retina 0's rows (0, 40) °/s, the reading −40 stands and the body rates fill x,
+        // however the slow estimates scatter within 20°.
+        let along = [est(-40.0, 150), Estimate::default()];
+        let rates = Some((0.02, 0.1));
+        for (s0, s1) in [
+            (fast_slow(-38.0, 4.0, 15.0), fast_slow(-4.0, 38.0, 15.0)),
+            (fast_slow(-36.0, -9.0, 15.0), fast_slow(9.0, 36.0, 15.0)),
+        ] {
+            let r = rig.estimate_with_slow(&along, &[Some(s0), Some(s1)], rates);
+            assert_eq!(r.axes, 1, "{r:?}");
+            assert!((r.flow.x_rad_s - 0.02).abs() < 1e-12, "{r:?}");
+            assert!((deg(&r).1 - 40.0).abs() < 1e-9, "{r:?}");
+        }
+        // No time of travel at all: the fast slow estimates give the flow, with a low quality.
+        let none = [Estimate::default(), Estimate::default()];
+        let r = rig.estimate_with_slow(&none, &[Some(s0), Some(s1)], None);
+        assert!(r.flow.valid && r.axes == 2, "{r:?}");
+        assert!(
+            (deg(&r).0 - 29.0).abs() < 5.0 && (deg(&r).1 - 29.0).abs() < 5.0,
+            "{r:?}"
+        );
+        assert!(r.flow.quality < 100, "{r:?}");
+        assert!(
+            !off.estimate_with_slow(&none, &[Some(s0), Some(s1)], None)
+                .flow
+                .valid
+        );
+        // In the dark (noise σ 40 °/s at 6 °/s read), beyond 80 °/s, or where the slow method
+        // did not see the texture: nothing.
+        for s in [
+            fast_slow(4.0, 4.5, 40.0),
+            fast_slow(70.0, 60.0, 15.0),
+            SlowEstimate {
+                measured: false,
+                ..s0
+            },
+        ] {
+            let r = rig.estimate_with_slow(&none, &[Some(s), Some(s)], None);
+            assert!(!r.flow.valid, "{s:?}: {r:?}");
+        }
+        // One retina alone keeps the single-axis rule (the issue's: documented).
+        let one = Rig::new(RigConfig::default(), &[0.0]);
+        let r = one.estimate_with_slow(&tt[..1], &[Some(s0)], None);
+        assert_eq!(r.axes, 1);
+        assert!((deg(&r).1 - 64.0).abs() < 1e-9, "{r:?}");
     }
 
     #[test]

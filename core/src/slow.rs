@@ -199,6 +199,9 @@ pub struct SlowEstimate {
     pub v_dps: [f64; 2],
     /// Its covariance, (°/s)².
     pub cov_dps2: [[f64; 2]; 2],
+    /// σ from the residuals alone, °/s (the covariance's larger axis without the model term):
+    /// the pixels' noise against the texture, large in the dark.
+    pub noise_sigma_dps: f64,
     /// RMS image gradient, full scale per degree (texture strength).
     pub gradient_fs_per_deg: f64,
     /// Texture scale: mean squared pixel difference over 2Δφ ÷ over Δφ (4: smooth at the
@@ -715,6 +718,7 @@ impl SlowLk {
             + Matrix2::identity() * (model * model);
         e.v_dps = [v.x, v.y];
         e.cov_dps2 = [[cov[(0, 0)], cov[(0, 1)]], [cov[(1, 0)], cov[(1, 1)]]];
+        e.noise_sigma_dps = libm::sqrt(libm::fmax(ai[(0, 0)], ai[(1, 1)]) * s2);
         let s_max = libm::sqrt(libm::fmax(cov[(0, 0)], cov[(1, 1)]));
         e.measured = g_rms >= c.min_gradient_fs_per_deg && self.saturated_s > c.window_s;
         e.valid = e.measured

@@ -340,6 +340,8 @@ struct SeriesRow {
     truth: Option<f64>,
     truth_lagged: Option<f64>,
     flow: f64,
+    /// The unmeasured (x) axis, °/s: its truth is 0.
+    other: f64,
     quality: u8,
     phase: &'static str,
     /// In the error statistics (valid, phase kept, not settling).
@@ -470,6 +472,7 @@ pub fn check_scenario(
                 truth: now.map(|x| x.0),
                 truth_lagged: lagged.map(|x| x.0),
                 flow: ob.of,
+                other: ob.x.to_degrees(),
                 quality: ob.quality,
                 phase,
                 used: ob.quality > 0

@@ -461,16 +461,18 @@ pub(super) fn write_report(
         let p = dir.join(format!("{}.csv", r.name));
         let mut w =
             BufWriter::new(File::create(&p).map_err(io_err(format!("creating {}", p.display())))?);
-        let mut s = String::from("t_s,truth_dps,truth_lagged_dps,flow_dps,quality,phase,used\n");
+        let mut s =
+            String::from("t_s,truth_dps,truth_lagged_dps,flow_dps,other_dps,quality,phase,used\n");
         for x in &r.series {
             let o = |v: Option<f64>| v.map_or(String::new(), |x| format!("{x:.3}"));
             let _ = writeln!(
                 s,
-                "{:.6},{},{},{:.3},{},{},{}",
+                "{:.6},{},{},{:.3},{:.3},{},{},{}",
                 x.t,
                 o(x.truth),
                 o(x.truth_lagged),
                 x.flow,
+                x.other,
                 x.quality,
                 x.phase,
                 u8::from(x.used)
