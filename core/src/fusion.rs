@@ -31,7 +31,10 @@
 //! in the window the last estimate is held and ages: its
 //! quality falls linearly from its last value to 0 at `max_age_s` after the
 //! newest measurement it used, and after that the estimate is invalid
-//! (quality 0). Time is passed in; nothing here reads a clock.
+//! (quality 0) — if it was confirmed: an estimate more than 30 % off the one
+//! before it, or a cross-correlation one with none before it, is not held
+//! until new measurements agree with it (`jump_rel`; a wrong match's value
+//! after a gap no longer lingers). Time is passed in; nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -93,6 +96,14 @@ pub struct FusionConfig {
     pub max_slope_dps2: f64,
     /// Fraction of the lag that is extrapolated. [D] 1.
     pub extrapolation_gain: f64,
+    /// An estimate more than this fraction (of max(|OF|, 10 °/s)) away from the one before it
+    /// (of at most `max_age_s` ago), or with none before it, is unconfirmed: it is not held —
+    /// once its measurements leave the window the output is invalid until fresh ones come —
+    /// while one that agrees with its predecessor is held as before. A wrong match's value
+    /// after a gap or a jump no longer lingers for `max_age_s` with a decaying quality.
+    /// [D] 0.3 (the `check` criterion of a wrong message; 0.15 and 0.5 measured: the same
+    /// within 0.5 point). 0 disables it.
+    pub jump_rel: f64,
 }
 
 impl Default for FusionConfig {
@@ -115,6 +126,7 @@ impl Default for FusionConfig {
             max_extrapolation_s: 0.3,
             max_slope_dps2: 2000.0,
             extrapolation_gain: 1.0,
+            jump_rel: 0.3,
         }
     }
 }
@@ -215,6 +227,8 @@ struct Entry {
     lms: u8,
     /// The rotational OF the gyro gave at the moment it describes, °/s (NaN: unknown).
     rot: f64,
+    /// Cross-correlation (else thresholding).
+    xcorr: bool,
 }
 
 /// The fusion (see the module docs).
@@ -224,6 +238,8 @@ pub struct Fusion {
     scratch: Vec<(f64, f64)>,
     dev: Vec<(f64, f64)>,
     last: Option<(Estimate, TimeUs)>,
+    /// Whether the held estimate agreed with the one before it ([`FusionConfig::jump_rel`]).
+    confirmed: bool,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
@@ -258,6 +274,7 @@ impl Fusion {
             scratch: Vec::with_capacity(cfg.capacity),
             dev: Vec::with_capacity(cfg.capacity),
             last: None,
+            confirmed: false,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -313,6 +330,7 @@ impl Fusion {
             w,
             lms: m.lms,
             rot: rot_dps,
+            xcorr: m.method == MethodKind::Xcorr,
         });
     }
 
@@ -360,6 +378,7 @@ impl Fusion {
         let (m, s) = self.center_scale();
         let k = self.cfg.reject_k * s;
         let (mut sw, mut swx, mut swtau, mut n_used, mut lms_seen) = (0.0, 0.0, 0.0, 0u32, 0u64);
+        let mut all_xcorr = true;
         for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < win) {
             let v = val(e);
             if libm::fabs(v - m) <= k {
@@ -368,6 +387,7 @@ impl Fusion {
                 swtau += e.w * ((e.t - now) as f64 * 1e-6 + e.back_s);
                 n_used += 1;
                 lms_seen |= 1u64 << (e.lms % 64);
+                all_xcorr &= e.xcorr;
             }
         }
         // One LMS alone is no consensus: a spurious match of one pixel pair
@@ -407,6 +427,27 @@ impl Fusion {
             valid: true,
             described: now + libm::round(swtau / sw * 1e6) as i64,
         };
+        // A fresh estimate is confirmed when it agrees with the one before it
+        // ([`FusionConfig::jump_rel`]), on new measurements: the same ones fused again at the
+        // next call confirm nothing.
+        let new_data = self.last.is_none_or(|(_, t)| newest > t);
+        if new_data {
+            let before = self
+                .last
+                .filter(|&(_, t)| now - t < libm::round(self.cfg.max_age_s * 1e6) as i64);
+            let jr = self.cfg.jump_rel;
+            self.confirmed = jr <= 0.0
+                || match before {
+                    Some((p, _)) => {
+                        let p = f64::from(p.of_dps);
+                        libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0)
+                    }
+                    // Cross-correlation measures continuously while the image moves: one
+                    // estimate after a gap is more often a chance match. Thresholding's come
+                    // one per contrast, sparse by nature.
+                    None => !all_xcorr,
+                };
+        }
         self.last = Some((est, newest));
         est
     }
@@ -489,7 +530,12 @@ impl Fusion {
             };
         };
         let age = (now - newest) as f64 * 1e-6;
-        let frac = 1.0 - age / self.cfg.max_age_s;
+        // An unconfirmed estimate ([`FusionConfig::jump_rel`]) is not held.
+        let frac = if self.confirmed {
+            1.0 - age / self.cfg.max_age_s
+        } else {
+            0.0
+        };
         let (quality, valid) = if frac > 0.0 {
             (
                 (libm::round(last.quality as f64 * frac)).max(1.0) as u8,
@@ -587,6 +633,10 @@ mod tests {
         assert!(!f.estimate(TimeUs(0)).valid);
         for i in 0..20 {
             f.push(&meas(i * 1000, 100.0 + (i % 3) as f64, MethodKind::Xcorr));
+            if i == 9 {
+                // The estimate before confirms the next one ([`FusionConfig::jump_rel`]).
+                assert!(f.estimate(TimeUs(10_000)).valid);
+            }
         }
         let e = f.estimate(TimeUs(20_000));
         assert!(e.valid && e.quality > 100, "{e:?}");
@@ -600,6 +650,58 @@ mod tests {
         assert_eq!(e2.of_dps, e.of_dps);
         let e3 = f.estimate(TimeUs(300_000));
         assert!(!e3.valid && e3.quality == 0, "{e3:?}");
+    }
+
+    #[test]
+    fn a_jump_or_a_lone_correlation_estimate_is_not_held() {
+        // Estimates every 10 ms from measurements in the last 40 ms, then none from `stop` on:
+        // how long the last estimate is held.
+        let held_for = |vals: &[(i64, f64)], method: MethodKind| -> i64 {
+            let mut f = Fusion::new(FusionConfig::default()).unwrap();
+            let mut last = 0;
+            for &(t, of) in vals {
+                for k in 0..5 {
+                    f.push(&meas(t - k * 1000, of, method));
+                }
+                assert!(f.estimate(TimeUs(t)).valid, "{t}");
+                last = t;
+            }
+            let mut t = last;
+            while f.estimate(TimeUs(t + 1000)).valid {
+                t += 1000;
+            }
+            t - last
+        };
+        let xc = MethodKind::Xcorr;
+        // 100 °/s, steadily: held until 0.25 s after its last measurement.
+        let steady = [(10_000, 100.0), (20_000, 101.0)];
+        assert_eq!(held_for(&steady, xc), 249_000);
+        // One estimate alone after nothing (however often its measurements are fused again),
+        // or one 50 % off the one before: its measurements' window (40 ms) and no more.
+        // (38 ms: at 39 ms one LMS's measurement is left, no consensus.)
+        assert_eq!(held_for(&[(10_000, 100.0)], xc), 38_000);
+        let jump = [(10_000, 100.0), (20_000, 100.0), (70_000, 150.0)];
+        assert_eq!(held_for(&jump, xc), 38_000);
+        // New measurements that agree after the jump: held again.
+        let back = [
+            (10_000, 100.0),
+            (20_000, 100.0),
+            (70_000, 150.0),
+            (80_000, 151.0),
+        ];
+        assert_eq!(held_for(&back, xc), 249_000);
+        // Thresholding's estimates are sparse by nature: a lone one is held.
+        assert_eq!(held_for(&[(10_000, 100.0)], MethodKind::Threshold), 249_000);
+        // Off: every estimate is held.
+        let mut f = Fusion::new(FusionConfig {
+            jump_rel: 0.0,
+            ..FusionConfig::default()
+        })
+        .unwrap();
+        f.push(&meas(10_000, 100.0, xc));
+        f.push(&meas(9_000, 100.0, xc));
+        assert!(f.estimate(TimeUs(10_000)).valid);
+        assert!(f.estimate(TimeUs(200_000)).valid);
     }
 
     #[test]
