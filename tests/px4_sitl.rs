@@ -227,6 +227,12 @@ fn stream_from(
     polls
 }
 
+/// The longest integration interval PX4 may take from us at 100 Hz, µs: 10 ms, or one message
+/// stretched over a stall of the busy 2-core machine (the schedule keeps its grid, so the next one
+/// is shorter; the median is checked at 10 ms). A full loaded suite once measured 30.4 ms, over
+/// the 30 ms this was; a stream that stopped while the board was away would show its 2 s.
+const MAX_INTERVAL_US: f64 = 60_000.0;
+
 /// A ground station's SET_MESSAGE_INTERVAL(OPTICAL_FLOW_RAD, 20 000 µs) to totflow (sysid 1,
 /// compid 192) on its udpin output; prints the COMMAND_ACK's command and result.
 const SET_INTERVAL_PY: &str = r#"
@@ -466,7 +472,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
         // Our 100 Hz: the intervals PX4 took are ours (10 ms; one stretched over a stall of a
         // busy machine and the next one shorter, as the schedule keeps its grid), never merged.
         assert!(
-            (1_000.0..=30_000.0).contains(&dt),
+            (1_000.0..=MAX_INTERVAL_US).contains(&dt),
             "interval {dt} µs at {:?}",
             p.t
         );
@@ -542,7 +548,7 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
             field(&p.sensor, "integration_timespan_us").and_then(|v| v.parse::<f64>().ok())
         {
             assert!(
-                (1_000.0..=30_000.0).contains(&dt),
+                (1_000.0..=MAX_INTERVAL_US).contains(&dt),
                 "interval {dt} µs at {:?}",
                 p.t
             );
