@@ -874,6 +874,15 @@ impl Rig {
     /// in body flow: `f = u·v_x + u⊥·v_y` (`u` = [`Mount::axis`], `u⊥` = [`Mount::perpendicular`]).
     /// The estimate is divided by the retina's calibrated gain ([`Rig::slow_gain`]), its σ too.
     pub fn observe_slow(&self, i: usize, e: &SlowEstimate) -> Option<Observation> {
+        if !e.valid {
+            return None;
+        }
+        self.slow_observation(i, e, 0.0)
+    }
+
+    /// Retina `i`'s slow estimate as a body-flow observation, its gain divided out (none while
+    /// that gain is unusable or inconsistent), its covariance plus `extra_dps`² on each axis.
+    fn slow_observation(&self, i: usize, e: &SlowEstimate, extra_dps: f64) -> Option<Observation> {
         let m = self.mounts.get(i)?;
         let (g, source) = self.slow_gain(i);
         let consistent = source == GainSource::Gyro
@@ -882,14 +891,15 @@ impl Rig {
                 .get(i)
                 .and_then(SlowGain::consistency)
                 .is_none_or(|c| c >= self.cfg.slow_min_consistency);
-        if !e.valid || g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
+        if g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
             return None;
         }
         let rot = Matrix2::from_columns(&[m.axis(), m.perpendicular()]);
         let k = core::f64::consts::PI / 180.0 / g;
+        let extra = Matrix2::identity() * (extra_dps * extra_dps);
         Some(Observation::Full {
             value: rot * e.v() * k,
-            cov: rot * e.cov() * rot.transpose() * (k * k),
+            cov: (rot * e.cov() * rot.transpose() + extra) * (k * k),
         })
     }
 
@@ -910,25 +920,7 @@ impl Rig {
         {
             return None;
         }
-        let (g, source) = self.slow_gain(i);
-        let consistent = source == GainSource::Gyro
-            || self
-                .gains
-                .get(i)
-                .and_then(SlowGain::consistency)
-                .is_none_or(|c| c >= self.cfg.slow_min_consistency);
-        if g.is_nan() || g < self.cfg.slow_gain_min || !consistent {
-            return None;
-        }
-        let m = self.mounts.get(i)?;
-        let rot = Matrix2::from_columns(&[m.axis(), m.perpendicular()]);
-        let k = core::f64::consts::PI / 180.0 / g;
-        let extra = self.cfg.slow_direction_rel_sigma * speed;
-        Some(Observation::Full {
-            value: rot * e.v() * k,
-            cov: (rot * e.cov() * rot.transpose() + Matrix2::identity() * (extra * extra))
-                * (k * k),
-        })
+        self.slow_observation(i, e, self.cfg.slow_direction_rel_sigma * speed)
     }
 
     /// Lets time of travel calibrate each retina's slow-method gain (see [`RigConfig`]), comparing
