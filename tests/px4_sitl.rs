@@ -229,7 +229,7 @@ fn stream_from(
 
 /// The longest integration interval PX4 may take from us at 100 Hz, µs: 10 ms, or one message
 /// stretched over a stall of the busy 2-core machine (the schedule keeps its grid, so the next one
-/// is shorter; the median is checked at 10 ms). A full loaded suite once measured 30.4 ms, over
+/// is shorter; the median is checked at 10 ms, and at most a tenth may pass 15 ms). A full loaded suite once measured 30.4 ms, over
 /// the 30 ms this was; a stream that stopped while the board was away would show its 2 s.
 const MAX_INTERVAL_US: f64 = 60_000.0;
 
@@ -470,7 +470,8 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
             panic!("no sensor_optical_flow at {:?}: {:?}", p.t, p.sensor);
         };
         // Our 100 Hz: the intervals PX4 took are ours (10 ms; one stretched over a stall of a
-        // busy machine and the next one shorter, as the schedule keeps its grid), never merged.
+        // busy machine and the next one shorter, as the schedule keeps its grid): the median is
+        // 10 ms and at most a tenth are longer than 15 ms (PX4 merging ours would fail both).
         assert!(
             (1_000.0..=MAX_INTERVAL_US).contains(&dt),
             "interval {dt} µs at {:?}",
@@ -492,6 +493,8 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
     intervals.sort_by(f64::total_cmp);
     let med_dt = intervals[intervals.len() / 2];
     assert!((med_dt - 10_000.0).abs() <= 1.0, "{intervals:?}");
+    let long = intervals.iter().filter(|&&dt| dt > 15_000.0).count();
+    assert!(long * 10 <= intervals.len(), "{intervals:?}");
     // Our 100 °/s along the sensor's x is body flow_y = −1.745 rad/s; PX4's pixel_flow carries
     // our integrated_x/y as sent: within 1 % (median of the polls).
     rates.sort_by(f64::total_cmp);
@@ -560,6 +563,8 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
     }
     dts.sort_by(f64::total_cmp);
     assert!((dts[dts.len() / 2] - 10_000.0).abs() <= 1.0, "{dts:?}");
+    let long = dts.iter().filter(|&&dt| dt > 15_000.0).count();
+    assert!(long * 10 <= dts.len(), "{dts:?}");
     let refuse = polls[back..]
         .iter()
         .find(|p| fusing(p))

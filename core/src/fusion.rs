@@ -97,7 +97,8 @@ pub struct FusionConfig {
     /// Fraction of the lag that is extrapolated. [D] 1.
     pub extrapolation_gain: f64,
     /// An estimate more than this fraction (of max(|OF|, 10 °/s)) away from the one before it
-    /// (of at most `max_age_s` ago), or with none before it, is unconfirmed: it is not held —
+    /// (of at most `max_age_s` ago), or a cross-correlation one with none before it (also after
+    /// the `min_quality` gate dropped the held one), is unconfirmed: it is not held —
     /// once its measurements leave the window the output is invalid until fresh ones come —
     /// while one that agrees with its predecessor is held as before. A wrong match's value
     /// after a gap or a jump no longer lingers for `max_age_s` with a decaying quality.
@@ -188,6 +189,12 @@ impl FusionConfig {
         }
         if !(1..=1 << 20).contains(&self.capacity) {
             return bad("fusion.capacity", self.capacity as f64, "1..=1048576");
+        }
+        if !(self.jump_rel.is_finite() && self.jump_rel >= 0.0) {
+            return bad("fusion.jump_rel", self.jump_rel, "≥ 0 (0 = off)");
+        }
+        if !(self.extrapolation_gain.is_finite() && self.extrapolation_gain >= 0.0) {
+            return bad("fusion.extrapolation_gain", self.extrapolation_gain, "≥ 0");
         }
         Ok(())
     }
@@ -338,6 +345,7 @@ impl Fusion {
     pub fn reset(&mut self) {
         self.buf.clear();
         self.last = None;
+        self.confirmed = false;
         self.slope = 0.0;
     }
 
@@ -692,6 +700,14 @@ mod tests {
         assert_eq!(held_for(&back, xc), 249_000);
         // Thresholding's estimates are sparse by nature: a lone one is held.
         assert_eq!(held_for(&[(10_000, 100.0)], MethodKind::Threshold), 249_000);
+        // A NaN or negative ratio is a configuration error, not a fusion that never holds.
+        for bad in [f64::NAN, -0.1, f64::INFINITY] {
+            let c = FusionConfig {
+                jump_rel: bad,
+                ..FusionConfig::default()
+            };
+            assert!(Fusion::new(c).is_err(), "{bad}");
+        }
         // Off: every estimate is held.
         let mut f = Fusion::new(FusionConfig {
             jump_rel: 0.0,

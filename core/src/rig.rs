@@ -193,9 +193,10 @@ pub struct RigConfig {
     /// Relative σ added to those estimates' covariance, of their speed (beyond the slow
     /// method's own model term). [D] 0.3 (0.5 gave `check` the same figures within 1 point).
     pub slow_direction_rel_sigma: f64,
-    /// The slow method's direction counts as oblique when it is more than this far off time of
-    /// travel's one direction, degrees, and its perpendicular component differs from the body
-    /// rates' fill by more than its σ. [D] 20° (10° gave the same `check` figures; without the
+    /// The slow method's direction counts as oblique when the flow solved from it and time of
+    /// travel's one direction is more than this far off that direction, degrees (the reading,
+    /// taken as the projection, pulls it towards the axis: ≈ 23° of true obliquity), and its
+    /// perpendicular component differs from the body rates' fill by more than its σ. [D] 20° (10° gave the same `check` figures; without the
     /// σ test `square`, motion along the rows, lost 1–3 points of accuracy).
     pub slow_direction_min_deg: f64,
     /// Only estimates whose σ from the residuals alone ([`SlowEstimate::noise_sigma_dps`]) is
@@ -1038,10 +1039,12 @@ impl Rig {
             && let Some(o) = self.observe_lattice(rates)
         {
             obs[n] = Some(o);
+            n += 1;
         }
         let mut est = self.solve(&obs, rates);
         if est.axes < 2 && self.mounts.len() >= 2 && self.cfg.slow_direction_max_dps > 0.0 {
-            // Time of travel measures one direction, or nothing: the slow estimates left out
+            // Time of travel measures one direction (one retina's rows, or parallel retinas'),
+            // or nothing: the slow estimates left out
             // (fast, or invalid for their speed or σ) may still give both.
             // `more`: every observation and those; `only`: the slow method's alone.
             let (mut more, mut only) = (obs, [None; MAX_OBS]);

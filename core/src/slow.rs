@@ -199,7 +199,7 @@ pub struct SlowEstimate {
     pub v_dps: [f64; 2],
     /// Its covariance, (°/s)².
     pub cov_dps2: [[f64; 2]; 2],
-    /// σ from the residuals alone, °/s (the covariance's larger axis without the model term):
+    /// σ from the residuals alone, °/s (the larger of its x/y σ without the model term):
     /// the pixels' noise against the texture, large in the dark.
     pub noise_sigma_dps: f64,
     /// RMS image gradient, full scale per degree (texture strength).
