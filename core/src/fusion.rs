@@ -102,8 +102,9 @@ pub struct FusionConfig {
     /// once its measurements leave the window the output is invalid until fresh ones come —
     /// while one that agrees with its predecessor is held as before. A wrong match's value
     /// after a gap or a jump no longer lingers for `max_age_s` with a decaying quality.
-    /// [D] 0.3 (the `check` criterion of a wrong message; 0.15 and 0.5 measured: the same
-    /// within 0.5 point). 0 disables it.
+    /// [D] 0.3 (the `check` criterion of a wrong message; measured on `check --scenario all`:
+    /// 0.15 cost `flicker-pwm-10` 0.9 points of valid share, the rest within 0.3; 0.5 gave
+    /// back `light-step`'s wrong 0.1 → 0.4 % and CV 0.028 → 0.034). 0 disables it.
     pub jump_rel: f64,
 }
 
