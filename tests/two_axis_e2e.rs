@@ -212,6 +212,87 @@ fn two_sim_retinas_are_one_vehicle_and_measure_both_axes() {
     );
 }
 
+/// Per-axis median |error| (of |flow|), median direction error (degrees) and valid share of the
+/// OPTICAL_FLOW messages where |flow| ≥ 25 °/s (the truth 0.12 s earlier).
+fn rig_errors(out: &Path, truth: &[(f64, f64, f64)]) -> (f64, f64, f64, f64) {
+    let at = |t: f64| truth[((t * 1000.0).round() as usize).min(truth.len() - 1)];
+    let frames = totflow_hil::check::read_v2_frames(&std::fs::read(out).unwrap());
+    let (mut n, mut valid, mut ex, mut ey, mut dir) = (0, 0, vec![], vec![], vec![]);
+    for f in &frames.frames {
+        let MavMessage::OPTICAL_FLOW(m) = &f.msg else {
+            continue;
+        };
+        let (_, tx, ty) = at(m.time_usec as f64 * 1e-6 - 0.12);
+        let speed = tx.hypot(ty);
+        if speed.to_degrees() < 25.0 {
+            continue;
+        }
+        n += 1;
+        if m.quality > 0 {
+            let (gx, gy) = (f64::from(m.flow_rate_x), f64::from(m.flow_rate_y));
+            valid += 1;
+            ex.push((gx - tx).abs() / speed);
+            ey.push((gy - ty).abs() / speed);
+            let d = (gy.atan2(gx) - ty.atan2(tx)).to_degrees().rem_euclid(360.0);
+            dir.push(d.min(360.0 - d));
+        }
+    }
+    assert!(n > 400, "{n} messages above 25 °/s");
+    (median(ex), median(ey), median(dir), valid as f64 / n as f64)
+}
+
+#[test]
+fn one_retina_with_the_diagonal_lms_measures_both_axes() {
+    // `hex-diagonal`: one retina (yaw 0) flying the body diagonals at 20–86 °/s — every leg
+    // 45° off its rows. With the rows alone the axis across them is a guess (the body rates'
+    // "no translation", or the slow method's direction up to 30 °/s); with `--lms hex` the
+    // diagonal pairs (60°/120° in the retina, 15° off the motion) measure it.
+    let truth_path = tmp("hexd-truth.csv");
+    let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args([
+            "sim",
+            "--scenario",
+            "hex-diagonal",
+            "--duration",
+            "15",
+            "--out",
+        ])
+        .arg(tmp("hexd.csv"))
+        .arg("--truth")
+        .arg(&truth_path)
+        .stdout(Stdio::null())
+        .status()
+        .unwrap();
+    assert!(st.success());
+    let truth = rig_truth(&truth_path);
+    let run = |lms: &str| {
+        let out = tmp(&format!("hexd-{lms}.bin"));
+        let o = Command::new(env!("CARGO_BIN_EXE_totflow"))
+            .args(["--source", "sim:hex-diagonal", "--lms", lms])
+            .args(["--speed", "max", "--duration", "15", "--out"])
+            .arg(format!("file:{}", out.display()))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        rig_errors(&out, &truth)
+    };
+    let (hx, hy, hdir, hvalid) = run("hex");
+    let (rx, ry, rdir, rvalid) = run("rows");
+    eprintln!(
+        "hex: x {hx:.3} y {hy:.3} direction {hdir:.1}° valid {hvalid:.3}; rows: x {rx:.3} y {ry:.3} direction {rdir:.1}° valid {rvalid:.3}"
+    );
+    // Measured (seeded, `--speed max`, 15 s): hex x 0.20 y 0.19 direction 14° valid 0.94;
+    // rows 0.68 / 0.54 / 44° / 0.29.
+    assert!(
+        hx < 0.3 && hy < 0.3 && hdir < 20.0 && hvalid > 0.85,
+        "hex: x {hx:.2} y {hy:.2} direction {hdir:.1}° valid {hvalid:.2}"
+    );
+    assert!(
+        rdir > 2.0 * hdir && rvalid < hvalid,
+        "rows: x {rx:.2} y {ry:.2} direction {rdir:.1}° valid {rvalid:.2}, hex {hdir:.1}° {hvalid:.2}"
+    );
+}
+
 /// A real closed-loop hover, replayed: 30 s of an ArduCopter SITL's LOITER hold on totflow's flow
 /// (its true poses, `tests/data/arducopter-hold-poses.csv`, recorded by `fly --report`), rendered
 /// again by `sim --poses` over the `hover` ground and read by `totflow` from the two replay files.

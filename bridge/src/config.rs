@@ -71,6 +71,11 @@ pub struct Args {
     /// it to appear (a sensor that enumerates after the companion computer boots)
     #[arg(long = "fail-fast")]
     pub fail_fast: bool,
+    /// LMSs: rows (the paper's 10, along each retina's rows) | hex (also the 11 diagonal pixel pairs of
+    /// the hexagonal lattice, at 60° and 120°: time of travel along three directions, both axes from
+    /// one retina) [default: rows]
+    #[arg(long, value_name = "SET")]
+    pub lms: Option<String>,
     /// Lattice time of travel (experimental, off by default): track the hover's translation
     /// from the moments the image has moved by exactly one inter-pixel vector, and fuse it
     #[arg(long)]
@@ -128,6 +133,7 @@ pub struct FileConfig {
     fused: Option<PathBuf>,
     strict: Option<bool>,
     fail_fast: Option<bool>,
+    lms: Option<String>,
     lattice: Option<bool>,
     min_quality: Option<u32>,
     params: Option<PathBuf>,
@@ -422,8 +428,14 @@ impl RunConfig {
         let min_quality = args.min_quality.or(file.min_quality).unwrap_or(20);
         let min_quality = u8::try_from(min_quality)
             .map_err(|_| invalid(format!("--min-quality {min_quality}: expected 0…255")))?;
+        let lms = match args.lms.clone().or(file.lms) {
+            None => totflow_core::retina::LmsSet::Rows,
+            Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
+                .ok_or_else(|| invalid(format!("--lms '{v}': expected rows or hex")))?,
+        };
         let mut estimator = EstimatorConfig {
             method,
+            lms,
             ..Default::default()
         };
         estimator.slow.lattice.enabled = args.lattice || file.lattice.unwrap_or(false);
@@ -493,6 +505,9 @@ mod tests {
                 && c.peripheral.messages.heartbeat
         );
         assert_eq!(c.speed, Speed::Paced { factor: 1.0 });
+        assert_eq!(c.estimator.lms, totflow_core::retina::LmsSet::Rows);
+        let hex = parse(&["--lms", "hex"]).unwrap();
+        assert_eq!(hex.estimator.lms, totflow_core::retina::LmsSet::Hex);
     }
 
     #[test]
@@ -539,6 +554,7 @@ mod tests {
                 "one vehicle",
             ),
             (&["--min-quality", "300"], "--min-quality"),
+            (&["--lms", "diagonal"], "--lms 'diagonal'"),
         ] {
             let e = parse(args).unwrap_err().to_string();
             assert!(e.contains(what), "{args:?}: {e}");
@@ -564,12 +580,13 @@ mod tests {
         // Several retinas: lists in TOML, the command line still wins.
         std::fs::write(
             &p,
-            "source = [\"replay:f.csv\", \"replay:r.csv\"]\nmount_yaw = [0, 90.5]\n",
+            "source = [\"replay:f.csv\", \"replay:r.csv\"]\nmount_yaw = [0, 90.5]\nlms = \"hex\"\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap()]).unwrap();
         assert_eq!(c.sources.len(), 2);
         assert_eq!(c.mount_yaws_deg, [0.0, 90.5]);
+        assert_eq!(c.estimator.lms, totflow_core::retina::LmsSet::Hex);
         let c = parse(&["--config", p.to_str().unwrap(), "--mount-yaw", "-10,80"]).unwrap();
         assert_eq!(c.mount_yaws_deg, [-10.0, 80.0]);
         std::fs::write(&p, "rat = 5\n").unwrap();

@@ -331,11 +331,14 @@ fn create_log(path: &std::path::Path, header: &str) -> anyhow::Result<BufWriter<
     Ok(w)
 }
 
-/// One retina: its estimator and fusion (its mounting is in the rig), and its newest
+/// One retina: its estimator and fusions (its mounting is in the rig), and its newest
 /// slow-method estimate.
 struct Retina {
     est: Estimator,
-    fusion: Fusion,
+    /// One fusion per direction its LMSs point in (`--lms hex`: the rows, the 120° and the 60°
+    /// pairs; [`totflow_core::retina::lms_direction`]), each the rig's channel
+    /// [`Rig::channel`]`(retina, direction)`.
+    fusions: Vec<Fusion>,
     slow: Option<SlowEstimate>,
     /// The rotation `slow` saw (rates through its window), looked up once when it arrived.
     slow_rot_seen: Option<(f64, f64)>,
@@ -356,7 +359,9 @@ struct Status {
 struct Pump {
     retinas: Vec<Retina>,
     rig: Rig,
-    /// Each retina's latest fused estimate and fresh slow estimate (scratch, one per retina).
+    /// Each rig channel's latest fused estimate and fresh slow estimate (scratch, one per
+    /// channel: a retina's rows, and with `--lms hex` its diagonal directions after every
+    /// retina's rows; a diagonal channel has no slow estimate).
     estimates: Vec<Estimate>,
     slows: Vec<Option<SlowEstimate>>,
     last_rig: RigEstimate,
@@ -474,14 +479,19 @@ impl Pump {
                 fm.described = h + -(m.t - m.described);
                 fm.t = h;
             }
-            // The rotation along this retina's rows when the measurement's moment was: the
+            // The rotation along this LMS's direction when the measurement's moment was: the
             // fusion swaps it for the present one (`Fusion::estimate_with_rotation`).
-            let u = self.rig.mounts()[i].axis();
+            let d = totflow_core::retina::lms_direction(usize::from(m.lms));
+            let (Some(ch), Some(f)) = (self.rig.channel(i, d), self.retinas[i].fusions.get_mut(d))
+            else {
+                continue;
+            };
+            let u = self.rig.mounts()[ch].axis();
             let rot = self
                 .rate_hist
                 .at(fm.described)
                 .map_or(f64::NAN, |(p, q)| u.dot(&Vector2::new(p, q)).to_degrees());
-            self.retinas[i].fusion.push_with_rotation(&fm, rot);
+            f.push_with_rotation(&fm, rot);
         }
         while let Some(mut l) = self.retinas[i].est.poll_lattice() {
             if let Some(h) = host {
@@ -560,18 +570,22 @@ impl Pump {
                 .periph
                 .body_rates(due)
                 .or_else(|| self.rate_hist.at(due));
-            for (((e, s), r), m) in self
-                .estimates
-                .iter_mut()
-                .zip(&mut self.slows)
-                .zip(&mut self.retinas)
-                .zip(self.rig.mounts())
-            {
-                let rot_now = rates.map(|(p, q)| m.axis().dot(&Vector2::new(p, q)).to_degrees());
-                *e = r.fusion.estimate_with_rotation(due, rot_now);
-                *s = r
-                    .slow
-                    .filter(|s| due >= s.t && due - s.t <= SLOW_MAX_AGE_US);
+            for (i, r) in self.retinas.iter_mut().enumerate() {
+                for (d, f) in r.fusions.iter_mut().enumerate() {
+                    let Some(ch) = self.rig.channel(i, d) else {
+                        continue;
+                    };
+                    let m = self.rig.mounts()[ch];
+                    let rot_now =
+                        rates.map(|(p, q)| m.axis().dot(&Vector2::new(p, q)).to_degrees());
+                    self.estimates[ch] = f.estimate_with_rotation(due, rot_now);
+                    self.slows[ch] = if d == 0 {
+                        r.slow
+                            .filter(|s| due >= s.t && due - s.t <= SLOW_MAX_AGE_US)
+                    } else {
+                        None
+                    };
+                }
             }
             self.rig.calibrate(&self.estimates, &self.slows);
             // The gyro brings each estimate to the present (`Rig::estimate_compensated`).
@@ -585,7 +599,7 @@ impl Pump {
                     let tot = (e.valid && e.n_used == 0)
                         .then(|| seen(self.rate_hist.at(e.described)))
                         .flatten();
-                    let slow = s.and(seen(self.retinas[i].slow_rot_seen));
+                    let slow = s.and(self.retinas.get(i).and_then(|r| seen(r.slow_rot_seen)));
                     self.rot_delta.push((tot, slow));
                 }
             }
@@ -728,7 +742,9 @@ impl Pump {
             match s {
                 Setting::MinQuality => {
                     for r in &mut self.retinas {
-                        r.fusion.set_min_quality(v as u8);
+                        r.fusions
+                            .iter_mut()
+                            .for_each(|f| f.set_min_quality(v as u8));
                     }
                 }
                 Setting::Method => {
@@ -958,6 +974,8 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         periph.set_signing_clock(clock);
         sign_state = Some((ts_path, Instant::now()));
     }
+    // A retina's rows, and with `--lms hex` its two diagonal directions (`Rig::with_lms`).
+    let channels = feeds.len() * est_cfg.lms.directions();
     let mut p = Pump {
         est_cfg,
         param_file,
@@ -966,17 +984,19 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             .map(|_| {
                 Ok(Retina {
                     est: Estimator::new(est_cfg)?,
-                    fusion: Fusion::new(fusion_cfg)?,
+                    fusions: (0..est_cfg.lms.directions())
+                        .map(|_| Fusion::new(fusion_cfg))
+                        .collect::<Result<_, _>>()?,
                     slow: None,
                     slow_rot_seen: None,
                 })
             })
             .collect::<anyhow::Result<_>>()?,
-        rig: Rig::new(RigConfig::default(), &yaws),
-        estimates: vec![Estimate::default(); feeds.len()],
-        slows: vec![None; feeds.len()],
+        rig: Rig::with_lms(RigConfig::default(), &yaws, est_cfg.lms),
+        estimates: vec![Estimate::default(); channels],
+        slows: vec![None; channels],
         rate_hist: RateHistory::new(RATE_HISTORY_LEN, RATE_MAX_GAP_US),
-        rot_delta: Vec::with_capacity(feeds.len()),
+        rot_delta: Vec::with_capacity(channels),
         last_rig: RigEstimate::default(),
         periph,
         links,

@@ -7,7 +7,8 @@
 //! run, the CPU share of one core the real-time load would take, and 1000
 //! LMSs at 1 kHz, and the whole chain of a two-retina rig at 1 kHz (two
 //! estimators with the slow method, two fusions, the rig's least squares and
-//! the slow method's calibration at 100 Hz), with the slow method on and off.
+//! the slow method's calibration at 100 Hz), with the slow method on and off, and with
+//! `--lms hex` (21 LMSs per retina, three fusions each).
 //! Timings are wall-clock medians of 5 repetitions on
 //! pre-generated samples (generation is not timed); the first second of each
 //! stream (filter settling, cross-correlation history) is fed untimed.
@@ -25,6 +26,7 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use common::{Kind, Retina};
+use totflow_core::retina::{LmsSet, lms_direction};
 use totflow_core::rig::{Rig, RigConfig};
 use totflow_core::{
     Estimate, Estimator, EstimatorConfig, Fusion, FusionConfig, Method, Sample, SlowConfig,
@@ -136,9 +138,10 @@ fn measure(
 /// Seconds to run the two-retina chain over `data[i]` (retina `i`) after the untimed warm-up
 /// `w` samples, with the rig estimated every 10 ms of sample time; and the slow-method
 /// estimates made.
-fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool) -> (f64, u64) {
+fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool, lms: LmsSet) -> (f64, u64) {
     let cfg = EstimatorConfig {
         fe_hz: Some(1000.0),
+        lms,
         slow: SlowConfig {
             enabled: slow,
             ..SlowConfig::default()
@@ -148,12 +151,15 @@ fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool) -> (f64, u64) {
     let mut est: Vec<Estimator> = (0..2)
         .map(|_| Estimator::new(cfg).expect("valid config"))
         .collect();
-    let mut fus: Vec<Fusion> = (0..2)
+    // One fusion per rig channel (a retina's rows, with `hex` its two diagonal directions).
+    let rig = Rig::with_lms(RigConfig::default(), &[0.0, 90.0], lms);
+    let ch = rig.mounts().len();
+    let mut rig = rig;
+    let mut fus: Vec<Fusion> = (0..ch)
         .map(|_| Fusion::new(FusionConfig::default()).expect("valid config"))
         .collect();
-    let mut rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
-    let mut slows: [Option<SlowEstimate>; 2] = [None; 2];
-    let mut estimates = [Estimate::default(); 2];
+    let mut slows: Vec<Option<SlowEstimate>> = vec![None; ch];
+    let mut estimates = vec![Estimate::default(); ch];
     let mut n = 0u64;
     let mut t0 = None;
     for (k, (s0, s1)) in data[0].iter().zip(&data[1]).enumerate() {
@@ -163,7 +169,9 @@ fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool) -> (f64, u64) {
         for (i, s) in [s0, s1].into_iter().enumerate() {
             est[i].handle_sample(black_box(s));
             while let Some(m) = est[i].poll_measurement() {
-                fus[i].push(&m);
+                if let Some(c) = rig.channel(i, lms_direction(usize::from(m.lms))) {
+                    fus[c].push(&m);
+                }
             }
             if let Some(e) = est[i].poll_slow() {
                 slows[i] = Some(e);
@@ -172,8 +180,8 @@ fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool) -> (f64, u64) {
         }
         if k % 10 == 0 {
             let now: TimeUs = s0.t;
-            for i in 0..2 {
-                estimates[i] = fus[i].estimate(now);
+            for (e, f) in estimates.iter_mut().zip(&mut fus) {
+                *e = f.estimate(now);
             }
             rig.calibrate(&estimates, &slows);
             black_box(rig.estimate_with_slow(&estimates, &slows, None));
@@ -290,24 +298,28 @@ fn main() {
         samples(1000.0, WARMUP_S + secs, 3),
         samples(1000.0, WARMUP_S + secs, 4),
     ];
-    for slow in [true, false] {
+    for (slow, lms) in [
+        (true, LmsSet::Rows),
+        (false, LmsSet::Rows),
+        (true, LmsSet::Hex),
+    ] {
         let runs: Vec<(f64, u64)> = (0..5)
-            .map(|_| rig_once(&rig_data, (WARMUP_S * 1000.0) as usize, slow))
+            .map(|_| rig_once(&rig_data, (WARMUP_S * 1000.0) as usize, slow, lms))
             .collect();
         let mut times: Vec<f64> = runs.iter().map(|r| r.0).collect();
         times.sort_by(f64::total_cmp);
         let t = times[2];
-        let label = if slow {
-            "rig, slow method on"
-        } else {
-            "rig, slow method off"
+        let label = match (slow, lms) {
+            (true, LmsSet::Rows) => "rig, slow method on",
+            (false, _) => "rig, slow method off",
+            (true, LmsSet::Hex) => "rig, --lms hex, slow on",
         };
         println!(
             "{:<22} {:>6} {:>16} {:>14.1} {:>11.2}%  ({:.0} slow estimates/s per retina)",
             label,
             1000,
             "-",
-            t * 1e9 / (secs * 1000.0 * 2.0 * 10.0),
+            t * 1e9 / (secs * 1000.0 * 2.0 * lms.count() as f64),
             t / secs * 100.0,
             runs[0].1 as f64 / (WARMUP_S + secs) / 2.0
         );

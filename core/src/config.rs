@@ -188,6 +188,9 @@ pub struct EstimatorConfig {
     pub single_precision: bool,
     /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
     pub method: Method,
+    /// The LMSs: the paper's 10 rows, or with the hexagonal lattice's 11 diagonal pairs
+    /// (`two-axis.md`, `--lms hex`). [D] rows.
+    pub lms: crate::retina::LmsSet,
     /// Thresholding parameters.
     pub threshold: ThresholdConfig,
     /// Cross-correlation parameters.
@@ -232,6 +235,7 @@ impl Default for EstimatorConfig {
             flicker_zero_delay: 0.3,
             single_precision: false,
             method: Method::Xcorr,
+            lms: crate::retina::LmsSet::Rows,
             threshold: ThresholdConfig::default(),
             xcorr: XcorrConfig::default(),
             slow: crate::slow::SlowConfig::default(),

@@ -18,7 +18,7 @@ use alloc::vec::Vec;
 use crate::bandpass::{Bandpass, BandpassCoeffs, Taps};
 use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
-use crate::retina::{N_LMS, N_PIXELS, lms_pixels};
+use crate::retina::{N_PIXELS, lms_pixels};
 use crate::signal::Signal;
 use crate::slow::{SlowEstimate, SlowLk};
 use crate::threshold::{Hysteresis, PixelEvents, ThresholdLms};
@@ -70,7 +70,8 @@ pub struct Measurement {
     /// thresholding pair's midpoint, less the band-pass's delay
     /// ([`EstimatorConfig::filter_delay_s`]). The fusion extrapolates from it to the present.
     pub described: TimeUs,
-    /// LMS index 0..10.
+    /// LMS index: 0..10 the rows, 10..21 the diagonal pairs (`--lms hex`,
+    /// [`crate::retina::lms_pixels`]).
     pub lms: u8,
     /// Method.
     pub method: MethodKind,
@@ -319,9 +320,9 @@ impl<S: Signal> Front<S> {
     }
 }
 
-/// Capacity of the measurement queue: 64 samples' worth of the most one
-/// sample can give (10 xcorr + 20 thresholding).
-const QUEUE: usize = 64 * 3 * N_LMS;
+/// Capacity of the measurement queue per LMS: 64 samples' worth of the most one sample can
+/// give (1 xcorr + 2 thresholding).
+const QUEUE_PER_LMS: usize = 64 * 3;
 
 /// The estimator (see the module docs). `Clone` copies its whole state (a snapshot, or a
 /// built prototype to start many runs from without paying construction again).
@@ -333,7 +334,9 @@ pub struct Estimator {
     /// The front end in `f64` (the default) and in `f32` (`single_precision`); only one runs.
     f64f: Front<f64>,
     f32f: Front<f32>,
-    thr: [ThresholdLms; N_LMS],
+    thr: Vec<ThresholdLms>,
+    /// How many LMSs run ([`crate::retina::LmsSet::count`]).
+    n_lms: usize,
     grid: Grid,
     xc: Engine,
     /// Rate the filters and grid are built for (0 = none yet).
@@ -389,7 +392,8 @@ impl Estimator {
         })?;
         let hist = Grid::capacity_for(&spec, max_fe);
         let uses_xcorr = cfg.method != Method::Threshold;
-        let n_xc = if uses_xcorr { N_LMS } else { 0 };
+        let n_lms = cfg.lms.count();
+        let n_xc = if uses_xcorr { n_lms } else { 0 };
         let xc = if direct {
             Engine::Direct((0..n_xc).map(|_| DirectXcorr::new(hist)).collect())
         } else if x.integer_sums {
@@ -419,7 +423,8 @@ impl Estimator {
                 backwards_restart: cfg.backwards_restart,
             }),
             coeffs: None,
-            thr: [ThresholdLms::new(t.median); N_LMS],
+            thr: alloc::vec![ThresholdLms::new(t.median); n_lms],
+            n_lms,
             grid,
             xc,
             built_fe: 0.0,
@@ -430,7 +435,7 @@ impl Estimator {
             active: false,
             started: false,
             last_px: [0.0; N_PIXELS],
-            queue: VecDeque::with_capacity(QUEUE),
+            queue: VecDeque::with_capacity(QUEUE_PER_LMS * n_lms),
             slow: if cfg.slow.enabled {
                 Some(SlowLk::new(cfg.slow, cfg.delta_phi_deg)?)
             } else {
@@ -588,7 +593,7 @@ impl Estimator {
     }
 
     fn emit(&mut self, m: Measurement) {
-        if self.queue.len() == QUEUE {
+        if self.queue.len() == QUEUE_PER_LMS * self.n_lms {
             self.queue.pop_front();
             self.stats.dropped += 1;
         }
@@ -640,7 +645,7 @@ impl Estimator {
                 self.f64f.events(&y, self.idx, self.interpolate)
             };
             let (dmin, dmax) = (self.cfg.threshold.dt_min_s, self.cfg.threshold.dt_max_s);
-            for l in 0..N_LMS {
+            for l in 0..self.n_lms {
                 let (a, b) = lms_pixels(l);
                 let out = self.thr[l].handle(self.idx, &ev[a], &ev[b], te, dmin, dmax);
                 self.stats.threshold_outliers += out.outliers as u64;
@@ -678,7 +683,7 @@ impl Estimator {
         self.dec_phase = 0;
         let rho_min = self.cfg.xcorr.rho_min;
         let tex = te * self.decimation as f64;
-        for l in 0..N_LMS {
+        for l in 0..self.n_lms {
             let (a, b) = lms_pixels(l);
             let (qa, qb) = (quantise(y[a]), quantise(y[b]));
             let r: Result<Hit, Miss> = match &mut self.xc {

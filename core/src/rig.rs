@@ -26,7 +26,13 @@
 //! alone (as when time of travel measures nothing; [`RigConfig::slow_direction_max_dps`]).
 //! With three or more observations spanning both axes, the one
 //! with the largest normalised residual beyond [`RigConfig::reject_sigma`] is dropped (one
-//! outlier retina cannot drag the flow) and the rest solved again.
+//! outlier retina cannot drag the flow) and the rest solved again. Before that, a
+//! time-of-travel reading more than [`RigConfig::off_axis_max_deg`] off the solved flow's
+//! direction is dropped (off its axis a pair's correlation falls, and what still passes the
+//! ρ gate there does not follow the law), even when that leaves one direction measured.
+//!
+//! With `--lms hex` ([`Rig::with_lms`]) a retina's diagonal pairs are channels of their own,
+//! mounted at its yaw plus 120° and 60°: one retina then measures three directions.
 //!
 //! σ of a retina's fused estimate comes from its quality `q` (0–255), inverting the map
 //! `q = 255 / (1 + (σ/σ_ref)²)` with `σ_ref = cv_ref · max(|OF|, 10 °/s)` — the fusion's own
@@ -37,6 +43,7 @@ use nalgebra::{Matrix2, Matrix4, Rotation2, Vector2, Vector4};
 
 use crate::fusion::Estimate;
 use crate::lattice::LatticeEvent;
+use crate::retina::LmsSet;
 use crate::slow::SlowEstimate;
 use crate::time::TimeUs;
 
@@ -122,6 +129,21 @@ pub struct RigConfig {
     pub min_info_ratio: f64,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,
+    /// A time-of-travel observation whose direction is more than this far from the solved
+    /// flow's, degrees, is dropped, farthest first, while the rest still give a solution (with
+    /// [`RigConfig::off_axis_to_one`] also when that leaves one direction measured: the body
+    /// rates fill the other): off its axis a pair's correlation falls (`hex-lms.md`: ρ 0.999 on
+    /// the axis, ≈ 0.86 at 30°, 0.54–0.70 at 60°) and what passes ρ > 0.99 there is locally
+    /// one-dimensional structure, not the law — measured on `hex-diagonal` (one retina,
+    /// `--lms hex`), readings within 30 % of the law: 78–92 % of them within 30° of the
+    /// motion, 1–24 % at 60–105°, 32–41 % of the rows' at 30–45°. [D] 45° (`check --scenario
+    /// all`, against no gate: `square` per-axis error 4.7/5.5 → 3.9/4.3 %, passing; `circle`
+    /// 25.5/19.8 → 24.3/19.8 %, 16.7 → 15.8°; `diagonal` 15.4/19.0 → 15.8/19.4 %;
+    /// `hex-square` 9.0/11.4 → 7.5/11.3 %; 35° read the same within 1 point; without
+    /// `off_axis_to_one` the gate hardly acts on two retinas: `square` 4.6/5.5 %). 0: off.
+    pub off_axis_max_deg: f64,
+    /// Let [`RigConfig::off_axis_max_deg`] leave one direction measured. [D] on.
+    pub off_axis_to_one: bool,
     /// A retina's slow-method estimate is left out while its time of travel measures at least
     /// this |OF|, °/s. [D] 40 °/s: the slow method is for 0…30 °/s; between 25 and 40 both are
     /// fused by σ (the hand-over), above it time of travel alone.
@@ -242,6 +264,8 @@ impl Default for RigConfig {
             min_sigma_dps: 0.2,
             min_info_ratio: 1e-4,
             reject_sigma: 3.0,
+            off_axis_max_deg: 45.0,
+            off_axis_to_one: true,
             slow_handover_dps: 40.0,
             slow_gain_prior: 1.0,
             slow_gain_min: 0.3,
@@ -625,6 +649,10 @@ pub struct Rig {
     mounts: alloc::vec::Vec<Mount>,
     gains: alloc::vec::Vec<SlowGain>,
     gyro: alloc::vec::Vec<GyroGain>,
+    /// Per channel (mount), the channel of its retina's rows (itself for a rows channel).
+    parent: alloc::vec::Vec<usize>,
+    /// Per retina, the directions of its extra channels, degrees from its rows.
+    extra_deg: &'static [f64],
     lattice: LatticeFlow,
     /// The moment the next estimate is for ([`Rig::advance`]).
     now: Option<TimeUs>,
@@ -662,15 +690,68 @@ fn eig2(m: &Matrix2<f64>) -> (f64, f64, Vector2<f64>) {
 impl Rig {
     /// A rig of retinas at these mount yaws (degrees), in the order of their estimates.
     pub fn new(cfg: RigConfig, yaws_deg: &[f64]) -> Rig {
+        Rig::with_lms(cfg, yaws_deg, LmsSet::Rows)
+    }
+
+    /// A rig of retinas at these mount yaws (degrees) running the LMSs `lms`. With
+    /// [`LmsSet::Hex`] each retina measures along three directions (`two-axis.md`: its rows,
+    /// and its diagonal pairs at 120° and 60° from them), each a channel of its own: a mount at
+    /// the retina's yaw plus that direction (a retina's direction `α` in its frame is
+    /// `(cos(ψ+α), sin(ψ+α))` in the body's), combined like retinas. Channels `0..n` are the
+    /// retinas' rows (so with [`LmsSet::Rows`] channel = retina); retina `i`'s direction `d`
+    /// (1: 120°, 2: 60°) is channel [`Rig::channel`]`(i, d)` = `n + 2i + d − 1`. The slow
+    /// method, its calibrations and the lattice belong to the rows channel; its slow estimate
+    /// also vetoes the diagonal channels ([`Rig::vetoes`]).
+    pub fn with_lms(cfg: RigConfig, yaws_deg: &[f64], lms: LmsSet) -> Rig {
+        let extra_deg: &'static [f64] = match lms {
+            LmsSet::Rows => &[],
+            LmsSet::Hex => &[120.0, 60.0],
+        };
+        let n = yaws_deg.len();
+        let mut mounts: alloc::vec::Vec<Mount> = yaws_deg.iter().map(|&y| Mount::new(y)).collect();
+        let mut parent: alloc::vec::Vec<usize> = (0..n).collect();
+        for (i, &y) in yaws_deg.iter().enumerate() {
+            for &a in extra_deg {
+                mounts.push(Mount::new(y + a));
+                parent.push(i);
+            }
+        }
+        let ch = mounts.len();
         Rig {
             cfg,
-            mounts: yaws_deg.iter().map(|&y| Mount::new(y)).collect(),
-            gains: alloc::vec![SlowGain::default(); yaws_deg.len()],
-            gyro: alloc::vec![GyroGain::default(); yaws_deg.len()],
+            mounts,
+            gains: alloc::vec![SlowGain::default(); ch],
+            gyro: alloc::vec![GyroGain::default(); ch],
+            parent,
+            extra_deg,
             lattice: LatticeFlow::default(),
             now: None,
             last_fast: None,
         }
+    }
+
+    /// How many retinas (channels `0..retinas()` are their rows).
+    pub fn retinas(&self) -> usize {
+        self.mounts.len() / (1 + self.extra_deg.len())
+    }
+
+    /// The channel of retina `i`'s direction `d` (0: rows, 1: 120°, 2: 60°; see
+    /// [`Rig::with_lms`]), `None` when it has no such direction.
+    pub fn channel(&self, i: usize, d: usize) -> Option<usize> {
+        let n = self.retinas();
+        if i >= n || d > self.extra_deg.len() {
+            return None;
+        }
+        Some(if d == 0 {
+            i
+        } else {
+            n + self.extra_deg.len() * i + d - 1
+        })
+    }
+
+    /// The rows channel of channel `ch`'s retina (where its slow estimate is).
+    fn parent_of(&self, ch: usize) -> usize {
+        self.parent.get(ch).copied().unwrap_or(ch)
     }
 
     /// The mounts.
@@ -682,9 +763,19 @@ impl Rig {
     /// starts again (it relates the retina's frame to the body's); its time-of-travel calibration
     /// of the slow method is in the retina's own frame and stays. Out of range: nothing.
     pub fn set_mount_yaw(&mut self, i: usize, yaw_deg: f64) {
+        if i >= self.retinas() {
+            return;
+        }
         if let (Some(m), Some(g)) = (self.mounts.get_mut(i), self.gyro.get_mut(i)) {
             *m = Mount::new(yaw_deg);
             *g = GyroGain::default();
+        }
+        for (d, a) in self.extra_deg.iter().enumerate() {
+            if let Some(ch) = self.channel(i, d + 1)
+                && let Some(m) = self.mounts.get_mut(ch)
+            {
+                *m = Mount::new(yaw_deg + a);
+            }
         }
     }
 
@@ -739,7 +830,7 @@ impl Rig {
         let fast = estimates.iter().enumerate().any(|(i, t)| {
             t.valid
                 && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
-                && !self.vetoes(t, slow.get(i).copied().flatten())
+                && !self.vetoes(t, slow.get(self.parent_of(i)).copied().flatten())
         });
         if fast {
             self.last_fast = Some(now);
@@ -999,7 +1090,7 @@ impl Rig {
         let mut slow_in = [false; MAX_OBS];
         let delta = |i: usize| rot_delta.get(i).copied().unwrap_or((None, None));
         for (i, e) in estimates.iter().enumerate() {
-            let veto = self.vetoes(e, slow.get(i).copied().flatten());
+            let veto = self.vetoes(e, slow.get(self.parent_of(i)).copied().flatten());
             if let Some(v) = vetoed.get_mut(i) {
                 *v = veto;
             }
@@ -1137,11 +1228,36 @@ impl Rig {
             let Some(sol) = self.solve_once(obs, &use_, rates) else {
                 return RigEstimate::default();
             };
-            if sol.axes < 2 || n_used < 3 {
+            if sol.axes < 2 {
+                return RigEstimate { rejected, ..sol };
+            }
+            let f = Vector2::new(sol.flow.x_rad_s, sol.flow.y_rad_s);
+            if self.cfg.off_axis_max_deg > 0.0 && f.norm() > 0.0 {
+                // The time-of-travel observation farthest off the flow's direction, beyond it.
+                let cos_max = libm::cos(self.cfg.off_axis_max_deg.to_radians());
+                let mut far: Option<(usize, f64)> = None;
+                for (i, o) in obs.iter().enumerate().take(MAX_OBS) {
+                    if let (true, Some(Observation::Along { u, .. })) = (use_[i], o) {
+                        let c = libm::fabs(u.dot(&f)) / f.norm();
+                        if c < cos_max && far.is_none_or(|w| c < w.1) {
+                            far = Some((i, c));
+                        }
+                    }
+                }
+                if let Some((i, _)) = far {
+                    use_[i] = false;
+                    let check = self.solve_once(obs, &use_, rates);
+                    if check.is_some_and(|c| c.axes == 2 || self.cfg.off_axis_to_one) {
+                        rejected += 1;
+                        continue;
+                    }
+                    use_[i] = true;
+                }
+            }
+            if n_used < 3 {
                 return RigEstimate { rejected, ..sol };
             }
             // The observation that fits worst, normalised by its own σ.
-            let f = Vector2::new(sol.flow.x_rad_s, sol.flow.y_rad_s);
             let mut worst: Option<(usize, f64)> = None;
             for (i, o) in obs.iter().enumerate().take(MAX_OBS) {
                 let (true, Some(o)) = (use_[i], o) else {
@@ -1537,6 +1653,57 @@ mod tests {
         assert!(!rig.estimate(&[Estimate::default()], None).flow.valid);
     }
 
+    /// The law alone: every direction's reading taken, however far off the motion (the
+    /// simulator's ideal readings below), without [`RigConfig::off_axis_max_deg`].
+    fn law_only() -> RigConfig {
+        RigConfig {
+            off_axis_max_deg: 0.0,
+            ..RigConfig::default()
+        }
+    }
+
+    #[test]
+    fn a_reading_far_off_the_motion_is_dropped() {
+        // Motion along retina 0's rows at 40 °/s; retina 1 (90°) answers a chance 200 °/s. The
+        // law alone bends the flow towards it; the off-axis gate drops it, and the rates fill
+        // the axis nobody measures reliably.
+        let f = Vector2::new(0.0, -40f64.to_radians());
+        let e = [est(40.0, 200), est(200.0, 200)];
+        let rates = Some((0.01, 0.0));
+        let law = Rig::new(law_only(), &[0.0, 90.0]).estimate(&e, rates);
+        assert_eq!(law.axes, 2);
+        assert!((law.flow.x_rad_s - f.x).abs() > 0.05, "{law:?}");
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let r = rig.estimate(&e, rates);
+        assert_eq!((r.axes, r.rejected), (1, 1), "{r:?}");
+        assert!((r.flow.x_rad_s - 0.01).abs() < 1e-9 && (r.flow.y_rad_s - f.y).abs() < 1e-9);
+        // 30° off retina 0's rows, 60° off retina 1's: the 45° limit drops retina 1; with a
+        // limit past 60° both stay and the law solves exactly.
+        let f = Vector2::new(0.5, -3f64.sqrt() / 2.0) * 0.7;
+        let ofs: alloc::vec::Vec<Estimate> = rig
+            .mounts()
+            .iter()
+            .map(|m| {
+                est(
+                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
+                    200,
+                )
+            })
+            .collect();
+        let r = rig.estimate(&ofs, None);
+        assert_eq!((r.axes, r.rejected), (1, 1), "60° off: {r:?}");
+        let r = Rig::new(
+            RigConfig {
+                off_axis_max_deg: 61.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        )
+        .estimate(&ofs, None);
+        assert_eq!((r.axes, r.rejected), (2, 0), "{r:?}");
+        assert!((Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-6);
+    }
+
     #[test]
     fn two_orthogonal_retinas_give_both_axes_and_the_weaker_quality() {
         // Forward 0.5 rad/s and rightward 0.2 rad/s of image motion: flow_y = 0.5·… let the
@@ -1544,7 +1711,7 @@ mod tests {
         // Each reads time of travel's law, |f|²/(u·f) (not the projection u·f).
         let f = Vector2::new(-0.3, 0.8);
         let law = |m: &Mount| (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32;
-        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let rig = Rig::new(law_only(), &[0.0, 90.0]);
         let ofs: alloc::vec::Vec<f32> = rig.mounts().iter().map(law).collect();
         let r = rig.estimate(&[est(ofs[0], 230), est(ofs[1], 120)], Some((5.0, 5.0)));
         assert!(
@@ -1554,7 +1721,7 @@ mod tests {
         assert_eq!((r.axes, r.used), (2, 2));
         assert!(r.flow.quality.abs_diff(120) <= 1, "{r:?}");
         // Any two non-parallel axes work.
-        let rig = Rig::new(RigConfig::default(), &[10.0, 70.0]);
+        let rig = Rig::new(law_only(), &[10.0, 70.0]);
         let e: alloc::vec::Vec<Estimate> = rig.mounts().iter().map(|m| est(law(m), 200)).collect();
         let r = rig.estimate(&e, None);
         assert!(
@@ -1562,7 +1729,7 @@ mod tests {
             "{r:?}"
         );
         // Parallel retinas measure one axis only: the other comes from the rates.
-        let rig = Rig::new(RigConfig::default(), &[0.0, 180.0]);
+        let rig = Rig::new(law_only(), &[0.0, 180.0]);
         let r = rig.estimate(&[est(-20.0, 200), est(20.0, 200)], Some((0.1, 0.0)));
         assert_eq!(r.axes, 1);
         assert!(
@@ -1576,7 +1743,7 @@ mod tests {
         // 45° to both retinas of 0,90 at 46 °/s: each row reads |f|²/(u·f) = 65 °/s, the
         // projection (what the plain least squares assumed) 32.5 °/s.
         let f = Vector2::new(-1.0, 1.0) * (46f64.to_radians() / 2f64.sqrt());
-        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let rig = Rig::new(law_only(), &[0.0, 90.0]);
         let law = |m: &Mount| (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32;
         let e: alloc::vec::Vec<Estimate> = rig.mounts().iter().map(|m| est(law(m), 200)).collect();
         assert!((f64::from(e[0].of_dps).abs() - 46.0 * 2f64.sqrt()).abs() < 1e-3);
@@ -1591,7 +1758,7 @@ mod tests {
                 f64::from(deg).to_radians().cos(),
                 f64::from(deg).to_radians().sin(),
             ) * 0.8;
-            let rig = Rig::new(RigConfig::default(), &[20.0, 80.0, 140.0]);
+            let rig = Rig::new(law_only(), &[20.0, 80.0, 140.0]);
             // A retina (nearly) across the motion sees no delay it can measure: invalid.
             let e: alloc::vec::Vec<Estimate> = rig
                 .mounts()
@@ -1615,7 +1782,7 @@ mod tests {
         // With a slow-method (two-axis, linear) observation in the hand-over zone: consistent
         // readings give the same flow; its weight pulls only as far as its σ says.
         let f = Vector2::new(0.3, 0.5);
-        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let rig = Rig::new(law_only(), &[0.0, 90.0]);
         let e: alloc::vec::Vec<Estimate> = rig
             .mounts()
             .iter()
@@ -1654,7 +1821,7 @@ mod tests {
     fn three_retinas_reject_an_outlier_and_weights_follow_sigma() {
         let f = Vector2::new(0.4, -0.6);
         let yaws = [0.0, 60.0, 120.0, 90.0];
-        let rig = Rig::new(RigConfig::default(), &yaws);
+        let rig = Rig::new(law_only(), &yaws);
         let mut e: alloc::vec::Vec<Estimate> = rig
             .mounts()
             .iter()
