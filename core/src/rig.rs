@@ -1166,15 +1166,14 @@ impl Rig {
                 // axis) or oblique: then a lone retina's rows read no projection (a row LMS
                 // that answers ρ > 0.99 off its axis sees locally one-dimensional structure
                 // and reads its normal flow), and the slow method alone gives both axes.
+                let alone = self.solve(&only, rates);
                 let oblique = est.axes == 0 || {
                     let alt = self.solve(&more, rates);
-                    alt.axes == 2 && self.oblique(&est, &alt)
+                    (alt.axes == 2 && self.oblique(&est, &alt))
+                        || (alone.axes == 2 && self.far_off(&est, &alone))
                 };
-                if oblique {
-                    let alone = self.solve(&only, rates);
-                    if alone.axes == 2 {
-                        est = alone;
-                    }
+                if oblique && alone.axes == 2 {
+                    est = alone;
                 }
             }
         }
@@ -1199,6 +1198,29 @@ impl Rig {
         // The perpendicular it gives, against the body rates' fill, beyond its own σ.
         let sigma = libm::sqrt(libm::fmax(e2.dot(&(alt.cov * e2)), 0.0));
         off_axis && libm::fabs(e2.dot(&(f - f1))) > sigma
+    }
+
+    /// Whether `alone` (the slow method's estimates alone) puts the motion more than
+    /// [`RigConfig::off_axis_max_deg`] off the one direction `one` measured, by more than its
+    /// σ across it: then that direction's reading is no projection whatever it reads (a
+    /// retina nearly across the motion answers a chance match, or `|f|²/(u·f)` ≫ `|f|`), while
+    /// [`Rig::oblique`]'s test, on the solution the reading itself pulls towards its axis, can
+    /// miss it (measured on `circle`: −216 °/s from 24 LMSs of the retina 80° off the motion,
+    /// quality 132, sent as the flow).
+    fn far_off(&self, one: &RigEstimate, alone: &RigEstimate) -> bool {
+        if self.cfg.off_axis_max_deg <= 0.0 {
+            return false;
+        }
+        let (l1, _, e1) = eig2(&one.cov);
+        if l1.is_nan() || l1 <= 0.0 {
+            return false;
+        }
+        let e2 = Vector2::new(-e1.y, e1.x);
+        let f = Vector2::new(alone.flow.x_rad_s, alone.flow.y_rad_s);
+        let sigma = libm::sqrt(libm::fmax(e2.dot(&(alone.cov * e2)), 0.0));
+        let across = libm::fabs(e2.dot(&f));
+        across > libm::fabs(e1.dot(&f)) * libm::tan(self.cfg.off_axis_max_deg.to_radians())
+            && across > sigma
     }
 
     /// Whether the slow estimate `s` of a retina vetoes its time-of-travel estimate `e`
@@ -1561,6 +1583,13 @@ mod tests {
             },
             &[0.0, 90.0],
         );
+        let law = Rig::new(
+            RigConfig {
+                off_axis_max_deg: 0.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        );
         // Body flow (32, 32) °/s, at 45° to both retinas. Retina 0 (u = (0, −1)) sees
         // v = (−32, 32) and its rows read |f|²/(u·f) = −64; retina 1's rows nothing. The slow
         // estimates read it 10 % low and 5° off.
@@ -1593,6 +1622,32 @@ mod tests {
             assert!((r.flow.x_rad_s - 0.02).abs() < 1e-12, "{r:?}");
             assert!((deg(&r).1 - 40.0).abs() < 1e-9, "{r:?}");
         }
+        // The `circle` case: body flow (10, 30) °/s, 72° off retina 1's rows (body x), which
+        // answered a chance −216 °/s from 24 LMSs with quality 132 while retina 0 measured
+        // nothing; the solution with that reading pulled itself towards retina 1's axis and the
+        // reading was sent. The slow estimates alone put the motion 72° off that axis: no
+        // projection (`far_off`), whatever the solution with it says.
+        let sd = |x: f64, y: f64, sigma: f64| RigEstimate {
+            flow: BodyFlow {
+                x_rad_s: x.to_radians(),
+                y_rad_s: y.to_radians(),
+                quality: 50,
+                valid: true,
+            },
+            cov: Matrix2::identity() * sigma.to_radians().powi(2),
+            axes: 2,
+            ..RigEstimate::default()
+        };
+        let one = RigEstimate {
+            cov: Matrix2::new(20f64.to_radians().powi(2), 0.0, 0.0, 0.0),
+            axes: 1,
+            ..sd(-216.0, 0.0, 0.0)
+        };
+        assert!(rig.far_off(&one, &sd(10.0, 30.0, 15.0)));
+        // Within 45° of the axis, or across it by less than its σ: the reading may stand.
+        assert!(!rig.far_off(&one, &sd(-30.0, 25.0, 15.0)));
+        assert!(!rig.far_off(&one, &sd(3.0, 8.0, 15.0)));
+        assert!(!law.far_off(&one, &sd(10.0, 30.0, 15.0)));
         // No time of travel at all: the fast slow estimates give the flow, with a low quality.
         let none = [Estimate::default(), Estimate::default()];
         let r = rig.estimate_with_slow(&none, &[Some(s0), Some(s1)], None);
