@@ -200,7 +200,7 @@ pub struct RigConfig {
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,
     /// When time of travel measures one direction only (one retina's rows), or nothing, on a
-    /// rig of two or more retinas, the slow method's estimates that saw the texture but were
+    /// rig of two or more mounts (retinas, or one retina's `--lms hex` directions), the slow method's estimates that saw the texture but were
     /// left out (time of travel's hand-over, or invalid for their speed or σ) are taken up to
     /// this speed, °/s (0: off, as for one retina: the other direction is the body rates'
     /// rotation). A row LMS reads `|f|²/(u·f)`, not the projection `u·f` (2× at 45°), and one
@@ -660,7 +660,9 @@ pub struct Rig {
     last_fast: Option<TimeUs>,
 }
 
-const MAX_OBS: usize = 16;
+/// Observations one estimate combines: up to 8 retinas × (3 time-of-travel directions + the slow
+/// method), and the lattice track.
+const MAX_OBS: usize = 40;
 
 /// Eigen-decomposition of a symmetric 2×2 matrix: (λ_max, λ_min, unit eigenvector of λ_max).
 fn eig2(m: &Matrix2<f64>) -> (f64, f64, Vector2<f64>) {
@@ -1049,14 +1051,15 @@ impl Rig {
         }
     }
 
-    /// Combines the retinas' fused estimates (in mount order) with the body rates `(p, q)`
+    /// Combines the channels' fused estimates (in mount order: the retinas' rows, then with
+    /// `--lms hex` their diagonal directions, [`Rig::with_lms`]) with the body rates `(p, q)`
     /// (rad/s) used for an unmeasured direction.
     pub fn estimate(&self, estimates: &[Estimate], rates: Option<(f64, f64)>) -> RigEstimate {
         self.estimate_with_slow(estimates, &[], rates)
     }
 
     /// As [`Rig::estimate`], with each retina's slow-method estimate too (`slow[i]` for retina
-    /// `i`, `None` when it has none fresh): both are observations of the same body flow, weighted
+    /// `i`'s rows channel `i`, `None` when it has none fresh, and for diagonal channels): both are observations of the same body flow, weighted
     /// by their σ, so the hand-over between them is smooth.
     pub fn estimate_with_slow(
         &self,
@@ -1068,7 +1071,7 @@ impl Rig {
     }
 
     /// As [`Rig::estimate_with_slow`], with each observation brought to the present by the gyro:
-    /// `rot_delta[i] = (for the fused estimate, for the slow estimate)` of retina `i`, each the
+    /// `rot_delta[i] = (for the fused estimate, for the slow estimate)` of channel `i`, each the
     /// body rates now minus the rotation that estimate saw (rad/s, body axes; `None`: no
     /// correction). A rotation's flow *is* the body rates, so the part of the flow the vehicle's
     /// rotation makes is known now, exactly, while the estimates describe the past (the slow
@@ -1106,10 +1109,14 @@ impl Rig {
             }
         }
         for (i, e) in slow.iter().enumerate() {
-            let fast = !vetoed.get(i).copied().unwrap_or(false)
-                && estimates.get(i).is_some_and(|t| {
-                    t.valid && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
-                });
+            // Time of travel fast on any of this retina's channels (its rows, or with
+            // `--lms hex` a diagonal) and not vetoed.
+            let fast = estimates.iter().enumerate().any(|(c, t)| {
+                self.parent_of(c) == i
+                    && !vetoed.get(c).copied().unwrap_or(false)
+                    && t.valid
+                    && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+            });
             if n < MAX_OBS
                 && !fast
                 && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
@@ -1254,7 +1261,14 @@ impl Rig {
                 return RigEstimate { rejected, ..sol };
             }
             let f = Vector2::new(sol.flow.x_rad_s, sol.flow.y_rad_s);
-            if self.cfg.off_axis_max_deg > 0.0 && f.norm() > 0.0 {
+            let along_used = obs
+                .iter()
+                .zip(&use_)
+                .filter(|(o, u)| **u && matches!(o, Some(Observation::Along { .. })))
+                .count();
+            // Only among two or more time-of-travel directions: one retina's rows beside the
+            // slow method keep the single-axis rule.
+            if self.cfg.off_axis_max_deg > 0.0 && f.norm() > 0.0 && along_used >= 2 {
                 // The time-of-travel observation farthest off the flow's direction, beyond it.
                 let cos_max = libm::cos(self.cfg.off_axis_max_deg.to_radians());
                 let mut far: Option<(usize, f64)> = None;
@@ -1269,7 +1283,9 @@ impl Rig {
                 if let Some((i, _)) = far {
                     use_[i] = false;
                     let check = self.solve_once(obs, &use_, rates);
-                    if check.is_some_and(|c| c.axes == 2 || self.cfg.off_axis_to_one) {
+                    // Down to one direction only with the body rates to fill the other.
+                    let to_one = self.cfg.off_axis_to_one && rates.is_some();
+                    if check.is_some_and(|c| c.axes == 2 || to_one) {
                         rejected += 1;
                         continue;
                     }
@@ -1732,8 +1748,11 @@ mod tests {
         let r = rig.estimate(&e, rates);
         assert_eq!((r.axes, r.rejected), (1, 1), "{r:?}");
         assert!((r.flow.x_rad_s - 0.01).abs() < 1e-9 && (r.flow.y_rad_s - f.y).abs() < 1e-9);
-        // 30° off retina 0's rows, 60° off retina 1's: the 45° limit drops retina 1; with a
-        // limit past 60° both stay and the law solves exactly.
+        // Without body rates nothing would fill the other axis: both stay.
+        let r = rig.estimate(&e, None);
+        assert_eq!((r.axes, r.rejected), (2, 0), "{r:?}");
+        // 30° off retina 0's rows, 60° off retina 1's: with rates the 45° limit drops retina 1;
+        // without, or with a limit past 60°, both stay and the law solves exactly.
         let f = Vector2::new(0.5, -3f64.sqrt() / 2.0) * 0.7;
         let ofs: alloc::vec::Vec<Estimate> = rig
             .mounts()
@@ -1745,8 +1764,22 @@ mod tests {
                 )
             })
             .collect();
-        let r = rig.estimate(&ofs, None);
+        let r = rig.estimate(&ofs, rates);
         assert_eq!((r.axes, r.rejected), (1, 1), "60° off: {r:?}");
+        let r = rig.estimate(&ofs, None);
+        assert_eq!((r.axes, r.rejected), (2, 0), "{r:?}");
+        assert!((Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-6);
+        // One retina's rows beside the slow method: the single-axis rule, no gate (the slow
+        // estimate puts the motion 60° off the rows; the reading still counts).
+        let one = Rig::new(RigConfig::default(), &[0.0]);
+        let obs = [
+            one.observe(0, &est(40.0, 200)),
+            Some(Observation::Full {
+                value: Vector2::new(0.6, -0.35),
+                cov: Matrix2::identity() * 1e-2,
+            }),
+        ];
+        assert_eq!(one.solve(&obs, rates).rejected, 0);
         let r = Rig::new(
             RigConfig {
                 off_axis_max_deg: 61.0,
@@ -1757,6 +1790,44 @@ mod tests {
         .estimate(&ofs, None);
         assert_eq!((r.axes, r.rejected), (2, 0), "{r:?}");
         assert!((Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s) - f).norm() < 1e-6);
+    }
+
+    #[test]
+    fn hex_retinas_are_three_channels_each() {
+        let mut rig = Rig::with_lms(RigConfig::default(), &[0.0, 90.0], LmsSet::Hex);
+        assert_eq!((rig.mounts().len(), rig.retinas()), (6, 2));
+        let yaws: alloc::vec::Vec<f64> = rig.mounts().iter().map(Mount::yaw_deg).collect();
+        assert_eq!(yaws, [0.0, 90.0, 120.0, 60.0, 210.0, 150.0]);
+        assert_eq!(
+            (0..3)
+                .map(|d| rig.channel(1, d))
+                .collect::<alloc::vec::Vec<_>>(),
+            [Some(1), Some(4), Some(5)]
+        );
+        assert_eq!((rig.channel(2, 0), rig.channel(0, 3)), (None, None));
+        assert_eq!((rig.parent_of(3), rig.parent_of(5)), (0, 1));
+        // A 60° channel reads the image velocity along the retina's 60° direction: body flow
+        // (flow_x, flow_y) = (0, −1) is image velocity (1, 0) (forward), along x̂_r of yaw 0;
+        // the 60° direction (½, √3/2) sees ½ of it.
+        let f = Vector2::new(0.0, -1.0);
+        assert!((rig.mounts()[3].axis().dot(&f) - 0.5).abs() < 1e-12);
+        // Re-mounting retina 1 moves its diagonal channels too.
+        rig.set_mount_yaw(1, 45.0);
+        let yaws: alloc::vec::Vec<f64> = rig.mounts().iter().map(Mount::yaw_deg).collect();
+        assert_eq!(yaws, [0.0, 45.0, 120.0, 60.0, 165.0, 105.0]);
+        // The rows channel's slow estimate vetoes a diagonal's chance match.
+        let s = SlowEstimate {
+            v_dps: [3.0, 2.0],
+            cov_dps2: [[1.0, 0.0], [0.0, 1.0]],
+            measured: true,
+            valid: true,
+            ..Default::default()
+        };
+        let mut e = alloc::vec![Estimate::default(); 6];
+        e[2] = est(300.0, 200);
+        let slows = [Some(s), None, None, None, None, None];
+        let r = rig.estimate_with_slow(&e, &slows, Some((0.0, 0.0)));
+        assert_eq!(r.vetoed, 1, "{r:?}");
     }
 
     #[test]

@@ -1,13 +1,13 @@
 //! The diagonal LMSs (`--lms hex`, `two-axis.md`) with a known answer: a 2-D texture (a sum of
 //! plane waves in random directions, 1/f amplitudes, blurred by the pixels' 3° Gaussian) moving
 //! along one of the lattice's directions is read by the LMSs of that direction at the speed of
-//! the motion with its sign, and by the rows under time of travel's law `|v|²/(u·v)`
-//! (`hex-lms.md`). Independent of the hil simulator.
+//! the motion with its sign (`hex-lms.md`'s delay law on the axis); off the axis the others
+//! answer too, and only their sign is asserted. Independent of the hil simulator.
 
 mod common;
 
 use common::{Rng, median};
-use totflow_core::retina::{LmsSet, N_LMS, N_LMS_HEX, N_PIXELS, lms_direction, pixel_x_deg};
+use totflow_core::retina::{LmsSet, N_LMS, N_PIXELS, lms_direction, pixel_x_deg};
 use totflow_core::{Estimator, EstimatorConfig, MethodKind, Sample, TimeUs};
 
 const DPHI: f64 = 4.3;
@@ -45,7 +45,7 @@ fn pixel(k: usize) -> (f64, f64) {
 
 /// Per direction, the median of the cross-correlation readings (°/s) of 4 s of the texture
 /// moving at `speed` °/s in direction `deg` (retina frame), and how many there were.
-fn readings(deg: f64, speed: f64) -> [(f64, usize); 3] {
+fn readings(deg: f64, speed: f64, lms: LmsSet) -> [(f64, usize); 3] {
     let waves = texture(7);
     let raw = |x: f64, y: f64| {
         waves
@@ -55,7 +55,7 @@ fn readings(deg: f64, speed: f64) -> [(f64, usize); 3] {
     };
     let scale = 0.25 / (waves.iter().map(|w| w.2 * w.2).sum::<f64>() * 0.5).sqrt();
     let cfg = EstimatorConfig {
-        lms: LmsSet::Hex,
+        lms,
         fe_hz: Some(1000.0),
         ..EstimatorConfig::default()
     };
@@ -78,7 +78,7 @@ fn readings(deg: f64, speed: f64) -> [(f64, usize); 3] {
             px,
         });
         while let Some(m) = est.poll_measurement() {
-            assert!(usize::from(m.lms) < N_LMS_HEX);
+            assert!(usize::from(m.lms) < lms.count());
             if m.method == MethodKind::Xcorr && i >= 1000 {
                 got[lms_direction(usize::from(m.lms))].push(f64::from(m.of_dps));
             }
@@ -98,7 +98,7 @@ fn each_direction_reads_the_motion_along_it_with_its_sign() {
     // passes ρ > 0.99 that far off is locally one-dimensional structure, the reason for the
     // rig's off-axis gate (`RigConfig::off_axis_max_deg`). Only their sign is asserted.
     for (deg, sign) in [(60.0, 1.0), (240.0, -1.0)] {
-        let r = readings(deg, 100.0);
+        let r = readings(deg, 100.0, LmsSet::Hex);
         let (diag, n) = r[2];
         assert!(n > 100, "{deg}°: {n} readings of the 60° pairs");
         assert!(
@@ -108,10 +108,13 @@ fn each_direction_reads_the_motion_along_it_with_its_sign() {
         assert!(r[0].0 * sign > 0.0, "{deg}°: the rows' sign {r:?}");
     }
     // Along the 120° pairs (L10..L15).
-    let r = readings(120.0, 100.0);
+    let r = readings(120.0, 100.0, LmsSet::Hex);
     assert!(r[1].1 > 100 && (r[1].0 - 100.0).abs() < 8.0, "{r:?}");
-    // Along the rows: the rows read it, the rows-only estimator never emits a diagonal index.
-    let r = readings(0.0, 100.0);
+    // Along the rows: the rows read it.
+    let r = readings(0.0, 100.0, LmsSet::Hex);
     assert!(r[0].1 > 100 && (r[0].0 - 100.0).abs() < 8.0, "{r:?}");
+    // The rows-only estimator emits no diagonal index.
+    let r = readings(60.0, 100.0, LmsSet::Rows);
+    assert!(r[0].1 > 0 && r[1].1 == 0 && r[2].1 == 0, "{r:?}");
     assert_eq!(LmsSet::Rows.count(), N_LMS);
 }
