@@ -152,9 +152,8 @@ fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool, lms: LmsSet) -> (f64,
         .map(|_| Estimator::new(cfg).expect("valid config"))
         .collect();
     // One fusion per rig channel (a retina's rows, with `hex` its two diagonal directions).
-    let rig = Rig::with_lms(RigConfig::default(), &[0.0, 90.0], lms);
+    let mut rig = Rig::with_lms(RigConfig::default(), &[0.0, 90.0], lms);
     let ch = rig.mounts().len();
-    let mut rig = rig;
     let mut fus: Vec<Fusion> = (0..ch)
         .map(|_| Fusion::new(FusionConfig::default()).expect("valid config"))
         .collect();

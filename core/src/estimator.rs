@@ -334,9 +334,8 @@ pub struct Estimator {
     /// The front end in `f64` (the default) and in `f32` (`single_precision`); only one runs.
     f64f: Front<f64>,
     f32f: Front<f32>,
+    /// One per LMS that runs ([`crate::retina::LmsSet::count`]).
     thr: Vec<ThresholdLms>,
-    /// How many LMSs run ([`crate::retina::LmsSet::count`]).
-    n_lms: usize,
     grid: Grid,
     xc: Engine,
     /// Rate the filters and grid are built for (0 = none yet).
@@ -424,7 +423,6 @@ impl Estimator {
             }),
             coeffs: None,
             thr: alloc::vec![ThresholdLms::new(t.median); n_lms],
-            n_lms,
             grid,
             xc,
             built_fe: 0.0,
@@ -593,7 +591,7 @@ impl Estimator {
     }
 
     fn emit(&mut self, m: Measurement) {
-        if self.queue.len() == QUEUE_PER_LMS * self.n_lms {
+        if self.queue.len() == QUEUE_PER_LMS * self.thr.len() {
             self.queue.pop_front();
             self.stats.dropped += 1;
         }
@@ -645,7 +643,7 @@ impl Estimator {
                 self.f64f.events(&y, self.idx, self.interpolate)
             };
             let (dmin, dmax) = (self.cfg.threshold.dt_min_s, self.cfg.threshold.dt_max_s);
-            for l in 0..self.n_lms {
+            for l in 0..self.thr.len() {
                 let (a, b) = lms_pixels(l);
                 let out = self.thr[l].handle(self.idx, &ev[a], &ev[b], te, dmin, dmax);
                 self.stats.threshold_outliers += out.outliers as u64;
@@ -683,7 +681,7 @@ impl Estimator {
         self.dec_phase = 0;
         let rho_min = self.cfg.xcorr.rho_min;
         let tex = te * self.decimation as f64;
-        for l in 0..self.n_lms {
+        for l in 0..self.thr.len() {
             let (a, b) = lms_pixels(l);
             let (qa, qb) = (quantise(y[a]), quantise(y[b]));
             let r: Result<Hit, Miss> = match &mut self.xc {

@@ -26,10 +26,11 @@
 //! alone (as when time of travel measures nothing; [`RigConfig::slow_direction_max_dps`]).
 //! With three or more observations spanning both axes, the one
 //! with the largest normalised residual beyond [`RigConfig::reject_sigma`] is dropped (one
-//! outlier retina cannot drag the flow) and the rest solved again. Before that, a
-//! time-of-travel reading more than [`RigConfig::off_axis_max_deg`] off the solved flow's
-//! direction is dropped (off its axis a pair's correlation falls, and what still passes the
-//! ρ gate there does not follow the law), even when that leaves one direction measured.
+//! outlier retina cannot drag the flow) and the rest solved again. Before that, among two or
+//! more time-of-travel readings, one more than [`RigConfig::off_axis_max_deg`] off the solved
+//! flow's direction is dropped (off its axis a pair's correlation falls, and what still passes
+//! the ρ gate there does not follow the law), with body rates even when that leaves one
+//! direction measured.
 //!
 //! With `--lms hex` ([`Rig::with_lms`]) a retina's diagonal pairs are channels of their own,
 //! mounted at its yaw plus 120° and 60°: one retina then measures three directions.
@@ -129,10 +130,10 @@ pub struct RigConfig {
     pub min_info_ratio: f64,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,
-    /// A time-of-travel observation whose direction is more than this far from the solved
-    /// flow's, degrees, is dropped, farthest first, while the rest still give a solution (with
-    /// [`RigConfig::off_axis_to_one`] also when that leaves one direction measured: the body
-    /// rates fill the other): off its axis a pair's correlation falls (`hex-lms.md`: ρ 0.999 on
+    /// Among two or more time-of-travel observations, one whose direction is more than this far
+    /// from the solved flow's, degrees, is dropped, farthest first, while the rest still give a
+    /// solution (with [`RigConfig::off_axis_to_one`] and body rates, also when that leaves one
+    /// direction measured: the rates fill the other): off its axis a pair's correlation falls (`hex-lms.md`: ρ 0.999 on
     /// the axis, ≈ 0.86 at 30°, 0.54–0.70 at 60°) and what passes ρ > 0.99 there is locally
     /// one-dimensional structure, not the law — measured on `hex-diagonal` (one retina,
     /// `--lms hex`), readings within 30 % of the law: 78–92 % of them within 30° of the
@@ -200,7 +201,8 @@ pub struct RigConfig {
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,
     /// When time of travel measures one direction only (one retina's rows), or nothing, on a
-    /// rig of two or more mounts (retinas, or one retina's `--lms hex` directions), the slow method's estimates that saw the texture but were
+    /// rig of two or more mounts (retinas, or one retina's `--lms hex` directions), the slow
+    /// method's estimates that saw the texture but were
     /// left out (time of travel's hand-over, or invalid for their speed or σ) are taken up to
     /// this speed, °/s (0: off, as for one retina: the other direction is the body rates'
     /// rotation). A row LMS reads `|f|²/(u·f)`, not the projection `u·f` (2× at 45°), and one
@@ -1193,18 +1195,14 @@ impl Rig {
     /// rows reads its projection, and the body rates fill the other axis better than the slow
     /// method's noisier reading.
     fn oblique(&self, one: &RigEstimate, alt: &RigEstimate) -> bool {
-        let (l1, _, e1) = eig2(&one.cov);
-        if l1.is_nan() || l1 <= 0.0 {
+        let Some((e1, e2)) = one_direction(one) else {
             return false;
-        }
-        let e2 = Vector2::new(-e1.y, e1.x);
+        };
         let f = Vector2::new(alt.flow.x_rad_s, alt.flow.y_rad_s);
         let f1 = Vector2::new(one.flow.x_rad_s, one.flow.y_rad_s);
-        let off_axis = libm::fabs(e2.dot(&f))
-            > libm::fabs(e1.dot(&f)) * libm::tan(self.cfg.slow_direction_min_deg.to_radians());
         // The perpendicular it gives, against the body rates' fill, beyond its own σ.
-        let sigma = libm::sqrt(libm::fmax(e2.dot(&(alt.cov * e2)), 0.0));
-        off_axis && libm::fabs(e2.dot(&(f - f1))) > sigma
+        off_by(e1, e2, f, self.cfg.slow_direction_min_deg)
+            && libm::fabs(e2.dot(&(f - f1))) > across_sigma(alt, e2)
     }
 
     /// Whether `alone` (the slow method's estimates alone) puts the motion more than
@@ -1215,19 +1213,12 @@ impl Rig {
     /// miss it (measured on `circle`: −216 °/s from 24 LMSs of the retina 80° off the motion,
     /// quality 132, sent as the flow).
     fn far_off(&self, one: &RigEstimate, alone: &RigEstimate) -> bool {
-        if self.cfg.off_axis_max_deg <= 0.0 {
+        let (true, Some((e1, e2))) = (self.cfg.off_axis_max_deg > 0.0, one_direction(one)) else {
             return false;
-        }
-        let (l1, _, e1) = eig2(&one.cov);
-        if l1.is_nan() || l1 <= 0.0 {
-            return false;
-        }
-        let e2 = Vector2::new(-e1.y, e1.x);
+        };
         let f = Vector2::new(alone.flow.x_rad_s, alone.flow.y_rad_s);
-        let sigma = libm::sqrt(libm::fmax(e2.dot(&(alone.cov * e2)), 0.0));
-        let across = libm::fabs(e2.dot(&f));
-        across > libm::fabs(e1.dot(&f)) * libm::tan(self.cfg.off_axis_max_deg.to_radians())
-            && across > sigma
+        off_by(e1, e2, f, self.cfg.off_axis_max_deg)
+            && libm::fabs(e2.dot(&f)) > across_sigma(alone, e2)
     }
 
     /// Whether the slow estimate `s` of a retina vetoes its time-of-travel estimate `e`
@@ -1407,6 +1398,23 @@ impl Rig {
             vetoed: 0,
         })
     }
+}
+
+/// The one direction a one-axis estimate measured (its covariance's major axis) and the one
+/// across it; `None` when it measured nothing.
+fn one_direction(one: &RigEstimate) -> Option<(Vector2<f64>, Vector2<f64>)> {
+    let (l1, _, e1) = eig2(&one.cov);
+    (l1 > 0.0).then(|| (e1, Vector2::new(-e1.y, e1.x)))
+}
+
+/// Whether `f` lies more than `deg` degrees off the direction `e1` (`e2` across it).
+fn off_by(e1: Vector2<f64>, e2: Vector2<f64>, f: Vector2<f64>, deg: f64) -> bool {
+    libm::fabs(e2.dot(&f)) > libm::fabs(e1.dot(&f)) * libm::tan(deg.to_radians())
+}
+
+/// σ of estimate `e` along `e2`.
+fn across_sigma(e: &RigEstimate, e2: Vector2<f64>) -> f64 {
+    libm::sqrt(libm::fmax(e2.dot(&(e.cov * e2)), 0.0))
 }
 
 /// Time of travel's law (`hex-lms.md`): along direction `u` a motion `f` (isotropic texture)
@@ -1599,13 +1607,7 @@ mod tests {
             },
             &[0.0, 90.0],
         );
-        let law = Rig::new(
-            RigConfig {
-                off_axis_max_deg: 0.0,
-                ..RigConfig::default()
-            },
-            &[0.0, 90.0],
-        );
+        let law = Rig::new(law_only(), &[0.0, 90.0]);
         // Body flow (32, 32) °/s, at 45° to both retinas. Retina 0 (u = (0, −1)) sees
         // v = (−32, 32) and its rows read |f|²/(u·f) = −64; retina 1's rows nothing. The slow
         // estimates read it 10 % low and 5° off.
@@ -1724,6 +1726,15 @@ mod tests {
         assert!(!rig.estimate(&[Estimate::default()], None).flow.valid);
     }
 
+    /// Each mount's reading of the body flow `f` under time of travel's law, `|f|²/(u·f)`, with
+    /// quality `q`.
+    fn law_readings(rig: &Rig, f: Vector2<f64>, q: u8) -> alloc::vec::Vec<Estimate> {
+        rig.mounts()
+            .iter()
+            .map(|m| est((f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32, q))
+            .collect()
+    }
+
     /// The law alone: every direction's reading taken, however far off the motion (the
     /// simulator's ideal readings below), without [`RigConfig::off_axis_max_deg`].
     fn law_only() -> RigConfig {
@@ -1754,16 +1765,7 @@ mod tests {
         // 30° off retina 0's rows, 60° off retina 1's: with rates the 45° limit drops retina 1;
         // without, or with a limit past 60°, both stay and the law solves exactly.
         let f = Vector2::new(0.5, -3f64.sqrt() / 2.0) * 0.7;
-        let ofs: alloc::vec::Vec<Estimate> = rig
-            .mounts()
-            .iter()
-            .map(|m| {
-                est(
-                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
-                    200,
-                )
-            })
-            .collect();
+        let ofs = law_readings(&rig, f, 200);
         let r = rig.estimate(&ofs, rates);
         assert_eq!((r.axes, r.rejected), (1, 1), "60° off: {r:?}");
         let r = rig.estimate(&ofs, None);
@@ -1909,16 +1911,7 @@ mod tests {
         // readings give the same flow; its weight pulls only as far as its σ says.
         let f = Vector2::new(0.3, 0.5);
         let rig = Rig::new(law_only(), &[0.0, 90.0]);
-        let e: alloc::vec::Vec<Estimate> = rig
-            .mounts()
-            .iter()
-            .map(|m| {
-                est(
-                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
-                    150,
-                )
-            })
-            .collect();
+        let e = law_readings(&rig, f, 150);
         let mut obs = [None; 3];
         obs[0] = rig.observe(0, &e[0]);
         obs[1] = rig.observe(1, &e[1]);
@@ -1948,16 +1941,7 @@ mod tests {
         let f = Vector2::new(0.4, -0.6);
         let yaws = [0.0, 60.0, 120.0, 90.0];
         let rig = Rig::new(law_only(), &yaws);
-        let mut e: alloc::vec::Vec<Estimate> = rig
-            .mounts()
-            .iter()
-            .map(|m| {
-                est(
-                    (f.norm_squared() / m.axis().dot(&f)).to_degrees() as f32,
-                    220,
-                )
-            })
-            .collect();
+        let mut e = law_readings(&rig, f, 220);
         // A wrong retina: a sign error on one that reads the motion well (46 °/s). (Under the
         // law, a retina nearly across the motion — the one at 120° reads 642 °/s — pins
         // `u·f/|f|²` ≈ 0 whatever its sign, so an error there hardly matters.)
