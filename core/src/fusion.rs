@@ -106,6 +106,12 @@ pub struct FusionConfig {
     /// 0.15 cost `flicker-pwm-10` 0.9 points of valid share, the rest within 0.3; 0.5 gave
     /// back `light-step`'s wrong 0.1 → 0.4 % and CV 0.028 → 0.034). 0 disables it.
     pub jump_rel: f64,
+    /// A fresh estimate that jumps ([`FusionConfig::jump_rel`]) from a recent one is sent
+    /// invalid (quality 0) until new measurements confirm it, instead of being sent once with
+    /// its quality: a burst of chance matches after a light step (two LMSs agreeing on
+    /// 910 °/s while the ground moved at 50 °/s) otherwise reaches the autopilot once. A true
+    /// step in the flow costs one message of delay. [D] true.
+    pub jump_withhold: bool,
 }
 
 impl Default for FusionConfig {
@@ -129,6 +135,7 @@ impl Default for FusionConfig {
             max_slope_dps2: 2000.0,
             extrapolation_gain: 1.0,
             jump_rel: 0.3,
+            jump_withhold: true,
         }
     }
 }
@@ -248,6 +255,9 @@ pub struct Fusion {
     last: Option<(Estimate, TimeUs)>,
     /// Whether the held estimate agreed with the one before it ([`FusionConfig::jump_rel`]).
     confirmed: bool,
+    /// The last estimate jumped from a recent one and is withheld until confirmed
+    /// ([`FusionConfig::jump_withhold`]).
+    withheld: bool,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
@@ -283,6 +293,7 @@ impl Fusion {
             dev: Vec::with_capacity(cfg.capacity),
             last: None,
             confirmed: false,
+            withheld: false,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -347,6 +358,7 @@ impl Fusion {
         self.buf.clear();
         self.last = None;
         self.confirmed = false;
+        self.withheld = false;
         self.slope = 0.0;
     }
 
@@ -456,8 +468,17 @@ impl Fusion {
                     // one per contrast, sparse by nature.
                     None => !all_xcorr,
                 };
+            self.withheld = self.cfg.jump_withhold && !self.confirmed && before.is_some();
         }
         self.last = Some((est, newest));
+        if self.withheld {
+            return Estimate {
+                t: now,
+                n_total,
+                spread_dps: s as f32,
+                ..Default::default()
+            };
+        }
         est
     }
 
@@ -665,8 +686,13 @@ mod tests {
     fn a_jump_or_a_lone_correlation_estimate_is_not_held() {
         // Estimates every 10 ms from measurements in the last 40 ms, then none from `stop` on:
         // how long the last estimate is held.
+        // (A jump from a recent estimate is sent invalid: `jump_withhold`, off here, on below.)
+        let cfg = FusionConfig {
+            jump_withhold: false,
+            ..FusionConfig::default()
+        };
         let held_for = |vals: &[(i64, f64)], method: MethodKind| -> i64 {
-            let mut f = Fusion::new(FusionConfig::default()).unwrap();
+            let mut f = Fusion::new(cfg).unwrap();
             let mut last = 0;
             for &(t, of) in vals {
                 for k in 0..5 {
@@ -719,6 +745,59 @@ mod tests {
         f.push(&meas(9_000, 100.0, xc));
         assert!(f.estimate(TimeUs(10_000)).valid);
         assert!(f.estimate(TimeUs(200_000)).valid);
+    }
+
+    #[test]
+    fn a_jump_from_a_recent_estimate_is_withheld_until_confirmed() {
+        // 50 °/s, then (a burst of chance matches after a light step) five measurements of
+        // two LMSs at 910 °/s, then 50 °/s again.
+        let xc = MethodKind::Xcorr;
+        let burst = |withhold: bool| -> Vec<Estimate> {
+            let mut f = Fusion::new(FusionConfig {
+                jump_withhold: withhold,
+                ..FusionConfig::default()
+            })
+            .unwrap();
+            let mut out = Vec::new();
+            for (t, of) in [(10_000, 50.0), (20_000, 50.0), (100_000, 910.0)] {
+                for k in 0..5 {
+                    f.push(&meas(t - k * 1000, of, xc));
+                }
+                out.push(f.estimate(TimeUs(t)));
+                // The same measurements fused again confirm nothing.
+                out.push(f.estimate(TimeUs(t + 5000)));
+            }
+            // Two estimates on new measurements that agree: a true step, confirmed.
+            for t in [200_000, 210_000] {
+                for k in 0..5 {
+                    f.push(&meas(t - k * 1000, 50.0, xc));
+                }
+                out.push(f.estimate(TimeUs(t)));
+            }
+            out
+        };
+        let on = burst(true);
+        assert!(on[..4].iter().all(|e| e.valid && e.quality > 0), "{on:?}");
+        assert!(
+            on[4..6].iter().all(|e| !e.valid && e.quality == 0),
+            "{on:?}"
+        );
+        // Back at 50 °/s: a jump from the withheld 910, withheld once, then confirmed.
+        assert!(!on[6].valid, "{on:?}");
+        assert!(on[7].valid && (on[7].of_dps - 50.0).abs() < 1e-3, "{on:?}");
+        // Off: the 910 °/s estimate is sent, with a quality.
+        let off = burst(false);
+        assert!(
+            off[4].valid && off[4].quality > 0 && off[4].of_dps > 900.0,
+            "{off:?}"
+        );
+        // Alone after nothing (no recent estimate to jump from) thresholding's first estimate
+        // is sent as before.
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        for k in 0..5 {
+            f.push(&meas(10_000 - k * 1000, 80.0, MethodKind::Threshold));
+        }
+        assert!(f.estimate(TimeUs(10_000)).valid);
     }
 
     #[test]

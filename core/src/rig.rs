@@ -128,6 +128,19 @@ pub struct RigConfig {
     /// (1/σ²) counts as unmeasured (parallel retinas, or one retina alone). [D] 1e-4 (σ 100×
     /// worse).
     pub min_info_ratio: f64,
+    /// One retina's rows (a rig of one channel): when the slow method's reading gives the
+    /// other axis with a quality below this (its σ against the flow along it, as the fusion's
+    /// `min_quality`), that axis is left to the body rates as without the slow method (the
+    /// single-axis rule), the rows' direction sent with its own quality, rather than both axes
+    /// with a quality of a few units: an autopilot fuses any quality > 0 (ArduPilot) or ≥ 1
+    /// (PX4's `EKF2_OF_QMIN` default). Measured on `paper-flight` (one retina; the other axis's
+    /// truth is 0): the slow method's reading of a yaw, or of flow beyond its range, was sent
+    /// as 9–19 °/s across the rows with quality 1–4, 22 % of the valid messages; the 95th
+    /// percentile of the other axis 8.5 → 0.0 °/s. Rigs of two or more channels keep both
+    /// axes (their weak axis is still measured, and leaving it to the rates would tell the
+    /// autopilot the vehicle cannot drift that way: at 20 `diagonal`'s valid share fell
+    /// 97 → 44 % through the other tests). [D] 20. 0: off.
+    pub min_axis_quality: u8,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,
     /// Among two or more time-of-travel observations, one whose direction is more than this far
@@ -265,6 +278,7 @@ impl Default for RigConfig {
             of_ref_min_dps: 10.0,
             min_sigma_dps: 0.2,
             min_info_ratio: 1e-4,
+            min_axis_quality: 20,
             reject_sigma: 3.0,
             off_axis_max_deg: 45.0,
             off_axis_to_one: true,
@@ -1186,8 +1200,40 @@ impl Rig {
                 }
             }
         }
+        if self.mounts.len() == 1
+            && est.axes == 2
+            && est.flow.valid
+            && est.flow.quality < self.cfg.min_axis_quality
+        {
+            est = self.single_axis(&est, rates);
+        }
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
         est
+    }
+
+    /// `est` along the one retina's rows alone, the other axis from the body rates (none: no
+    /// translation), with the rows' quality ([`RigConfig::min_axis_quality`]).
+    fn single_axis(&self, est: &RigEstimate, rates: Option<(f64, f64)>) -> RigEstimate {
+        let Some(m) = self.mounts.first() else {
+            return *est;
+        };
+        let (e1, weak) = (m.axis(), m.perpendicular());
+        let f = Vector2::new(est.flow.x_rad_s, est.flow.y_rad_s);
+        let along = e1.dot(&f);
+        let perp = rates.map_or(0.0, |(p, q)| weak.dot(&Vector2::new(p, q)));
+        let g = e1 * along + weak * perp;
+        let var = libm::fmax(e1.dot(&(est.cov * e1)), 0.0);
+        RigEstimate {
+            flow: BodyFlow {
+                x_rad_s: g.x,
+                y_rad_s: g.y,
+                quality: self.quality(along.to_degrees(), libm::sqrt(var).to_degrees()),
+                valid: true,
+            },
+            cov: e1 * e1.transpose() * var,
+            axes: 1,
+            ..*est
+        }
     }
 
     /// Whether `alt` (solved with the slow method's direction) leaves the one direction `one`
@@ -2123,6 +2169,58 @@ mod tests {
         assert!(!rig.vetoes(&fast, Some(slow(3.0, -2.0, 4.0, false))));
         assert!(!rig.vetoes(&fast, None));
         assert!(!rig.vetoes(&Estimate::default(), Some(s0)));
+    }
+
+    #[test]
+    fn one_retina_leaves_a_worthless_other_axis_to_the_rates() {
+        let slow = |vx: f64, vy: f64, s: f64| SlowEstimate {
+            v_dps: [vx, vy],
+            cov_dps2: [[s * s, 0.0], [0.0, s * s]],
+            valid: true,
+            measured: true,
+            ..Default::default()
+        };
+        // Yaw 0: the rows read −flow_y. Time of travel 30 °/s (quality 200, σ ≈ 1.6 °/s); the
+        // slow method reads (24, 12) ± 9 °/s: across the rows 12 ± 9 °/s, quality 3.
+        let tot = est(30.0, 200);
+        let s = slow(24.0, 12.0, 9.0);
+        let both = Rig::new(
+            RigConfig {
+                min_axis_quality: 0,
+                ..RigConfig::default()
+            },
+            &[0.0],
+        );
+        let r = both.estimate_with_slow(&[tot], &[Some(s)], None);
+        assert_eq!(r.axes, 2, "{r:?}");
+        assert!(r.flow.quality < 20, "{r:?}");
+        assert!(r.flow.x_rad_s.to_degrees() > 5.0, "{r:?}");
+        let rig = Rig::new(RigConfig::default(), &[0.0]);
+        for rates in [None, Some((0.05, -0.02))] {
+            let r = rig.estimate_with_slow(&[tot], &[Some(s)], rates);
+            assert_eq!(r.axes, 1, "{r:?}");
+            // The rows' direction keeps the blend (as with the other axis measured), the other
+            // is the rates' rotation, and the quality is the rows' own.
+            let y = r.flow.y_rad_s.to_degrees();
+            let y_both = both
+                .estimate_with_slow(&[tot], &[Some(s)], rates)
+                .flow
+                .y_rad_s;
+            assert!(
+                (r.flow.y_rad_s - y_both).abs() < 1e-12 && y < -28.0,
+                "{r:?}"
+            );
+            assert!(
+                (r.flow.x_rad_s - rates.map_or(0.0, |r| r.0)).abs() < 1e-12,
+                "{r:?}"
+            );
+            assert!(r.flow.valid && r.flow.quality >= 100, "{r:?}");
+        }
+        // Two retinas keep both axes however weak the second: leaving it to the rates would
+        // say the vehicle cannot drift that way.
+        let two = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let r = two.estimate_with_slow(&[tot, Estimate::default()], &[Some(s), Some(s)], None);
+        assert_eq!(r.axes, 2, "{r:?}");
     }
 
     #[test]
