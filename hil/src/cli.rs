@@ -165,6 +165,10 @@ struct FlyArgs {
     /// One more argument for the `totflow` process, repeatable (e.g. `--totflow-arg=--lattice`).
     #[arg(long = "totflow-arg", value_name = "ARG", allow_hyphen_values = true)]
     totflow_arg: Vec<String>,
+    /// One more autopilot parameter for the SITL it starts, repeatable (e.g. `--param
+    /// EK3_FLOW_M_NSE=0.5`); it overrides the mission's own (after `--flow-delay-ms`).
+    #[arg(long = "param", value_name = "NAME=VALUE", allow_hyphen_values = true)]
+    param: Vec<String>,
     /// Run the SITL on the host's loopback instead of a private network namespace (it binds ports
     /// on every interface).
     #[arg(long)]
@@ -864,7 +868,15 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
     {
         bail!("--duration {d}: expected seconds > 0");
     }
+    let params = a
+        .param
+        .iter()
+        .map(|p| fly::parse_param(p))
+        .collect::<Result<Vec<_>, _>>()?;
     let none = missions.iter().any(|m| m.0 == Mission::None);
+    if none && !params.is_empty() {
+        bail!("--param: --mission none starts no SITL (set parameters on the SITL you run)");
+    }
     if none && (a.state.is_none() || a.flow.is_none()) {
         bail!("--mission none needs --state CONN and --flow CONN (the SITL runs elsewhere)");
     }
@@ -891,6 +903,7 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
         ground: a.ground,
         flow_delay_ms: a.flow_delay_ms,
         totflow_args: a.totflow_arg,
+        params,
     };
     ctrlc::set_handler(|| fly::STOP.store(true, std::sync::atomic::Ordering::Relaxed))?;
     let results = if none {

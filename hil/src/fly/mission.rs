@@ -416,7 +416,10 @@ fn fly_ardupilot(
         )
     })?;
     let tmp = TempDir::new("fly")?;
-    let mut sitl = Sitl::start(&bin, &params(sensor, opts.flow_delay_ms))?;
+    let mut sitl = Sitl::start(
+        &bin,
+        &super::with_params(&params(sensor, opts.flow_delay_ms), &opts.params),
+    )?;
     let mut w = match attach(&format!("127.0.0.1:{GCS_PORT}")) {
         Ok(w) => w,
         Err(e) => {
@@ -621,7 +624,10 @@ fn fly_px4(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
         )
     })?;
     let tmp = TempDir::new("fly")?;
-    let mut px4 = Px4::start(&tree, &px4_params(sensor, opts.flow_delay_ms))?;
+    let mut px4 = Px4::start(
+        &tree,
+        &super::with_params(&px4_params(sensor, opts.flow_delay_ms), &opts.params),
+    )?;
     let mut w = attach_px4(&format!("127.0.0.1:{}", px4::GCS_LOCAL_PORT))
         .map_err(|e| FlyError::Link(format!("{e}; PX4 log:\n{}", px4.log_tail(20))))?;
     if sensor == Sensor::Totflow {

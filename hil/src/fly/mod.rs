@@ -123,6 +123,51 @@ pub struct FlyOptions {
     pub flow_delay_ms: f64,
     /// More arguments for the `totflow` process (after the harness's own).
     pub totflow_args: Vec<String>,
+    /// More autopilot parameters (`--param NAME=VALUE`), applied after the mission's own.
+    pub params: Vec<(String, f64)>,
+}
+
+/// `NAME=VALUE` of `--param`: a MAVLink parameter name (1…16 characters of `A–Z`, `0–9`, `_`,
+/// as ArduPilot and PX4 name theirs) and a finite number.
+pub fn parse_param(s: &str) -> Result<(String, f64), FlyError> {
+    let bad = |why: &str| FlyError::Option(format!("--param '{s}': {why}"));
+    let (name, value) = s
+        .split_once('=')
+        .ok_or_else(|| bad("expected NAME=VALUE"))?;
+    let name = name.trim();
+    if name.is_empty()
+        || name.len() > 16
+        || !name
+            .chars()
+            .all(|c| c.is_ascii_uppercase() || c.is_ascii_digit() || c == '_')
+    {
+        return Err(bad(
+            "the name must be 1–16 characters of A–Z, 0–9 and _ (a MAVLink parameter id)",
+        ));
+    }
+    let v: f64 = value
+        .trim()
+        .parse()
+        .map_err(|_| bad("the value must be a number"))?;
+    if !v.is_finite() {
+        return Err(bad("the value must be finite"));
+    }
+    Ok((name.to_owned(), v))
+}
+
+/// `base` with `extra` applied: a name in both takes `extra`'s value (the last one given).
+pub fn with_params<'a>(base: &[(&'a str, f64)], extra: &'a [(String, f64)]) -> Vec<(&'a str, f64)> {
+    let mut out: Vec<(&str, f64)> = base
+        .iter()
+        .filter(|(k, _)| !extra.iter().any(|(e, _)| e == k))
+        .copied()
+        .collect();
+    for (i, (k, v)) in extra.iter().enumerate() {
+        if !extra[i + 1..].iter().any(|(e, _)| e == k) {
+            out.push((k.as_str(), *v));
+        }
+    }
+    out
 }
 
 /// The true state's frame: the first message's position is the origin of north/east/height,
@@ -912,5 +957,41 @@ mod tests {
             ..Default::default()
         };
         assert!((a.sim_state(t, &s).height_m - 0.1).abs() < 1e-9);
+    }
+
+    #[test]
+    fn params_parse_and_override_the_missions() {
+        assert_eq!(
+            parse_param("EK3_FLOW_M_NSE=0.5").unwrap(),
+            ("EK3_FLOW_M_NSE".to_owned(), 0.5)
+        );
+        assert_eq!(parse_param(" EKF2_OF_QMIN = 10 ").unwrap().1, 10.0);
+        for bad in [
+            "EK3_FLOW_M_NSE",
+            "=1",
+            "ek3_flow=1",
+            "A_NAME_LONGER_THAN_16=1",
+            "EK3 FLOW=1",
+            "X=abc",
+            "X=inf",
+            "X=NaN",
+        ] {
+            let e = parse_param(bad).unwrap_err().to_string();
+            assert!(e.contains(bad), "{bad}: {e}");
+        }
+        let extra = vec![
+            ("EK3_FLOW_DELAY".to_owned(), 80.0),
+            ("EK3_FLOW_M_NSE".to_owned(), 0.3),
+            ("EK3_FLOW_M_NSE".to_owned(), 0.5),
+        ];
+        let p = with_params(&[("FLOW_TYPE", 5.0), ("EK3_FLOW_DELAY", 150.0)], &extra);
+        assert_eq!(
+            p,
+            vec![
+                ("FLOW_TYPE", 5.0),
+                ("EK3_FLOW_DELAY", 80.0),
+                ("EK3_FLOW_M_NSE", 0.5)
+            ]
+        );
     }
 }
