@@ -34,7 +34,8 @@
 //! (quality 0) — if it was confirmed: an estimate more than 30 % off the one
 //! before it, or a cross-correlation one with none before it, is not held
 //! until new measurements agree with it (`jump_rel`; a wrong match's value
-//! after a gap no longer lingers). Time is passed in; nothing here reads a clock.
+//! after a gap no longer lingers); one that jumps from a recent estimate is not even sent
+//! (quality 0) until then (`jump_withhold`). Time is passed in; nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -106,11 +107,14 @@ pub struct FusionConfig {
     /// 0.15 cost `flicker-pwm-10` 0.9 points of valid share, the rest within 0.3; 0.5 gave
     /// back `light-step`'s wrong 0.1 → 0.4 % and CV 0.028 → 0.034). 0 disables it.
     pub jump_rel: f64,
-    /// A fresh estimate that jumps ([`FusionConfig::jump_rel`]) from a recent one is sent
-    /// invalid (quality 0) until new measurements confirm it, instead of being sent once with
-    /// its quality: a burst of chance matches after a light step (two LMSs agreeing on
-    /// 910 °/s while the ground moved at 50 °/s) otherwise reaches the autopilot once. A true
-    /// step in the flow costs one message of delay. [D] true.
+    /// A fresh estimate that jumps ([`FusionConfig::jump_rel`]) from a recent one (or a
+    /// cross-correlation one right after the `min_quality` gate dropped the held one) is sent
+    /// invalid (quality 0) until new measurements confirm it — agree with it, or with the last
+    /// estimate sent — instead of being sent with its quality while its measurements are in the
+    /// window: a burst of chance matches after a light step (measured with `flicker_ratio` 0.3:
+    /// 910 °/s while the ground moved at 50 °/s, quality 51) otherwise reaches the autopilot. A
+    /// true step in the flow waits for the next new measurements (one message with continuous
+    /// cross-correlation; thresholding refreshes at 30–40 Hz). [D] true.
     pub jump_withhold: bool,
 }
 
@@ -258,6 +262,12 @@ pub struct Fusion {
     /// The last estimate jumped from a recent one and is withheld until confirmed
     /// ([`FusionConfig::jump_withhold`]).
     withheld: bool,
+    /// The last estimate sent valid (its value and newest measurement): a return to it after a
+    /// withheld burst is no jump.
+    sent: Option<(f32, TimeUs)>,
+    /// When the `min_quality` gate last dropped the held estimate: a cross-correlation estimate
+    /// right after it counts as a jump too.
+    gated_at: Option<TimeUs>,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
@@ -294,6 +304,8 @@ impl Fusion {
             last: None,
             confirmed: false,
             withheld: false,
+            sent: None,
+            gated_at: None,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -359,6 +371,8 @@ impl Fusion {
         self.last = None;
         self.confirmed = false;
         self.withheld = false;
+        self.sent = None;
+        self.gated_at = None;
         self.slope = 0.0;
     }
 
@@ -430,6 +444,7 @@ impl Fusion {
             // Measurements that disagree this much are evidence against the
             // held estimate too: drop it rather than let it age on.
             self.last = None;
+            self.gated_at = Some(now);
             return Estimate {
                 t: now,
                 n_total,
@@ -453,22 +468,31 @@ impl Fusion {
         // next call confirm nothing.
         let new_data = self.last.is_none_or(|(_, t)| newest > t);
         if new_data {
-            let before = self
-                .last
-                .filter(|&(_, t)| now - t < libm::round(self.cfg.max_age_s * 1e6) as i64);
+            let max_age = libm::round(self.cfg.max_age_s * 1e6) as i64;
+            let recent = |t: TimeUs| now - t < max_age;
+            let before = self.last.filter(|&(_, t)| recent(t));
             let jr = self.cfg.jump_rel;
+            let agrees = |p: f32| {
+                let p = f64::from(p);
+                libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0)
+            };
             self.confirmed = jr <= 0.0
                 || match before {
+                    // Agreeing with the one before, or (after a withheld one) with the last
+                    // one sent.
                     Some((p, _)) => {
-                        let p = f64::from(p.of_dps);
-                        libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0)
+                        agrees(p.of_dps) || self.sent.is_some_and(|(v, t)| recent(t) && agrees(v))
                     }
                     // Cross-correlation measures continuously while the image moves: one
                     // estimate after a gap is more often a chance match. Thresholding's come
                     // one per contrast, sparse by nature.
                     None => !all_xcorr,
                 };
-            self.withheld = self.cfg.jump_withhold && !self.confirmed && before.is_some();
+            // Withheld: a jump from a recent estimate, or a cross-correlation one right after
+            // the quality gate dropped the held one (measurements that disagreed).
+            self.withheld = self.cfg.jump_withhold
+                && !self.confirmed
+                && (before.is_some() || self.gated_at.is_some_and(recent));
         }
         self.last = Some((est, newest));
         if self.withheld {
@@ -479,6 +503,7 @@ impl Fusion {
                 ..Default::default()
             };
         }
+        self.sent = Some((est.of_dps, newest));
         est
     }
 
@@ -749,30 +774,32 @@ mod tests {
 
     #[test]
     fn a_jump_from_a_recent_estimate_is_withheld_until_confirmed() {
-        // 50 °/s, then (a burst of chance matches after a light step) five measurements of
-        // two LMSs at 910 °/s, then 50 °/s again.
         let xc = MethodKind::Xcorr;
-        let burst = |withhold: bool| -> Vec<Estimate> {
-            let mut f = Fusion::new(FusionConfig {
+        // Five measurements (five LMSs) of `of` ending at `t`, then the estimate at `t`.
+        let at = |f: &mut Fusion, t: i64, vals: &[f64]| {
+            for (k, &of) in vals.iter().enumerate() {
+                f.push(&meas(t - k as i64 * 1000, of, xc));
+            }
+            f.estimate(TimeUs(t))
+        };
+        let fusion = |withhold: bool| {
+            Fusion::new(FusionConfig {
                 jump_withhold: withhold,
                 ..FusionConfig::default()
             })
-            .unwrap();
+            .unwrap()
+        };
+        // 50 °/s, then a burst of chance matches at 910 °/s (after a light step), then 50 again.
+        let burst = |withhold: bool| -> Vec<Estimate> {
+            let mut f = fusion(withhold);
             let mut out = Vec::new();
             for (t, of) in [(10_000, 50.0), (20_000, 50.0), (100_000, 910.0)] {
-                for k in 0..5 {
-                    f.push(&meas(t - k * 1000, of, xc));
-                }
-                out.push(f.estimate(TimeUs(t)));
+                out.push(at(&mut f, t, &[of; 5]));
                 // The same measurements fused again confirm nothing.
                 out.push(f.estimate(TimeUs(t + 5000)));
             }
-            // Two estimates on new measurements that agree: a true step, confirmed.
             for t in [200_000, 210_000] {
-                for k in 0..5 {
-                    f.push(&meas(t - k * 1000, 50.0, xc));
-                }
-                out.push(f.estimate(TimeUs(t)));
+                out.push(at(&mut f, t, &[50.0; 5]));
             }
             out
         };
@@ -782,22 +809,40 @@ mod tests {
             on[4..6].iter().all(|e| !e.valid && e.quality == 0),
             "{on:?}"
         );
-        // Back at 50 °/s: a jump from the withheld 910, withheld once, then confirmed.
-        assert!(!on[6].valid, "{on:?}");
-        assert!(on[7].valid && (on[7].of_dps - 50.0).abs() < 1e-3, "{on:?}");
+        // Back at 50 °/s: it agrees with the last estimate sent, so it is sent at once.
+        assert!(on[6].valid && (on[6].of_dps - 50.0).abs() < 1e-3, "{on:?}");
+        assert!(on[7].valid, "{on:?}");
         // Off: the 910 °/s estimate is sent, with a quality.
         let off = burst(false);
         assert!(
             off[4].valid && off[4].quality > 0 && off[4].of_dps > 900.0,
             "{off:?}"
         );
-        // Alone after nothing (no recent estimate to jump from) thresholding's first estimate
-        // is sent as before.
-        let mut f = Fusion::new(FusionConfig::default()).unwrap();
-        for k in 0..5 {
-            f.push(&meas(10_000 - k * 1000, 80.0, MethodKind::Threshold));
-        }
-        assert!(f.estimate(TimeUs(10_000)).valid);
+
+        // A true step, 50 → 910 °/s, held: withheld once, sent from the next new measurements.
+        let mut f = fusion(true);
+        at(&mut f, 10_000, &[50.0; 5]);
+        assert!(!at(&mut f, 60_000, &[910.0; 5]).valid);
+        let e = at(&mut f, 70_000, &[910.0; 5]);
+        assert!(e.valid && (e.of_dps - 910.0).abs() < 1e-3, "{e:?}");
+
+        // Right after the quality gate dropped the held estimate (measurements that disagree),
+        // a cross-correlation burst is withheld too; without the gate it would be sent.
+        let mut f = fusion(true);
+        at(&mut f, 10_000, &[50.0; 5]);
+        at(&mut f, 20_000, &[50.0; 5]);
+        let gated = at(&mut f, 60_000, &[50.0, 400.0, -300.0, 900.0, -700.0]);
+        assert!(!gated.valid, "{gated:?}");
+        assert!(!at(&mut f, 100_000, &[910.0; 5]).valid);
+
+        // Nothing recent to jump from (the last estimate is older than `max_age_s`, or none):
+        // a cross-correlation estimate is sent (and, unconfirmed, not held).
+        let mut f = fusion(true);
+        at(&mut f, 10_000, &[50.0; 5]);
+        let e = at(&mut f, 400_000, &[910.0; 5]);
+        assert!(e.valid && e.quality > 0, "{e:?}");
+        let mut f = fusion(true);
+        assert!(at(&mut f, 10_000, &[80.0; 5]).valid);
     }
 
     #[test]

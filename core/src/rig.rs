@@ -129,14 +129,17 @@ pub struct RigConfig {
     /// worse).
     pub min_info_ratio: f64,
     /// One retina's rows (a rig of one channel): when the slow method's reading gives the
-    /// other axis with a quality below this (its σ against the flow along it, as the fusion's
-    /// `min_quality`), that axis is left to the body rates as without the slow method (the
+    /// axis across the rows with a quality below this (its σ against the flow across them, the
+    /// same map and the same 20 as the fusion's default `min_quality`), that axis is left to the body rates as without the slow method (the
     /// single-axis rule), the rows' direction sent with its own quality, rather than both axes
     /// with a quality of a few units: an autopilot fuses any quality > 0 (ArduPilot) or ≥ 1
     /// (PX4's `EKF2_OF_QMIN` default). Measured on `paper-flight` (one retina; the other axis's
     /// truth is 0): the slow method's reading of a yaw, or of flow beyond its range, was sent
     /// as 9–19 °/s across the rows with quality 1–4, 22 % of the valid messages; the 95th
-    /// percentile of the other axis 8.5 → 0.0 °/s. Rigs of two or more channels keep both
+    /// percentile of the other axis 8.5 → 0.0 °/s. The cost: one retina in hover sends its
+    /// sideways drift only while the slow method's σ across the rows is below ≈ 3.4 °/s (for
+    /// flows up to 10 °/s; 10 % of the flow above) — the normal rig is two retinas. Rigs of two
+    /// or more channels keep both
     /// axes (their weak axis is still measured, and leaving it to the rates would tell the
     /// autopilot the vehicle cannot drift that way: at 20 `diagonal`'s valid share fell
     /// 97 → 44 % through the other tests). [D] 20. 0: off.
@@ -1203,12 +1206,24 @@ impl Rig {
         if self.mounts.len() == 1
             && est.axes == 2
             && est.flow.valid
-            && est.flow.quality < self.cfg.min_axis_quality
+            && self.across_quality(&est) < self.cfg.min_axis_quality
         {
             est = self.single_axis(&est, rates);
         }
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
         est
+    }
+
+    /// The quality of `est`'s component across the one retina's rows (its σ against the flow
+    /// across them; 255 without a mount).
+    fn across_quality(&self, est: &RigEstimate) -> u8 {
+        let Some(m) = self.mounts.first() else {
+            return 255;
+        };
+        let w = m.perpendicular();
+        let f = Vector2::new(est.flow.x_rad_s, est.flow.y_rad_s);
+        let var = libm::fmax(w.dot(&(est.cov * w)), 0.0);
+        self.quality(w.dot(&f).to_degrees(), libm::sqrt(var).to_degrees())
     }
 
     /// `est` along the one retina's rows alone, the other axis from the body rates (none: no
@@ -2180,47 +2195,48 @@ mod tests {
             measured: true,
             ..Default::default()
         };
-        // Yaw 0: the rows read −flow_y. Time of travel 30 °/s (quality 200, σ ≈ 1.6 °/s); the
-        // slow method reads (24, 12) ± 9 °/s: across the rows 12 ± 9 °/s, quality 3.
+        let both_cfg = RigConfig {
+            min_axis_quality: 0,
+            ..RigConfig::default()
+        };
+        // Time of travel 30 °/s along the rows (quality 200, σ ≈ 1.6 °/s); the slow method reads
+        // (24, 12) ± 9 °/s in the retina frame: across the rows 12 ± 9 °/s, quality 4. At yaw 0
+        // the rows are body −y, at yaw 90 body +x (the test is the across-rows axis's quality,
+        // whichever body axis that is).
         let tot = est(30.0, 200);
         let s = slow(24.0, 12.0, 9.0);
-        let both = Rig::new(
-            RigConfig {
-                min_axis_quality: 0,
-                ..RigConfig::default()
-            },
-            &[0.0],
-        );
-        let r = both.estimate_with_slow(&[tot], &[Some(s)], None);
-        assert_eq!(r.axes, 2, "{r:?}");
-        assert!(r.flow.quality < 20, "{r:?}");
-        assert!(r.flow.x_rad_s.to_degrees() > 5.0, "{r:?}");
-        let rig = Rig::new(RigConfig::default(), &[0.0]);
-        for rates in [None, Some((0.05, -0.02))] {
-            let r = rig.estimate_with_slow(&[tot], &[Some(s)], rates);
-            assert_eq!(r.axes, 1, "{r:?}");
-            // The rows' direction keeps the blend (as with the other axis measured), the other
-            // is the rates' rotation, and the quality is the rows' own.
-            let y = r.flow.y_rad_s.to_degrees();
-            let y_both = both
-                .estimate_with_slow(&[tot], &[Some(s)], rates)
-                .flow
-                .y_rad_s;
-            assert!(
-                (r.flow.y_rad_s - y_both).abs() < 1e-12 && y < -28.0,
-                "{r:?}"
-            );
-            assert!(
-                (r.flow.x_rad_s - rates.map_or(0.0, |r| r.0)).abs() < 1e-12,
-                "{r:?}"
-            );
-            assert!(r.flow.valid && r.flow.quality >= 100, "{r:?}");
+        for yaw in [0.0, 90.0, 30.0] {
+            let m = Mount::new(yaw);
+            let (u, w) = (m.axis(), m.perpendicular());
+            let both = Rig::new(both_cfg, &[yaw]);
+            let r = both.estimate_with_slow(&[tot], &[Some(s)], None);
+            let f = |r: &RigEstimate| Vector2::new(r.flow.x_rad_s, r.flow.y_rad_s);
+            assert_eq!(r.axes, 2, "{yaw}: {r:?}");
+            assert!(w.dot(&f(&r)).to_degrees() > 5.0, "{yaw}: {r:?}");
+            let rig = Rig::new(RigConfig::default(), &[yaw]);
+            for rates in [None, Some((0.05, -0.02))] {
+                let r = rig.estimate_with_slow(&[tot], &[Some(s)], rates);
+                assert_eq!(r.axes, 1, "{yaw}: {r:?}");
+                // The rows' direction keeps the blend (as with the other axis measured), the
+                // other is the rates' rotation, and the quality is the rows' own.
+                let b = f(&both.estimate_with_slow(&[tot], &[Some(s)], rates));
+                let along = u.dot(&f(&r));
+                assert!((along - u.dot(&b)).abs() < 1e-12, "{yaw}: {r:?}");
+                assert!(along.to_degrees() > 28.0, "{yaw}: {r:?}");
+                let fill = rates.map_or(0.0, |(p, q)| w.dot(&Vector2::new(p, q)));
+                assert!((w.dot(&f(&r)) - fill).abs() < 1e-12, "{yaw}: {r:?}");
+                assert!(r.flow.valid && r.flow.quality >= 100, "{yaw}: {r:?}");
+            }
+            // A slow reading good enough across the rows (12 ± 1 °/s: quality 253) stays.
+            let good = slow(24.0, 12.0, 1.0);
+            assert_eq!(rig.estimate_with_slow(&[tot], &[Some(good)], None).axes, 2);
         }
-        // Two retinas keep both axes however weak the second: leaving it to the rates would
-        // say the vehicle cannot drift that way.
+        // Two retinas keep both axes however weak the second (its quality is below 20 here):
+        // leaving it to the rates would say the vehicle cannot drift that way.
         let two = Rig::new(RigConfig::default(), &[0.0, 90.0]);
         let r = two.estimate_with_slow(&[tot, Estimate::default()], &[Some(s), Some(s)], None);
         assert_eq!(r.axes, 2, "{r:?}");
+        assert!(r.flow.quality < 20, "{r:?}");
     }
 
     #[test]

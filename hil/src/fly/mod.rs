@@ -128,7 +128,9 @@ pub struct FlyOptions {
 }
 
 /// `NAME=VALUE` of `--param`: a MAVLink parameter name (1…16 characters of `A–Z`, `0–9`, `_`,
-/// as ArduPilot and PX4 name theirs) and a finite number.
+/// as ArduPilot and PX4 name theirs) and a number a 32-bit float holds. Whether the autopilot
+/// knows the name is not checked here (ArduPilot skips an unknown name in its defaults file,
+/// PX4 logs a failed `param set`).
 pub fn parse_param(s: &str) -> Result<(String, f64), FlyError> {
     let bad = |why: &str| FlyError::Option(format!("--param '{s}': {why}"));
     let (name, value) = s
@@ -149,8 +151,11 @@ pub fn parse_param(s: &str) -> Result<(String, f64), FlyError> {
         .trim()
         .parse()
         .map_err(|_| bad("the value must be a number"))?;
-    if !v.is_finite() {
-        return Err(bad("the value must be finite"));
+    // Both autopilots store parameters as f32.
+    if !(v.is_finite() && v.abs() <= f64::from(f32::MAX)) {
+        return Err(bad(
+            "the value must be finite (within a 32-bit float's range)",
+        ));
     }
     Ok((name.to_owned(), v))
 }
@@ -975,6 +980,7 @@ mod tests {
             "X=abc",
             "X=inf",
             "X=NaN",
+            "X=1e39",
         ] {
             let e = parse_param(bad).unwrap_err().to_string();
             assert!(e.contains(bad), "{bad}: {e}");
