@@ -50,10 +50,10 @@ fn px4_flies_offboard_on_totflow_flow() {
     // flow on both axes: measured (`totflow-hil fly --autopilot px4 --mission hold|box|all`, 12
     // flights) 0.80–0.86 on x and 0.84–0.93 on y; with the mounts given to totflow rotated by
     // 180° 0.08 on x (that run drifted 269 m and PX4 raised a failsafe).
-    let sign = common::fly_flow_signs(&stdout, "hold");
+    let fit = common::fly_flow_fit(&stdout, "hold");
     assert!(
-        sign.len() == 2 && sign.iter().all(|&s| s >= 0.7),
-        "flow vs truth sign shares: {sign:?}"
+        common::fly_flow_signed(&fit),
+        "flow vs truth (sign share, r): {fit:?}"
     );
     // It held position on our flow alone, within a bound that catches a broken loop: the
     // issue's target is 0.5 m and the README gives the measured figures (correct 20–60 s holds:

@@ -42,10 +42,10 @@ fn arducopter_holds_position_on_totflow_flow() {
     // each axis — also in the two where wild messages dragged the correlation r down to
     // 0.18–0.31; with the mounts given to totflow rotated by 180° (both signs wrong) 0.48 / 0.07,
     // by 90° the other way (axes swapped) 0.47 / 0.32.
-    let sign = common::fly_flow_signs(&stdout, "hold");
+    let fit = common::fly_flow_fit(&stdout, "hold");
     assert!(
-        sign.len() == 2 && sign.iter().all(|&s| s >= 0.7),
-        "flow vs truth sign shares: {sign:?}"
+        common::fly_flow_signed(&fit),
+        "flow vs truth (sign share, r): {fit:?}"
     );
     // It held position in LOITER on our flow alone. The target is 0.5 m (SITL's ideal
     // sensor: 0.2–0.35 m) and the README and the closing note give the measured figure; this
@@ -56,4 +56,36 @@ fn arducopter_holds_position_on_totflow_flow() {
     assert!(drift < 20.0, "hold drift {drift} m: {stdout}");
     assert!(report.join("hold-totflow-top.png").exists());
     let _ = std::fs::remove_dir_all(&report);
+}
+
+/// The sign check on `fly`'s `flow vs truth` note, without a SITL: a tight hold whose y flow
+/// never reached 0.1 rad/s (sign share NaN) passes on its positive correlation; wrong signs fail
+/// either way.
+#[test]
+fn the_flow_sign_check_reads_the_fit_note() {
+    let note = |x: &str, y: &str| {
+        format!(
+            "hold     totflow  0.25\n  hold: flow vs truth (quality > 0, above 1 m): x {x}, y {y}\n"
+        )
+    };
+    let ok = |x: &str, y: &str| common::fly_flow_signed(&common::fly_flow_fit(&note(x, y), "hold"));
+    assert!(ok(
+        "gain 0.79 r 0.69 sign 0.88",
+        "gain 0.86 r 0.72 sign NaN"
+    ));
+    assert!(ok(
+        "gain 0.79 r 0.69 sign 0.88",
+        "gain 0.86 r 0.72 sign 0.91"
+    ));
+    // The mounts rotated by 180°: both signs wrong.
+    assert!(!ok(
+        "gain -0.7 r -0.6 sign 0.48",
+        "gain -0.8 r -0.5 sign 0.07"
+    ));
+    // No sign share and a negative correlation, or no correlation either.
+    assert!(!ok(
+        "gain 0.79 r 0.69 sign 0.88",
+        "gain -0.5 r -0.40 sign NaN"
+    ));
+    assert!(!ok("gain 0.79 r 0.69 sign 0.88", "gain NaN r NaN sign NaN"));
 }

@@ -189,10 +189,9 @@ pub fn can_make_netns() -> bool {
     ok
 }
 
-/// The per-axis sign shares of `totflow-hil fly`'s `MISSION: flow vs truth …` note in `stdout`
-/// (x, y): of the samples where the true flow on an axis is ≥ 0.1 rad/s, the share ours signs
-/// alike. Panics naming what is missing.
-pub fn fly_flow_signs(stdout: &str, mission: &str) -> Vec<f64> {
+/// The `flow vs truth` note of `fly`'s `mission` row: per axis (x, y) the share of the samples
+/// with |true flow| ≥ 0.1 rad/s whose sign ours shares, and the correlation r.
+pub fn fly_flow_fit(stdout: &str, mission: &str) -> Vec<(f64, f64)> {
     let prefix = format!("{mission}: flow vs truth (quality > 0, above 1 m): ");
     let fit = stdout
         .lines()
@@ -202,9 +201,22 @@ pub fn fly_flow_signs(stdout: &str, mission: &str) -> Vec<f64> {
         .map(|axis| {
             let w: Vec<&str> = axis.split_whitespace().collect();
             assert_eq!((w[1], w[3], w[5]), ("gain", "r", "sign"), "{fit}");
-            w[6].parse().unwrap()
+            (w[6].parse().unwrap(), w[4].parse().unwrap())
         })
         .collect()
+}
+
+/// Whether our flow is signed like the truth on both axes: a sign share ≥ 0.7 where the true
+/// flow reached 0.1 rad/s; on an axis where it never did (the share is NaN: a hold so tight the
+/// vehicle hardly moved that way — seen under load, 0.25 m of drift) the correlation must be
+/// positive (a wrong sign makes it negative).
+pub fn fly_flow_signed(fit: &[(f64, f64)]) -> bool {
+    fit.len() == 2
+        && fit.iter().all(
+            |&(sign, r)| {
+                if sign.is_nan() { r > 0.0 } else { sign >= 0.7 }
+            },
+        )
 }
 
 /// The PX4 SITL tree (`$PX4_SITL`, else `../shared/tools/px4` beside the checkout when it holds
