@@ -236,6 +236,19 @@ pub struct Estimate {
     pub described: TimeUs,
 }
 
+impl Estimate {
+    /// No estimate at `now` from a window of `n_total` measurements with spread `spread_dps`
+    /// (withheld, or below the quality gate).
+    fn invalid(now: TimeUs, n_total: u32, spread_dps: f64) -> Estimate {
+        Estimate {
+            t: now,
+            n_total,
+            spread_dps: spread_dps as f32,
+            ..Default::default()
+        }
+    }
+}
+
 #[derive(Clone, Copy, Debug)]
 struct Entry {
     t: TimeUs,
@@ -445,12 +458,7 @@ impl Fusion {
             // held estimate too: drop it rather than let it age on.
             self.last = None;
             self.gated_at = Some(now);
-            return Estimate {
-                t: now,
-                n_total,
-                spread_dps: s as f32,
-                ..Default::default()
-            };
+            return Estimate::invalid(now, n_total, s);
         }
         let est = Estimate {
             t: now,
@@ -496,12 +504,7 @@ impl Fusion {
         }
         self.last = Some((est, newest));
         if self.withheld {
-            return Estimate {
-                t: now,
-                n_total,
-                spread_dps: s as f32,
-                ..Default::default()
-            };
+            return Estimate::invalid(now, n_total, s);
         }
         self.sent = Some((est.of_dps, newest));
         est

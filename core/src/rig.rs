@@ -130,17 +130,16 @@ pub struct RigConfig {
     pub min_info_ratio: f64,
     /// One retina's rows (a rig of one channel): when the slow method's reading gives the
     /// axis across the rows with a quality below this (its σ against the flow across them, the
-    /// same map and the same 20 as the fusion's default `min_quality`), that axis is left to the body rates as without the slow method (the
-    /// single-axis rule), the rows' direction sent with its own quality, rather than both axes
-    /// with a quality of a few units: an autopilot fuses any quality > 0 (ArduPilot) or ≥ 1
+    /// same map and the same 20 as the fusion's default `min_quality`), that axis is left to the
+    /// body rates as without the slow method (the single-axis rule), the rows' direction sent
+    /// with its own quality, rather than both axes with a quality of a few units: an autopilot fuses any quality > 0 (ArduPilot) or ≥ 1
     /// (PX4's `EKF2_OF_QMIN` default). Measured on `paper-flight` (one retina; the other axis's
     /// truth is 0): the slow method's reading of a yaw, or of flow beyond its range, was sent
     /// as 9–19 °/s across the rows with quality 1–4, 22 % of the valid messages; the 95th
     /// percentile of the other axis 8.5 → 0.0 °/s. The cost: one retina in hover sends its
     /// sideways drift only while the slow method's σ across the rows is below ≈ 3.4 °/s (for
     /// flows up to 10 °/s; 10 % of the flow above) — the normal rig is two retinas. Rigs of two
-    /// or more channels keep both
-    /// axes (their weak axis is still measured, and leaving it to the rates would tell the
+    /// or more channels keep both axes (their weak axis is still measured, and leaving it to the rates would tell the
     /// autopilot the vehicle cannot drift that way: at 20 `diagonal`'s valid share fell
     /// 97 → 44 % through the other tests). [D] 20. 0: off.
     pub min_axis_quality: u8,
@@ -1203,52 +1202,44 @@ impl Rig {
                 }
             }
         }
-        if self.mounts.len() == 1
-            && est.axes == 2
-            && est.flow.valid
-            && self.across_quality(&est) < self.cfg.min_axis_quality
-        {
-            est = self.single_axis(&est, rates);
+        if let Some(one) = self.single_axis(&est, rates) {
+            est = one;
         }
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
         est
     }
 
-    /// The quality of `est`'s component across the one retina's rows (its σ against the flow
-    /// across them; 255 without a mount).
-    fn across_quality(&self, est: &RigEstimate) -> u8 {
-        let Some(m) = self.mounts.first() else {
-            return 255;
+    /// One retina's rows ([`RigConfig::min_axis_quality`]): when `est` gives both axes but the
+    /// one across the rows with a quality below the limit, `est` along the rows alone, the
+    /// other axis from the body rates (none: no translation), with the rows' quality.
+    fn single_axis(&self, est: &RigEstimate, rates: Option<(f64, f64)>) -> Option<RigEstimate> {
+        let ([m], 2, true) = (self.mounts.as_slice(), est.axes, est.flow.valid) else {
+            return None;
         };
-        let w = m.perpendicular();
         let f = Vector2::new(est.flow.x_rad_s, est.flow.y_rad_s);
-        let var = libm::fmax(w.dot(&(est.cov * w)), 0.0);
-        self.quality(w.dot(&f).to_degrees(), libm::sqrt(var).to_degrees())
-    }
-
-    /// `est` along the one retina's rows alone, the other axis from the body rates (none: no
-    /// translation), with the rows' quality ([`RigConfig::min_axis_quality`]).
-    fn single_axis(&self, est: &RigEstimate, rates: Option<(f64, f64)>) -> RigEstimate {
-        let Some(m) = self.mounts.first() else {
-            return *est;
-        };
-        let (e1, weak) = (m.axis(), m.perpendicular());
-        let f = Vector2::new(est.flow.x_rad_s, est.flow.y_rad_s);
-        let along = e1.dot(&f);
-        let perp = rates.map_or(0.0, |(p, q)| weak.dot(&Vector2::new(p, q)));
-        let g = e1 * along + weak * perp;
-        let var = libm::fmax(e1.dot(&(est.cov * e1)), 0.0);
-        RigEstimate {
+        let across = m.perpendicular();
+        let q_across = self.quality(
+            across.dot(&f).to_degrees(),
+            across_sigma(est, across).to_degrees(),
+        );
+        if q_across >= self.cfg.min_axis_quality {
+            return None;
+        }
+        let u = m.axis();
+        let along = u.dot(&f);
+        let sigma = across_sigma(est, u);
+        let g = m.body_flow_single(along, rates);
+        Some(RigEstimate {
             flow: BodyFlow {
                 x_rad_s: g.x,
                 y_rad_s: g.y,
-                quality: self.quality(along.to_degrees(), libm::sqrt(var).to_degrees()),
+                quality: self.quality(along.to_degrees(), sigma.to_degrees()),
                 valid: true,
             },
-            cov: e1 * e1.transpose() * var,
+            cov: u * u.transpose() * (sigma * sigma),
             axes: 1,
             ..*est
-        }
+        })
     }
 
     /// Whether `alt` (solved with the slow method's direction) leaves the one direction `one`
@@ -2143,15 +2134,20 @@ mod tests {
         assert!(rig.gyro_gain_raw(0).is_none());
     }
 
-    #[test]
-    fn the_slow_method_vetoes_a_time_of_travel_match_it_cannot_account_for() {
-        let slow = |vx: f64, vy: f64, s: f64, measured: bool| SlowEstimate {
+    /// A valid slow estimate reading `(vx, vy)` °/s (retina frame) with σ `s` on each axis.
+    fn slow_reading(vx: f64, vy: f64, s: f64, measured: bool) -> SlowEstimate {
+        SlowEstimate {
             v_dps: [vx, vy],
             cov_dps2: [[s * s, 0.0], [0.0, s * s]],
             valid: true,
             measured,
             ..Default::default()
-        };
+        }
+    }
+
+    #[test]
+    fn the_slow_method_vetoes_a_time_of_travel_match_it_cannot_account_for() {
+        let slow = slow_reading;
         let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
         // Hover: retina 0's rows report −430 °/s (a chance match on slow ramps) while its slow
         // method reads (3, −2) ± 4 °/s: 430 > 3 × (3.6 + 2 × 5.7). The slow method is used
@@ -2188,13 +2184,7 @@ mod tests {
 
     #[test]
     fn one_retina_leaves_a_worthless_other_axis_to_the_rates() {
-        let slow = |vx: f64, vy: f64, s: f64| SlowEstimate {
-            v_dps: [vx, vy],
-            cov_dps2: [[s * s, 0.0], [0.0, s * s]],
-            valid: true,
-            measured: true,
-            ..Default::default()
-        };
+        let slow = |vx, vy, s| slow_reading(vx, vy, s, true);
         let both_cfg = RigConfig {
             min_axis_quality: 0,
             ..RigConfig::default()
@@ -2242,12 +2232,7 @@ mod tests {
     #[test]
     fn a_slow_estimate_maps_the_retina_frame_onto_the_body_and_blends_by_sigma() {
         // Yaw 0: v_x (the OF) is −flow_y, v_y is +flow_x. Hover with a little drift.
-        let slow = |vx: f64, vy: f64, s: f64| SlowEstimate {
-            v_dps: [vx, vy],
-            cov_dps2: [[s * s, 0.0], [0.0, s * s]],
-            valid: true,
-            ..Default::default()
-        };
+        let slow = |vx, vy, s| slow_reading(vx, vy, s, false);
         let rig = Rig::new(RigConfig::default(), &[0.0]);
         let r = rig.estimate_with_slow(&[Estimate::default()], &[Some(slow(-3.0, 2.0, 1.0))], None);
         assert_eq!(r.axes, 2, "one retina measures both axes in hover");
