@@ -152,15 +152,20 @@ struct FlyArgs {
     /// `hold`: seconds of position hold [default: 60]; `none`: stop after this many seconds [default: never].
     #[arg(long, value_name = "S")]
     duration: Option<f64>,
+    /// `hold` and `box`: the height to take off to, m (2–4; `limits` flies at 5 m) [default: 2
+    /// for ardupilot, 3 for px4].
+    #[arg(long, value_name = "M")]
+    height: Option<f64>,
     /// Write the top view and flow plots (PNG), the tracks (CSV) and table.md here.
     #[arg(long, value_name = "DIR")]
     report: Option<PathBuf>,
     /// The rig scenario whose ground and light the retinas see.
     #[arg(long, default_value = "hover")]
     ground: String,
-    /// The flow delay given to the autopilot, ms (totflow's latency): ArduPilot's
-    /// EK3_FLOW_DELAY, PX4's EKF2_OF_DELAY.
-    #[arg(long = "flow-delay-ms", default_value_t = 150.0)]
+    /// The flow delay given to the autopilot, ms: ArduPilot's EK3_FLOW_DELAY, PX4's
+    /// EKF2_OF_DELAY. 250 matches the lag of the hover translation in the loop (README, "SITL
+    /// testing"); the open-loop latency with body rates is far less.
+    #[arg(long = "flow-delay-ms", default_value_t = 250.0)]
     flow_delay_ms: f64,
     /// One more argument for the `totflow` process, repeatable (e.g. `--totflow-arg=--lattice`).
     #[arg(long = "totflow-arg", value_name = "ARG", allow_hyphen_values = true)]
@@ -792,6 +797,21 @@ fn soak_cmd(a: SoakArgs) -> Result<ExitCode> {
     }
 }
 
+/// The height `hold` and `box` take off to, m: `--height` within the issue's 2–4 m band, else
+/// the autopilot's default. ArduCopter holds tighter at 2 m (it overshoots to ≈ 2.5 m) than at
+/// 3 m (≈ 3.5 m), measured with `fly --mission hold` (README, "SITL testing"); PX4's Offboard
+/// takeoff at 2 m was not better (one hold of two did not climb), so it keeps 3 m.
+fn fly_height(given: Option<f64>, autopilot: crate::fly::Autopilot) -> Result<f64> {
+    let h = given.unwrap_or(match autopilot {
+        crate::fly::Autopilot::ArduPilot => 2.0,
+        crate::fly::Autopilot::Px4 => 3.0,
+    });
+    if !(h.is_finite() && (2.0..=4.0).contains(&h)) {
+        bail!("--height {h}: hold and box fly at 2…4 m");
+    }
+    Ok(h)
+}
+
 fn fly_missions(
     list: &str,
     autopilot: crate::fly::Autopilot,
@@ -857,6 +877,7 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
     if mount_yaws_deg.is_empty() || mount_yaws_deg.len() > 8 {
         bail!("--mount-yaw: 1…8 retinas");
     }
+    let height_m = fly_height(a.height, autopilot)?;
     if !(a.flow_delay_ms.is_finite() && (0.0..=250.0).contains(&a.flow_delay_ms)) {
         bail!(
             "--flow-delay-ms {}: EK3_FLOW_DELAY takes 0…250 ms",
@@ -898,6 +919,7 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
         state: a.state,
         flow: a.flow,
         duration_s: a.duration,
+        height_m,
         report: a.report.clone(),
         totflow_bin: check::CheckOptions::default_totflow_bin()?,
         ground: a.ground,
@@ -926,7 +948,7 @@ fn fly_cmd(a: FlyArgs) -> Result<ExitCode> {
 
 #[cfg(test)]
 mod tests {
-    use super::fly_missions;
+    use super::{fly_height, fly_missions};
     use crate::fly::{Autopilot, Mission as M, Sensor as S};
 
     #[test]
@@ -955,5 +977,18 @@ mod tests {
         assert!(e.contains("limits") && e.contains("px4"), "{e}");
         assert!(fly_missions("none,hold", Autopilot::Px4).is_err());
         assert!(fly_missions("hover", Autopilot::ArduPilot).is_err());
+    }
+
+    #[test]
+    fn the_hold_height_defaults_per_autopilot_and_stays_in_the_band() {
+        assert_eq!(fly_height(None, Autopilot::ArduPilot).unwrap(), 2.0);
+        assert_eq!(fly_height(None, Autopilot::Px4).unwrap(), 3.0);
+        assert_eq!(fly_height(Some(3.5), Autopilot::ArduPilot).unwrap(), 3.5);
+        for bad in [1.9, 4.1, f64::NAN, f64::INFINITY, -2.0] {
+            let e = fly_height(Some(bad), Autopilot::Px4)
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("--height") && e.contains("2…4 m"), "{e}");
+        }
     }
 }

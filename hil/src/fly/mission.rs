@@ -442,9 +442,14 @@ fn fly_ardupilot(
     let cpu = CpuMeter::start(&w, sitl.pid());
     let mut notes = Vec::new();
     let r = match mission {
-        Mission::Hold => hold(&mut w, opts.duration_s.unwrap_or(60.0), &mut notes)?,
+        Mission::Hold => hold(
+            &mut w,
+            opts.height_m,
+            opts.duration_s.unwrap_or(60.0),
+            &mut notes,
+        )?,
         Mission::Limits => limits(&mut w, &mut notes)?,
-        Mission::Box => fly_box(&mut w, &mut notes)?,
+        Mission::Box => fly_box(&mut w, opts.height_m, &mut notes)?,
         Mission::None => Metrics::default(),
     };
     let cpu_pct = cpu.finish();
@@ -662,8 +667,14 @@ fn fly_px4(mission: Mission, sensor: Sensor, opts: &FlyOptions) -> Result<Missio
         Metrics::default()
     } else {
         match mission {
-            Mission::Hold => px4_hold(&mut w, &flags, opts.duration_s.unwrap_or(60.0), &mut notes)?,
-            Mission::Box => px4_box(&mut w, &flags, &mut notes)?,
+            Mission::Hold => px4_hold(
+                &mut w,
+                &flags,
+                opts.height_m,
+                opts.duration_s.unwrap_or(60.0),
+                &mut notes,
+            )?,
+            Mission::Box => px4_box(&mut w, &flags, opts.height_m, &mut notes)?,
             Mission::Limits | Mission::None => Metrics::default(),
         }
     };
@@ -763,10 +774,11 @@ fn px4_land(w: &mut World) -> Result<(), FlyError> {
 fn px4_hold(
     w: &mut World,
     flags: &super::px4::FlagWatch,
+    height_m: f64,
     secs: f64,
     notes: &mut Vec<String>,
 ) -> Result<Metrics, FlyError> {
-    if !px4_takeoff(w, flags, 3.0, notes)? {
+    if !px4_takeoff(w, flags, height_m, notes)? {
         return Ok(Metrics::default());
     }
     hold_here(w, secs)
@@ -777,10 +789,11 @@ fn px4_hold(
 fn px4_box(
     w: &mut World,
     flags: &super::px4::FlagWatch,
+    height_m: f64,
     notes: &mut Vec<String>,
 ) -> Result<Metrics, FlyError> {
     let mut m = Metrics::default();
-    if !px4_takeoff(w, flags, 3.0, notes)? {
+    if !px4_takeoff(w, flags, height_m, notes)? {
         return Ok(m);
     }
     let (Some(start), Some(e0), Some([_, _, d, yaw])) = (horiz(w), ekf_ne(w), w.setpoint) else {
@@ -830,8 +843,13 @@ fn path_length(w: &World, from_s: f64) -> f64 {
     pts.windows(2).map(|v| dist(v[0], v[1])).sum()
 }
 
-fn hold(w: &mut World, secs: f64, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
-    if !takeoff(w, 3.0, notes)? || !loiter(w, notes)? {
+fn hold(
+    w: &mut World,
+    height_m: f64,
+    secs: f64,
+    notes: &mut Vec<String>,
+) -> Result<Metrics, FlyError> {
+    if !takeoff(w, height_m, notes)? || !loiter(w, notes)? {
         return Ok(Metrics::default());
     }
     let m = hold_here(w, secs)?;
@@ -893,9 +911,9 @@ fn limits(w: &mut World, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
     Ok(m)
 }
 
-fn fly_box(w: &mut World, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
+fn fly_box(w: &mut World, height_m: f64, notes: &mut Vec<String>) -> Result<Metrics, FlyError> {
     let mut m = Metrics::default();
-    if !takeoff(w, 3.0, notes)? || !loiter(w, notes)? {
+    if !takeoff(w, height_m, notes)? || !loiter(w, notes)? {
         return Ok(m);
     }
     w.wait(2.0)?;

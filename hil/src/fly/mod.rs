@@ -113,6 +113,8 @@ pub struct FlyOptions {
     pub flow: Option<String>,
     /// Length of `hold` (and of `none`), s.
     pub duration_s: Option<f64>,
+    /// The height `hold` and `box` take off to, m (2–4 m, the hold band).
+    pub height_m: f64,
     /// Where to write plots and CSVs.
     pub report: Option<PathBuf>,
     /// The `totflow` binary.
