@@ -675,6 +675,13 @@ pub const RIG_SCENARIOS: &[RigScenario] = &[
         build: hover,
     },
     RigScenario {
+        name: "hover-3m",
+        description: "the hover at 3 m, where the closed-loop holds fly (docs/fly-px4; ArduCopter settles at 2.5 m): the same drift in metres, half the flow (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: hover_3m,
+    },
+    RigScenario {
         name: "hover-blank",
         description: "the hover over a featureless floor (uniform reflectance): there is nothing to measure (20 s)",
         default_fe_hz: 1000,
@@ -870,6 +877,10 @@ fn rig_light() -> Lighting {
 const RIG_HEIGHT_M: f64 = 1.5;
 
 fn hover_trajectory() -> Result<Trajectory, String> {
+    hover_trajectory_at(RIG_HEIGHT_M)
+}
+
+fn hover_trajectory_at(height_m: f64) -> Result<Trajectory, String> {
     // Drift 0.25 m at 0.05 Hz north and 0.2 m at 0.07 Hz east: ≤ 0.079 and 0.088 m/s, together
     // ≤ 0.118 m/s = 4.5 °/s of flow at 1.5 m.
     Trajectory::new(
@@ -878,7 +889,7 @@ fn hover_trajectory() -> Result<Trajectory, String> {
             freq_hz: (0.05, 0.07),
             duration_s: 20.0,
         },
-        RIG_HEIGHT_M,
+        height_m,
         0.0,
         0.0,
         Wobble::small(),
@@ -888,6 +899,14 @@ fn hover_trajectory() -> Result<Trajectory, String> {
 fn hover() -> Result<RigWorld, String> {
     Ok(RigWorld {
         trajectory: hover_trajectory()?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
+}
+
+fn hover_3m() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: hover_trajectory_at(3.0)?,
         ground: GroundSpec::Textured(GroundConfig::default()),
         lighting: rig_light(),
     })

@@ -529,7 +529,7 @@ pub fn rig_tolerances(name: &str, ctx: &TolContext) -> RigTolerances {
     };
     match name {
         "square" | "circle" | "diagonal" => flight(&mut t),
-        "hover" => hover(&mut t),
+        "hover" | "hover-3m" => hover(&mut t),
         "hover-blank" | "hover-dark" => t.max_valid_all = Some(0.02),
         "hex-square" | "hex-circle" | "hex-diagonal" => {
             flight(&mut t);
