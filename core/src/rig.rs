@@ -132,16 +132,17 @@ pub struct RigConfig {
     /// axis across the rows with a quality below this (its σ against the flow across them, the
     /// same map and the same 20 as the fusion's default `min_quality`), that axis is left to the
     /// body rates as without the slow method (the single-axis rule), the rows' direction sent
-    /// with its own quality, rather than both axes with a quality of a few units: an autopilot fuses any quality > 0 (ArduPilot) or ≥ 1
-    /// (PX4's `EKF2_OF_QMIN` default). Measured on `paper-flight` (one retina; the other axis's
-    /// truth is 0): the slow method's reading of a yaw, or of flow beyond its range, was sent
-    /// as 9–19 °/s across the rows with quality 1–4, 22 % of the valid messages; the 95th
-    /// percentile of the other axis 8.5 → 0.0 °/s. The cost: one retina in hover sends its
-    /// sideways drift only while the slow method's σ across the rows is below ≈ 3.4 °/s (for
-    /// flows up to 10 °/s; 10 % of the flow above) — the normal rig is two retinas. Rigs of two
-    /// or more channels keep both axes (their weak axis is still measured, and leaving it to the rates would tell the
-    /// autopilot the vehicle cannot drift that way: at 20 `diagonal`'s valid share fell
-    /// 97 → 44 % through the other tests). [D] 20. 0: off.
+    /// with its own quality, rather than both axes with a quality of a few units: an autopilot
+    /// fuses any quality > 0 (ArduPilot) or ≥ 1 (PX4's `EKF2_OF_QMIN` default). Measured on
+    /// `paper-flight` (one retina; the other axis's truth is 0): the slow method's reading of a
+    /// yaw, or of flow beyond its range, was sent as 9–19 °/s across the rows with quality 1–4,
+    /// 22 % of the valid messages; the 95th percentile of the other axis 8.5 → 0.0 °/s. The
+    /// cost: one retina in hover sends its sideways drift only while the slow method's σ across
+    /// the rows is below ≈ 3.4 °/s (for flows up to 10 °/s; 10 % of the flow above) — the
+    /// normal rig is two retinas. Rigs of two or more channels keep both axes (their weak axis
+    /// is still measured, and leaving it to the rates would tell the autopilot the vehicle
+    /// cannot drift that way: at 20 `diagonal`'s valid share fell 97 → 44 % through the other
+    /// tests). [D] 20. 0: off.
     pub min_axis_quality: u8,
     /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
     pub reject_sigma: f64,

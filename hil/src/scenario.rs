@@ -876,11 +876,7 @@ fn rig_light() -> Lighting {
 /// \[D\] The height of every rig scenario, m.
 const RIG_HEIGHT_M: f64 = 1.5;
 
-fn hover_trajectory() -> Result<Trajectory, String> {
-    hover_trajectory_at(RIG_HEIGHT_M)
-}
-
-fn hover_trajectory_at(height_m: f64) -> Result<Trajectory, String> {
+fn hover_trajectory(height_m: f64) -> Result<Trajectory, String> {
     // Drift 0.25 m at 0.05 Hz north and 0.2 m at 0.07 Hz east: ≤ 0.079 and 0.088 m/s, together
     // ≤ 0.118 m/s = 4.5 °/s of flow at 1.5 m.
     Trajectory::new(
@@ -896,25 +892,25 @@ fn hover_trajectory_at(height_m: f64) -> Result<Trajectory, String> {
     )
 }
 
-fn hover() -> Result<RigWorld, String> {
+fn hover_at(height_m: f64) -> Result<RigWorld, String> {
     Ok(RigWorld {
-        trajectory: hover_trajectory()?,
+        trajectory: hover_trajectory(height_m)?,
         ground: GroundSpec::Textured(GroundConfig::default()),
         lighting: rig_light(),
     })
 }
 
+fn hover() -> Result<RigWorld, String> {
+    hover_at(RIG_HEIGHT_M)
+}
+
 fn hover_3m() -> Result<RigWorld, String> {
-    Ok(RigWorld {
-        trajectory: hover_trajectory_at(3.0)?,
-        ground: GroundSpec::Textured(GroundConfig::default()),
-        lighting: rig_light(),
-    })
+    hover_at(3.0)
 }
 
 fn hover_blank() -> Result<RigWorld, String> {
     Ok(RigWorld {
-        trajectory: hover_trajectory()?,
+        trajectory: hover_trajectory(RIG_HEIGHT_M)?,
         ground: GroundSpec::Uniform {
             reflectance: GroundConfig::default().mean_reflectance,
         },
