@@ -237,9 +237,10 @@ impl Cadence {
     /// step back, no step of schedule time longer than one allowed stall, slots not sent at most
     /// 1 % plus the slots the stalls skip (the schedule skips missed slots rather than bursting
     /// them), the rate within 1 % plus the same stalls' share, and little lost on the way. The
-    /// allowed stall is 100 ms once, or — when the bridge reports that its thread was waiting for
-    /// a CPU for most of its stalls — what it reports (`BridgeStalls::budget`): then the gaps are
-    /// the machine's descheduling, measured by the bridge itself, not a fault of its schedule.
+    /// allowed stall is 100 ms once, or — when the bridge reports that for most of its stalls its
+    /// thread was waiting for a CPU or woke that late from a timed wait — what it reports
+    /// (`BridgeStalls::budget`): then the gaps are the machine's, measured by the bridge itself,
+    /// not a fault of its schedule.
     fn kept_schedule(&self, hz: f64, stalls: &Stalls) -> bool {
         let slots = self.span_s * hz;
         let (stall_ms, stall_slots) = stalls.budget(hz);

@@ -6,8 +6,10 @@
 //!
 //! A busy 2-core machine deschedules the bridge now and then: its schedule then skips the slots
 //! it missed, and its estimate ages while it is not running. As in `bridge_e2e.rs`, the bridge's
-//! own account of its stalls (`timing: stalls`, with how much of them it was waiting for a CPU:
-//! `BridgeStalls`) widens the budgets by exactly what it says the machine took, and only then.
+//! own account of its stalls (`timing: stalls`, with how much of them it was waiting for a CPU
+//! or woke late from a timed wait — a virtual CPU the hypervisor stopped for 100 ms, measured on
+//! this VM: `BridgeStalls`) widens the budgets by exactly what it says the machine took, and only
+//! then.
 
 use std::path::PathBuf;
 use std::process::Command;

@@ -27,3 +27,4 @@ pub mod port;
 pub mod run;
 pub mod signing;
 pub mod source;
+pub mod wake;

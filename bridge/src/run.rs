@@ -107,6 +107,10 @@ pub struct Stalls {
     pub total_us: i64,
     /// Run-queue wait over the passes that found them, µs (`None`: not measurable here).
     pub cpu_wait_us: Option<i64>,
+    /// How much later than asked the thread's timed waits woke over those passes, µs
+    /// ([`crate::wake`]): the machine's too, including what a hypervisor took, which the
+    /// run-queue wait does not see (it may include part of that wait, at the wake-up).
+    pub late_wake_us: i64,
 }
 
 impl Stalls {
@@ -119,10 +123,11 @@ impl Stalls {
             |w| format!("{:.1} ms of it waiting for a CPU", w as f64 * 1e-3),
         );
         format!(
-            "{} (longest {:.1} ms, {:.1} ms in all, {wait})",
+            "{} (longest {:.1} ms, {:.1} ms in all, {wait}, {:.1} ms woken late)",
             self.count,
             self.longest_us as f64 * 1e-3,
-            self.total_us as f64 * 1e-3
+            self.total_us as f64 * 1e-3,
+            self.late_wake_us as f64 * 1e-3
         )
     }
 }
@@ -384,6 +389,8 @@ struct Pump {
     last_flow_sample: Option<Instant>,
     /// [`runqueue_wait_ns`] at the previous `emit_due` (paced and live runs).
     runqueue_prev: Option<u64>,
+    /// [`crate::wake::late_ns`] at the previous pass.
+    late_prev: u64,
     started: bool,
     /// The body rates over the last seconds (a replay's gyro columns, the autopilot's
     /// ATTITUDE/IMU), to compare the slow method with the rotation it saw
@@ -534,6 +541,7 @@ impl Pump {
         } else {
             None
         };
+        let woke_late = crate::wake::late_ns();
         let mut stall_seen = false;
         while let Some(mut due) = self.periph.next_due() {
             if due > now {
@@ -560,6 +568,7 @@ impl Pump {
                         (_, Some(a), Some(w)) => Some(a + w),
                         _ => None,
                     };
+                    st.late_wake_us += (woke_late.saturating_sub(self.late_prev) / 1000) as i64;
                 }
                 due = now;
             }
@@ -633,6 +642,7 @@ impl Pump {
         if runqueue.is_some() {
             self.runqueue_prev = runqueue;
         }
+        self.late_prev = woke_late;
         Ok(())
     }
 
@@ -1031,6 +1041,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         last_sample_wall: None,
         last_flow_sample: None,
         runqueue_prev: None,
+        late_prev: crate::wake::late_ns(),
         started: false,
     };
     let dur_us = cfg.duration_s.map(|d| (d * 1e6).round() as i64);

@@ -155,6 +155,10 @@ pub struct BridgeStalls {
     pub total_ms: f64,
     /// Of that, ms waiting for a CPU (0 when not measurable).
     pub cpu_wait_ms: f64,
+    /// Over the same passes, ms its timed waits woke later than asked (the machine's: a CPU
+    /// wait at the wake-up, or a virtual CPU the hypervisor stopped, which the CPU wait does
+    /// not see; 0 from a bridge that does not report it).
+    pub late_wake_ms: f64,
 }
 
 impl BridgeStalls {
@@ -167,26 +171,38 @@ impl BridgeStalls {
         else {
             return BridgeStalls::default();
         };
-        // "N (longest X ms, Y ms in all, Z ms of it waiting for a CPU)"
-        let n: Vec<f64> = l
-            .split(|c: char| !(c.is_ascii_digit() || c == '.'))
-            .filter_map(|x| x.parse().ok())
-            .collect();
-        match n[..] {
-            [count, longest_ms, total_ms, ref rest @ ..] => BridgeStalls {
-                count,
-                longest_ms,
-                total_ms,
-                cpu_wait_ms: rest.first().copied().unwrap_or(0.0),
-            },
-            _ => BridgeStalls::default(),
+        // "N (longest X ms, Y ms in all, Z ms of it waiting for a CPU, W ms woken late)"; the
+        // CPU wait may read "CPU wait not measurable".
+        let num = |s: &str| s.split_whitespace().next()?.parse::<f64>().ok();
+        let mut parts = l.trim().trim_end_matches(')').split([',', '(']);
+        let Some(count) = parts.next().and_then(num) else {
+            return BridgeStalls::default();
+        };
+        let mut st = BridgeStalls {
+            count,
+            ..BridgeStalls::default()
+        };
+        for p in parts {
+            let p = p.trim();
+            if let Some(v) = p.strip_prefix("longest").and_then(num) {
+                st.longest_ms = v;
+            } else if p.ends_with("in all") {
+                st.total_ms = num(p).unwrap_or(0.0);
+            } else if p.ends_with("waiting for a CPU") {
+                st.cpu_wait_ms = num(p).unwrap_or(0.0);
+            } else if p.ends_with("woken late") {
+                st.late_wake_ms = num(p).unwrap_or(0.0);
+            }
         }
+        st
     }
 
-    /// Whether the stalls were the machine's: the bridge's thread spent most of them runnable,
-    /// waiting for a CPU (descheduled), not blocked in a call of its own.
+    /// Whether the stalls were the machine's: for most of them the bridge's thread was runnable
+    /// but waiting for a CPU (descheduled), or asleep in a timed wait that woke that much later
+    /// than asked — not blocked in a call of its own, nor computing. The two may overlap (a
+    /// late wake-up's CPU wait is in both), so the larger stands for the machine's share.
     pub fn descheduled(&self) -> bool {
-        self.total_ms > 0.0 && self.cpu_wait_ms >= 0.5 * self.total_ms
+        self.total_ms > 0.0 && self.cpu_wait_ms.max(self.late_wake_ms) >= 0.5 * self.total_ms
     }
 
     /// The real-time budget: the longest gap a run may show, ms, and the slots at `hz` its stalls
@@ -591,6 +607,48 @@ pub(super) fn spec(name: &str) -> Spec {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_bridges_stall_line_is_read_and_judged() {
+        // A stall the hypervisor took: asleep, woken 95 ms late, hardly any CPU wait.
+        let vm = BridgeStalls::from_summary(
+            "  timing: stalls              3 (longest 93.1 ms, 278.7 ms in all, 0.6 ms of it \
+             waiting for a CPU, 270.2 ms woken late)",
+        );
+        assert_eq!(
+            (
+                vm.count,
+                vm.longest_ms,
+                vm.total_ms,
+                vm.cpu_wait_ms,
+                vm.late_wake_ms
+            ),
+            (3.0, 93.1, 278.7, 0.6, 270.2)
+        );
+        assert!(vm.descheduled());
+        assert_eq!(vm.budget(100.0), (103.1, 278.7 / 10.0 + 3.0));
+        // Neither waiting nor asleep: blocked in a call of its own (or computing) — its fault.
+        let own = BridgeStalls::from_summary(
+            "timing: stalls 1 (longest 93.1 ms, 93.1 ms in all, 0.6 ms of it waiting for a CPU, \
+             0.0 ms woken late)",
+        );
+        assert!(!own.descheduled());
+        assert_eq!(own.budget(100.0), (STALL_MS, STALL_MS / 10.0 - 1.0));
+        // The CPU wait not measurable, an older bridge's line, none at all.
+        let nm = BridgeStalls::from_summary(
+            "timing: stalls 2 (longest 50.0 ms, 60.0 ms in all, CPU wait not measurable, \
+             40.0 ms woken late)",
+        );
+        assert_eq!((nm.cpu_wait_ms, nm.late_wake_ms), (0.0, 40.0));
+        assert!(nm.descheduled());
+        let old = BridgeStalls::from_summary(
+            "timing: stalls 2 (longest 50.0 ms, 60.0 ms in all, 45.0 ms of it waiting for a CPU)",
+        );
+        assert_eq!((old.cpu_wait_ms, old.late_wake_ms), (45.0, 0.0));
+        assert!(old.descheduled());
+        assert_eq!(BridgeStalls::from_summary("timing: stalls 0").count, 0.0);
+        assert_eq!(BridgeStalls::from_summary("no such line").total_ms, 0.0);
+    }
 
     #[test]
     fn phi_matches_known_values() {
