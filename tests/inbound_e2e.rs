@@ -91,11 +91,16 @@ fn garbage_body_rates_and_distances_never_reach_the_wire() {
     {
         assert!(c == 0.0, "flow_comp with no valid distance: {c}");
     }
-    for i in num_list("integrated_x")
-        .into_iter()
-        .chain(num_list("integrated_y"))
-    {
-        assert!(i.abs() < 0.1, "{i}");
+    // The integrals are of a physical flow (below the 5 rad/s above) over their own interval:
+    // one that stretched over a stall of a busy machine (the intervals tile time) holds more,
+    // never a refused rate's.
+    let times = num_list("integration_time_us");
+    for axis in ["integrated_x", "integrated_y"] {
+        let ints = num_list(axis);
+        assert_eq!(ints.len(), times.len(), "{axis}");
+        for (i, t) in ints.iter().zip(&times) {
+            assert!(i.abs() <= 5.0 * t * 1e-6, "{axis} {i} over {t} µs");
+        }
     }
     assert!(
         num_list("integration_time_us")

@@ -282,7 +282,7 @@ impl Pacer {
         if let Some(t) = next {
             let d = m.wall(t).saturating_duration_since(Instant::now());
             if !d.is_zero() {
-                crate::wake::sleep(d.min(MAX_WAIT));
+                crate::machine::sleep(d.min(MAX_WAIT));
             }
         }
     }

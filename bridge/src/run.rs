@@ -25,6 +25,7 @@ use totflow_core::{
 
 use crate::config::{RunConfig, Speed};
 use crate::link::{self, Link, LinkStats};
+use crate::machine::{Snapshot, Taken};
 use crate::pacer::{Event, Feed, Mapping, Pacer};
 use crate::params::{self, ParamFile, Params, Setting};
 use crate::peripheral::{Emitted, MessageSet, Peripheral, PeripheralStats, Transmit};
@@ -94,9 +95,11 @@ pub struct Timing {
     pub stalls: Stalls,
 }
 
-/// Where the schedule fell behind by a whole period or more: how long, and how much of it the
-/// bridge's thread spent runnable but waiting for a CPU (Linux `/proc/thread-self/schedstat`;
-/// the rest it was not runnable: blocked in a call, or the clock jumped).
+/// Where the schedule fell behind by a whole period or more: how long, and what the machine took
+/// of it over the passes that found them ([`crate::machine`]): the bridge's thread runnable but
+/// waiting for a CPU (Linux `/proc/thread-self/schedstat`), its timed waits woken late, the
+/// hypervisor's steal from the CPUs. The rest was the bridge's own: blocked in a call, or
+/// computing.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Stalls {
     /// How many.
@@ -105,12 +108,9 @@ pub struct Stalls {
     pub longest_us: i64,
     /// All of them, µs late.
     pub total_us: i64,
-    /// Run-queue wait over the passes that found them, µs (`None`: not measurable here).
-    pub cpu_wait_us: Option<i64>,
-    /// How much later than asked the thread's timed waits woke over those passes, µs
-    /// ([`crate::wake`]): the machine's too, including what a hypervisor took, which the
-    /// run-queue wait does not see (it may include part of that wait, at the wake-up).
-    pub late_wake_us: i64,
+    /// What the machine took over the passes that found them, µs (see [`Taken`]; `None`s:
+    /// not measurable here).
+    pub taken: Taken,
 }
 
 impl Stalls {
@@ -118,28 +118,42 @@ impl Stalls {
         if self.count == 0 {
             return "0".into();
         }
-        let wait = self.cpu_wait_us.map_or_else(
-            || "CPU wait not measurable".to_owned(),
-            |w| format!("{:.1} ms of it waiting for a CPU", w as f64 * 1e-3),
-        );
+        let ms = |us: Option<i64>, what: &str| {
+            us.map_or_else(
+                || format!("{what} not measurable"),
+                |w| format!("{:.1} ms {what}", w as f64 * 1e-3),
+            )
+        };
+        let t = &self.taken;
         format!(
-            "{} (longest {:.1} ms, {:.1} ms in all, {wait}, {:.1} ms woken late)",
+            "{} (longest {:.1} ms, {:.1} ms in all, {}, {}, {})",
             self.count,
             self.longest_us as f64 * 1e-3,
             self.total_us as f64 * 1e-3,
-            self.late_wake_us as f64 * 1e-3
+            ms(t.cpu_wait_us, "of it waiting for a CPU"),
+            ms(Some(t.late_wake_us), "woken late"),
+            ms(t.stolen_us, "stolen from a CPU by the hypervisor"),
         )
     }
-}
 
-/// Nanoseconds this thread has spent runnable but waiting for a CPU (Linux schedstat).
-fn runqueue_wait_ns() -> Option<u64> {
-    std::fs::read_to_string("/proc/thread-self/schedstat")
-        .ok()?
-        .split_whitespace()
-        .nth(1)?
-        .parse()
-        .ok()
+    /// Counts one stall `late_us` long, over which the machine took `taken`.
+    fn add(&mut self, late_us: i64, taken: Taken) {
+        let sum = |a: Option<i64>, b: Option<i64>| {
+            if self.count == 0 {
+                b
+            } else {
+                a.zip(b).map(|(a, b)| a + b)
+            }
+        };
+        self.taken = Taken {
+            cpu_wait_us: sum(self.taken.cpu_wait_us, taken.cpu_wait_us),
+            late_wake_us: self.taken.late_wake_us + taken.late_wake_us,
+            stolen_us: sum(self.taken.stolen_us, taken.stolen_us),
+        };
+        self.count += 1;
+        self.longest_us = self.longest_us.max(late_us);
+        self.total_us += late_us;
+    }
 }
 
 /// What a run did, for the summary and the tests.
@@ -387,10 +401,8 @@ struct Pump {
     last_sample_wall: Option<Instant>,
     /// The newest sample's instant when the previous flow message left.
     last_flow_sample: Option<Instant>,
-    /// [`runqueue_wait_ns`] at the previous `emit_due` (paced and live runs).
-    runqueue_prev: Option<u64>,
-    /// [`crate::wake::late_ns`] at the previous pass.
-    late_prev: u64,
+    /// The machine's counters at the previous `emit_due` (paced and live runs).
+    machine_prev: Option<Snapshot>,
     started: bool,
     /// The body rates over the last seconds (a replay's gyro columns, the autopilot's
     /// ATTITUDE/IMU), to compare the slow method with the rotation it saw
@@ -536,12 +548,7 @@ impl Pump {
 
     /// Emits every message due at or before `now`.
     fn emit_due(&mut self, now: TimeUs) -> anyhow::Result<()> {
-        let runqueue = if self.timing.is_some() {
-            runqueue_wait_ns()
-        } else {
-            None
-        };
-        let woke_late = crate::wake::late_ns();
+        let machine = self.timing.is_some().then(Snapshot::now);
         let mut stall_seen = false;
         while let Some(mut due) = self.periph.next_due() {
             if due > now {
@@ -553,22 +560,10 @@ impl Pump {
             // over the stall, so it stays contiguous. In `max` every slot is sent (sample time
             // is not late).
             if self.map.is_some() && now - due >= self.periph.shortest_period_us() {
-                if !stall_seen && let Some(t) = &mut self.timing {
+                if !stall_seen && let (Some(t), Some(m)) = (&mut self.timing, &machine) {
                     stall_seen = true;
-                    let late = now - due;
-                    let st = &mut t.stalls;
-                    st.count += 1;
-                    st.longest_us = st.longest_us.max(late);
-                    st.total_us += late;
-                    let wait = runqueue
-                        .zip(self.runqueue_prev)
-                        .map(|(a, b)| (a.saturating_sub(b) / 1000) as i64);
-                    st.cpu_wait_us = match (st.count, st.cpu_wait_us, wait) {
-                        (1, _, w) => w,
-                        (_, Some(a), Some(w)) => Some(a + w),
-                        _ => None,
-                    };
-                    st.late_wake_us += (woke_late.saturating_sub(self.late_prev) / 1000) as i64;
+                    let taken = self.machine_prev.map(|p| m.since(&p)).unwrap_or_default();
+                    t.stalls.add(now - due, taken);
                 }
                 due = now;
             }
@@ -639,10 +634,9 @@ impl Pump {
                 }
             }
         }
-        if runqueue.is_some() {
-            self.runqueue_prev = runqueue;
+        if machine.is_some() {
+            self.machine_prev = machine;
         }
-        self.late_prev = woke_late;
         Ok(())
     }
 
@@ -1040,8 +1034,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         timing: factor.is_some().then(Timing::default),
         last_sample_wall: None,
         last_flow_sample: None,
-        runqueue_prev: None,
-        late_prev: crate::wake::late_ns(),
+        machine_prev: None,
         started: false,
     };
     let dur_us = cfg.duration_s.map(|d| (d * 1e6).round() as i64);

@@ -645,7 +645,7 @@ impl Source for BoardSource {
             // came: samples only matter when a message is due, and one wake-up per pass costs
             // less than one per frame.
             if !wait.is_zero() {
-                crate::wake::sleep(wait);
+                crate::machine::sleep(wait);
             }
             let first = self
                 .rx

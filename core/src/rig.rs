@@ -417,8 +417,11 @@ pub enum GainSource {
 /// ([`crate::rates::RateHistory`]) are high-passed ([`RigConfig::gyro_highpass_hz`]: the drift
 /// drops out), and a forgetful regression through the origin over both axes gives the gain,
 /// with its standard error from the residual (which holds the translation left after the
-/// high-pass, noise, and the texture's own changes). The translation a tilt causes lags the
-/// rotation by 90° (it is the tilt's integral) and averages out of the regression.
+/// high-pass, noise, and the texture's own changes). The translation a tilt causes does not
+/// average out: it is the rotation's double integral (`−(g/h)·∫∫ω`), in phase with the rotation
+/// and `g/(h·(2πf)²)` of it at a wobble frequency `f`, so the ratio reads high — measured on four
+/// PX4 SIH holds' true states at 3 m, by 9–23 % (README, PX4 section). Why it is not modelled
+/// away yet is there too.
 /// ArduPilot's own flow calibration (`FLOW_FXSCALER`) compares flow with the gyro the same way.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct GyroGain {

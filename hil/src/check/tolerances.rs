@@ -159,6 +159,10 @@ pub struct BridgeStalls {
     /// wait at the wake-up, or a virtual CPU the hypervisor stopped, which the CPU wait does
     /// not see; 0 from a bridge that does not report it).
     pub late_wake_ms: f64,
+    /// Over the same passes, the most steal time one CPU had, ms (the hypervisor stopping a
+    /// virtual CPU while the bridge ran on it, which neither of the others sees; 0 when not
+    /// reported).
+    pub stolen_ms: f64,
 }
 
 impl BridgeStalls {
@@ -171,8 +175,8 @@ impl BridgeStalls {
         else {
             return BridgeStalls::default();
         };
-        // "N (longest X ms, Y ms in all, Z ms of it waiting for a CPU, W ms woken late)"; the
-        // CPU wait may read "CPU wait not measurable".
+        // "N (longest X ms, Y ms in all, Z ms of it waiting for a CPU, W ms woken late, S ms
+        // stolen from a CPU by the hypervisor)"; a part may read "… not measurable".
         let num = |s: &str| s.split_whitespace().next()?.parse::<f64>().ok();
         let mut parts = l.trim().trim_end_matches(')').split([',', '(']);
         let Some(count) = parts.next().and_then(num) else {
@@ -192,17 +196,21 @@ impl BridgeStalls {
                 st.cpu_wait_ms = num(p).unwrap_or(0.0);
             } else if p.ends_with("woken late") {
                 st.late_wake_ms = num(p).unwrap_or(0.0);
+            } else if p.ends_with("by the hypervisor") {
+                st.stolen_ms = num(p).unwrap_or(0.0);
             }
         }
         st
     }
 
     /// Whether the stalls were the machine's: for most of them the bridge's thread was runnable
-    /// but waiting for a CPU (descheduled), or asleep in a timed wait that woke that much later
-    /// than asked — not blocked in a call of its own, nor computing. The two may overlap (a
-    /// late wake-up's CPU wait is in both), so the larger stands for the machine's share.
+    /// but waiting for a CPU (descheduled), asleep in a timed wait that woke that much later
+    /// than asked, or on a CPU the hypervisor stopped — not blocked in a call of its own, nor
+    /// computing. The three may overlap (a late wake-up's CPU wait is in two, a stopped CPU's
+    /// late wake-up too), so the largest stands for the machine's share.
     pub fn descheduled(&self) -> bool {
-        self.total_ms > 0.0 && self.cpu_wait_ms.max(self.late_wake_ms) >= 0.5 * self.total_ms
+        self.total_ms > 0.0
+            && self.cpu_wait_ms.max(self.late_wake_ms).max(self.stolen_ms) >= 0.5 * self.total_ms
     }
 
     /// The real-time budget: the longest gap a run may show, ms, and the slots at `hz` its stalls
@@ -627,10 +635,11 @@ mod tests {
         );
         assert!(vm.descheduled());
         assert_eq!(vm.budget(100.0), (103.1, 278.7 / 10.0 + 3.0));
-        // Neither waiting nor asleep: blocked in a call of its own (or computing) — its fault.
+        // Neither waiting nor asleep nor stopped: blocked in a call of its own (or computing) —
+        // its fault.
         let own = BridgeStalls::from_summary(
             "timing: stalls 1 (longest 93.1 ms, 93.1 ms in all, 0.6 ms of it waiting for a CPU, \
-             0.0 ms woken late)",
+             0.0 ms woken late, 0.0 ms stolen from a CPU by the hypervisor)",
         );
         assert!(!own.descheduled());
         assert_eq!(own.budget(100.0), (STALL_MS, STALL_MS / 10.0 - 1.0));
@@ -641,6 +650,16 @@ mod tests {
         );
         assert_eq!((nm.cpu_wait_ms, nm.late_wake_ms), (0.0, 40.0));
         assert!(nm.descheduled());
+        // Stopped by the hypervisor while it ran: the steal says so.
+        let st = BridgeStalls::from_summary(
+            "timing: stalls 1 (longest 153.3 ms, 153.3 ms in all, 56.0 ms of it waiting for a \
+             CPU, 0.0 ms woken late, 100.0 ms stolen from a CPU by the hypervisor)",
+        );
+        assert_eq!(
+            (st.cpu_wait_ms, st.late_wake_ms, st.stolen_ms),
+            (56.0, 0.0, 100.0)
+        );
+        assert!(st.descheduled());
         let old = BridgeStalls::from_summary(
             "timing: stalls 2 (longest 50.0 ms, 60.0 ms in all, 45.0 ms of it waiting for a CPU)",
         );
