@@ -350,6 +350,97 @@ fn the_lattice_track_brings_the_recorded_hovers_gain_to_one() {
     }
 }
 
+/// `--slow`: the slow method's estimates of the same hold, per retina, in the retina's frame —
+/// along its rows `vx` is the paper's OF (`two-axis.md`: yaw-0 retina flow_y = −OF, yaw-90
+/// retina flow_x = +OF), read below 1 of the truth (the slow method's gain, before the rig's).
+#[test]
+fn the_slow_log_holds_each_retinas_hover_estimates_in_its_frame() {
+    let slow = tmp("hold-slow.csv");
+    let slow_arg = slow.to_str().unwrap().to_owned();
+    replay_recorded_hold("-slow", &["--slow", &slow_arg]);
+    let truth = rig_truth(&tmp("hold-truth-slow.csv"));
+    let at = |t: f64| {
+        let i = truth.partition_point(|r| r.0 < t).clamp(1, truth.len() - 1);
+        (truth[i].1.to_degrees(), truth[i].2.to_degrees())
+    };
+    let text = std::fs::read_to_string(&slow).unwrap();
+    let mut lines = text.lines();
+    assert_eq!(
+        lines.next().unwrap(),
+        "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps"
+    );
+    let span = truth.last().unwrap().0 - truth[0].0;
+    let t0 = truth[0].0 + 2.0;
+    // Per retina: rows, measured, with rates seen; Σ v·Fᵀ and Σ F·Fᵀ (2×2) for v = B·F.
+    let mut rows = [0usize; 2];
+    let mut measured = [0usize; 2];
+    let mut seen = [0usize; 2];
+    let mut vf = [[[0.0f64; 2]; 2]; 2];
+    let mut ff = [[[0.0f64; 2]; 2]; 2];
+    for l in lines {
+        let f: Vec<&str> = l.split(',').collect();
+        assert_eq!(f.len(), 11, "{l}");
+        let num = |k: usize| f[k].parse::<f64>().unwrap();
+        let (t, i, described) = (num(0), f[1].parse::<usize>().unwrap(), num(2));
+        assert!((0.15..0.2).contains(&(t - described)), "{l}");
+        rows[i] += 1;
+        if t < t0 {
+            continue;
+        }
+        seen[i] += usize::from(!f[9].is_empty() && !f[10].is_empty());
+        if f[7] != "1" {
+            continue;
+        }
+        measured[i] += 1;
+        let (v, (fx, fy)) = ([num(3), num(4)], at(described));
+        assert!(
+            v.iter().chain(&[num(5), num(6)]).all(|x| x.is_finite()),
+            "{l}"
+        );
+        for r in 0..2 {
+            for c in 0..2 {
+                vf[i][r][c] += v[r] * [fx, fy][c];
+                ff[i][r][c] += [fx, fy][r] * [fx, fy][c];
+            }
+        }
+    }
+    for i in 0..2 {
+        // 50 estimates per second per retina.
+        let want = 50.0 * span;
+        assert!(
+            (rows[i] as f64 - want).abs() < 0.05 * want,
+            "retina {i}: {rows:?} rows"
+        );
+        assert!(
+            measured[i] * 10 > (rows[i] - 100) * 8,
+            "retina {i}: {measured:?}"
+        );
+        assert!(seen[i] * 100 > (rows[i] - 100) * 95, "retina {i}: {seen:?}");
+        // B = (Σ v·Fᵀ)(Σ F·Fᵀ)⁻¹; its first row is how vx reads the body flow.
+        let m = ff[i];
+        let det = m[0][0] * m[1][1] - m[0][1] * m[1][0];
+        let inv = [
+            [m[1][1] / det, -m[0][1] / det],
+            [-m[1][0] / det, m[0][0] / det],
+        ];
+        let b = |r: usize, c: usize| vf[i][r][0] * inv[0][c] + vf[i][r][1] * inv[1][c];
+        let (along, other) = if i == 0 {
+            (-b(0, 1), b(0, 0))
+        } else {
+            (b(0, 0), b(0, 1))
+        };
+        eprintln!(
+            "retina {i}: vx = {:.2}·flow_x + {:.2}·flow_y",
+            b(0, 0),
+            b(0, 1)
+        );
+        assert!(
+            (0.3..1.2).contains(&along) && other.abs() < 0.5 * along,
+            "retina {i}: vx reads {along:.2} of its axis, {other:.2} of the other"
+        );
+    }
+}
+
 /// (messages, valid, axis values > 0.5 rad/s off, > 1 rad/s off, per axis (r, error rms, gain)).
 type HoldStats = (usize, usize, usize, usize, [(f64, f64, f64); 2]);
 

@@ -64,6 +64,10 @@ pub struct Args {
     /// Write one row per flow output to this CSV (t_s,of_dps,quality,n_meas,…)
     #[arg(long, value_name = "PATH")]
     pub fused: Option<PathBuf>,
+    /// Write every slow-method estimate (hover and slow motion) to this CSV
+    /// (t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps)
+    #[arg(long, value_name = "PATH")]
+    pub slow: Option<PathBuf>,
     /// Stop at the first malformed replay row instead of counting and skipping it
     #[arg(long)]
     pub strict: bool,
@@ -131,6 +135,7 @@ pub struct FileConfig {
     duration: Option<f64>,
     measurements: Option<PathBuf>,
     fused: Option<PathBuf>,
+    slow: Option<PathBuf>,
     strict: Option<bool>,
     fail_fast: Option<bool>,
     lms: Option<String>,
@@ -176,6 +181,8 @@ pub struct RunConfig {
     pub measurements: Option<PathBuf>,
     /// Fused output log.
     pub fused: Option<PathBuf>,
+    /// Slow-method estimate log.
+    pub slow: Option<PathBuf>,
     /// Strict replay.
     pub strict: bool,
     /// Serial devices missing at start are an error instead of waited for.
@@ -472,6 +479,7 @@ impl RunConfig {
             duration_s,
             measurements: args.measurements.clone().or(file.measurements),
             fused: args.fused.clone().or(file.fused),
+            slow: args.slow.clone().or(file.slow),
             strict: args.strict || file.strict.unwrap_or(false),
             fail_fast: args.fail_fast || file.fail_fast.unwrap_or(false),
             params_file: args.params.clone().or(file.params),

@@ -388,6 +388,7 @@ struct Pump {
     links: Vec<Box<dyn Link>>,
     meas_log: Option<BufWriter<File>>,
     fused_log: Option<BufWriter<File>>,
+    slow_log: Option<BufWriter<File>>,
     /// Live runs: the host clock, on which measurements are stamped when their sample is taken in.
     live_clock: Option<Mapping>,
     /// Wall time of tlog stamps when paced at real time (sample time otherwise).
@@ -464,6 +465,37 @@ impl Pump {
         }
     }
 
+    /// One slow-method estimate of retina `retina`, with the body rates it saw (rad/s).
+    fn log_slow(
+        &mut self,
+        retina: usize,
+        e: &SlowEstimate,
+        seen: Option<(f64, f64)>,
+    ) -> anyhow::Result<()> {
+        let Some(w) = &mut self.slow_log else {
+            return Ok(());
+        };
+        let (p, q) = seen.map_or((String::new(), String::new()), |(p, q)| {
+            (
+                format!("{:.4}", p.to_degrees()),
+                format!("{:.4}", q.to_degrees()),
+            )
+        });
+        writeln!(
+            w,
+            "{:.6},{retina},{:.6},{:.4},{:.4},{:.4},{:.4},{},{},{p},{q}",
+            e.t.as_secs_f64(),
+            e.described.as_secs_f64(),
+            e.v_dps[0],
+            e.v_dps[1],
+            e.cov_dps2[0][0].max(0.0).sqrt(),
+            e.cov_dps2[1][1].max(0.0).sqrt(),
+            u8::from(e.measured),
+            u8::from(e.valid),
+        )?;
+        Ok(())
+    }
+
     fn log_measurement(&mut self, retina: usize, m: &Measurement) -> anyhow::Result<()> {
         if let Some(w) = &mut self.meas_log {
             writeln!(
@@ -536,6 +568,7 @@ impl Pump {
             if let Some(r) = seen {
                 self.rig.calibrate_gyro(i, &e, r);
             }
+            self.log_slow(i, &e, seen)?;
             self.retinas[i].slow = Some(e);
             self.retinas[i].slow_rot_seen = seen;
         }
@@ -1019,6 +1052,16 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
                 )
             })
             .transpose()?,
+        slow_log: cfg
+            .slow
+            .as_deref()
+            .map(|p| {
+                create_log(
+                    p,
+                    "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps",
+                )
+            })
+            .transpose()?,
         live_clock: if live { pacer.mapping() } else { None },
         wall_tlog: (live || factor.is_some_and(|f| f <= 1.0)).then(|| (Instant::now(), epoch_us)),
         map: None,
@@ -1098,7 +1141,10 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             tracing::warn!("{}: {e}", l.describe());
         }
     }
-    for w in [&mut p.meas_log, &mut p.fused_log].into_iter().flatten() {
+    for w in [&mut p.meas_log, &mut p.fused_log, &mut p.slow_log]
+        .into_iter()
+        .flatten()
+    {
         w.flush()?;
     }
     let mut sum = p.sum.clone();
