@@ -13,7 +13,8 @@ slow method's 0.15 s exponential window, as the bridge sees the body rates. Prin
 gain (regression through the origin, measured estimates above 1 m), the same in the wobble band
 (third-order high-pass at CORNER_HZ, default 0.3 Hz), and the band ratio of the reading to the
 rotation alone (what a gyro calibration sees: `RigConfig::use_gyro_gain`), and that ratio with
-the tilt's translation modelled (fitted freely, or fixed from the height). Then, from the truth
+the tilt's translation modelled (fitted freely, or fixed from the height), and the error left
+after the gain (all of it, below CORNER_HZ) against the rotation and translation. Then, from the truth
 only, the tilt's translation in that band fitted as c0·ω + c1·∫ω + c2·∫∫ω (−g/h for a pure
 tilt) and the band ratio of the total flow to the rotation (1 for an unbiased gyro calibration).
 """
@@ -94,6 +95,14 @@ def main():
             print(f"retina {ret} {'vx' if j == 0 else 'vy'}: gain {gain:.3f}, "
                   f"in the band {band:.3f}, band ratio to the rotation {gyro:.3f} "
                   f"(with the tilt term free {free:.3f}, fixed {fixed:.3f})")
+            # What is left after the gain: its RMS, the part below CORNER_HZ (what a hold
+            # integrates), against the rotation's and the true translation's RMS.
+            err, trans = vj[ok] - gain * fj[ok], (fj - rj)[ok]
+            low = lambda x: x - hp(x)
+            print(f"    error rms {err.std():.2f} °/s (below {corner} Hz {low(err).std():.2f}); "
+                  f"rotation rms {rj[ok].std():.2f}, translation rms {trans.std():.2f}; "
+                  f"r(error, translation) below {corner} Hz "
+                  f"{np.corrcoef(low(err), low(trans))[0, 1]:.2f}")
     # The truth alone: the tilt's translation in the band.
     grid = np.arange(tt[0] + 3, tt[-1], 0.02)
     on = lambda x: np.interp(grid, tt, x)
