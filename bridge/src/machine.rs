@@ -7,13 +7,15 @@
 //! blocked: either it woke and waited for a CPU (which `/proc/thread-self/schedstat` also
 //! counts) or its virtual CPU was stopped by the hypervisor, which nothing in the guest counts.
 //! Measured on this project's 2-core Firecracker VM under `stress-ng --cpu 2`: 5 ms sleeps now
-//! and then return after 100–105 ms with no run-queue wait at all (a whole 100 ms quota period
-//! of the host), and the bridge's schedule skipped that long. The lateness is summed per thread
+//! and then return after 100–105 ms with no run-queue wait at all (the host taking the virtual
+//! CPU for ≈ 100 ms — its scheduling period, we guess; the cause is not visible from inside),
+//! and the bridge's schedule skipped that long. The lateness is summed per thread
 //! ([`late_ns`]) so that the stall accounting in [`crate::run`] can say how much of a stall the
 //! machine took. A virtual CPU stopped while the thread was running is seen by neither: the
 //! kernel counts it as steal time (`/proc/stat`), per CPU — on the same VM 0.7 s per CPU in 31 s
-//! of `stress-ng --cpu 2` (a ~100 ms stop every 4–5 s on each), and one bridge stall of 153 ms
-//! had 56 ms of CPU wait, no late wake-up, and the rest on a stopped CPU.
+//! of `stress-ng --cpu 2` (if the stops last 100 ms, one every 4–5 s on each), and one bridge
+//! stall of 153 ms had 56 ms of CPU wait, no late wake-up, and the rest unexplained until the
+//! steal was read.
 
 use std::cell::Cell;
 use std::time::{Duration, Instant};
