@@ -131,6 +131,136 @@ pub fn warped_hz(corner_hz: f64, f_hz: f64, fe_hz: f64) -> f64 {
     corner_hz * libm::tan(PI * f_hz / fe_hz) / libm::tan(PI * corner_hz / fe_hz)
 }
 
+/// Mains flicker: lamps on 50 Hz and 60 Hz mains flicker at twice that, 100 Hz and 120 Hz.
+pub const MAINS_FLICKER_HZ: [f64; 2] = [100.0, 120.0];
+
+/// Notches at the mains flicker frequencies, after the band-pass (see
+/// [`crate::EstimatorConfig::mains_notch_q`]): second-order notches (bilinear, the "cookbook"
+/// form: zeros on the unit circle at `f0`, poles just inside at the same angle, unity gain
+/// away from it), one per frequency of [`MAINS_FLICKER_HZ`] below `0.45·Fe` (at lower rates
+/// a frequency is at or beyond Nyquist and aliases: a notch there would cut the band instead).
+///
+/// Why: the 30 Hz low-pass leaves −28 dB of 100 Hz (−31 dB of 120 Hz), and that residue is
+/// periodic: in a pair's cross-correlation it adds a cosine of period 10 ms (8.3 ms) whose
+/// crest pulls the peak towards the nearest multiple of it — at 100 °/s (Δt = 43 ms) towards
+/// 40 ms, i.e. +7.5 %. Measured on `check`'s `flicker-100` (30 % depth): bias +4.9 °/s at
+/// 100 °/s, `flicker-120` +2.5 °/s; the replays filtered by such notches before `totflow`: 0.00.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NotchCoeffs {
+    /// Per notch, normalised by `a0`: `b0 = b2`, `b1 = a1` (a notch's numerator is
+    /// `1 − 2cos ω0·z⁻¹ + z⁻²`), `a2`.
+    s: [NotchSection<f64>; 2],
+    n: usize,
+    fe_hz: f64,
+}
+
+/// One notch's coefficients: `H(z) = (b0 + a1 z⁻¹ + b0 z⁻²) / (1 + a1 z⁻¹ + a2 z⁻²)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NotchSection<S> {
+    b0: S,
+    a1: S,
+    a2: S,
+}
+
+impl NotchCoeffs {
+    /// Notches of quality factor `q` (centre ÷ −3 dB width) at every frequency of
+    /// [`MAINS_FLICKER_HZ`] below `0.45·fe_hz`; none when `q` is 0 (off) or not finite.
+    pub fn mains(q: f64, fe_hz: f64) -> NotchCoeffs {
+        let mut c = NotchCoeffs {
+            fe_hz,
+            ..Default::default()
+        };
+        if !(q.is_finite() && q > 0.0 && fe_hz.is_finite() && fe_hz > 0.0) {
+            return c;
+        }
+        for f0 in MAINS_FLICKER_HZ {
+            if f0 >= 0.45 * fe_hz {
+                continue;
+            }
+            let w0 = 2.0 * PI * f0 / fe_hz;
+            let alpha = libm::sin(w0) / (2.0 * q);
+            let a0 = 1.0 + alpha;
+            c.s[c.n] = NotchSection {
+                b0: 1.0 / a0,
+                a1: -2.0 * libm::cos(w0) / a0,
+                a2: (1.0 - alpha) / a0,
+            };
+            c.n += 1;
+        }
+        c
+    }
+
+    /// How many notches there are (0, 1 or 2).
+    pub fn len(&self) -> usize {
+        self.n
+    }
+
+    /// Whether there is none.
+    pub fn is_empty(&self) -> bool {
+        self.n == 0
+    }
+
+    /// The coefficients in the precision `S` runs in.
+    pub fn taps<S: Signal>(&self) -> NotchTaps<S> {
+        let conv = |s: &NotchSection<f64>| NotchSection {
+            b0: S::from_f64(s.b0),
+            a1: S::from_f64(s.a1),
+            a2: S::from_f64(s.a2),
+        };
+        NotchTaps {
+            s: [conv(&self.s[0]), conv(&self.s[1])],
+            n: self.n,
+        }
+    }
+
+    /// Magnitude of the notches' transfer function at `f_hz`.
+    pub fn gain_at(&self, f_hz: f64) -> f64 {
+        let w = 2.0 * PI * f_hz / self.fe_hz;
+        let (c1, s1) = (libm::cos(w), -libm::sin(w));
+        let (c2, s2) = (libm::cos(2.0 * w), -libm::sin(2.0 * w));
+        self.s[..self.n]
+            .iter()
+            .map(|s| {
+                cabs(s.b0 + s.a1 * c1 + s.b0 * c2, s.a1 * s1 + s.b0 * s2)
+                    / cabs(1.0 + s.a1 * c1 + s.a2 * c2, s.a1 * s1 + s.a2 * s2)
+            })
+            .product()
+    }
+}
+
+/// [`NotchCoeffs`] in one precision.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct NotchTaps<S> {
+    s: [NotchSection<S>; 2],
+    n: usize,
+}
+
+/// Per-pixel state of the notches (transposed Direct Form II: two values per notch), in the
+/// precision `S`.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Notch<S = f64> {
+    z: [[S; 2]; 2],
+}
+
+impl<S: Signal> Notch<S> {
+    /// Forgets the past (the band-pass's output it follows starts at 0).
+    pub fn reset(&mut self) {
+        *self = Notch::default();
+    }
+
+    /// Filters one value through every notch.
+    #[inline]
+    pub fn step(&mut self, c: &NotchTaps<S>, mut v: S) -> S {
+        for (s, z) in c.s[..c.n.min(2)].iter().zip(self.z.iter_mut()) {
+            let y = s.b0 * v + z[0];
+            z[0] = s.a1 * (v - y) + z[1];
+            z[1] = s.b0 * v - s.a2 * y;
+            v = y;
+        }
+        v
+    }
+}
+
 /// The coefficients in one precision ([`BandpassCoeffs::taps`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Taps<S> {
@@ -247,6 +377,57 @@ mod tests {
             assert!((rel - 1.0).abs() < 0.15, "f {f}: {rel}");
         }
         assert!((c.gain_at(10.0) - analog_gain(3.0, 30.0, 10.0)).abs() < 0.01);
+    }
+
+    #[test]
+    fn mains_notches_null_100_and_120_hz_and_leave_the_band() {
+        let c = NotchCoeffs::mains(5.0, 1000.0);
+        assert_eq!(c.len(), 2);
+        for f0 in MAINS_FLICKER_HZ {
+            assert!(c.gain_at(f0) < 1e-9, "{f0} Hz: {}", c.gain_at(f0));
+        }
+        // The band (3–30 Hz) within 1 %.
+        for f in [1.0, 3.0, 10.0, 30.0] {
+            assert!(
+                (c.gain_at(f) - 1.0).abs() < 0.01,
+                "{f} Hz: {}",
+                c.gain_at(f)
+            );
+        }
+        // Mains is held within ±1 %: at 99–101 Hz and 119–121 Hz the flicker is cut ≥ 17 dB.
+        for f in [99.0, 101.0, 119.0, 121.0] {
+            assert!(c.gain_at(f) < 0.15, "{f} Hz: {}", c.gain_at(f));
+        }
+        // Time domain, in f32 as on a Cortex-M4F: a 100 Hz sine is gone after the transient,
+        // a 10 Hz one passes.
+        let t = c.taps::<f32>();
+        for (f, lo, hi) in [(100.0, 0.0, 1e-3), (120.0, 0.0, 1e-3), (10.0, 0.99, 1.01)] {
+            let mut s = Notch::<f32>::default();
+            let mut peak = 0.0f32;
+            for i in 0..2000 {
+                let y = s.step(
+                    &t,
+                    libm::sinf(2.0 * core::f32::consts::PI * f * i as f32 / 1000.0),
+                );
+                if i >= 1000 {
+                    peak = peak.max(y.abs());
+                }
+            }
+            assert!((lo..=hi).contains(&peak), "{f} Hz: peak {peak}");
+        }
+        // At Fe = 250 Hz 120 Hz is beyond 0.45·Fe (it aliases to 130 Hz ≈ Nyquist): one notch.
+        assert_eq!(NotchCoeffs::mains(5.0, 250.0).len(), 1);
+        assert!(NotchCoeffs::mains(5.0, 200.0).is_empty());
+        // Off, or nonsense: no notch, unity gain.
+        for c in [
+            NotchCoeffs::mains(0.0, 1000.0),
+            NotchCoeffs::mains(f64::NAN, 1000.0),
+        ] {
+            assert!(c.is_empty());
+            assert_eq!(c.gain_at(100.0), 1.0);
+            let mut s = Notch::<f64>::default();
+            assert_eq!(s.step(&c.taps(), 0.25), 0.25);
+        }
     }
 
     #[test]

@@ -151,6 +151,16 @@ pub struct EstimatorConfig {
     /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
     /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it.
     pub light_gate_ratio: f64,
+    /// Quality factor of the notches at the mains flicker frequencies, 100 and 120 Hz, after
+    /// the band-pass ([`crate::bandpass::NotchCoeffs`]); each only where it is below 0.45·Fe.
+    /// [D] 5 (−3 dB over 90–110 Hz and 108–132 Hz; the 3–30 Hz band within 1 %; both pixels of
+    /// an LMS get the same filter, so the time of travel is unchanged). Measured by `check`:
+    /// `flicker-100` bias +4.9 → 0.0 °/s at 100 °/s, `flicker-120` +2.5 → 0.0, `flicker-100-10`
+    /// +2.1 → 0.0, the other scenarios within the README's figures (known limits, flicker). The
+    /// rig scenarios' 5 % flicker had been hiding time of travel's chance matches in hover; with
+    /// the notches they came back as under a steady light, which
+    /// [`crate::rig::RigConfig::slow_veto_along_sigmas`] answers. 0 disables them.
+    pub mains_notch_q: f64,
     /// Common-mode rejection: when the band-passed common mode of the 12 pixels carries, on a
     /// 0.5 s average, more than this many times the energy of their differences, something that
     /// is not motion moves all pixels together for longer than a light step does — flicker
@@ -181,7 +191,7 @@ pub struct EstimatorConfig {
     pub flicker_zero_delay: f64,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
-    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 30.1 % to 4.5 % of a 168 MHz
+    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 41.7 % to 4.96 % of a 168 MHz
     /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
     /// cross-correlation's exact integer sums stay `f64`. [D] false (`f64`, the reference every
     /// figure of the README is measured with).
@@ -230,6 +240,7 @@ impl Default for EstimatorConfig {
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
+            mains_notch_q: 5.0,
             common_mode_ratio: 0.0,
             flicker_ratio: 0.5,
             flicker_zero_delay: 0.3,
@@ -282,6 +293,12 @@ impl EstimatorConfig {
             "filter_delay_s",
             self.filter_delay_s,
             "0…0.5 s",
+        )?;
+        check(
+            self.mains_notch_q == 0.0 || (0.5..=50.0).contains(&self.mains_notch_q),
+            "mains_notch_q",
+            self.mains_notch_q,
+            "0 (off) or 0.5…50",
         )?;
         check(
             self.light_gate_ratio >= 0.0 && self.light_gate_ratio <= 1e6,

@@ -15,7 +15,7 @@
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
 
-use crate::bandpass::{Bandpass, BandpassCoeffs, Taps};
+use crate::bandpass::{Bandpass, BandpassCoeffs, Notch, NotchCoeffs, NotchTaps, Taps};
 use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
 use crate::retina::{N_PIXELS, lms_pixels};
@@ -142,6 +142,10 @@ enum Engine {
 struct Front<S: Signal> {
     taps: Taps<S>,
     bp: [Bandpass<S>; N_PIXELS],
+    /// The mains notches after the band-pass ([`EstimatorConfig::mains_notch_q`]).
+    notch_q: f64,
+    notch_taps: NotchTaps<S>,
+    notch: [Notch<S>; N_PIXELS],
     hyst: [Hysteresis<S>; N_PIXELS],
     /// Leaky 0.5 s means of the band-passed common mode's and differences' energy.
     cm_c2: S,
@@ -194,6 +198,7 @@ impl<S: Signal> Front<S> {
             high: S::from_f64(t.full_scale * t.high_frac),
             low: S::from_f64(t.full_scale * t.high_frac * t.low_of_high),
             light_gate_ratio: S::from_f64(cfg.light_gate_ratio),
+            notch_q: cfg.mains_notch_q,
             common_mode_ratio: S::from_f64(cfg.common_mode_ratio),
             flicker_ratio: S::from_f64(cfg.flicker_ratio),
             flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
@@ -205,6 +210,8 @@ impl<S: Signal> Front<S> {
     fn restart(&mut self, coeffs: &BandpassCoeffs, fe: f64) {
         self.taps = coeffs.taps();
         self.bp.iter_mut().for_each(Bandpass::reset);
+        self.notch_taps = NotchCoeffs::mains(self.notch_q, fe).taps();
+        self.notch.iter_mut().for_each(Notch::reset);
         self.hyst.iter_mut().for_each(Hysteresis::reset);
         self.cm_c2 = S::ZERO;
         self.cm_d2 = S::ZERO;
@@ -223,7 +230,8 @@ impl<S: Signal> Front<S> {
     #[inline]
     fn filter(&mut self, px: &[f32; N_PIXELS], y: &mut [S; N_PIXELS]) -> FrontOut {
         for k in 0..N_PIXELS {
-            y[k] = self.bp[k].step_taps(&self.taps, S::from_f32(px[k]));
+            let v = self.bp[k].step_taps(&self.taps, S::from_f32(px[k]));
+            y[k] = self.notch[k].step(&self.notch_taps, v);
         }
         let mut out = FrontOut {
             light_change: false,

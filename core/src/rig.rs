@@ -216,6 +216,25 @@ pub struct RigConfig {
     pub slow_veto_ratio: f64,
     /// σ multiplier of that speed bound. [D] 2.
     pub slow_veto_sigmas: f64,
+    /// A retina's rows also answer to the slow method along them: up to
+    /// [`RigConfig::slow_direction_max_dps`], a time-of-travel estimate of a retina's rows
+    /// channel that differs from the slow method's reading along the rows (its calibrated gain
+    /// divided out, valid or not) by more than this many of that reading's σ is vetoed. Under
+    /// steady light in hover (no flicker) the rows find ρ > 0.99 at a wrong delay on dozens of
+    /// LMSs at once — +25, +40, −65 °/s while the truth along them was −15, −8, −19 °/s on the
+    /// recorded ArduCopter hold (`tests/two_axis_e2e.rs`), within the ratio test's bound
+    /// (3 × (|v| + 2σ) ≈ 100 °/s there, the slow method's σ being 9–14 °/s across both axes).
+    /// A row reads `|f|²/(u·f)` of an oblique motion, up to 2× the component at 45°; off the
+    /// rows by more than ≈ 20° their correlation falls below ρ 0.99 (`hex-lms.md`), so within
+    /// the test's reach the law differs from the component by ≤ 13 %. The cost: a slow method
+    /// that under-reads fast motion before time of travel has calibrated its gain
+    /// ([`RigConfig::slow_calibration_dps`]) vetoes correct readings up to 80 °/s. [D] 3
+    /// (measured: that hold's axis values > 0.5 rad/s off 80 → 14 of 2994 with the mains
+    /// notches, 23 before them; `check --scenario all` the same PASS/FAIL set, `circle`
+    /// 22.4/17.1 → 21.8/17.1 %, `paper-flight` valid 96.0 → 95.8 %; with the reach at the
+    /// hand-over, 40 °/s: 60 on the hold; comparing with the law's interval `[v_x, 2·v_x]`
+    /// instead of `v_x`, at 3σ: 77, at 2σ: 49). 0 disables it.
+    pub slow_veto_along_sigmas: f64,
     /// When time of travel measures one direction only (one retina's rows), or nothing, on a
     /// rig of two or more mounts (retinas, or one retina's `--lms hex` directions), the slow
     /// method's estimates that saw the texture but were
@@ -296,6 +315,7 @@ impl Default for RigConfig {
             gyro_max_rel_se: 0.1,
             slow_veto_ratio: 3.0,
             slow_veto_sigmas: 2.0,
+            slow_veto_along_sigmas: 3.0,
             slow_direction_max_dps: 80.0,
             slow_direction_rel_sigma: 0.3,
             slow_direction_min_deg: 20.0,
@@ -854,7 +874,7 @@ impl Rig {
         let fast = estimates.iter().enumerate().any(|(i, t)| {
             t.valid
                 && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
-                && !self.vetoes(t, slow.get(self.parent_of(i)).copied().flatten())
+                && !self.vetoes(i, t, slow.get(self.parent_of(i)).copied().flatten())
         });
         if fast {
             self.last_fast = Some(now);
@@ -1115,7 +1135,7 @@ impl Rig {
         let mut slow_in = [false; MAX_OBS];
         let delta = |i: usize| rot_delta.get(i).copied().unwrap_or((None, None));
         for (i, e) in estimates.iter().enumerate() {
-            let veto = self.vetoes(e, slow.get(self.parent_of(i)).copied().flatten());
+            let veto = self.vetoes(i, e, slow.get(self.parent_of(i)).copied().flatten());
             if let Some(v) = vetoed.get_mut(i) {
                 *v = veto;
             }
@@ -1277,19 +1297,40 @@ impl Rig {
             && libm::fabs(e2.dot(&f)) > across_sigma(alone, e2)
     }
 
-    /// Whether the slow estimate `s` of a retina vetoes its time-of-travel estimate `e`
-    /// ([`RigConfig::slow_veto_ratio`]).
-    pub fn vetoes(&self, e: &Estimate, s: Option<SlowEstimate>) -> bool {
+    /// Whether the slow estimate `s` of a retina vetoes the time-of-travel estimate `e` of its
+    /// channel `ch` ([`RigConfig::slow_veto_ratio`], [`RigConfig::slow_veto_along_sigmas`]).
+    pub fn vetoes(&self, ch: usize, e: &Estimate, s: Option<SlowEstimate>) -> bool {
         let Some(s) = s else {
             return false;
         };
-        if self.cfg.slow_veto_ratio <= 0.0 || !e.valid || !s.measured {
+        if !e.valid || !s.measured {
             return false;
         }
         let [vx, vy] = s.v_dps;
-        let sigma = libm::sqrt(libm::fmax(s.cov_dps2[0][0] + s.cov_dps2[1][1], 0.0));
-        let bound = libm::sqrt(vx * vx + vy * vy) + self.cfg.slow_veto_sigmas * sigma;
-        bound.is_finite() && libm::fabs(f64::from(e.of_dps)) > self.cfg.slow_veto_ratio * bound
+        let of = f64::from(e.of_dps);
+        if self.cfg.slow_veto_ratio > 0.0 {
+            let sigma = libm::sqrt(libm::fmax(s.cov_dps2[0][0] + s.cov_dps2[1][1], 0.0));
+            let bound = libm::sqrt(vx * vx + vy * vy) + self.cfg.slow_veto_sigmas * sigma;
+            if bound.is_finite() && libm::fabs(of) > self.cfg.slow_veto_ratio * bound {
+                return true;
+            }
+        }
+        // Along the rows (a retina's rows channel, not its `--lms hex` diagonals), within the
+        // slow method's range: its reading along them, its calibrated gain divided out.
+        let k = self.cfg.slow_veto_along_sigmas;
+        let parent = self.parent_of(ch);
+        if k <= 0.0 || parent != ch || libm::fabs(of) > self.cfg.slow_direction_max_dps {
+            return false;
+        }
+        let (g, _) = self.slow_gain(parent);
+        let g = if g.is_finite() && g >= self.cfg.slow_gain_min {
+            g
+        } else {
+            1.0
+        };
+        let sx = libm::sqrt(libm::fmax(s.cov_dps2[0][0], 0.0)) / g;
+        let d = libm::fabs(of - vx / g);
+        sx.is_finite() && d.is_finite() && d > k * sx
     }
 
     /// Weighted least squares over `obs` (see the module docs).
@@ -2159,7 +2200,7 @@ mod tests {
         let fast = est(-430.0, 150);
         let s0 = slow(3.0, -2.0, 4.0, true);
         let s1 = slow(-1.0, 2.0, 4.0, true);
-        assert!(rig.vetoes(&fast, Some(s0)));
+        assert!(rig.vetoes(0, &fast, Some(s0)));
         let r = rig.estimate_with_slow(&[fast, Estimate::default()], &[Some(s0), Some(s1)], None);
         assert_eq!(r.vetoed, 1);
         assert_eq!(r.axes, 2);
@@ -2170,6 +2211,7 @@ mod tests {
         let off = Rig::new(
             RigConfig {
                 slow_veto_ratio: 0.0,
+                slow_veto_along_sigmas: 0.0,
                 ..RigConfig::default()
             },
             &[0.0, 90.0],
@@ -2177,13 +2219,31 @@ mod tests {
         let r = off.estimate_with_slow(&[fast, Estimate::default()], &[Some(s0), Some(s1)], None);
         assert_eq!(r.vetoed, 0);
         assert!(r.flow.y_rad_s.to_degrees() > 5.0, "{r:?}");
-        // A speed the slow method allows is not vetoed: 60 °/s while it reads 20 ± 6 (its model
-        // error grows with the speed) — 60 < 3 × (20 + 2 × 8.5).
-        assert!(!rig.vetoes(&est(60.0, 150), Some(slow(20.0, 0.0, 6.0, true))));
+        // A speed the slow method allows is not vetoed by the ratio: 60 °/s while it reads
+        // 20 ± 6 (its model error grows with the speed) — 60 < 3 × (20 + 2 × 8.5) …
+        let ratio_only = Rig::new(
+            RigConfig {
+                slow_veto_along_sigmas: 0.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        );
+        let s20 = slow(20.0, 0.0, 6.0, true);
+        assert!(!ratio_only.vetoes(0, &est(60.0, 150), Some(s20)));
+        // … but along the rows 60 is 40 from 20, more than 3 × 6: the rows answer to the slow
+        // method's reading there (uncalibrated, its gain is 1), on either retina, while a speed
+        // within 3σ of it, or beyond its range (80 °/s), or a diagonal channel's, is not.
+        assert!(rig.vetoes(0, &est(60.0, 150), Some(s20)));
+        assert!(rig.vetoes(1, &est(-45.0, 150), Some(slow(2.0, 1.0, 8.0, true))));
+        assert!(!rig.vetoes(0, &est(30.0, 150), Some(slow(24.0, 3.0, 4.0, true))));
+        assert!(!rig.vetoes(0, &est(90.0, 150), Some(s20)));
+        let hex = Rig::with_lms(RigConfig::default(), &[0.0], LmsSet::Hex);
+        assert!(hex.vetoes(0, &est(60.0, 150), Some(s20)));
+        assert!(!hex.vetoes(1, &est(60.0, 150), Some(s20)));
         // Nor is anything when the slow method did not measure, or time of travel is invalid.
-        assert!(!rig.vetoes(&fast, Some(slow(3.0, -2.0, 4.0, false))));
-        assert!(!rig.vetoes(&fast, None));
-        assert!(!rig.vetoes(&Estimate::default(), Some(s0)));
+        assert!(!rig.vetoes(0, &fast, Some(slow(3.0, -2.0, 4.0, false))));
+        assert!(!rig.vetoes(0, &fast, None));
+        assert!(!rig.vetoes(0, &Estimate::default(), Some(s0)));
     }
 
     #[test]

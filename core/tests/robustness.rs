@@ -385,3 +385,45 @@ fn honest_motion_is_not_taken_for_flicker() {
         }
     }
 }
+
+/// Mains flicker: a lamp on 50 Hz (60 Hz) mains dims by up to 30 % at 100 Hz (120 Hz). The
+/// 30 Hz low-pass leaves −28 dB of it, and that residue is periodic: it adds a 10 ms (8.3 ms)
+/// ripple to every pair's cross-correlation whose crest pulls the peak towards a multiple of
+/// the period (at 100 °/s, Δt = 43 ms, towards 40 ms: a higher OF). The notches after the
+/// band-pass (`mains_notch_q`) take it out: the median measurement reads the motion.
+#[test]
+fn mains_flicker_does_not_bias_time_of_travel() {
+    for f_hz in [100.0, 120.0] {
+        let run = |mains_notch_q: f64| {
+            let mut est = Estimator::new(EstimatorConfig {
+                mains_notch_q,
+                ..Default::default()
+            })
+            .unwrap();
+            let mut ret = Retina::new(Kind::Natural, 5);
+            let mut out = Vec::new();
+            for i in 0..8000i64 {
+                let phase = (core::f64::consts::TAU * f_hz * i as f64 * 1e-3).sin();
+                ret.light = 1.0 - 0.15 * (1.0 + phase);
+                let s = ret.step(i * 1000, 100.0, 1e-3);
+                est.handle_sample(&s);
+                drain(&mut est, &mut out);
+            }
+            let mut v: Vec<f64> = out.iter().map(|m| f64::from(m.of_dps)).collect();
+            (median(&mut v), out.len())
+        };
+        let (on, n_on) = run(EstimatorConfig::default().mains_notch_q);
+        let (off, n_off) = run(0.0);
+        eprintln!(
+            "{f_hz} Hz flicker: median {on:.2} °/s ({n_on}) with the notches, {off:.2} ({n_off}) without"
+        );
+        assert!(
+            n_on > 1000 && (on - 100.0).abs() < 1.0,
+            "{f_hz} Hz: {on} ({n_on})"
+        );
+        assert!(
+            off - 100.0 > 2.0,
+            "{f_hz} Hz: without the notches {off} ({n_off})"
+        );
+    }
+}

@@ -406,6 +406,11 @@ pub fn tolerances(name: &str, ctx: &TolContext) -> Tolerances {
             t.min_valid =
                 Some((1.0 - (chain.startup_s(ctx.fe_hz) + chain.fusion.window_s) / dur).max(0.0));
             bench(&mut t, 0.05);
+            // And no bias: what the 30 Hz low-pass leaves of 100/120 Hz is periodic and pulls
+            // every cross-correlation peak towards a multiple of its period (+4.9 °/s at 100 °/s
+            // under 30 % at 100 Hz before the mains notches, `EstimatorConfig::mains_notch_q`;
+            // 0.0 with them), so the clean scenario's 1 %, not the paper's 5 %.
+            t.max_rel_bias = Some(0.01);
         }
         "flicker-pwm" | "flicker-pwm-10" => {
             // The same under an LED's PWM aliased to 5 Hz, inside the band: the start-up is
