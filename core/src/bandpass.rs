@@ -156,7 +156,7 @@ pub struct NotchCoeffs {
 
 /// One notch's coefficients: `H(z) = (b0 + a1 z⁻¹ + b0 z⁻²) / (1 + a1 z⁻¹ + a2 z⁻²)`.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct NotchSection<S> {
+struct NotchSection<S> {
     b0: S,
     a1: S,
     a2: S,
@@ -251,6 +251,8 @@ impl<S: Signal> Notch<S> {
     /// Filters one value through every notch.
     #[inline]
     pub fn step(&mut self, c: &NotchTaps<S>, mut v: S) -> S {
+        // `n` is at most 2 by construction; saying so lets the compiler drop the slice's bounds
+        // check (measured on the Cortex-M4F: 838 → 833 instructions per LMS-sample).
         for (s, z) in c.s[..c.n.min(2)].iter().zip(self.z.iter_mut()) {
             let y = s.b0 * v + z[0];
             z[0] = s.a1 * (v - y) + z[1];
@@ -415,7 +417,8 @@ mod tests {
             }
             assert!((lo..=hi).contains(&peak), "{f} Hz: peak {peak}");
         }
-        // At Fe = 250 Hz 120 Hz is beyond 0.45·Fe (it aliases to 130 Hz ≈ Nyquist): one notch.
+        // At Fe = 250 Hz, 120 Hz is beyond 0.45·Fe (112.5 Hz: too near Nyquist for a notch that
+        // would not cut into the band's neighbourhood): one notch, at 100 Hz.
         assert_eq!(NotchCoeffs::mains(5.0, 250.0).len(), 1);
         assert!(NotchCoeffs::mains(5.0, 200.0).is_empty());
         // Off, or nonsense: no notch, unity gain.

@@ -337,6 +337,26 @@ fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
     );
 }
 
+/// `n` samples at 1 kHz of `ret` moving at `of` °/s through an estimator built from `cfg`;
+/// `before(i, ret)` sets up sample `i` (e.g. the light). Every measurement, and the estimator.
+fn at_1khz(
+    cfg: EstimatorConfig,
+    mut ret: Retina,
+    of: f64,
+    n: i64,
+    mut before: impl FnMut(i64, &mut Retina),
+) -> (Vec<Measurement>, Estimator) {
+    let mut est = Estimator::new(cfg).unwrap();
+    let mut out = Vec::new();
+    for i in 0..n {
+        before(i, &mut ret);
+        let s = ret.step(i * 1000, of, 1e-3);
+        est.handle_sample(&s);
+        drain(&mut est, &mut out);
+    }
+    (out, est)
+}
+
 /// The zero-delay test does not take motion for flicker: textures in honest motion at a steady
 /// light — fine (1/f) and coarse (random bars, sharp edges), slow and fast, both ways — rarely
 /// have their common mode removed (measured: 0–1.4 % of the samples, most at 200 °/s on the
@@ -350,18 +370,11 @@ fn honest_motion_is_not_taken_for_flicker() {
         for of in [25.0, 50.0, 200.0, 800.0, -300.0] {
             for seed in [3, 11] {
                 let run = |flicker_ratio: f64| {
-                    let mut est = Estimator::new(EstimatorConfig {
+                    let cfg = EstimatorConfig {
                         flicker_ratio,
                         ..Default::default()
-                    })
-                    .unwrap();
-                    let mut ret = Retina::new(kind, seed);
-                    let mut out = Vec::new();
-                    for i in 0..6000i64 {
-                        let s = ret.step(i * 1000, of, 1e-3);
-                        est.handle_sample(&s);
-                        drain(&mut est, &mut out);
-                    }
+                    };
+                    let (out, est) = at_1khz(cfg, Retina::new(kind, seed), of, 6000, |_, _| {});
                     let good = out
                         .iter()
                         .filter(|m| (f64::from(m.of_dps) - of).abs() <= 0.1 * of.abs())
@@ -395,20 +408,14 @@ fn honest_motion_is_not_taken_for_flicker() {
 fn mains_flicker_does_not_bias_time_of_travel() {
     for f_hz in [100.0, 120.0] {
         let run = |mains_notch_q: f64| {
-            let mut est = Estimator::new(EstimatorConfig {
+            let cfg = EstimatorConfig {
                 mains_notch_q,
                 ..Default::default()
-            })
-            .unwrap();
-            let mut ret = Retina::new(Kind::Natural, 5);
-            let mut out = Vec::new();
-            for i in 0..8000i64 {
+            };
+            let (out, _) = at_1khz(cfg, Retina::new(Kind::Natural, 5), 100.0, 8000, |i, ret| {
                 let phase = (core::f64::consts::TAU * f_hz * i as f64 * 1e-3).sin();
                 ret.light = 1.0 - 0.15 * (1.0 + phase);
-                let s = ret.step(i * 1000, 100.0, 1e-3);
-                est.handle_sample(&s);
-                drain(&mut est, &mut out);
-            }
+            });
             let mut v: Vec<f64> = out.iter().map(|m| f64::from(m.of_dps)).collect();
             (median(&mut v), out.len())
         };
