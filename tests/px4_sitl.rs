@@ -539,11 +539,18 @@ fn px4_ekf2_fuses_totflow_optical_flow_rad() {
         .map(|i| away + i)
         .expect("quality never came back with the board");
     let (t_away, t_back) = (polls[away].t, polls[back].t);
-    // Away ≈ 2 s (the board's), seen through 250 ms polls and the estimate's 0.25 s ageing.
-    let gap = t_back.saturating_sub(t_away);
+    // Away ≈ 2 s (the board's), seen through 250 ms polls and the estimate's 0.25 s ageing. The
+    // quality fell between polls `away − 1` and `away` and came back between `back − 1` and
+    // `back`: on a busy machine one `listener` call can take a second, so the gap is bounded from
+    // both sides by the polls around it (the latest fall to the earliest return is at most
+    // 3.5 s; the earliest fall to the latest return at least 1 s), not by one late poll's time.
+    let shortest = polls[back - 1].t.saturating_sub(t_away);
+    let longest = t_back.saturating_sub(polls[away.saturating_sub(1)].t);
     assert!(
-        gap >= Duration::from_millis(1000) && gap <= Duration::from_millis(4000),
-        "away {t_away:?} → back {t_back:?}"
+        longest >= Duration::from_millis(1000) && shortest <= Duration::from_millis(3500),
+        "away {t_away:?} → back {t_back:?} (polls {:?} and {:?} before them)",
+        polls[away.saturating_sub(1)].t,
+        polls[back - 1].t
     );
     let mut dts = Vec::new();
     for p in &polls[first_valid..] {

@@ -302,12 +302,19 @@ fn one_retina_with_the_diagonal_lms_measures_both_axes() {
 /// truth on both axes, and no valid message is far off it.
 #[test]
 fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
-    let (n, valid, far, wild, axes) = replay_recorded_hold("", &[]);
+    let stats = replay_recorded_hold("", &[]);
     // Measured (deterministic: seeded simulation, `--speed max`), b10d625 with the slow
     // method's σ bound at 20 °/s: valid 2767 of 2799 messages; 26 axis values more than
     // 0.5 rad/s off, 2 more than 1 rad/s; x r 0.74, error rms 0.126 rad/s; y 0.75, 0.130 (true
     // flow 0.18 rad/s rms). The estimator before the peak tests, the veto and that bound: valid
     // 2324, 112 and 72 such values, x r 0.35 and rms 0.80, y 0.28 and 0.37.
+    assert_follows_the_truth(stats);
+}
+
+/// The recorded hold's flow follows the truth: ≥ 90 % valid, at most 1 in 50 valid axis values
+/// more than 0.5 rad/s off and 1 in 500 more than 1 rad/s, r > 0.6 and error rms < 0.2 rad/s on
+/// both axes.
+fn assert_follows_the_truth((n, valid, far, wild, axes): HoldStats) {
     assert!(n > 2500, "{n} messages");
     assert!(valid * 10 > n * 9, "valid {valid} of {n}");
     assert!(
@@ -324,6 +331,16 @@ fn a_recorded_sitl_hover_gives_flow_that_follows_the_truth() {
             "axis {k}: r {r:.2}, error rms {rms:.3} rad/s"
         );
     }
+}
+
+/// The same hold under a steady light (`hover-steady`: no flicker, as outdoors). Before the mains
+/// notches the `hover` ground's 5 % of 100 Hz flicker kept most of time of travel's chance matches
+/// in hover below ρ 0.99 (2 873 cross-correlation measurements against 10 836 with them); with
+/// the notches both lights give about as many (10 836 and 10 645), but not the same ones: 14 and
+/// 44 axis values more than 0.5 rad/s off before the latency compensation, 18 and 45 with it.
+#[test]
+fn the_recorded_sitl_hover_under_a_steady_light_follows_the_truth_too() {
+    assert_follows_the_truth(replay_recorded_hold_over("hover-steady", "-steady", &[]));
 }
 
 /// The same hold with the lattice time of travel (`--lattice`): the flow's gain comes to ≈ 1
@@ -448,6 +465,11 @@ type HoldStats = (usize, usize, usize, usize, [(f64, f64, f64); 2]);
 /// `totflow` (with `extra` arguments). Returns (messages, valid, axis values > 0.5 rad/s off,
 /// > 1 rad/s off, per axis (r, error rms, gain through the origin)).
 fn replay_recorded_hold(tag: &str, extra: &[&str]) -> HoldStats {
+    replay_recorded_hold_over("hover", tag, extra)
+}
+
+/// [`replay_recorded_hold`] over the ground and light of the rig scenario `ground`.
+fn replay_recorded_hold_over(ground: &str, tag: &str, extra: &[&str]) -> HoldStats {
     let poses = common::root().join("tests/data/arducopter-hold-poses.csv");
     let (a, b, truth, fused) = (
         tmp(&format!("hold-fwd{tag}.csv")),
@@ -456,7 +478,7 @@ fn replay_recorded_hold(tag: &str, extra: &[&str]) -> HoldStats {
         tmp(&format!("hold-fused{tag}.csv")),
     );
     let st = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
-        .args(["sim", "--scenario", "hover", "--poses"])
+        .args(["sim", "--scenario", ground, "--poses"])
         .arg(&poses)
         .arg("--out")
         .arg(&a)

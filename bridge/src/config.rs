@@ -87,6 +87,10 @@ pub struct Args {
     /// Lowest fused quality sent as valid (0…255, 0 = no gate); below it the message carries quality 0 [default: 20]
     #[arg(long = "min-quality", value_name = "Q")]
     pub min_quality: Option<u32>,
+    /// Latency compensation: the fraction (0…1) of each fused estimate's lag extrapolated along
+    /// its recent trend, 0 = off [default: 0.35]
+    #[arg(long = "lag-compensation", value_name = "F")]
+    pub lag_compensation: Option<f64>,
     /// Keep the parameters set over MAVLink (PARAM_SET: TF_RATE, TF_MIN_QUAL, TF_METHOD, TF_MSGS,
     /// TF_YAW1…) in this TOML file, written atomically; at start they override the command line
     /// [default: not kept]
@@ -141,6 +145,7 @@ pub struct FileConfig {
     lms: Option<String>,
     lattice: Option<bool>,
     min_quality: Option<u32>,
+    lag_compensation: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -435,6 +440,15 @@ impl RunConfig {
         let min_quality = args.min_quality.or(file.min_quality).unwrap_or(20);
         let min_quality = u8::try_from(min_quality)
             .map_err(|_| invalid(format!("--min-quality {min_quality}: expected 0…255")))?;
+        let lag = args
+            .lag_compensation
+            .or(file.lag_compensation)
+            .unwrap_or(FusionConfig::default().extrapolation_gain);
+        if !(0.0..=1.0).contains(&lag) {
+            return Err(invalid(format!(
+                "--lag-compensation {lag}: expected a fraction 0…1 (0 = off)"
+            )));
+        }
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -464,6 +478,8 @@ impl RunConfig {
             estimator,
             fusion: FusionConfig {
                 min_quality,
+                lag_compensation: lag > 0.0,
+                extrapolation_gain: lag,
                 ..Default::default()
             },
             peripheral: PeripheralConfig {
@@ -516,6 +532,12 @@ mod tests {
         assert_eq!(c.estimator.lms, totflow_core::retina::LmsSet::Rows);
         let hex = parse(&["--lms", "hex"]).unwrap();
         assert_eq!(hex.estimator.lms, totflow_core::retina::LmsSet::Hex);
+        // The latency compensation: on at 0.35 of the lag, `--lag-compensation 0` turns it off.
+        assert!(c.fusion.lag_compensation && c.fusion.extrapolation_gain == 0.35);
+        let off = parse(&["--lag-compensation", "0"]).unwrap();
+        assert!(!off.fusion.lag_compensation);
+        let full = parse(&["--lag-compensation", "1"]).unwrap();
+        assert!(full.fusion.lag_compensation && full.fusion.extrapolation_gain == 1.0);
     }
 
     #[test]
@@ -562,6 +584,8 @@ mod tests {
                 "one vehicle",
             ),
             (&["--min-quality", "300"], "--min-quality"),
+            (&["--lag-compensation", "1.5"], "--lag-compensation 1.5"),
+            (&["--lag-compensation", "NaN"], "--lag-compensation NaN"),
             (&["--lms", "diagonal"], "--lms 'diagonal'"),
         ] {
             let e = parse(args).unwrap_err().to_string();
@@ -576,10 +600,11 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
+        assert_eq!(c.fusion.extrapolation_gain, 0.5);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);
         assert_eq!(c.peripheral.rate_hz, 200.0);

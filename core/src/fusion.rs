@@ -77,26 +77,44 @@ pub struct FusionConfig {
     /// reach them as valid. 0 disables the gate.
     pub min_quality: u8,
     /// Latency compensation: extrapolate the fused value from the moment its measurements
-    /// describe ([`Measurement::described`]) to the present with the trend of the recent
-    /// measurements. [D] off: measured on `check`'s paper scenarios it cut the latency
-    /// (paper-flight 141 → 111–121 ms, accel 109 → 18–62 ms) but raised σ (9.9 → 13–19 °/s,
-    /// 8.6 → 13–20 °/s): the correlation window smooths the flight's pitch wobble, and what it
-    /// smoothed cannot be extrapolated back. With the gyro's rotation swapped out of the
-    /// measurements ([`Fusion::push_with_rotation`]) it is no better: paper-flight σ 11.3 →
-    /// 19.3 °/s, accel 8.6 → 20.4 °/s, light-step CV 0.023 → 0.133. Off, the estimate is the
-    /// plain weighted mean (its translation lags by the correlation window and delay,
-    /// ≈ 0.1–0.15 s; its rotation is current when the gyro is given).
+    /// describe ([`Measurement::described`]) towards the present along the trend of the recent
+    /// measurements, by [`FusionConfig::extrapolation_gain`] of the way, when the estimate's
+    /// quality is at least [`FusionConfig::lag_min_quality`]; [`Estimate::lag_dps`] says how
+    /// much. [D] on. Measured by `check --scenario all` (off → on: gain 0.35 over a 0.3 s
+    /// trend, quality ≥ 200): `dash` (two retinas at 153 °/s) latency at |flow| ≥ 100 °/s
+    /// 55/51 → 36/34 ms (x/y; the target is 40 ms), `paper-flight` σ 12.0 → 11.0 °/s,
+    /// `paper-steps` CV 0.001 → 0.006, `accel` latency 109 → 85 ms and σ 8.6 → 12.3 °/s,
+    /// `reverse` σ 2.4 → 4.0 °/s, the rest within 0.5 point (the same PASS/FAIL set). The
+    /// whole lag (gain 1, as first tried over 0.15 s) cut it further (dash 7/0 ms) but the
+    /// correlation window smooths what it measures, and what it smoothed cannot be
+    /// extrapolated back: `paper-flight` σ 12.5, `accel` 20.4 °/s, `light-step` CV 0.073,
+    /// `reverse` and `square` failing. With the gyro's rotation swapped into the measurements
+    /// ([`Fusion::push_with_rotation`]) the trend is the translation's. Off, the estimate is
+    /// the plain weighted mean (its translation lags by the correlation window and delay,
+    /// ≈ 0.1–0.15 s).
     pub lag_compensation: bool,
-    /// Measurements (by arrival) the trend is fitted over, s. [D] 0.15 s: several windows'
-    /// worth of centres, short against the flight's changes of acceleration.
+    /// Measurements (by arrival) the trend is fitted over, s, at most 256 of them (thinned
+    /// evenly: `check`'s figures within 0.3 point of all of them, 3.4× fewer fusion
+    /// instructions on a Cortex-M7, `hil/firmware/README.md`). [D] 0.3 s (0.15 s: `dash`
+    /// 28/18 ms but `paper-flight` σ 12.8 °/s and `circle` valid 97.4 % at gain 0.5; 0.4 s at
+    /// 0.35: 38/31 ms, `circle` 93.6 %).
     pub trend_window_s: f64,
     /// Longest extrapolation, s. [D] 0.3 s (the centre of a window at the 10 °/s grid end).
     pub max_extrapolation_s: f64,
     /// Largest trend used, °/s². [D] 2000 °/s² (the paper's flights stay below 260 °/s²; a
-    /// step's transition must not throw the estimate further than that).
+    /// step's transition must not throw the estimate further than that; 500 changed
+    /// `check`'s figures by ≤ 0.5 point at gain 0.5).
     pub max_slope_dps2: f64,
-    /// Fraction of the lag that is extrapolated. [D] 1.
+    /// Fraction of the lag that is extrapolated. [D] 0.35 (measured over a 0.3 s trend: 0.25
+    /// left `dash` at 34/36 ms, 0.5 and 0.7 reached 25/24 and 18/16 ms but `square` failed at
+    /// 0.7 (5.0 % error on y) and `accel` σ rose to 12.4–16.6 °/s).
     pub extrapolation_gain: f64,
+    /// Lowest quality of an estimate that is extrapolated ([`FusionConfig::lag_compensation`]);
+    /// one below it is sent as measured. [D] 200 (measured at gain 0.35 over 0.3 s, `check
+    /// --scenario all`, 0 → 200: `dash` 31/31 → 37/33 ms, `circle` valid 95.6 → 99.4 %,
+    /// `shadow-sweep` wrong 2.5 → 2.1 %, `reverse` CV 0.056 → 0.040, `paper-flight` σ 10.6 →
+    /// 11.0 °/s; 100 and 150 lay between).
+    pub lag_min_quality: u8,
     /// An estimate more than this fraction (of max(|OF|, 10 °/s)) away from the one before it
     /// (of at most `max_age_s` ago), or a cross-correlation one with none before it (also after
     /// the `min_quality` gate dropped the held one), is unconfirmed: it is not held —
@@ -133,11 +151,12 @@ impl Default for FusionConfig {
             capacity: 8192,
             min_lms: 2,
             min_quality: 20,
-            lag_compensation: false,
-            trend_window_s: 0.15,
+            lag_compensation: true,
+            trend_window_s: 0.3,
             max_extrapolation_s: 0.3,
             max_slope_dps2: 2000.0,
-            extrapolation_gain: 1.0,
+            extrapolation_gain: 0.35,
+            lag_min_quality: 200,
             jump_rel: 0.3,
             jump_withhold: true,
         }
@@ -234,9 +253,19 @@ pub struct Estimate {
     /// The moment its measurements describe: the inliers' weighted mean of
     /// [`Measurement::described`] (a held estimate keeps its own; 0 when invalid).
     pub described: TimeUs,
+    /// The latency compensation's extrapolation included in `of_dps`, °/s
+    /// ([`FusionConfig::lag_compensation`]; 0 when none).
+    pub lag_dps: f32,
 }
 
 impl Estimate {
+    /// The value its measurements gave at [`Estimate::described`]: `of_dps` without the
+    /// latency compensation's extrapolation. What is compared with other measurements of that
+    /// moment (the slow method's, the speed bands), while `of_dps` is what is sent.
+    pub fn measured_dps(&self) -> f32 {
+        self.of_dps - self.lag_dps
+    }
+
     /// No estimate at `now` from a window of `n_total` measurements with spread `spread_dps`
     /// (withheld, or below the quality gate).
     fn invalid(now: TimeUs, n_total: u32, spread_dps: f64) -> Estimate {
@@ -288,6 +317,10 @@ pub struct Fusion {
 }
 
 /// Weighted (lower) median of `v`, sorting it in place by value.
+/// Most measurements the latency compensation's trend is fitted over
+/// ([`FusionConfig::trend_window_s`]); a fuller window is thinned evenly.
+const TREND_MAX_POINTS: usize = 256;
+
 fn weighted_median(v: &mut [(f64, f64)]) -> f64 {
     v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
     let total: f64 = v.iter().map(|e| e.1).sum();
@@ -444,15 +477,21 @@ impl Fusion {
             return self.aged(now);
         }
         let mut of = swx / sw;
-        if self.cfg.lag_compensation {
-            of += self.trend(now, of, swtau / sw, s, rn);
-        }
         let n_eff = sw / self.w_ref;
         let c = n_eff / (n_eff + self.cfg.n_half);
         let cv = s / libm::fmax(libm::fabs(m), 10.0);
         let r = cv / self.cfg.cv_ref;
         let a = (sw / w_all) / (1.0 + r * r);
         let q = libm::round(255.0 * c * a).clamp(1.0, 255.0) as u8;
+        let mut lag = 0.0;
+        if self.cfg.lag_compensation {
+            // The trend is fitted either way (its slope is the next fit's reference).
+            let t = self.trend(now, of, swtau / sw, s, rn);
+            if q >= self.cfg.lag_min_quality {
+                lag = t;
+            }
+        }
+        of += lag;
         if q < self.cfg.min_quality {
             // Measurements that disagree this much are evidence against the
             // held estimate too: drop it rather than let it age on.
@@ -470,6 +509,7 @@ impl Fusion {
             age_s: ((now - newest) as f64 * 1e-6) as f32,
             valid: true,
             described: now + libm::round(swtau / sw * 1e6) as i64,
+            lag_dps: lag as f32,
         };
         // A fresh estimate is confirmed when it agrees with the one before it
         // ([`FusionConfig::jump_rel`]), on new measurements: the same ones fused again at the
@@ -521,8 +561,14 @@ impl Fusion {
         };
         let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
         let b0 = self.slope;
+        // At most [`TREND_MAX_POINTS`] of the window's measurements, evenly by arrival: one
+        // LMS's cross-correlation measurements 1 ms apart share all but a sample of their
+        // window, and the robust scale's median sorts what is kept.
+        let in_window = |e: &&Entry| e.t <= now && now - e.t < tw;
+        let n = self.buf.iter().filter(in_window).count();
+        let stride = n.div_ceil(TREND_MAX_POINTS).max(1);
         self.dev.clear();
-        for e in self.buf.iter().filter(|e| e.t <= now && now - e.t < tw) {
+        for e in self.buf.iter().filter(in_window).step_by(stride) {
             let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
             self.dev
                 .push((libm::fabs(val(e) - (of + b0 * (tau - tau_s))), e.w));
@@ -538,7 +584,8 @@ impl Fusion {
         for (tau, x, w) in self
             .buf
             .iter()
-            .filter(|e| e.t <= now && now - e.t < tw)
+            .filter(in_window)
+            .step_by(stride)
             .filter_map(inlier)
         {
             sw += w;
@@ -553,7 +600,8 @@ impl Fusion {
         for (tau, x, w) in self
             .buf
             .iter()
-            .filter(|e| e.t <= now && now - e.t < tw)
+            .filter(in_window)
+            .step_by(stride)
             .filter_map(inlier)
         {
             stt += w * (tau - tc) * (tau - tc);
@@ -812,8 +860,9 @@ mod tests {
             on[4..6].iter().all(|e| !e.valid && e.quality == 0),
             "{on:?}"
         );
-        // Back at 50 °/s: it agrees with the last estimate sent, so it is sent at once.
-        assert!(on[6].valid && (on[6].of_dps - 50.0).abs() < 1e-3, "{on:?}");
+        // Back at 50 °/s: it agrees with the last estimate sent, so it is sent at once (the
+        // latency compensation's trend over the 50 °/s before the burst moves it by < 1 °/s).
+        assert!(on[6].valid && (on[6].of_dps - 50.0).abs() < 1.0, "{on:?}");
         assert!(on[7].valid, "{on:?}");
         // Off: the 910 °/s estimate is sent, with a quality.
         let off = burst(false);

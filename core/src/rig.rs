@@ -873,7 +873,7 @@ impl Rig {
         self.now = Some(now);
         let fast = estimates.iter().enumerate().any(|(i, t)| {
             t.valid
-                && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+                && libm::fabs(f64::from(t.measured_dps())) >= self.cfg.slow_handover_dps
                 && !self.vetoes(i, t, slow.get(self.parent_of(i)).copied().flatten())
         });
         if fast {
@@ -1071,7 +1071,7 @@ impl Rig {
             let (Some(s), Some(g)) = (s, self.gains.get_mut(i)) else {
                 continue;
             };
-            let v_tot = f64::from(t.of_dps);
+            let v_tot = f64::from(t.measured_dps());
             // What time of travel would read of the slow method's motion (its law, see
             // `along_residual`): |v|²/v_x, within 45° of the rows only (beyond, v_x is small and
             // noisy, and the rows' correlation weak).
@@ -1157,7 +1157,7 @@ impl Rig {
                 self.parent_of(c) == i
                     && !vetoed.get(c).copied().unwrap_or(false)
                     && t.valid
-                    && libm::fabs(f64::from(t.of_dps)) >= self.cfg.slow_handover_dps
+                    && libm::fabs(f64::from(t.measured_dps())) >= self.cfg.slow_handover_dps
             });
             if n < MAX_OBS
                 && !fast
@@ -1299,6 +1299,9 @@ impl Rig {
 
     /// Whether the slow estimate `s` of a retina vetoes the time-of-travel estimate `e` of its
     /// channel `ch` ([`RigConfig::slow_veto_ratio`], [`RigConfig::slow_veto_along_sigmas`]).
+    /// Here, as in the hand-over and the calibration, time of travel counts with its measured
+    /// value ([`Estimate::measured_dps`]: without the fusion's latency compensation), which
+    /// describes the moment the slow estimate does; what is solved and sent is extrapolated.
     pub fn vetoes(&self, ch: usize, e: &Estimate, s: Option<SlowEstimate>) -> bool {
         let Some(s) = s else {
             return false;
@@ -1307,7 +1310,7 @@ impl Rig {
             return false;
         }
         let [vx, vy] = s.v_dps;
-        let of = f64::from(e.of_dps);
+        let of = f64::from(e.measured_dps());
         if self.cfg.slow_veto_ratio > 0.0 {
             let sigma = libm::sqrt(libm::fmax(s.cov_dps2[0][0] + s.cov_dps2[1][1], 0.0));
             let bound = libm::sqrt(vx * vx + vy * vy) + self.cfg.slow_veto_sigmas * sigma;

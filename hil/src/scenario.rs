@@ -682,6 +682,20 @@ pub const RIG_SCENARIOS: &[RigScenario] = &[
         build: hover_3m,
     },
     RigScenario {
+        name: "hover-steady",
+        description: "the hover under a steady light (no flicker: outdoors, or DC-driven lamps) — the one the mains notches made time of travel's hover matches show up under (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: hover_steady,
+    },
+    RigScenario {
+        name: "hover-3m-steady",
+        description: "`hover-3m` under a steady light (20 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: hover_3m_steady,
+    },
+    RigScenario {
         name: "hover-blank",
         description: "the hover over a featureless floor (uniform reflectance): there is nothing to measure (20 s)",
         default_fe_hz: 1000,
@@ -701,6 +715,13 @@ pub const RIG_SCENARIOS: &[RigScenario] = &[
         default_fe_hz: 1000,
         default_mount_yaws_deg: RIG_TWO,
         build: circle,
+    },
+    RigScenario {
+        name: "dash",
+        description: "one lap of a 12 m square at 1.5 m, heading north, at 4 m/s (153 °/s) with 2-s speed blends: fast flight along the axes, where latency is measured at ≥ 100 °/s (21 s)",
+        default_fe_hz: 1000,
+        default_mount_yaws_deg: RIG_TWO,
+        build: dash,
     },
     RigScenario {
         name: "diagonal",
@@ -908,6 +929,22 @@ fn hover_3m() -> Result<RigWorld, String> {
     hover_at(3.0)
 }
 
+/// \[D\] The rig's light without its 5 % of 100 Hz flicker.
+fn steady(w: RigWorld) -> RigWorld {
+    RigWorld {
+        lighting: Lighting::constant(w.lighting.base_w_cm2(0.0)),
+        ..w
+    }
+}
+
+fn hover_steady() -> Result<RigWorld, String> {
+    hover_at(RIG_HEIGHT_M).map(steady)
+}
+
+fn hover_3m_steady() -> Result<RigWorld, String> {
+    hover_at(3.0).map(steady)
+}
+
 fn hover_blank() -> Result<RigWorld, String> {
     Ok(RigWorld {
         trajectory: hover_trajectory(RIG_HEIGHT_M)?,
@@ -968,6 +1005,27 @@ fn circle() -> Result<RigWorld, String> {
 }
 
 /// Out and back along both diagonals, 3 m each way.
+/// One lap of a 12 m square at 4 m/s and 1.5 m (153 °/s of flow on the legs), 2-s speed blends
+/// (peak acceleration ≈ 3.8 m/s², a 21° tilt), 1-s hover first.
+fn dash() -> Result<RigWorld, String> {
+    Ok(RigWorld {
+        trajectory: Trajectory::new(
+            Path::Legs {
+                waypoints: vec![(12.0, 0.0), (12.0, 12.0), (0.0, 12.0), (0.0, 0.0)],
+                cruise_m_s: 4.0,
+                blend_s: 2.0,
+                dwell_s: 0.0,
+            },
+            RIG_HEIGHT_M,
+            0.0,
+            1.0,
+            Wobble::small(),
+        )?,
+        ground: GroundSpec::Textured(GroundConfig::default()),
+        lighting: rig_light(),
+    })
+}
+
 fn diagonal() -> Result<RigWorld, String> {
     let d = 3.0 / 2f64.sqrt();
     Ok(RigWorld {

@@ -295,8 +295,13 @@ fn every_rig_scenario_runs_with_its_rig_and_with_another() {
         assert_eq!(run.len(), 125, "{}", sc.name);
         let n = sc.default_mount_yaws_deg.len();
         assert_eq!(n, if sc.name.starts_with("hex-") { 1 } else { 2 });
-        // Every rig scenario flies at 1.5 m but `hover-3m`, the hover where the loops fly.
-        let height = if sc.name == "hover-3m" { 3.0 } else { 1.5 };
+        // Every rig scenario flies at 1.5 m but `hover-3m` (and its steady-light twin), the
+        // hover where the loops fly.
+        let height = if sc.name.starts_with("hover-3m") {
+            3.0
+        } else {
+            1.5
+        };
         for s in &run {
             assert_eq!(s.retinas.len(), n);
             assert!(s.retinas.iter().all(|r| r.sample.is_valid()));

@@ -557,8 +557,8 @@ pub fn rig_tolerances(name: &str, ctx: &TolContext) -> RigTolerances {
         t.min_valid_all = Some(0.9);
     };
     match name {
-        "square" | "circle" | "diagonal" => flight(&mut t),
-        "hover" | "hover-3m" => hover(&mut t),
+        "square" | "circle" | "diagonal" | "dash" => flight(&mut t),
+        "hover" | "hover-3m" | "hover-steady" | "hover-3m-steady" => hover(&mut t),
         "hover-blank" | "hover-dark" => t.max_valid_all = Some(0.02),
         "hex-square" | "hex-circle" | "hex-diagonal" => {
             flight(&mut t);
