@@ -136,9 +136,9 @@ fn measure(
 }
 
 /// Seconds to run the two-retina chain over `data[i]` (retina `i`) after the untimed warm-up
-/// `w` samples, with the rig estimated every 10 ms of sample time; and the slow-method
-/// estimates made.
-fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool, lms: LmsSet) -> (f64, u64) {
+/// `w` samples, with the rig estimated every 10 ms of sample time (the fusions' latency
+/// compensation on or off: `lag`); and the slow-method estimates made.
+fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool, lms: LmsSet, lag: bool) -> (f64, u64) {
     let cfg = EstimatorConfig {
         fe_hz: Some(1000.0),
         lms,
@@ -155,7 +155,13 @@ fn rig_once(data: &[Vec<Sample>; 2], w: usize, slow: bool, lms: LmsSet) -> (f64,
     let mut rig = Rig::with_lms(RigConfig::default(), &[0.0, 90.0], lms);
     let ch = rig.mounts().len();
     let mut fus: Vec<Fusion> = (0..ch)
-        .map(|_| Fusion::new(FusionConfig::default()).expect("valid config"))
+        .map(|_| {
+            Fusion::new(FusionConfig {
+                lag_compensation: lag,
+                ..FusionConfig::default()
+            })
+            .expect("valid config")
+        })
         .collect();
     let mut slows: Vec<Option<SlowEstimate>> = vec![None; ch];
     let mut estimates = vec![Estimate::default(); ch];
@@ -297,21 +303,23 @@ fn main() {
         samples(1000.0, WARMUP_S + secs, 3),
         samples(1000.0, WARMUP_S + secs, 4),
     ];
-    for (slow, lms) in [
-        (true, LmsSet::Rows),
-        (false, LmsSet::Rows),
-        (true, LmsSet::Hex),
+    for (slow, lms, lag) in [
+        (true, LmsSet::Rows, true),
+        (true, LmsSet::Rows, false),
+        (false, LmsSet::Rows, true),
+        (true, LmsSet::Hex, true),
     ] {
         let runs: Vec<(f64, u64)> = (0..5)
-            .map(|_| rig_once(&rig_data, (WARMUP_S * 1000.0) as usize, slow, lms))
+            .map(|_| rig_once(&rig_data, (WARMUP_S * 1000.0) as usize, slow, lms, lag))
             .collect();
         let mut times: Vec<f64> = runs.iter().map(|r| r.0).collect();
         times.sort_by(f64::total_cmp);
         let t = times[2];
-        let label = match (slow, lms) {
-            (true, LmsSet::Rows) => "rig, slow method on",
-            (false, _) => "rig, slow method off",
-            (true, LmsSet::Hex) => "rig, --lms hex, slow on",
+        let label = match (slow, lms, lag) {
+            (true, LmsSet::Rows, true) => "rig, slow method on",
+            (true, LmsSet::Rows, false) => "rig, no lag compens.",
+            (false, _, _) => "rig, slow method off",
+            (true, LmsSet::Hex, _) => "rig, --lms hex, slow on",
         };
         println!(
             "{:<22} {:>6} {:>16} {:>14.1} {:>11.2}%  ({:.0} slow estimates/s per retina)",

@@ -316,11 +316,11 @@ pub struct Fusion {
     dropped: u64,
 }
 
-/// Weighted (lower) median of `v`, sorting it in place by value.
 /// Most measurements the latency compensation's trend is fitted over
 /// ([`FusionConfig::trend_window_s`]); a fuller window is thinned evenly.
 const TREND_MAX_POINTS: usize = 256;
 
+/// Weighted (lower) median of `v`, sorting it in place by value.
 fn weighted_median(v: &mut [(f64, f64)]) -> f64 {
     v.sort_unstable_by(|a, b| a.0.total_cmp(&b.0));
     let total: f64 = v.iter().map(|e| e.1).sum();
@@ -676,6 +676,72 @@ mod tests {
             method,
             of_dps: of as f32,
             score: 1.0,
+        }
+    }
+
+    #[test]
+    fn latency_compensation_extrapolates_its_share_of_the_lag_along_the_trend() {
+        // A ramp of 200 °/s² seen 70 ms late: every millisecond one measurement (LMS 0…9 in
+        // turn) of the flow 70 ms before its arrival, OF(t) = 100 + 200·t.
+        let truth = |t_s: f64| 100.0 + 200.0 * t_s;
+        let run = |cfg: FusionConfig| {
+            let mut f = Fusion::new(cfg).unwrap();
+            let mut e = Estimate::default();
+            for ms in 0..1000i64 {
+                let t = 1_000_000 + ms * 1000;
+                let described = t - 70_000;
+                f.push(&Measurement {
+                    t: TimeUs(t),
+                    described: TimeUs(described),
+                    lms: (ms % 10) as u8,
+                    method: MethodKind::Xcorr,
+                    of_dps: truth(described as f64 * 1e-6) as f32,
+                    score: 1.0,
+                });
+                if ms % 10 == 9 {
+                    e = f.estimate(TimeUs(t));
+                }
+            }
+            e
+        };
+        let on = run(FusionConfig::default());
+        assert!(on.valid && on.quality >= 200, "{on:?}");
+        let (now, described) = (on.t.0 as f64 * 1e-6, on.described.0 as f64 * 1e-6);
+        // The window's mean describes 70 ms + half the 40 ms window back: 89.5 ms.
+        assert!((now - described - 0.0895).abs() < 1e-3, "{on:?}");
+        // Measured: the truth at that moment; sent: 35 % of the way to the present.
+        assert!(
+            (f64::from(on.measured_dps()) - truth(described)).abs() < 0.05,
+            "{on:?}"
+        );
+        let want = truth(described) + 0.35 * 200.0 * (now - described);
+        assert!(
+            (f64::from(on.of_dps) - want).abs() < 0.2,
+            "{on:?} against {want}"
+        );
+        assert!((f64::from(on.lag_dps) - 0.35 * 200.0 * 0.0895).abs() < 0.2);
+        // The whole lag: the present.
+        let full = run(FusionConfig {
+            extrapolation_gain: 1.0,
+            ..FusionConfig::default()
+        });
+        assert!(
+            (f64::from(full.of_dps) - truth(now)).abs() < 0.3,
+            "{full:?}"
+        );
+        // Off, or below its quality floor: the measured value.
+        for cfg in [
+            FusionConfig {
+                lag_compensation: false,
+                ..FusionConfig::default()
+            },
+            FusionConfig {
+                lag_min_quality: 255,
+                ..FusionConfig::default()
+            },
+        ] {
+            let e = run(cfg);
+            assert!(e.lag_dps == 0.0 && (f64::from(e.of_dps) - truth(described)).abs() < 0.05);
         }
     }
 

@@ -986,46 +986,35 @@ fn square() -> Result<RigWorld, String> {
 
 /// r = 1.5 m at 0.8 m/s (centripetal 0.43 m/s², 2.5° of tilt), 2-s speed blends, 1-s hover first.
 fn circle() -> Result<RigWorld, String> {
+    textured_flight(Path::Circle {
+        radius_m: 1.5,
+        speed_m_s: 0.8,
+        laps: 2.0,
+        blend_s: 2.0,
+    })
+}
+
+/// One lap of a 12 m square at 4 m/s and 1.5 m (153 °/s of flow on the legs), 2-s speed blends
+/// (peak acceleration ≈ 3.8 m/s², a 21° tilt), 1-s hover first.
+fn dash() -> Result<RigWorld, String> {
+    textured_flight(Path::Legs {
+        waypoints: vec![(12.0, 0.0), (12.0, 12.0), (0.0, 12.0), (0.0, 0.0)],
+        cruise_m_s: 4.0,
+        blend_s: 2.0,
+        dwell_s: 0.0,
+    })
+}
+
+/// `path` at 1.5 m, heading north, 1-s hover first, over the textured floor under the rig's light.
+fn textured_flight(path: Path) -> Result<RigWorld, String> {
     Ok(RigWorld {
-        trajectory: Trajectory::new(
-            Path::Circle {
-                radius_m: 1.5,
-                speed_m_s: 0.8,
-                laps: 2.0,
-                blend_s: 2.0,
-            },
-            RIG_HEIGHT_M,
-            0.0,
-            1.0,
-            Wobble::small(),
-        )?,
+        trajectory: Trajectory::new(path, RIG_HEIGHT_M, 0.0, 1.0, Wobble::small())?,
         ground: GroundSpec::Textured(GroundConfig::default()),
         lighting: rig_light(),
     })
 }
 
 /// Out and back along both diagonals, 3 m each way.
-/// One lap of a 12 m square at 4 m/s and 1.5 m (153 °/s of flow on the legs), 2-s speed blends
-/// (peak acceleration ≈ 3.8 m/s², a 21° tilt), 1-s hover first.
-fn dash() -> Result<RigWorld, String> {
-    Ok(RigWorld {
-        trajectory: Trajectory::new(
-            Path::Legs {
-                waypoints: vec![(12.0, 0.0), (12.0, 12.0), (0.0, 12.0), (0.0, 0.0)],
-                cruise_m_s: 4.0,
-                blend_s: 2.0,
-                dwell_s: 0.0,
-            },
-            RIG_HEIGHT_M,
-            0.0,
-            1.0,
-            Wobble::small(),
-        )?,
-        ground: GroundSpec::Textured(GroundConfig::default()),
-        lighting: rig_light(),
-    })
-}
-
 fn diagonal() -> Result<RigWorld, String> {
     let d = 3.0 / 2f64.sqrt();
     Ok(RigWorld {
