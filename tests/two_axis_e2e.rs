@@ -337,7 +337,7 @@ fn assert_follows_the_truth((n, valid, far, wild, axes): HoldStats) {
 /// notches the `hover` ground's 5 % of 100 Hz flicker kept most of time of travel's chance matches
 /// in hover below ρ 0.99 (2 873 cross-correlation measurements against 10 836 with them); with
 /// the notches both lights give about as many (10 836 and 10 645), but not the same ones: 14 and
-/// 44 axis values more than 0.5 rad/s off before the latency compensation, 18 and 45 with it.
+/// 44 axis values more than 0.5 rad/s off before the latency compensation, 21 and 47 with it.
 #[test]
 fn the_recorded_sitl_hover_under_a_steady_light_follows_the_truth_too() {
     assert_follows_the_truth(replay_recorded_hold_over("hover-steady", "-steady", &[]));

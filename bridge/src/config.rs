@@ -88,7 +88,7 @@ pub struct Args {
     #[arg(long = "min-quality", value_name = "Q")]
     pub min_quality: Option<u32>,
     /// Latency compensation: the fraction (0…1) of each fused estimate's lag extrapolated along
-    /// its recent trend, 0 = off [default: 0.35]
+    /// its recent trend, 0 = off [default: 0.5]
     #[arg(long = "lag-compensation", value_name = "F")]
     pub lag_compensation: Option<f64>,
     /// Keep the parameters set over MAVLink (PARAM_SET: TF_RATE, TF_MIN_QUAL, TF_METHOD, TF_MSGS,
@@ -532,8 +532,8 @@ mod tests {
         assert_eq!(c.estimator.lms, totflow_core::retina::LmsSet::Rows);
         let hex = parse(&["--lms", "hex"]).unwrap();
         assert_eq!(hex.estimator.lms, totflow_core::retina::LmsSet::Hex);
-        // The latency compensation: on at 0.35 of the lag, `--lag-compensation 0` turns it off.
-        assert!(c.fusion.lag_compensation && c.fusion.extrapolation_gain == 0.35);
+        // The latency compensation: on at half the lag, `--lag-compensation 0` turns it off.
+        assert!(c.fusion.lag_compensation && c.fusion.extrapolation_gain == 0.5);
         let off = parse(&["--lag-compensation", "0"]).unwrap();
         assert!(!off.fusion.lag_compensation);
         let full = parse(&["--lag-compensation", "1"]).unwrap();

@@ -80,15 +80,16 @@ pub struct FusionConfig {
     /// describe ([`Measurement::described`]) towards the present along the trend of the recent
     /// measurements, by [`FusionConfig::extrapolation_gain`] of the way, when the estimate's
     /// quality is at least [`FusionConfig::lag_min_quality`]; [`Estimate::lag_dps`] says how
-    /// much. [D] on. Measured by `check --scenario all` (off → on: gain 0.35 over a 0.3 s
-    /// trend, quality ≥ 200): `dash` (two retinas at 153 °/s) latency at |flow| ≥ 100 °/s
-    /// 55/51 → 36/34 ms (x/y; the target is 40 ms), `paper-flight` σ 12.0 → 11.0 °/s,
-    /// `paper-steps` CV 0.001 → 0.006, `accel` latency 109 → 85 ms and σ 8.6 → 12.3 °/s,
-    /// `reverse` σ 2.4 → 4.0 °/s, the rest within 0.5 point (the same PASS/FAIL set). The
-    /// whole lag (gain 1, as first tried over 0.15 s) cut it further (dash 7/0 ms) but the
-    /// correlation window smooths what it measures, and what it smoothed cannot be
-    /// extrapolated back: `paper-flight` σ 12.5, `accel` 20.4 °/s, `light-step` CV 0.073,
-    /// `reverse` and `square` failing. With the gyro's rotation swapped into the measurements
+    /// much. [D] on. Measured by `check --scenario all` (off → on: half the lag over a 0.3 s
+    /// trend, quality ≥ 200; seed 1): `dash` (two retinas at 153 °/s) latency at |flow| ≥
+    /// 100 °/s 55/51 → 31/28 ms (x/y; the target is 40 ms; seeds 2–4: 37/29, 33/32,
+    /// 45/35 ms), `paper-flight` σ 12.0 → 10.8 °/s, `paper-steps` CV 0.001 → 0.009, `accel`
+    /// latency 109 → 74 ms and σ 8.6 → 14.7 °/s, `reverse` σ 2.4 → 5.2 °/s, `shadow-sweep`
+    /// wrong 2.1 → 2.4 %, the rest within 0.5 point (the same PASS/FAIL set). The whole lag
+    /// (gain 1, as first tried over 0.15 s) cut it further (dash 7/0 ms) but the correlation
+    /// window smooths what it measures, and what it smoothed cannot be extrapolated back:
+    /// `paper-flight` σ 12.5, `accel` 20.4 °/s, `light-step` CV 0.073, `reverse` and `square`
+    /// failing. With the gyro's rotation swapped into the measurements
     /// ([`Fusion::push_with_rotation`]) the trend is the translation's. Off, the estimate is
     /// the plain weighted mean (its translation lags by the correlation window and delay,
     /// ≈ 0.1–0.15 s).
@@ -96,8 +97,8 @@ pub struct FusionConfig {
     /// Measurements (by arrival) the trend is fitted over, s, at most 256 of them (thinned
     /// evenly: `check`'s figures within 0.3 point of all of them, 3.4× fewer fusion
     /// instructions on a Cortex-M7, `hil/firmware/README.md`). [D] 0.3 s (0.15 s: `dash`
-    /// 28/18 ms but `paper-flight` σ 12.8 °/s and `circle` valid 97.4 % at gain 0.5; 0.4 s at
-    /// 0.35: 38/31 ms, `circle` 93.6 %).
+    /// 28/18 ms but `paper-flight` σ 12.8 °/s and `circle` valid 97.4 % at gain 0.5 without
+    /// the quality floor; 0.4 s at 0.35: 38/31 ms, `circle` 93.6 %).
     pub trend_window_s: f64,
     /// Longest extrapolation, s. [D] 0.3 s (the centre of a window at the 10 °/s grid end).
     pub max_extrapolation_s: f64,
@@ -105,9 +106,10 @@ pub struct FusionConfig {
     /// step's transition must not throw the estimate further than that; 500 changed
     /// `check`'s figures by ≤ 0.5 point at gain 0.5).
     pub max_slope_dps2: f64,
-    /// Fraction of the lag that is extrapolated. [D] 0.35 (measured over a 0.3 s trend: 0.25
-    /// left `dash` at 34/36 ms, 0.5 and 0.7 reached 25/24 and 18/16 ms but `square` failed at
-    /// 0.7 (5.0 % error on y) and `accel` σ rose to 12.4–16.6 °/s).
+    /// Fraction of the lag that is extrapolated. [D] 0.5 (measured over a 0.3 s trend with the
+    /// quality floor: 0.35 left `dash` at 36/34 ms with `accel` σ 12.3 and `reverse` 4.0 °/s;
+    /// 0.65 reached 26/24 ms but `accel` (CV 0.112 on `OPTICAL_FLOW_RAD`, limit 0.10) and
+    /// `square` failed).
     pub extrapolation_gain: f64,
     /// Lowest quality of an estimate that is extrapolated ([`FusionConfig::lag_compensation`]);
     /// one below it is sent as measured. [D] 200 (measured at gain 0.35 over 0.3 s, `check
@@ -155,7 +157,7 @@ impl Default for FusionConfig {
             trend_window_s: 0.3,
             max_extrapolation_s: 0.3,
             max_slope_dps2: 2000.0,
-            extrapolation_gain: 0.35,
+            extrapolation_gain: 0.5,
             lag_min_quality: 200,
             jump_rel: 0.3,
             jump_withhold: true,
@@ -709,17 +711,17 @@ mod tests {
         let (now, described) = (on.t.0 as f64 * 1e-6, on.described.0 as f64 * 1e-6);
         // The window's mean describes 70 ms + half the 40 ms window back: 89.5 ms.
         assert!((now - described - 0.0895).abs() < 1e-3, "{on:?}");
-        // Measured: the truth at that moment; sent: 35 % of the way to the present.
+        // Measured: the truth at that moment; sent: half of the way to the present.
         assert!(
             (f64::from(on.measured_dps()) - truth(described)).abs() < 0.05,
             "{on:?}"
         );
-        let want = truth(described) + 0.35 * 200.0 * (now - described);
+        let want = truth(described) + 0.5 * 200.0 * (now - described);
         assert!(
             (f64::from(on.of_dps) - want).abs() < 0.2,
             "{on:?} against {want}"
         );
-        assert!((f64::from(on.lag_dps) - 0.35 * 200.0 * 0.0895).abs() < 0.2);
+        assert!((f64::from(on.lag_dps) - 0.5 * 200.0 * 0.0895).abs() < 0.2);
         // The whole lag: the present.
         let full = run(FusionConfig {
             extrapolation_gain: 1.0,
