@@ -231,3 +231,60 @@ fn realtime_board_to_pty_and_udp_keeps_rate_and_sign() {
     assert!(udp.contains("identical"), "{udp}");
     assert!(took < Duration::from_secs(25), "took {took:?}");
 }
+
+/// The latency at |flow| ≥ 100 °/s on `dash`'s line, x and y (ms).
+fn fast_latency(stdout: &str) -> (f64, f64) {
+    let line = stdout
+        .lines()
+        .find(|l| l.contains("at |flow| ≥ 100 °/s x"))
+        .unwrap_or_else(|| panic!("no latency at ≥ 100 °/s in\n{stdout}"));
+    let tail = &line[line.find("at |flow| ≥ 100 °/s x").unwrap()..];
+    let ms: Vec<f64> = tail
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().unwrap())
+        .collect();
+    // "at |flow| ≥ 100 °/s x 31 ms, y 28 ms (1070 messages)": 100, 31, 28, 1070.
+    assert!(ms.len() >= 4 && ms[0] == 100.0, "{line}");
+    (ms[1], ms[2])
+}
+
+#[test]
+fn fast_flight_is_sent_within_40_ms_with_the_latency_compensation() {
+    // Two retinas at 4 m/s and 1.5 m (153 °/s): the latency target, ≤ 40 ms at |flow|
+    // ≥ 100 °/s, on both axes with the bridge's defaults (31/28 ms with seed 1), and well above
+    // it with the compensation off (55/51 ms): the translation's lag is the correlation window's.
+    let (out, stdout, _) = check(&["--scenario", "dash", "--speed", "max"]);
+    assert_eq!(out.status.code(), Some(0), "{stdout}");
+    assert_eq!(rig_row(&stdout, "dash")[22], "PASS", "{stdout}");
+    let (x, y) = fast_latency(&stdout);
+    assert!(x <= 40.0 && y <= 40.0, "x {x} ms, y {y} ms\n{stdout}");
+    let dir = std::env::temp_dir().join(format!("totflow-nolag-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let wrapper = dir.join("totflow-nolag");
+    std::fs::write(
+        &wrapper,
+        format!(
+            "#!/bin/sh\nexec '{}' \"$@\" --lag-compensation 0\n",
+            env!("CARGO_BIN_EXE_totflow")
+        ),
+    )
+    .unwrap();
+    std::fs::set_permissions(
+        &wrapper,
+        std::os::unix::fs::PermissionsExt::from_mode(0o755),
+    )
+    .unwrap();
+    let off = Command::new(env!("CARGO_BIN_EXE_totflow-hil"))
+        .args(["check", "--scenario", "dash", "--speed", "max"])
+        .env("TOTFLOW_BIN", &wrapper)
+        .output()
+        .expect("spawn totflow-hil");
+    let off = String::from_utf8_lossy(&off.stdout).to_string();
+    let (xo, yo) = fast_latency(&off);
+    assert!(
+        xo > x + 10.0 && yo > y + 10.0,
+        "off x {xo} y {yo} ms\n{off}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
