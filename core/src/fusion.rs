@@ -95,7 +95,7 @@ pub struct FusionConfig {
     /// ≈ 0.1–0.15 s).
     pub lag_compensation: bool,
     /// Measurements (by arrival) the trend is fitted over, s, at most 256 of them (thinned
-    /// evenly: `check`'s figures within 0.3 point of all of them, 3.4× fewer fusion
+    /// evenly: `check`'s figures within 0.3 point of all of them, 4.8× fewer fusion
     /// instructions on a Cortex-M7, `hil/firmware/README.md`). [D] 0.3 s (0.15 s: `dash`
     /// 28/18 ms but `paper-flight` σ 12.8 °/s and `circle` valid 97.4 % at gain 0.5 without
     /// the quality floor; 0.4 s at 0.35: 38/31 ms, `circle` 93.6 %).
@@ -300,6 +300,8 @@ pub struct Fusion {
     buf: VecDeque<Entry>,
     scratch: Vec<(f64, f64)>,
     dev: Vec<(f64, f64)>,
+    /// The trend fit's thinned measurements: (time relative to now s, value, weight).
+    trend_pts: Vec<(f64, f64, f64)>,
     last: Option<(Estimate, TimeUs)>,
     /// Whether the held estimate agreed with the one before it ([`FusionConfig::jump_rel`]).
     confirmed: bool,
@@ -349,6 +351,7 @@ impl Fusion {
             buf: VecDeque::with_capacity(cfg.capacity),
             scratch: Vec::with_capacity(cfg.capacity),
             dev: Vec::with_capacity(cfg.capacity),
+            trend_pts: Vec::with_capacity(TREND_MAX_POINTS),
             last: None,
             confirmed: false,
             withheld: false,
@@ -569,27 +572,24 @@ impl Fusion {
         let in_window = |e: &&Entry| e.t <= now && now - e.t < tw;
         let n = self.buf.iter().filter(in_window).count();
         let stride = n.div_ceil(TREND_MAX_POINTS).max(1);
+        self.trend_pts.clear();
+        self.trend_pts.extend(
+            self.buf
+                .iter()
+                .filter(in_window)
+                .step_by(stride)
+                .map(|e| ((e.t - now) as f64 * 1e-6 + e.back_s, val(e), e.w)),
+        );
+        // Distance from the line through the estimate with the last fit's slope.
+        let off = |&(tau, v, _): &(f64, f64, f64)| libm::fabs(v - (of + b0 * (tau - tau_s)));
         self.dev.clear();
-        for e in self.buf.iter().filter(in_window).step_by(stride) {
-            let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
-            self.dev
-                .push((libm::fabs(val(e) - (of + b0 * (tau - tau_s))), e.w));
-        }
+        self.dev
+            .extend(self.trend_pts.iter().map(|p| (off(p), p.2)));
         let s_t = libm::fmax(1.4826 * weighted_median(&mut self.dev), s);
         let k = self.cfg.reject_k * s_t;
+        let inliers = || self.trend_pts.iter().filter(move |p| off(p) <= k);
         let (mut sw, mut st, mut sx) = (0.0, 0.0, 0.0);
-        let inlier = |e: &Entry| {
-            let tau = (e.t - now) as f64 * 1e-6 + e.back_s;
-            let v = val(e);
-            (libm::fabs(v - (of + b0 * (tau - tau_s))) <= k).then_some((tau, v, e.w))
-        };
-        for (tau, x, w) in self
-            .buf
-            .iter()
-            .filter(in_window)
-            .step_by(stride)
-            .filter_map(inlier)
-        {
+        for &(tau, x, w) in inliers() {
             sw += w;
             st += w * tau;
             sx += w * x;
@@ -599,13 +599,7 @@ impl Fusion {
         }
         let (tc, xc) = (st / sw, sx / sw);
         let (mut stt, mut stx) = (0.0, 0.0);
-        for (tau, x, w) in self
-            .buf
-            .iter()
-            .filter(in_window)
-            .step_by(stride)
-            .filter_map(inlier)
-        {
+        for &(tau, x, w) in inliers() {
             stt += w * (tau - tc) * (tau - tc);
             stx += w * (tau - tc) * (x - xc);
         }

@@ -683,7 +683,7 @@ pub const RIG_SCENARIOS: &[RigScenario] = &[
     },
     RigScenario {
         name: "hover-steady",
-        description: "the hover under a steady light (no flicker: outdoors, or DC-driven lamps) — the one the mains notches made time of travel's hover matches show up under (20 s)",
+        description: "the hover under a steady light (no flicker: outdoors, or DC-driven lamps); the recorded SITL hold replayed under it sends more of time of travel's chance matches (20 s)",
         default_fe_hz: 1000,
         default_mount_yaws_deg: RIG_TWO,
         build: hover_steady,
@@ -955,33 +955,22 @@ fn hover_blank() -> Result<RigWorld, String> {
     })
 }
 
-/// Two laps of waypoints at 1.5 m, heading north, 1-s hover first; speed blends of 1 s (peak
+/// Two laps of waypoints (flown by [`textured_flight`]: 1.5 m, heading north, 1-s hover first); speed blends of 1 s (peak
 /// acceleration 1.9 m/s² at 1 m/s, an 11° tilt; peak tilt rate 34 °/s), no stop at the waypoints
 /// (the speed passes through zero there).
-fn legs(waypoints: &[(f64, f64)], cruise_m_s: f64) -> Result<Trajectory, String> {
-    let lap: Vec<(f64, f64)> = waypoints.iter().chain(waypoints).copied().collect();
-    Trajectory::new(
-        Path::Legs {
-            waypoints: lap,
-            cruise_m_s,
-            blend_s: 1.0,
-            dwell_s: 0.0,
-        },
-        RIG_HEIGHT_M,
-        0.0,
-        1.0,
-        Wobble::small(),
-    )
+fn legs(waypoints: &[(f64, f64)], cruise_m_s: f64) -> Path {
+    Path::Legs {
+        waypoints: waypoints.iter().chain(waypoints).copied().collect(),
+        cruise_m_s,
+        blend_s: 1.0,
+        dwell_s: 0.0,
+    }
 }
 
 /// 2 m square, north first. 1.0 m/s, not 0.5: at 1.5 m, 0.5 m/s is only 19 °/s, below the 25 °/s
 /// the checks use.
 fn square() -> Result<RigWorld, String> {
-    Ok(RigWorld {
-        trajectory: legs(&[(2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (0.0, 0.0)], 1.0)?,
-        ground: GroundSpec::Textured(GroundConfig::default()),
-        lighting: rig_light(),
-    })
+    textured_flight(legs(&[(2.0, 0.0), (2.0, 2.0), (0.0, 2.0), (0.0, 0.0)], 1.0))
 }
 
 /// r = 1.5 m at 0.8 m/s (centripetal 0.43 m/s², 2.5° of tilt), 2-s speed blends, 1-s hover first.
@@ -1017,9 +1006,5 @@ fn textured_flight(path: Path) -> Result<RigWorld, String> {
 /// Out and back along both diagonals, 3 m each way.
 fn diagonal() -> Result<RigWorld, String> {
     let d = 3.0 / 2f64.sqrt();
-    Ok(RigWorld {
-        trajectory: legs(&[(d, d), (0.0, 0.0), (d, -d), (0.0, 0.0)], 1.2)?,
-        ground: GroundSpec::Textured(GroundConfig::default()),
-        lighting: rig_light(),
-    })
+    textured_flight(legs(&[(d, d), (0.0, 0.0), (d, -d), (0.0, 0.0)], 1.2))
 }

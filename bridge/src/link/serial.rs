@@ -328,8 +328,14 @@ mod tests {
         }
         assert!(t0.elapsed() < Duration::from_secs(3), "{:?}", t0.elapsed());
         let path = link.pty_path().unwrap_or("").to_string();
-        // A late peer sees at most the stale budget before fresh frames.
+        // A late peer sees at most the stale budget before fresh frames. The budget is checked
+        // on each send against what the kernel has queued; on a busy machine the pty's flip
+        // buffer may still hold the last writes when the check runs (measured with both cores
+        // loaded: 2478 bytes queued after the last send), so let the kernel deliver them and
+        // send once more, as the stream would, before looking.
         let mut peer = open_peer(&path);
+        std::thread::sleep(Duration::from_millis(50));
+        assert!(link.send(0, &frame(ours(0), &heartbeat())).is_ok());
         let n = peer.bytes_to_read().unwrap_or(u32::MAX);
         assert!(n <= PTY_STALE_BYTES + 300, "{n} stale bytes");
         assert!(peer_gets_heartbeat(&mut link, &mut peer));
