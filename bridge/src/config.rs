@@ -91,6 +91,18 @@ pub struct Args {
     /// its recent trend, 0 = off [default: 0.5]
     #[arg(long = "lag-compensation", value_name = "F")]
     pub lag_compensation: Option<f64>,
+    /// Latency compensation: the span of recent measurements its trend is fitted over, s
+    /// (0.05…2) [default: 0.3]
+    #[arg(long = "lag-window", value_name = "S")]
+    pub lag_window: Option<f64>,
+    /// Latency compensation: the lowest fused quality (0…255) that is extrapolated; a weaker
+    /// estimate is sent as measured [default: 200]
+    #[arg(long = "lag-min-quality", value_name = "Q")]
+    pub lag_min_quality: Option<u32>,
+    /// Quality factor of the 100 and 120 Hz mains-flicker notches after the band-pass
+    /// (0.5…50), 0 = no notches [default: 5]
+    #[arg(long = "mains-notch-q", value_name = "Q")]
+    pub mains_notch_q: Option<f64>,
     /// Keep the parameters set over MAVLink (PARAM_SET: TF_RATE, TF_MIN_QUAL, TF_METHOD, TF_MSGS,
     /// TF_YAW1…) in this TOML file, written atomically; at start they override the command line
     /// [default: not kept]
@@ -146,6 +158,9 @@ pub struct FileConfig {
     lattice: Option<bool>,
     min_quality: Option<u32>,
     lag_compensation: Option<f64>,
+    lag_window: Option<f64>,
+    lag_min_quality: Option<u32>,
+    mains_notch_q: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -449,6 +464,25 @@ impl RunConfig {
                 "--lag-compensation {lag}: expected a fraction 0…1 (0 = off)"
             )));
         }
+        let fusion_defaults = FusionConfig::default();
+        let lag_window = args
+            .lag_window
+            .or(file.lag_window)
+            .unwrap_or(fusion_defaults.trend_window_s);
+        if !(0.05..=2.0).contains(&lag_window) {
+            return Err(invalid(format!(
+                "--lag-window {lag_window}: expected seconds 0.05…2"
+            )));
+        }
+        let lag_min_quality = args
+            .lag_min_quality
+            .or(file.lag_min_quality)
+            .unwrap_or(u32::from(fusion_defaults.lag_min_quality));
+        let lag_min_quality = u8::try_from(lag_min_quality).map_err(|_| {
+            invalid(format!(
+                "--lag-min-quality {lag_min_quality}: expected 0…255"
+            ))
+        })?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -459,6 +493,14 @@ impl RunConfig {
             lms,
             ..Default::default()
         };
+        if let Some(q) = args.mains_notch_q.or(file.mains_notch_q) {
+            if !(q == 0.0 || (0.5..=50.0).contains(&q)) {
+                return Err(invalid(format!(
+                    "--mains-notch-q {q}: expected 0.5…50, or 0 for no notches"
+                )));
+            }
+            estimator.mains_notch_q = q;
+        }
         estimator.slow.lattice.enabled = args.lattice || file.lattice.unwrap_or(false);
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
         let signing = match args.signing_key.clone().or(file.signing_key) {
@@ -480,7 +522,9 @@ impl RunConfig {
                 min_quality,
                 lag_compensation: lag > 0.0,
                 extrapolation_gain: lag,
-                ..Default::default()
+                trend_window_s: lag_window,
+                lag_min_quality,
+                ..fusion_defaults
             },
             peripheral: PeripheralConfig {
                 // Only a link that carries traffic back can bring the rates.
@@ -538,6 +582,33 @@ mod tests {
         assert!(!off.fusion.lag_compensation);
         let full = parse(&["--lag-compensation", "1"]).unwrap();
         assert!(full.fusion.lag_compensation && full.fusion.extrapolation_gain == 1.0);
+        // Its trend window and quality floor, and the mains notches, keep the core's defaults
+        // unless given.
+        let (f, e) = (FusionConfig::default(), EstimatorConfig::default());
+        assert_eq!(
+            (c.fusion.trend_window_s, c.fusion.lag_min_quality),
+            (f.trend_window_s, f.lag_min_quality)
+        );
+        assert_eq!(c.estimator.mains_notch_q, e.mains_notch_q);
+        let tuned = parse(&[
+            "--lag-window",
+            "0.15",
+            "--lag-min-quality",
+            "0",
+            "--mains-notch-q",
+            "0",
+        ])
+        .unwrap();
+        assert_eq!(tuned.fusion.trend_window_s, 0.15);
+        assert_eq!(tuned.fusion.lag_min_quality, 0);
+        assert_eq!(tuned.estimator.mains_notch_q, 0.0);
+        assert_eq!(
+            parse(&["--mains-notch-q", "12"])
+                .unwrap()
+                .estimator
+                .mains_notch_q,
+            12.0
+        );
     }
 
     #[test]
@@ -555,6 +626,11 @@ mod tests {
             (&["--source", "usb"], "--source"),
             (&["--out", "carrier-pigeon:1"], "--out"),
             (&["--mount-yaw", "nan"], "--mount-yaw"),
+            (&["--lag-window", "0"], "--lag-window"),
+            (&["--lag-window", "5"], "--lag-window"),
+            (&["--lag-min-quality", "256"], "--lag-min-quality"),
+            (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
+            (&["--mains-notch-q", "nan"], "--mains-notch-q"),
             (&["--mount-yaw", "0,x"], "--mount-yaw"),
             (
                 &["--source", "replay:a.csv", "--source", "replay:b.csv"],
@@ -600,11 +676,14 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
         assert_eq!(c.fusion.extrapolation_gain, 0.5);
+        assert_eq!(c.fusion.trend_window_s, 0.2);
+        assert_eq!(c.fusion.lag_min_quality, 150);
+        assert_eq!(c.estimator.mains_notch_q, 8.0);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);
         assert_eq!(c.peripheral.rate_hz, 200.0);
