@@ -38,7 +38,7 @@ fn num(s: &str) -> f64 {
 fn fast_subset_holds_its_tolerances() {
     let (out, stdout, took) = check(&[
         "--scenario",
-        "reverse,paper-steps,accel,still,shadow-still,flicker-pwm,flicker-100,flicker-120,light-steps-50",
+        "reverse,paper-steps,accel,still,shadow-still,flicker-pwm,flicker-pwm-10,flicker-100,flicker-120,light-steps-50",
         "--speed",
         "max",
     ]);
@@ -55,6 +55,8 @@ fn fast_subset_holds_its_tolerances() {
         "still",
         "shadow-still",
         "flicker-pwm",
+        // 10 % PWM aliased to 5 Hz: too weak for the energy tests, taken out as a line.
+        "flicker-pwm-10",
         "flicker-100",
         "flicker-120",
         "light-steps-50",

@@ -103,6 +103,10 @@ pub struct Args {
     /// (0.5…50), 0 = no notches [default: 5]
     #[arg(long = "mains-notch-q", value_name = "Q")]
     pub mains_notch_q: Option<f64>,
+    /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
+    /// band) out of the band-passed pixels [default: taken out while one is locked]
+    #[arg(long = "no-flicker-line")]
+    pub no_flicker_line: bool,
     /// Keep the parameters set over MAVLink (PARAM_SET: TF_RATE, TF_MIN_QUAL, TF_METHOD, TF_MSGS,
     /// TF_YAW1…) in this TOML file, written atomically; at start they override the command line
     /// [default: not kept]
@@ -161,6 +165,7 @@ pub struct FileConfig {
     lag_window: Option<f64>,
     lag_min_quality: Option<u32>,
     mains_notch_q: Option<f64>,
+    flicker_line: Option<bool>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -501,6 +506,7 @@ impl RunConfig {
             }
             estimator.mains_notch_q = q;
         }
+        estimator.line_cancel = !args.no_flicker_line && file.flicker_line.unwrap_or(true);
         estimator.slow.lattice.enabled = args.lattice || file.lattice.unwrap_or(false);
         estimator.validate().map_err(|e| invalid(e.to_string()))?;
         let signing = match args.signing_key.clone().or(file.signing_key) {
@@ -602,6 +608,8 @@ mod tests {
         assert_eq!(tuned.fusion.trend_window_s, 0.15);
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
+        assert!(c.estimator.line_cancel);
+        assert!(!parse(&["--no-flicker-line"]).unwrap().estimator.line_cancel);
         assert_eq!(
             parse(&["--mains-notch-q", "12"])
                 .unwrap()
@@ -676,7 +684,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -684,6 +692,7 @@ mod tests {
         assert_eq!(c.fusion.trend_window_s, 0.2);
         assert_eq!(c.fusion.lag_min_quality, 150);
         assert_eq!(c.estimator.mains_notch_q, 8.0);
+        assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);
         assert_eq!(c.peripheral.rate_hz, 200.0);

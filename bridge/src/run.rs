@@ -173,6 +173,9 @@ pub struct Summary {
     pub common_mode_rejected: u64,
     /// Of those, samples the zero-delay test caught (light reaching every pixel at once).
     pub common_mode_zero_delay: u64,
+    /// Samples from which a line of the common mode (aliased flicker) was taken out (all
+    /// retinas; `EstimatorConfig::line_cancel`).
+    pub line_cancelled: u64,
     /// Cross-correlation argmaxes dropped as ambiguous or without a distinct peak (all
     /// retinas; `XcorrConfig::reject_ambiguous`, `min_peak_contrast`).
     pub xcorr_no_peak: u64,
@@ -241,6 +244,13 @@ impl std::fmt::Display for Summary {
                 f,
                 "  common mode removed {} samples ({} by the zero-delay test: light reaching every pixel at once)",
                 self.common_mode_rejected, self.common_mode_zero_delay
+            )?;
+        }
+        if self.line_cancelled > 0 {
+            writeln!(
+                f,
+                "  flicker line        taken out of {} samples (one frequency common to all pixels: aliased flicker)",
+                self.line_cancelled
             )?;
         }
         if self.xcorr_no_peak > 0 {
@@ -1154,6 +1164,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         sum.light_gated += s.light_gated;
         sum.common_mode_rejected += s.common_mode_rejected;
         sum.common_mode_zero_delay += s.common_mode_zero_delay;
+        sum.line_cancelled += s.line_cancelled;
         sum.xcorr_no_peak += s.xcorr_ambiguous + s.xcorr_flat_peak;
     }
     sum.lattice_accepted = p.rig.lattice().accepted;

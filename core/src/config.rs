@@ -189,9 +189,13 @@ pub struct EstimatorConfig {
     /// 2.0 % wrong but costs `light-steps-200` 1.4 points of valid share; at 0.5 `flicker-pwm`
     /// falls from 95.5 to 93.0 % valid, at 1.0 to 33 % with 63 % wrong).
     pub flicker_zero_delay: f64,
+    /// Takes a spectral line out of the band-passed pixels' common mode while one is locked
+    /// ([`crate::line`]): flicker aliased into the band at one frequency (an LED's ≈ 1 kHz PWM
+    /// sampled at ≈ 1 kHz), too weak for the energy tests above to see. [D] true.
+    pub line_cancel: bool,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
-    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 41.7 % to 4.96 % of a 168 MHz
+    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 50.0 % to 5.23 % of a 168 MHz
     /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
     /// cross-correlation's exact integer sums stay `f64`. [D] false (`f64`, the reference every
     /// figure of the README is measured with).
@@ -244,6 +248,7 @@ impl Default for EstimatorConfig {
             common_mode_ratio: 0.0,
             flicker_ratio: 0.5,
             flicker_zero_delay: 0.3,
+            line_cancel: true,
             single_precision: false,
             method: Method::Xcorr,
             lms: crate::retina::LmsSet::Rows,

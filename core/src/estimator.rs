@@ -18,6 +18,7 @@ use alloc::vec::Vec;
 use crate::bandpass::{Bandpass, BandpassCoeffs, Notch, NotchCoeffs, NotchTaps, Taps};
 use crate::clock::{ClockConfig, ClockStats, SampleClock, Tick};
 use crate::config::{ConfigError, EstimatorConfig, Method};
+use crate::line::LineCanceller;
 use crate::retina::{N_PIXELS, lms_pixels};
 use crate::signal::Signal;
 use crate::slow::{SlowEstimate, SlowLk};
@@ -120,6 +121,9 @@ pub struct EstimatorStats {
     /// Of those, samples whose common mode the zero-delay test removed
     /// ([`EstimatorConfig::flicker_zero_delay`]).
     pub common_mode_zero_delay: u64,
+    /// Samples from which a line of the common mode — aliased flicker — was taken out
+    /// ([`EstimatorConfig::line_cancel`]).
+    pub line_cancelled: u64,
     /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`]).
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
@@ -147,6 +151,9 @@ struct Front<S: Signal> {
     notch_taps: NotchTaps<S>,
     notch: [Notch<S>; N_PIXELS],
     hyst: [Hysteresis<S>; N_PIXELS],
+    /// The aliased-flicker line canceller ([`EstimatorConfig::line_cancel`]).
+    line_on: bool,
+    line: LineCanceller<S>,
     /// Leaky 0.5 s means of the band-passed common mode's and differences' energy.
     cm_c2: S,
     cm_d2: S,
@@ -186,6 +193,8 @@ const FLICKER_GAIN_MEMORY_S: f64 = 2.0;
 /// What the front end found in one sample besides the filtered values.
 struct FrontOut {
     light_change: bool,
+    /// A line of the common mode was taken out ([`crate::line`]).
+    line_cancelled: bool,
     common_mode_rejected: bool,
     /// The common mode was removed under the zero-delay test.
     zero_delay: bool,
@@ -199,6 +208,7 @@ impl<S: Signal> Front<S> {
             low: S::from_f64(t.full_scale * t.high_frac * t.low_of_high),
             light_gate_ratio: S::from_f64(cfg.light_gate_ratio),
             notch_q: cfg.mains_notch_q,
+            line_on: cfg.line_cancel,
             common_mode_ratio: S::from_f64(cfg.common_mode_ratio),
             flicker_ratio: S::from_f64(cfg.flicker_ratio),
             flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
@@ -212,6 +222,7 @@ impl<S: Signal> Front<S> {
         self.bp.iter_mut().for_each(Bandpass::reset);
         self.notch_taps = NotchCoeffs::mains(self.notch_q, fe).taps();
         self.notch.iter_mut().for_each(Notch::reset);
+        self.line = LineCanceller::new(fe);
         self.hyst.iter_mut().for_each(Hysteresis::reset);
         self.cm_c2 = S::ZERO;
         self.cm_d2 = S::ZERO;
@@ -235,6 +246,7 @@ impl<S: Signal> Front<S> {
         }
         let mut out = FrontOut {
             light_change: false,
+            line_cancelled: false,
             common_mode_rejected: false,
             zero_delay: false,
         };
@@ -244,8 +256,27 @@ impl<S: Signal> Front<S> {
         );
         if gate || cm {
             let n = S::from_f64(N_PIXELS as f64);
-            let c = y.iter().fold(S::NEG_ZERO, |a, &v| a + v) / n;
+            let mut c = y.iter().fold(S::NEG_ZERO, |a, &v| a + v) / n;
             let d2 = y.iter().fold(S::NEG_ZERO, |a, &v| a + (v - c) * (v - c)) / n;
+            if self.line_on && cm {
+                // The line canceller ([`crate::line`]) covers what the energy tests below cannot
+                // see: a line too weak for them (a strong one they take out better, harmonics and
+                // all: `flicker-pwm`'s 30 % PWM at 94.0 % valid and +2.8 °/s with the canceller in
+                // their place, 95.0 % and +0.1 without; the canceller leaves lines above a share
+                // of the pixels' energy to them). It stands down while the common mode is strong
+                // without its line (large features in motion: `light-steps-800`'s printed pattern
+                // has a line of its own at constant speed, and taking it out raised that
+                // scenario's σ 4.4 → 19 °/s). Their statistics (of the sample before) see the
+                // pixels after it; what it takes out is common to all, so it moves their mean and
+                // leaves their differences.
+                let line = self.line.track(c, c * c + d2);
+                let without_line = self.cm_c2 - self.line.line_energy();
+                let allowed = !(self.flicker_ratio > S::ZERO
+                    && without_line > self.flicker_ratio * self.cm_d2);
+                let taken = self.line.apply(y, line, allowed);
+                out.line_cancelled = taken != S::ZERO;
+                c -= taken;
+            }
             if gate && c * c > self.light_gate_ratio * d2 && c.abs() > self.min_std {
                 out.light_change = true;
             }
@@ -636,6 +667,9 @@ impl Estimator {
         }
         if out.zero_delay {
             self.stats.common_mode_zero_delay += 1;
+        }
+        if out.line_cancelled {
+            self.stats.line_cancelled += 1;
         }
         if out.common_mode_rejected {
             self.stats.common_mode_rejected += 1;

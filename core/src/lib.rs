@@ -15,7 +15,8 @@
 //! Principal types:
 //! - [`EstimatorConfig`]: every parameter, with the paper's values as defaults;
 //! - [`Estimator`]: sample clock (rate lock, jitter, gaps), per-pixel
-//!   [`bandpass`] filters, per-LMS [`threshold`] and [`xcorr`] detectors;
+//!   [`bandpass`] filters, the [`line`] canceller of aliased flicker, per-LMS [`threshold`]
+//!   and [`xcorr`] detectors;
 //! - [`xcorr::RunningXcorr`] (production, sliding exact sums, O(G) per sample)
 //!   and [`xcorr::DirectXcorr`] (the paper's O(G·N) computation, kept as the
 //!   reference for tests and benchmarks);
@@ -39,6 +40,7 @@ pub mod config;
 pub mod estimator;
 pub mod fusion;
 pub mod lattice;
+pub mod line;
 pub mod median;
 pub mod rates;
 pub mod retina;

@@ -36,6 +36,8 @@ pub trait Signal:
     fn from_f32(x: f32) -> Self;
     /// |x|.
     fn abs(self) -> Self;
+    /// Widens or keeps as an `f64`.
+    fn to_f64(self) -> f64;
 }
 
 impl Signal for f64 {
@@ -54,6 +56,10 @@ impl Signal for f64 {
     fn abs(self) -> f64 {
         libm::fabs(self)
     }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        self
+    }
 }
 
 impl Signal for f32 {
@@ -71,5 +77,9 @@ impl Signal for f32 {
     #[inline(always)]
     fn abs(self) -> f32 {
         libm::fabsf(self)
+    }
+    #[inline(always)]
+    fn to_f64(self) -> f64 {
+        f64::from(self)
     }
 }

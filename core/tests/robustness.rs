@@ -434,3 +434,87 @@ fn mains_flicker_does_not_bias_time_of_travel() {
         );
     }
 }
+
+/// The line canceller (`line_cancel`, `totflow_core::line`) does not take honest motion for a
+/// flicker line at any cost to the measurements: the textures and speeds of
+/// `honest_motion_is_not_taken_for_flicker` at a steady light. A row's six pixels Δφ apart
+/// average a texture out except near its spatial frequency 1/Δφ, so in slow motion their common
+/// mode is itself a narrow band at v/Δφ (≈ 6 Hz at 25 °/s) — the trap a line test fell into
+/// before; the canceller takes nothing out there (its floor on the line's share). These
+/// textures repeat (a period of `LEN` pixels), so at a constant speed their common mode does hold
+/// lines, and the canceller locks on one in 3 of the 20 runs (the 1/f texture at 200 and −300
+/// °/s: 387–2130 of 6000 samples), costing up to 6 % of the measurements and at most 0.5 point
+/// of those within 10 % (measured; the bounds are the zero-delay test's).
+#[test]
+fn honest_motion_is_not_taken_for_a_flicker_line() {
+    for kind in [Kind::Natural, Kind::Bars] {
+        for of in [25.0, 50.0, 200.0, 800.0, -300.0] {
+            for seed in [3, 11] {
+                let run = |line_cancel: bool| {
+                    let cfg = EstimatorConfig {
+                        line_cancel,
+                        ..Default::default()
+                    };
+                    let (out, est) = at_1khz(cfg, Retina::new(kind, seed), of, 6000, |_, _| {});
+                    let good = out
+                        .iter()
+                        .filter(|m| (f64::from(m.of_dps) - of).abs() <= 0.1 * of.abs())
+                        .count() as f64
+                        / out.len().max(1) as f64;
+                    (good, out.len(), est.stats().line_cancelled)
+                };
+                let (good, n, taken) = run(true);
+                let (good_off, n_off, _) = run(false);
+                let what = format!(
+                    "{kind:?} at {of} °/s (seed {seed}): a line taken out of {taken} of 6000 \
+                     samples; {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without)",
+                    100.0 * good,
+                    100.0 * good_off
+                );
+                eprintln!("{what}");
+                assert!(n_off > 50, "{what}");
+                assert!((good - good_off).abs() <= 0.01, "{what}");
+                assert!(n as f64 >= 0.85 * n_off as f64, "{what}");
+            }
+        }
+    }
+}
+
+/// A lamp dimmed by up to 10 % at 5 Hz (an LED's PWM aliased by the sampling, as `check
+/// --scenario flicker-pwm-10`) on a texture at 100 °/s: too weak for the energy tests, it pulls
+/// the cross-correlation's peaks towards no delay; the line canceller takes it out.
+#[test]
+fn weak_aliased_flicker_is_taken_out_as_a_line() {
+    let run = |line_cancel: bool| {
+        let cfg = EstimatorConfig {
+            line_cancel,
+            ..Default::default()
+        };
+        let (out, est) = at_1khz(cfg, Retina::new(Kind::Natural, 5), 100.0, 8000, |i, ret| {
+            let phase = (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
+            ret.light = 1.0 - 0.05 * (1.0 + phase);
+        });
+        // After the lock (≈ 2 s).
+        let late: Vec<&Measurement> = out.iter().filter(|m| m.t.0 > 3_000_000).collect();
+        let good = late
+            .iter()
+            .filter(|m| (f64::from(m.of_dps) - 100.0).abs() <= 10.0)
+            .count();
+        (good, late.len(), est.stats().line_cancelled)
+    };
+    let (good_on, n_on, taken) = run(true);
+    let (good_off, n_off, _) = run(false);
+    eprintln!(
+        "line canceller on: {good_on} of {n_on} within 10 % after 3 s, a line taken out of \
+         {taken} of 8000 samples; off: {good_off} of {n_off}"
+    );
+    assert!(taken > 5000, "{taken}");
+    assert!(
+        n_on > 500 && good_on as f64 >= 0.9 * n_on as f64,
+        "{good_on} of {n_on}"
+    );
+    assert!(
+        (good_off as f64) < 0.8 * n_off.max(1) as f64,
+        "without the canceller {good_off} of {n_off}"
+    );
+}
