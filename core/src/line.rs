@@ -411,6 +411,11 @@ mod tests {
 
     const FE: f64 = 1000.0;
 
+    /// Per sample: the 12 pixels and the line in them.
+    type Samples = Vec<([f64; 12], f64)>;
+    /// Per sample: whether the canceller took the line out, and the energy of what it left.
+    type Outcome = Vec<(bool, f64)>;
+
     /// A reproducible uniform draw in [−1, 1) (xorshift).
     fn noise(state: &mut u64) -> f64 {
         *state ^= *state << 13;
@@ -423,13 +428,7 @@ mod tests {
     /// texture's band-passed signals, variance ≈ 0.008) plus a common line `amp·sin(2π·f·t)`
     /// from `on` to `off` seconds (0.05: a share ≈ 0.15 of the pixels' energy, as 10 % PWM
     /// over `check`'s textures). Returns each sample's pixels and the line in them.
-    fn pixels(
-        t_s: f64,
-        amp: f64,
-        f: f64,
-        (on, off): (f64, f64),
-        seed: u64,
-    ) -> Vec<([f64; 12], f64)> {
+    fn pixels(t_s: f64, amp: f64, f: f64, (on, off): (f64, f64), seed: u64) -> Samples {
         let mut st = seed | 1;
         let (mut lo, mut hi) = ([0.0f64; 12], [0.0f64; 12]);
         let k = |fc: f64| 1.0 - libm::exp(-2.0 * core::f64::consts::PI * fc / FE);
@@ -455,7 +454,7 @@ mod tests {
 
     /// Runs a canceller over `run`; returns, per sample, whether it took the line out and the
     /// energy of what it left of the line (each pixel against the line-free texture).
-    fn cancel_all<S: Signal>(run: &[([f64; 12], f64)]) -> (LineCanceller<S>, Vec<(bool, f64)>) {
+    fn cancel_all<S: Signal>(run: &[([f64; 12], f64)]) -> (LineCanceller<S>, Outcome) {
         let mut lc = LineCanceller::<S>::new(FE);
         let out = run
             .iter()
@@ -473,15 +472,19 @@ mod tests {
         (lc, out)
     }
 
+    /// The 5 Hz line of the tests over their texture, through a canceller in `S`: the canceller,
+    /// and per sample whether it took the line out and what it left.
+    fn five_hz<S: Signal>() -> (LineCanceller<S>, Outcome, Samples) {
+        let run = pixels(10.0, 0.05, 5.0, (0.0, 10.0), 7);
+        let (lc, out) = cancel_all::<S>(&run);
+        let f = lc.frequency_hz();
+        assert!((f - 5.0).abs() < 0.1, "{f} Hz");
+        (lc, out, run)
+    }
+
     #[test]
     fn a_common_line_is_found_locked_on_and_taken_out_of_every_pixel() {
-        let run = pixels(10.0, 0.05, 5.0, (0.0, 10.0), 7);
-        let (lc, out) = cancel_all::<f64>(&run);
-        assert!(
-            (lc.frequency_hz() - 5.0).abs() < 0.1,
-            "{} Hz",
-            lc.frequency_hz()
-        );
+        let (lc, out, run) = five_hz::<f64>();
         // From 12 Hz, over this texture (3.0 s measured; ≈ 2 s on `check`'s band-passed
         // pixels, whose common mode is weaker in the band).
         let first = out.iter().position(|o| o.0).expect("never locked");
@@ -547,13 +550,7 @@ mod tests {
 
     #[test]
     fn single_precision_tracks_the_same_line() {
-        let run = pixels(10.0, 0.05, 5.0, (0.0, 10.0), 7);
-        let (lc, out) = cancel_all::<f32>(&run);
-        assert!(
-            (lc.frequency_hz() - 5.0).abs() < 0.1,
-            "{} Hz",
-            lc.frequency_hz()
-        );
+        let (_, out, _) = five_hz::<f32>();
         assert!(out[4000..].iter().all(|o| o.0), "the f32 lock dropped");
     }
 }

@@ -366,32 +366,53 @@ fn at_1khz(
 /// cross-correlation window that holds them, and some then miss ρ > 0.99).
 #[test]
 fn honest_motion_is_not_taken_for_flicker() {
+    honest_motion_with_and_without(
+        "taken for flicker",
+        |on| EstimatorConfig {
+            flicker_ratio: if on {
+                EstimatorConfig::default().flicker_ratio
+            } else {
+                0.0
+            },
+            ..Default::default()
+        },
+        |s| s.common_mode_zero_delay,
+        300,
+    );
+}
+
+/// Every texture, speed and seed of the honest-motion tests at a steady light, through an
+/// estimator with a feature on (`cfg(true)`) and off (`cfg(false)`): the samples it acted on
+/// (`acted`, at most `max_acted` of 6000) cost no accuracy (the share within 10 % of the truth
+/// moves by at most one point) and at most 15 % of the measurements.
+fn honest_motion_with_and_without(
+    what_it_did: &str,
+    cfg: impl Fn(bool) -> EstimatorConfig,
+    acted: impl Fn(&totflow_core::estimator::EstimatorStats) -> u64,
+    max_acted: u64,
+) {
     for kind in [Kind::Natural, Kind::Bars] {
         for of in [25.0, 50.0, 200.0, 800.0, -300.0] {
             for seed in [3, 11] {
-                let run = |flicker_ratio: f64| {
-                    let cfg = EstimatorConfig {
-                        flicker_ratio,
-                        ..Default::default()
-                    };
-                    let (out, est) = at_1khz(cfg, Retina::new(kind, seed), of, 6000, |_, _| {});
+                let run = |on: bool| {
+                    let (out, est) = at_1khz(cfg(on), Retina::new(kind, seed), of, 6000, |_, _| {});
                     let good = out
                         .iter()
                         .filter(|m| (f64::from(m.of_dps) - of).abs() <= 0.1 * of.abs())
                         .count() as f64
                         / out.len().max(1) as f64;
-                    (good, out.len(), est.stats().common_mode_zero_delay)
+                    (good, out.len(), acted(&est.stats()))
                 };
-                let (good, n, zero_delay) = run(EstimatorConfig::default().flicker_ratio);
-                let (good_off, n_off, _) = run(0.0);
+                let (good, n, did) = run(true);
+                let (good_off, n_off, _) = run(false);
                 let what = format!(
-                    "{kind:?} at {of} °/s (seed {seed}): {zero_delay} of 6000 samples taken for \
-                     flicker; {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without the test)",
+                    "{kind:?} at {of} °/s (seed {seed}): {did} of 6000 samples {what_it_did}; \
+                     {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without)",
                     100.0 * good,
                     100.0 * good_off
                 );
                 eprintln!("{what}");
-                assert!(n_off > 50 && zero_delay <= 300, "{what}");
+                assert!(n_off > 50 && did <= max_acted, "{what}");
                 assert!((good - good_off).abs() <= 0.01, "{what}");
                 assert!(n as f64 >= 0.85 * n_off as f64, "{what}");
             }
@@ -447,37 +468,15 @@ fn mains_flicker_does_not_bias_time_of_travel() {
 /// of those within 10 % (measured; the bounds are the zero-delay test's).
 #[test]
 fn honest_motion_is_not_taken_for_a_flicker_line() {
-    for kind in [Kind::Natural, Kind::Bars] {
-        for of in [25.0, 50.0, 200.0, 800.0, -300.0] {
-            for seed in [3, 11] {
-                let run = |line_cancel: bool| {
-                    let cfg = EstimatorConfig {
-                        line_cancel,
-                        ..Default::default()
-                    };
-                    let (out, est) = at_1khz(cfg, Retina::new(kind, seed), of, 6000, |_, _| {});
-                    let good = out
-                        .iter()
-                        .filter(|m| (f64::from(m.of_dps) - of).abs() <= 0.1 * of.abs())
-                        .count() as f64
-                        / out.len().max(1) as f64;
-                    (good, out.len(), est.stats().line_cancelled)
-                };
-                let (good, n, taken) = run(true);
-                let (good_off, n_off, _) = run(false);
-                let what = format!(
-                    "{kind:?} at {of} °/s (seed {seed}): a line taken out of {taken} of 6000 \
-                     samples; {n} measurements, {:.1} % within 10 % ({n_off}, {:.1} % without)",
-                    100.0 * good,
-                    100.0 * good_off
-                );
-                eprintln!("{what}");
-                assert!(n_off > 50, "{what}");
-                assert!((good - good_off).abs() <= 0.01, "{what}");
-                assert!(n as f64 >= 0.85 * n_off as f64, "{what}");
-            }
-        }
-    }
+    honest_motion_with_and_without(
+        "had a line taken out",
+        |line_cancel| EstimatorConfig {
+            line_cancel,
+            ..Default::default()
+        },
+        |s| s.line_cancelled,
+        6000,
+    );
 }
 
 /// A lamp dimmed by up to 10 % at 5 Hz (an LED's PWM aliased by the sampling, as `check
