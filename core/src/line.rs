@@ -278,10 +278,10 @@ impl<S: Signal> LineTracker<S> {
         libm::acos((-a / 2.0).clamp(-1.0, 1.0)) * fe / (2.0 * core::f64::consts::PI)
     }
 
-    /// The narrow notch's `a = −2 cos ω` (ω per sample).
+    /// The narrow notch: `a = −2 cos ω` (ω per sample), its pole radius ρ and ρ².
     #[inline]
-    fn a(&self) -> S {
-        self.narrow.a
+    fn notch(&self) -> (S, S, S) {
+        (self.narrow.a, self.narrow.rho, self.narrow.rho2)
     }
 }
 
@@ -292,9 +292,7 @@ impl<S: Signal> LineTracker<S> {
 pub struct LineCanceller<S: Signal> {
     tracker: LineTracker<S>,
     fe: f64,
-    /// The narrow notch on the mean: pole radius and its square, inputs and outputs.
-    rho: S,
-    rho2: S,
+    /// The tracker's narrow notch run on the mean: its inputs and outputs.
     r1: S,
     r2: S,
     q1: S,
@@ -313,12 +311,9 @@ pub struct LineCanceller<S: Signal> {
 impl<S: Signal> LineCanceller<S> {
     /// A canceller for signals sampled at `fe` Hz.
     pub fn new(fe: f64) -> LineCanceller<S> {
-        let rho = libm::exp(-core::f64::consts::PI * LINE_BANDWIDTH_HZ / fe);
         LineCanceller {
             tracker: LineTracker::new(fe, 12.0),
             fe,
-            rho: S::from_f64(rho),
-            rho2: S::from_f64(rho * rho),
             alpha: S::from_f64(libm::exp(-1.0 / (LINE_MEMORY_S * fe))),
             fade: S::from_f64(libm::exp(-1.0 / (LINE_FADE_S * fe))),
             ..LineCanceller::default()
@@ -331,7 +326,7 @@ impl<S: Signal> LineCanceller<S> {
     pub fn track(&mut self, mean: S, energy: S) -> S {
         let (a, b) = (self.alpha, S::ONE - self.alpha);
         self.energy = a * self.energy + b * energy;
-        let (na, rho, rho2) = (self.tracker.a(), self.rho, self.rho2);
+        let (na, rho, rho2) = self.tracker.notch();
         let q = mean + na * self.r1 + self.r2 - rho * na * self.q1 - rho2 * self.q2;
         (self.r2, self.r1) = (self.r1, mean);
         (self.q2, self.q1) = (self.q1, q);

@@ -4,7 +4,9 @@ mod common;
 
 use common::{Kind, Retina, median};
 use proptest::prelude::*;
-use totflow_core::{Estimator, EstimatorConfig, Measurement, Method, Sample, TimeUs};
+use totflow_core::{
+    Estimator, EstimatorConfig, EstimatorStats, Measurement, Method, Sample, TimeUs,
+};
 
 fn drain(est: &mut Estimator, out: &mut Vec<Measurement>) {
     while let Some(m) = est.poll_measurement() {
@@ -228,49 +230,50 @@ proptest! {
     }
 }
 
-/// 8 s of a texture moving at 100 °/s under a 5 Hz swing of all pixels — `added` to every
-/// pixel's output (`0.15·sin`), else a lamp dimmed by up to 30 % (the light multiplies every
-/// reflectance before the pixels' response) — through an estimator with these common-mode
-/// settings: (measurements within 10 %, measurements, samples rejected, of them by the
-/// zero-delay test).
+/// 8 s of a texture moving at 100 °/s under a 5 Hz swing of all pixels of `depth` (peak to peak)
+/// — `added` to every pixel's output (`depth/2·sin`), else a lamp dimmed by up to `depth` (the
+/// light multiplies every reflectance before the pixels' response) — through an estimator built
+/// from `cfg`: (measurements from `from_s` on within 10 %, those measurements, the estimator's
+/// counters).
 fn under_a_swing(
-    common_mode_ratio: f64,
-    flicker_ratio: f64,
+    cfg: EstimatorConfig,
+    depth: f64,
     added: bool,
-) -> (usize, usize, u64, u64) {
-    let mut est = Estimator::new(EstimatorConfig {
-        common_mode_ratio,
-        flicker_ratio,
-        ..Default::default()
-    })
-    .unwrap();
+    from_s: f64,
+) -> (usize, usize, EstimatorStats) {
+    let mut est = Estimator::new(cfg).unwrap();
     let mut ret = Retina::new(Kind::Natural, 7);
     let mut out = Vec::new();
     for i in 0..8000i64 {
         let phase = (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
         if !added {
-            ret.light = 1.0 - 0.15 * (1.0 + phase);
+            ret.light = 1.0 - 0.5 * depth * (1.0 + phase);
         }
         let mut s = ret.step(i * 1000, 100.0, 1e-3);
         if added {
             for p in s.px.iter_mut() {
-                *p = (*p as f64 + 0.15 * phase).clamp(0.0, 1.0) as f32;
+                *p = (*p as f64 + 0.5 * depth * phase).clamp(0.0, 1.0) as f32;
             }
         }
         est.handle_sample(&s);
         drain(&mut est, &mut out);
     }
+    out.retain(|m| m.t.0 as f64 * 1e-6 >= from_s);
     let good = out
         .iter()
         .filter(|m| (m.of_dps - 100.0).abs() <= 10.0)
         .count();
-    let st = est.stats();
-    (
-        good,
-        out.len(),
-        st.common_mode_rejected,
-        st.common_mode_zero_delay,
-    )
+    (good, out.len(), est.stats())
+}
+
+/// The common-mode settings of the swing tests: the energy test's ratio and the zero-delay
+/// test's.
+fn common_mode(common_mode_ratio: f64, flicker_ratio: f64) -> EstimatorConfig {
+    EstimatorConfig {
+        common_mode_ratio,
+        flicker_ratio,
+        ..Default::default()
+    }
 }
 
 /// Common-mode rejection: a swing added equally to all 12 pixels at 5 Hz, by the zero-delay test
@@ -281,9 +284,11 @@ fn under_a_swing(
 #[test]
 fn a_common_swing_of_all_pixels_is_removed_not_measured() {
     let fl = EstimatorConfig::default().flicker_ratio;
-    let (good_on, n_on, rejected, _) = under_a_swing(0.0, fl, true);
-    let (good_energy, n_energy, rejected_energy, _) = under_a_swing(5.0, 0.0, true);
-    let (good_off, n_off, _, _) = under_a_swing(0.0, 0.0, true);
+    let swing = |cfg| under_a_swing(cfg, 0.3, true, 0.0);
+    let (good_on, n_on, st) = swing(common_mode(0.0, fl));
+    let (good_energy, n_energy, st_energy) = swing(common_mode(5.0, 0.0));
+    let (good_off, n_off, _) = swing(common_mode(0.0, 0.0));
+    let (rejected, rejected_energy) = (st.common_mode_rejected, st_energy.common_mode_rejected);
     assert!(
         rejected > 5000 && rejected_energy > 5000,
         "{rejected} {rejected_energy}"
@@ -314,14 +319,16 @@ fn a_common_swing_of_all_pixels_is_removed_not_measured() {
 #[test]
 fn flicker_reaching_every_pixel_at_once_is_removed_not_measured() {
     let fl = EstimatorConfig::default().flicker_ratio;
-    let (good_on, n_on, _, rejected) = under_a_swing(0.0, fl, false);
-    let (good_off, n_off, rejected_off, _) = under_a_swing(5.0, 0.0, false);
+    let dimmed = |cfg| under_a_swing(cfg, 0.3, false, 0.0);
+    let (good_on, n_on, st) = dimmed(common_mode(0.0, fl));
+    let (good_off, n_off, st_off) = dimmed(common_mode(5.0, 0.0));
+    let (rejected, rejected_off) = (st.common_mode_zero_delay, st_off.common_mode_rejected);
     eprintln!(
         "zero-delay test on: {good_on} of {n_on} within 10 %, {rejected} samples rejected; \
          energy test alone: {good_off} of {n_off}, {rejected_off}"
     );
     // Caught by the zero-delay test on nearly every sample (7862 of 8000), by the energy test
-    // alone on few (284).
+    // alone on few (245; 284 before the line canceller, which is on here).
     assert!(
         rejected > 5000 && rejected_off < 1000,
         "{rejected} {rejected_off}"
@@ -484,22 +491,14 @@ fn honest_motion_is_not_taken_for_a_flicker_line() {
 /// the cross-correlation's peaks towards no delay; the line canceller takes it out.
 #[test]
 fn weak_aliased_flicker_is_taken_out_as_a_line() {
+    // Counted after the lock (≈ 2 s).
     let run = |line_cancel: bool| {
         let cfg = EstimatorConfig {
             line_cancel,
             ..Default::default()
         };
-        let (out, est) = at_1khz(cfg, Retina::new(Kind::Natural, 5), 100.0, 8000, |i, ret| {
-            let phase = (core::f64::consts::TAU * 5.0 * i as f64 * 1e-3).sin();
-            ret.light = 1.0 - 0.05 * (1.0 + phase);
-        });
-        // After the lock (≈ 2 s).
-        let late: Vec<&Measurement> = out.iter().filter(|m| m.t.0 > 3_000_000).collect();
-        let good = late
-            .iter()
-            .filter(|m| (f64::from(m.of_dps) - 100.0).abs() <= 10.0)
-            .count();
-        (good, late.len(), est.stats().line_cancelled)
+        let (good, n, st) = under_a_swing(cfg, 0.1, false, 3.0);
+        (good, n, st.line_cancelled)
     };
     let (good_on, n_on, taken) = run(true);
     let (good_off, n_off, _) = run(false);
