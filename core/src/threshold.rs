@@ -176,8 +176,12 @@ impl ThresholdLms {
         dt_max_s: f64,
     ) -> ThresholdOutput {
         let mut out = ThresholdOutput::default();
-        let max_gap = dt_max_s / te_s;
-        for (pol, (ca, cb)) in [(ea.on, eb.on), (ea.off, eb.off)].into_iter().enumerate() {
+        for pol in 0..2 {
+            let (ca, cb) = if pol == 0 {
+                (ea.on, eb.on)
+            } else {
+                (ea.off, eb.off)
+            };
             let ch = &mut self.chains[pol];
             if ch.last.is_none() && ca.is_none() && cb.is_none() {
                 continue;
@@ -205,7 +209,11 @@ impl ThresholdLms {
                             ch.first = None;
                         }
                     }
-                    (None, Some(l)) if l.px != px && c.t - l.c.t <= max_gap => ch.first = Some(l),
+                    // The gap in seconds (a product: this runs for every LMS at every sample,
+                    // and a division is a soft-float call on a Cortex-M4F).
+                    (None, Some(l)) if l.px != px && (c.t - l.c.t) * te_s <= dt_max_s => {
+                        ch.first = Some(l)
+                    }
                     _ => ch.first = None,
                 }
                 ch.last = Some(new);
