@@ -103,6 +103,15 @@ pub struct Args {
     /// (0.5…50), 0 = no notches [default: 5]
     #[arg(long = "mains-notch-q", value_name = "Q")]
     pub mains_notch_q: Option<f64>,
+    /// How long a jump of the fused flow (more than 30 % from the estimate before) must hold
+    /// before it is sent valid, s (0…1; 0 = from the first estimate that agrees with it)
+    /// [default: 0]
+    #[arg(long = "jump-confirm", value_name = "S")]
+    pub jump_confirm: Option<f64>,
+    /// Hold a fused estimate whose measurements stopped only if it agrees (within 30 %) with
+    /// the estimate of S to 2·S before it, s (0…1; 0 = always hold) [default: 0.05]
+    #[arg(long = "hold-steady", value_name = "S")]
+    pub hold_steady: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
     /// band) out of the band-passed pixels [default: taken out while one is locked]
     #[arg(long = "no-flicker-line")]
@@ -166,6 +175,8 @@ pub struct FileConfig {
     lag_min_quality: Option<u32>,
     mains_notch_q: Option<f64>,
     flicker_line: Option<bool>,
+    jump_confirm: Option<f64>,
+    hold_steady: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -488,6 +499,24 @@ impl RunConfig {
                 "--lag-min-quality {lag_min_quality}: expected 0…255"
             ))
         })?;
+        let jump_confirm = args
+            .jump_confirm
+            .or(file.jump_confirm)
+            .unwrap_or(fusion_defaults.jump_confirm_s);
+        if !(0.0..=1.0).contains(&jump_confirm) {
+            return Err(invalid(format!(
+                "--jump-confirm {jump_confirm}: expected seconds 0…1"
+            )));
+        }
+        let hold_steady = args
+            .hold_steady
+            .or(file.hold_steady)
+            .unwrap_or(fusion_defaults.hold_steady_s);
+        if !(0.0..=1.0).contains(&hold_steady) {
+            return Err(invalid(format!(
+                "--hold-steady {hold_steady}: expected seconds 0…1"
+            )));
+        }
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -530,6 +559,8 @@ impl RunConfig {
                 extrapolation_gain: lag,
                 trend_window_s: lag_window,
                 lag_min_quality,
+                jump_confirm_s: jump_confirm,
+                hold_steady_s: hold_steady,
                 ..fusion_defaults
             },
             peripheral: PeripheralConfig {
@@ -606,6 +637,15 @@ mod tests {
         ])
         .unwrap();
         assert_eq!(tuned.fusion.trend_window_s, 0.15);
+        assert_eq!(
+            (c.fusion.jump_confirm_s, c.fusion.hold_steady_s),
+            (f.jump_confirm_s, f.hold_steady_s)
+        );
+        let jumps = parse(&["--jump-confirm", "0.08", "--hold-steady", "0"]).unwrap();
+        assert_eq!(
+            (jumps.fusion.jump_confirm_s, jumps.fusion.hold_steady_s),
+            (0.08, 0.0)
+        );
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
         assert!(c.estimator.line_cancel);
@@ -635,6 +675,9 @@ mod tests {
             (&["--out", "carrier-pigeon:1"], "--out"),
             (&["--mount-yaw", "nan"], "--mount-yaw"),
             (&["--lag-window", "0"], "--lag-window"),
+            (&["--jump-confirm", "1.5"], "--jump-confirm"),
+            (&["--jump-confirm", "nan"], "--jump-confirm"),
+            (&["--hold-steady", "2"], "--hold-steady"),
             (&["--lag-window", "5"], "--lag-window"),
             (&["--lag-min-quality", "256"], "--lag-min-quality"),
             (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
@@ -684,7 +727,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -692,6 +735,10 @@ mod tests {
         assert_eq!(c.fusion.trend_window_s, 0.2);
         assert_eq!(c.fusion.lag_min_quality, 150);
         assert_eq!(c.estimator.mains_notch_q, 8.0);
+        assert_eq!(
+            (c.fusion.jump_confirm_s, c.fusion.hold_steady_s),
+            (0.05, 0.1)
+        );
         assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);

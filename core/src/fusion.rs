@@ -136,6 +136,15 @@ pub struct FusionConfig {
     /// true step in the flow waits for the next new measurements (one message with continuous
     /// cross-correlation; thresholding refreshes at 30–40 Hz). [D] true.
     pub jump_withhold: bool,
+    /// How long a jump ([`FusionConfig::jump_rel`]) must be agreed with before it is confirmed,
+    /// s: estimates on new measurements that agree with the jumped one stay unconfirmed (and
+    /// withheld, [`FusionConfig::jump_withhold`]) until this long after the jump, unless they
+    /// come back to the last estimate sent. 0: the first agreeing estimate confirms it.
+    pub jump_confirm_s: f64,
+    /// An estimate is held only if it agrees ([`FusionConfig::jump_rel`]) with the one of
+    /// between this and twice this long before it, s: a flow that was sliding fast when its
+    /// measurements stopped is not held at its last value. 0: off.
+    pub hold_steady_s: f64,
 }
 
 impl Default for FusionConfig {
@@ -161,6 +170,8 @@ impl Default for FusionConfig {
             lag_min_quality: 200,
             jump_rel: 0.3,
             jump_withhold: true,
+            jump_confirm_s: 0.0,
+            hold_steady_s: 0.05,
         }
     }
 }
@@ -228,6 +239,12 @@ impl FusionConfig {
         }
         if !(self.extrapolation_gain.is_finite() && self.extrapolation_gain >= 0.0) {
             return bad("fusion.extrapolation_gain", self.extrapolation_gain, "≥ 0");
+        }
+        if !(self.jump_confirm_s.is_finite() && (0.0..=1.0).contains(&self.jump_confirm_s)) {
+            return bad("fusion.jump_confirm_s", self.jump_confirm_s, "0 … 1 s");
+        }
+        if !(self.hold_steady_s.is_finite() && (0.0..=1.0).contains(&self.hold_steady_s)) {
+            return bad("fusion.hold_steady_s", self.hold_steady_s, "0 … 1 s");
         }
         Ok(())
     }
@@ -314,6 +331,15 @@ pub struct Fusion {
     /// When the `min_quality` gate last dropped the held estimate: a cross-correlation estimate
     /// right after it counts as a jump too.
     gated_at: Option<TimeUs>,
+    /// When the unconfirmed jump the last estimate belongs to began
+    /// ([`FusionConfig::jump_confirm_s`]).
+    jump_at: Option<TimeUs>,
+    /// Estimates of between [`FusionConfig::hold_steady_s`] and twice that ago (`anchor`) and
+    /// of less than that (`anchor_next`, which becomes `anchor` once it is old enough), and
+    /// whether the last estimate agreed with `anchor`.
+    anchor: Option<(TimeUs, f64)>,
+    anchor_next: Option<(TimeUs, f64)>,
+    steady: bool,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
@@ -357,6 +383,10 @@ impl Fusion {
             withheld: false,
             sent: None,
             gated_at: None,
+            jump_at: None,
+            anchor: None,
+            anchor_next: None,
+            steady: true,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -424,6 +454,10 @@ impl Fusion {
         self.withheld = false;
         self.sent = None;
         self.gated_at = None;
+        self.jump_at = None;
+        self.anchor = None;
+        self.anchor_next = None;
+        self.steady = true;
         self.slope = 0.0;
     }
 
@@ -529,18 +563,42 @@ impl Fusion {
                 let p = f64::from(p);
                 libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0)
             };
-            self.confirmed = jr <= 0.0
-                || match before {
-                    // Agreeing with the one before, or (after a withheld one) with the last
-                    // one sent.
-                    Some((p, _)) => {
-                        agrees(p.of_dps) || self.sent.is_some_and(|(v, t)| recent(t) && agrees(v))
-                    }
-                    // Cross-correlation measures continuously while the image moves: one
-                    // estimate after a gap is more often a chance match. Thresholding's come
-                    // one per contrast, sparse by nature.
-                    None => !all_xcorr,
+            let back_to_sent = || self.sent.is_some_and(|(v, t)| recent(t) && agrees(v));
+            // Agreeing with the one before, or (after a withheld one) with the last one sent.
+            // Cross-correlation measures continuously while the image moves: one estimate
+            // after a gap is more often a chance match. Thresholding's come one per contrast,
+            // sparse by nature.
+            let jumped = jr > 0.0
+                && match before {
+                    Some((p, _)) => !agrees(p.of_dps) && !back_to_sent(),
+                    None => all_xcorr,
                 };
+            let confirm = libm::round(self.cfg.jump_confirm_s * 1e6) as i64;
+            self.jump_at = if jumped {
+                Some(now)
+            } else if back_to_sent() || before.is_none() {
+                None
+            } else {
+                // Agreeing with a jump: it stands once it has lasted `jump_confirm_s`.
+                self.jump_at.filter(|&t0| now - t0 < confirm)
+            };
+            self.confirmed = self.jump_at.is_none();
+            let steady_us = libm::round(self.cfg.hold_steady_s * 1e6) as i64;
+            if steady_us > 0 {
+                match self.anchor_next {
+                    Some((t, _)) if now - t < steady_us => {}
+                    _ => {
+                        self.anchor = self.anchor_next;
+                        self.anchor_next = Some((now, of));
+                    }
+                }
+                self.steady = match self.anchor {
+                    Some((t, v)) if now - t <= 2 * steady_us => {
+                        libm::fabs(of - v) <= jr * libm::fmax(libm::fabs(v), 10.0)
+                    }
+                    _ => true,
+                };
+            }
             // Withheld: a jump from a recent estimate, or a cross-correlation one right after
             // the quality gate dropped the held one (measurements that disagreed).
             self.withheld = self.cfg.jump_withhold
@@ -633,7 +691,7 @@ impl Fusion {
         };
         let age = (now - newest) as f64 * 1e-6;
         // An unconfirmed estimate ([`FusionConfig::jump_rel`]) is not held.
-        let frac = if self.confirmed {
+        let frac = if self.confirmed && self.steady {
             1.0 - age / self.cfg.max_age_s
         } else {
             0.0
@@ -824,9 +882,12 @@ mod tests {
     fn a_jump_or_a_lone_correlation_estimate_is_not_held() {
         // Estimates every 10 ms from measurements in the last 40 ms, then none from `stop` on:
         // how long the last estimate is held.
-        // (A jump from a recent estimate is sent invalid: `jump_withhold`, off here, on below.)
+        // (A jump from a recent estimate is sent invalid: `jump_withhold`, off here, on below;
+        // a flow that jumped less than `hold_steady_s` before it stopped is not held either:
+        // off here, tested below.)
         let cfg = FusionConfig {
             jump_withhold: false,
+            hold_steady_s: 0.0,
             ..FusionConfig::default()
         };
         let held_for = |vals: &[(i64, f64)], method: MethodKind| -> i64 {
@@ -883,6 +944,106 @@ mod tests {
         f.push(&meas(9_000, 100.0, xc));
         assert!(f.estimate(TimeUs(10_000)).valid);
         assert!(f.estimate(TimeUs(200_000)).valid);
+    }
+
+    #[test]
+    fn a_jump_stands_once_it_has_lasted_jump_confirm_s() {
+        let xc = MethodKind::Xcorr;
+        let at = |f: &mut Fusion, t: i64, of: f64| {
+            for k in 0..5 {
+                f.push(&meas(t - k * 1000, of, xc));
+            }
+            f.estimate(TimeUs(t))
+        };
+        let fusion = |confirm_s: f64| {
+            Fusion::new(FusionConfig {
+                jump_confirm_s: confirm_s,
+                lag_compensation: false,
+                ..FusionConfig::default()
+            })
+            .unwrap()
+        };
+        // 100 °/s, then from 100 ms on a reading at 160 °/s every 10 ms (a shadow's edge, or
+        // a true step): the times it is sent valid at 160.
+        let step = |confirm_s: f64, until: i64| -> Vec<i64> {
+            let mut f = fusion(confirm_s);
+            for t in (10_000..100_000).step_by(10_000) {
+                assert!(at(&mut f, t, 100.0).valid);
+            }
+            (100_000..until)
+                .step_by(10_000)
+                .filter(|&t| {
+                    let e = at(&mut f, t, 160.0);
+                    e.valid && (e.of_dps - 160.0).abs() < 10.0
+                })
+                .collect()
+        };
+        // Off: once the fusion's window (40 ms) has moved onto the new value and the next
+        // estimate agrees with it.
+        let off = step(0.0, 250_000);
+        assert_eq!(off.first(), Some(&130_000), "{off:?}");
+        // 80 ms: from the first agreeing estimate at least 80 ms after the jump (the first
+        // estimate more than 30 % off, at 120 ms), and on.
+        let on = step(0.08, 250_000);
+        assert_eq!(on.first(), Some(&200_000), "{on:?}");
+        assert_eq!(on.len(), 5, "{on:?}");
+        // A burst shorter than that is never sent, and the return to the value sent is at once.
+        let mut f = fusion(0.08);
+        for t in (10_000..100_000).step_by(10_000) {
+            at(&mut f, t, 100.0);
+        }
+        for t in (100_000..190_000).step_by(10_000) {
+            let e = at(&mut f, t, 160.0);
+            assert!(!(e.valid && e.of_dps > 130.0), "{t}: {e:?}");
+        }
+        let back = at(&mut f, 240_000, 100.0);
+        assert!(back.valid && (back.of_dps - 100.0).abs() < 1.0, "{back:?}");
+        for bad in [f64::NAN, -0.01, 1.5] {
+            let c = FusionConfig {
+                jump_confirm_s: bad,
+                ..FusionConfig::default()
+            };
+            assert!(Fusion::new(c).is_err(), "{bad}");
+        }
+    }
+
+    #[test]
+    fn a_flow_sliding_fast_when_its_measurements_stop_is_not_held() {
+        let xc = MethodKind::Xcorr;
+        let cfg = FusionConfig {
+            lag_compensation: false,
+            ..FusionConfig::default()
+        };
+        assert_eq!(cfg.hold_steady_s, 0.05);
+        // Estimates every 10 ms on `ramp(t)` until 300 ms, then no measurement: how long the
+        // last one is held.
+        let held_for = |cfg: FusionConfig, ramp: &dyn Fn(i64) -> f64| -> i64 {
+            let mut f = Fusion::new(cfg).unwrap();
+            for t in (10_000..=300_000).step_by(10_000) {
+                for k in 0..5 {
+                    f.push(&meas(t - k * 1000, ramp(t), xc));
+                }
+                assert!(f.estimate(TimeUs(t)).valid, "{t}");
+            }
+            let mut t = 300_000;
+            while f.estimate(TimeUs(t + 1000)).valid {
+                t += 1000;
+            }
+            t - 300_000
+        };
+        // Steady, or slowly changing (100 → 130 °/s over 0.3 s): held for `max_age_s`.
+        assert_eq!(held_for(cfg, &|_| 100.0), 249_000);
+        assert_eq!(held_for(cfg, &|t| 100.0 + t as f64 * 1e-4), 249_000);
+        // Sliding 100 → 160 °/s over its last 60 ms, in steps too small to be a jump (8 %):
+        // not held past its measurements' window.
+        let slide = |t: i64| 100.0 + 60.0 * ((t - 240_000).max(0) as f64 / 60_000.0);
+        assert!(held_for(cfg, &slide) < 40_000, "{}", held_for(cfg, &slide));
+        // Off: held as a steady one.
+        let off = FusionConfig {
+            hold_steady_s: 0.0,
+            ..cfg
+        };
+        assert_eq!(held_for(off, &slide), 249_000);
     }
 
     #[test]
