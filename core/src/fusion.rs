@@ -35,7 +35,10 @@
 //! before it, or a cross-correlation one with none before it, is not held
 //! until new measurements agree with it (`jump_rel`; a wrong match's value
 //! after a gap no longer lingers); one that jumps from a recent estimate is not even sent
-//! (quality 0) until then (`jump_withhold`). Time is passed in; nothing here reads a clock.
+//! (quality 0) until then (`jump_withhold`), or until it has lasted `jump_confirm_s` (off by
+//! default); and one more than 30 % off the estimate 0.05–0.1 s before it (a flow sliding fast
+//! when its measurements stopped) is not held either (`hold_steady_s`). Time is passed in;
+//! nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -559,18 +562,18 @@ impl Fusion {
             let recent = |t: TimeUs| now - t < max_age;
             let before = self.last.filter(|&(_, t)| recent(t));
             let jr = self.cfg.jump_rel;
-            let agrees = |p: f32| {
-                let p = f64::from(p);
-                libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0)
+            let agrees = |p: f64| libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0);
+            let back_to_sent = || {
+                self.sent
+                    .is_some_and(|(v, t)| recent(t) && agrees(f64::from(v)))
             };
-            let back_to_sent = || self.sent.is_some_and(|(v, t)| recent(t) && agrees(v));
             // Agreeing with the one before, or (after a withheld one) with the last one sent.
             // Cross-correlation measures continuously while the image moves: one estimate
             // after a gap is more often a chance match. Thresholding's come one per contrast,
             // sparse by nature.
             let jumped = jr > 0.0
                 && match before {
-                    Some((p, _)) => !agrees(p.of_dps) && !back_to_sent(),
+                    Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent(),
                     None => all_xcorr,
                 };
             let confirm = libm::round(self.cfg.jump_confirm_s * 1e6) as i64;
@@ -592,10 +595,9 @@ impl Fusion {
                         self.anchor_next = Some((now, of));
                     }
                 }
+                // (With `jump_rel` 0 every estimate is held, as every one is confirmed.)
                 self.steady = match self.anchor {
-                    Some((t, v)) if now - t <= 2 * steady_us => {
-                        libm::fabs(of - v) <= jr * libm::fmax(libm::fabs(v), 10.0)
-                    }
+                    Some((t, v)) if jr > 0.0 && now - t <= 2 * steady_us => agrees(v),
                     _ => true,
                 };
             }
@@ -1044,6 +1046,12 @@ mod tests {
             ..cfg
         };
         assert_eq!(held_for(off, &slide), 249_000);
+        // `jump_rel` 0: every estimate is confirmed, and held, sliding or not.
+        let no_jumps = FusionConfig {
+            jump_rel: 0.0,
+            ..cfg
+        };
+        assert_eq!(held_for(no_jumps, &slide), 249_000);
     }
 
     #[test]
