@@ -249,6 +249,26 @@ fn invalid(s: String) -> ConfigError {
     ConfigError::Invalid(s)
 }
 
+/// A duration option `flag`: the command line's value, else the file's, else `default`; an error
+/// naming the flag unless it lies in `range`.
+fn seconds_in(
+    flag: &str,
+    given: Option<f64>,
+    default: f64,
+    range: core::ops::RangeInclusive<f64>,
+) -> Result<f64, ConfigError> {
+    let v = given.unwrap_or(default);
+    if range.contains(&v) {
+        Ok(v)
+    } else {
+        Err(invalid(format!(
+            "{flag} {v}: expected seconds {}…{}",
+            range.start(),
+            range.end()
+        )))
+    }
+}
+
 /// Parses a `--messages` list.
 pub fn parse_messages(s: &str) -> Result<MessageSet, ConfigError> {
     let mut m = MessageSet {
@@ -481,15 +501,12 @@ impl RunConfig {
             )));
         }
         let fusion_defaults = FusionConfig::default();
-        let lag_window = args
-            .lag_window
-            .or(file.lag_window)
-            .unwrap_or(fusion_defaults.trend_window_s);
-        if !(0.05..=2.0).contains(&lag_window) {
-            return Err(invalid(format!(
-                "--lag-window {lag_window}: expected seconds 0.05…2"
-            )));
-        }
+        let lag_window = seconds_in(
+            "--lag-window",
+            args.lag_window.or(file.lag_window),
+            fusion_defaults.trend_window_s,
+            0.05..=2.0,
+        )?;
         let lag_min_quality = args
             .lag_min_quality
             .or(file.lag_min_quality)
@@ -499,24 +516,18 @@ impl RunConfig {
                 "--lag-min-quality {lag_min_quality}: expected 0…255"
             ))
         })?;
-        let jump_confirm = args
-            .jump_confirm
-            .or(file.jump_confirm)
-            .unwrap_or(fusion_defaults.jump_confirm_s);
-        if !(0.0..=1.0).contains(&jump_confirm) {
-            return Err(invalid(format!(
-                "--jump-confirm {jump_confirm}: expected seconds 0…1"
-            )));
-        }
-        let hold_steady = args
-            .hold_steady
-            .or(file.hold_steady)
-            .unwrap_or(fusion_defaults.hold_steady_s);
-        if !(0.0..=1.0).contains(&hold_steady) {
-            return Err(invalid(format!(
-                "--hold-steady {hold_steady}: expected seconds 0…1"
-            )));
-        }
+        let jump_confirm = seconds_in(
+            "--jump-confirm",
+            args.jump_confirm.or(file.jump_confirm),
+            fusion_defaults.jump_confirm_s,
+            0.0..=1.0,
+        )?;
+        let hold_steady = seconds_in(
+            "--hold-steady",
+            args.hold_steady.or(file.hold_steady),
+            fusion_defaults.hold_steady_s,
+            0.0..=1.0,
+        )?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())

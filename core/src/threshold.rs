@@ -176,6 +176,9 @@ impl ThresholdLms {
         dt_max_s: f64,
     ) -> ThresholdOutput {
         let mut out = ThresholdOutput::default();
+        // Each polarity's pair taken where it lies: an array of the four crossings put through
+        // an iterator was copied in and out at every sample, for every LMS (113 of the M4F's
+        // 879 instructions per LMS-sample, hil/firmware/README.md).
         for pol in 0..2 {
             let (ca, cb) = if pol == 0 {
                 (ea.on, eb.on)
@@ -209,8 +212,8 @@ impl ThresholdLms {
                             ch.first = None;
                         }
                     }
-                    // The gap in seconds (a product: this runs for every LMS at every sample,
-                    // and a division is a soft-float call on a Cortex-M4F).
+                    // The gap in seconds: a product, when a crossing needs it (the largest gap
+                    // in samples was a soft-float division on a Cortex-M4F at every call).
                     (None, Some(l)) if l.px != px && (c.t - l.c.t) * te_s <= dt_max_s => {
                         ch.first = Some(l)
                     }
