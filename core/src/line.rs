@@ -366,16 +366,6 @@ impl<S: Signal> LineCanceller<S> {
         l
     }
 
-    /// [`LineCanceller::track`] then [`LineCanceller::apply`], the mean and energy computed
-    /// here. Returns whether it took anything out.
-    pub fn cancel(&mut self, y: &mut [S], allowed: bool) -> bool {
-        let n = S::from_f64(y.len() as f64);
-        let mean = y.iter().fold(S::NEG_ZERO, |s, &v| s + v) / n;
-        let energy = y.iter().fold(S::NEG_ZERO, |s, &v| s + v * v) / n;
-        let line = self.track(mean, energy);
-        self.apply(y, line, allowed) != S::ZERO
-    }
-
     /// The line's frequency, Hz (wherever the tracker is, locked or not).
     pub fn frequency_hz(&self) -> f64 {
         self.tracker.frequency_hz(self.fe)
@@ -454,8 +444,14 @@ mod tests {
         let out = run
             .iter()
             .map(|(y, l)| {
+                // [`LineCanceller::track`] then [`LineCanceller::apply`], as the estimator's
+                // front end calls them (there with its own mean and energy).
                 let mut ys = y.map(S::from_f64);
-                let did = lc.cancel(&mut ys, true);
+                let n = S::from_f64(ys.len() as f64);
+                let mean = ys.iter().fold(S::NEG_ZERO, |s, &v| s + v) / n;
+                let energy = ys.iter().fold(S::NEG_ZERO, |s, &v| s + v * v) / n;
+                let line = lc.track(mean, energy);
+                let did = lc.apply(&mut ys, line, true) != S::ZERO;
                 let left = ys
                     .iter()
                     .zip(y.iter())
