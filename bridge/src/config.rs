@@ -20,6 +20,7 @@ pub const DEFAULT_OUT: &str = "udpout:127.0.0.1:14550";
 pub struct Args {
     /// Sample source, one per retina (repeatable): sim[:SCENARIO] | replay:PATH.csv | serial:PATH:BAUD |
     /// pty [default: sim:paper-flight]. Several `sim:` sources are retinas of one simulated vehicle
+    #[allow(rustdoc::broken_intra_doc_links)] // `sim[:SCENARIO]` is `--help` text, not a link
     #[arg(long = "source", value_name = "SRC")]
     pub source: Vec<String>,
     /// Output, repeatable; each gets the same stream: serial:PATH:BAUD, udpout:HOST:PORT, udpin:HOST:PORT,

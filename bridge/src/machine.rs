@@ -27,7 +27,7 @@ thread_local! {
     static LATE_NS: Cell<u64> = const { Cell::new(0) };
 }
 
-/// Sleeps `d` and counts how much longer than `d` (less [`GRACE`]) it took.
+/// Sleeps `d` and counts how much longer than `d` (less `GRACE`) it took.
 pub fn sleep(d: Duration) {
     let t = Instant::now();
     std::thread::sleep(d);
@@ -42,7 +42,7 @@ fn note(took: Duration, asked: Duration) {
     }
 }
 
-/// Nanoseconds this thread's timed waits have woken late, in all (less [`GRACE`] each).
+/// Nanoseconds this thread's timed waits have woken late, in all (less `GRACE` each).
 pub fn late_ns() -> u64 {
     LATE_NS.with(Cell::get)
 }

@@ -3,7 +3,7 @@
 //!
 //! - A device (`PATH` at `BAUD`, 8N1, no flow control, opened non-exclusively) that fails with
 //!   anything but a timeout (BrokenPipe/EIO: USB unplugged) is closed, logged once per loss and
-//!   reopened with [`Backoff`] (100 ms → 0.5 s, [`PORT_BACKOFF_MAX`]); each successful reopen counts in
+//!   reopened with `Backoff` (100 ms → 0.5 s, [`PORT_BACKOFF_MAX`]); each successful reopen counts in
 //!   [`Port::reconnects`].
 //! - A pty keeps the master *and its own slave handle*: with the slave held open, a peer that
 //!   opens and closes the slave path never hangs the master up, and the slave's termios (raw)
@@ -373,7 +373,7 @@ impl Port {
 
 /// Writes through the non-blocking device handle when there is one, else through the port (poll
 /// bounded by [`WRITE_TIMEOUT`]). Timeouts and WouldBlock come back as errors (backpressure, see
-/// [`is_transient`]); any other error is a loss, handled as for reads. Callers check
+/// `is_transient`); any other error is a loss, handled as for reads. Callers check
 /// [`Port::ready`] first; a lost device gives `NotConnected`.
 impl Write for Port {
     fn write(&mut self, data: &[u8]) -> io::Result<usize> {

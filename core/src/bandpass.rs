@@ -1,7 +1,7 @@
 //! The 3–30 Hz band-pass of paper §3.1: a first-order high-pass followed by a
 //! second-order Butterworth low-pass, both discretised with the bilinear
 //! transform pre-warped at their corner frequency for the running sampling
-//! rate (spec: [D]), so that the corners sit exactly at 3 and 30 Hz whatever
+//! rate (spec: \[D\]), so that the corners sit exactly at 3 and 30 Hz whatever
 //! Fe (100 Hz … 2 kHz).
 //!
 //! Coefficients ([`BandpassCoeffs`]) are computed once and validated; the

@@ -1,5 +1,5 @@
 //! Configuration of the estimator: every tunable, with the paper's value as
-//! default. `[P]` = stated in the paper, `[D]` = our default where the paper
+//! default. `\[P\]` = stated in the paper, `\[D\]` = our default where the paper
 //! leaves a gap (spec `retina-and-algorithms.md`).
 
 /// Which time-of-travel method(s) run.
@@ -19,12 +19,12 @@ pub enum Method {
 /// Sub-sample interpolation of threshold crossing times.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Interpolation {
-    /// On below 1 kHz, off at 1 kHz and above [D] (paper §6 and Expert 2012:
+    /// On below 1 kHz, off at 1 kHz and above \[D\] (paper §6 and Expert 2012:
     /// interpolation helps at 200 Hz ≤ Fe < 1 kHz).
     Auto,
     /// Always interpolate crossing times linearly between two samples.
     On,
-    /// Δt is a multiple of Te, exactly as the paper's thresholding [P] (§3.1).
+    /// Δt is a multiple of Te, exactly as the paper's thresholding \[P\] (§3.1).
     Off,
 }
 
@@ -32,23 +32,23 @@ pub enum Interpolation {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ThresholdConfig {
     /// Full-scale reference of the band-passed signal that the thresholds are
-    /// a fraction of. [D] The paper's "maximum signal amplitude"; the
+    /// a fraction of. \[D\] The paper's "maximum signal amplitude"; the
     /// Michaelis–Menten output range does not depend on light, so a fixed
     /// reference (the normalised pixel range, 1.0) is used.
     pub full_scale: f64,
-    /// High hysteresis threshold as a fraction of `full_scale`. [P] §3.1: 5 %.
+    /// High hysteresis threshold as a fraction of `full_scale`. \[P\] §3.1: 5 %.
     pub high_frac: f64,
-    /// Low threshold as a fraction of the high one. [P] §3.1: half of it.
+    /// Low threshold as a fraction of the high one. \[P\] §3.1: half of it.
     pub low_of_high: f64,
-    /// Shortest accepted time of travel, s. [P] §3.1: 4 ms.
+    /// Shortest accepted time of travel, s. \[P\] §3.1: 4 ms.
     pub dt_min_s: f64,
-    /// Longest accepted time of travel, s. [P] §3.1: 717 ms.
+    /// Longest accepted time of travel, s. \[P\] §3.1: 717 ms.
     pub dt_max_s: f64,
-    /// Sub-sample crossing interpolation. [D] `Auto`.
+    /// Sub-sample crossing interpolation. \[D\] `Auto`.
     pub interpolation: Interpolation,
     /// Median filter over the last `n` outputs of each LMS (Roubieu 2013,
-    /// cited in §6 to remove matching errors). [P] as an option; `None` = off
-    /// [D]. Must be odd, 3..=15.
+    /// cited in §6 to remove matching errors). \[P\] as an option; `None` = off
+    /// \[D\]. Must be odd, 3..=15.
     pub median: Option<usize>,
 }
 
@@ -69,26 +69,26 @@ impl Default for ThresholdConfig {
 /// Cross-correlation time of travel (paper §3.2).
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct XcorrConfig {
-    /// Correlation window Tw, s. [P] §3.2: 0.14 s (N = Tw·Fe samples).
+    /// Correlation window Tw, s. \[P\] §3.2: 0.14 s (N = Tw·Fe samples).
     pub window_s: f64,
-    /// Smallest |OF| of the grid, °/s. [D] 10 °/s.
+    /// Smallest |OF| of the grid, °/s. \[D\] 10 °/s.
     pub of_min_dps: f64,
-    /// Largest |OF| of the grid, °/s. [D] 1200 °/s.
+    /// Largest |OF| of the grid, °/s. \[D\] 1200 °/s.
     pub of_max_dps: f64,
-    /// Constant OF step of the grid, °/s. [P] constant OF resolution; [D] 5 °/s.
+    /// Constant OF step of the grid, °/s. \[P\] constant OF resolution; \[D\] 5 °/s.
     pub of_step_dps: f64,
-    /// Minimum Pearson ρ at the argmax. [P] §3.2: 0.99.
+    /// Minimum Pearson ρ at the argmax. \[P\] §3.2: 0.99.
     pub rho_min: f64,
     /// Run the cross-correlation on every `decimation`-th filtered sample
     /// (the band-pass's 30 Hz low-pass is the anti-alias filter). `None` =
     /// 1 for [`Method::Xcorr`], and for [`Method::Hybrid`] the largest factor
-    /// that keeps the rate ≥ [`XcorrConfig::hybrid_min_rate_hz`]. [D]
+    /// that keeps the rate ≥ [`XcorrConfig::hybrid_min_rate_hz`]. \[D\]
     pub decimation: Option<u32>,
     /// Lowest cross-correlation rate the automatic hybrid decimation may go
-    /// to, Hz. [P] §6 suggests 250 Hz.
+    /// to, Hz. \[P\] §6 suggests 250 Hz.
     pub hybrid_min_rate_hz: f64,
     /// Noise gate: no output when the band-passed standard deviation of
-    /// either pixel over the window is below this fraction of full scale. [D]
+    /// either pixel over the window is below this fraction of full scale. \[D\]
     /// 0.004 ≈ 3 × the band-passed noise of a 10-bit pixel with ≈ 9 effective
     /// bits (≈ 1.5e-3 FS): without it, two windows of pure noise have only a
     /// handful of independent samples after the 3–30 Hz band-pass, and among
@@ -97,13 +97,13 @@ pub struct XcorrConfig {
     /// Holds the running sums in `i64` instead of integer-valued `f64` ([`crate::xcorr::Acc`]):
     /// as exact and drift-free, for microcontrollers without a double-precision FPU
     /// (Cortex-M4F), where it makes the sliding sums integer adds and multiplies and forms each
-    /// lag's N·Σuv − Σu·Σv exactly before one conversion. [D] false.
+    /// lag's N·Σuv − Σu·Σv exactly before one conversion. \[D\] false.
     pub integer_sums: bool,
     /// Drops an argmax when the other direction's best ρ passes ρ_min too
-    /// ([`crate::xcorr::Hit::ambiguous`]). [D] true.
+    /// ([`crate::xcorr::Hit::ambiguous`]). \[D\] true.
     pub reject_ambiguous: bool,
     /// Smallest peak contrast `(1 − ρ₀)/(1 − ρ)` of a hit: how much better the delay fits than
-    /// no delay at all ([`crate::xcorr::Hit::rho_zero`]). [D] 3: measured on every `check`
+    /// no delay at all ([`crate::xcorr::Hit::rho_zero`]). \[D\] 3: measured on every `check`
     /// scenario's per-LMS measurements, it drops ≤ 0.1 % of those within 30 % of the truth
     /// (paper-steps' 1000 °/s, whose delay is 4 samples: 0.08 %) and 22 % of the wrong ones in
     /// two SITL holds replayed offline (ArduCopter, PX4). 0 disables it.
@@ -131,21 +131,21 @@ impl Default for XcorrConfig {
 /// Everything the [`crate::Estimator`] needs.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct EstimatorConfig {
-    /// Inter-pixel angle Δφ, degrees. [P] §2: 4.3°.
+    /// Inter-pixel angle Δφ, degrees. \[P\] §2: 4.3°.
     pub delta_phi_deg: f64,
-    /// Band-pass high-pass corner, Hz. [P] §3.1: 3 Hz.
+    /// Band-pass high-pass corner, Hz. \[P\] §3.1: 3 Hz.
     pub highpass_hz: f64,
-    /// Band-pass low-pass corner (2nd-order Butterworth), Hz. [P] §3.1: 30 Hz.
+    /// Band-pass low-pass corner (2nd-order Butterworth), Hz. \[P\] §3.1: 30 Hz.
     pub lowpass_hz: f64,
     /// Delay of the band-passed signals behind the light, s: measurements are stamped this much
-    /// before the moment their pixel signals describe. [D] 0.01 s: the 30 Hz Butterworth
+    /// before the moment their pixel signals describe. \[D\] 0.01 s: the 30 Hz Butterworth
     /// low-pass's group delay (√2/(2π·30 Hz) = 7.5 ms) plus the 3 Hz high-pass's at ≈ 12 Hz.
     pub filter_delay_s: f64,
     /// Light-change gate: a sample where the band-passed common mode of the 12 pixels (their
     /// mean `c`) carries more than this many times the energy of their differences (`c² > k·d²`,
     /// `d²` their variance about `c`) and exceeds [`XcorrConfig::min_std`] is a light change, not
     /// motion (a step, the adaptation's recovery from it, a light ramp while little moves); every
-    /// time-of-travel measurement whose window or pair spans such a sample is dropped. [D] 100:
+    /// time-of-travel measurement whose window or pair spans such a sample is dropped. \[D\] 100:
     /// measured on the simulator (band-passed signals), a 2–3-decade step gives `c²/d²` of
     /// 130–800 for ≈ 0.2 s; texture in motion stays below 1 at the 90th percentile, but the
     /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
@@ -153,7 +153,7 @@ pub struct EstimatorConfig {
     pub light_gate_ratio: f64,
     /// Quality factor of the notches at the mains flicker frequencies, 100 and 120 Hz, after
     /// the band-pass ([`crate::bandpass::NotchCoeffs`]); each only where it is below 0.45·Fe.
-    /// [D] 5 (−3 dB over 90–110 Hz and 108–132 Hz; the 3–30 Hz band within 1 %; both pixels of
+    /// \[D\] 5 (−3 dB over 90–110 Hz and 108–132 Hz; the 3–30 Hz band within 1 %; both pixels of
     /// an LMS get the same filter, so the time of travel is unchanged). Measured by `check`:
     /// `flicker-100` bias +4.9 → 0.0 °/s at 100 °/s, `flicker-120` +2.5 → 0.0, `flicker-100-10`
     /// +2.1 → 0.0, the other scenarios within the README's figures (known limits, flicker). The
@@ -166,7 +166,7 @@ pub struct EstimatorConfig {
     /// is not motion moves all pixels together for longer than a light step does — flicker
     /// aliased into the band (an LED's ≈ 1 kHz PWM sampled at 1 kHz lands at a few Hz), a
     /// flickering or pulsing source — and the common mode is subtracted from every band-passed
-    /// pixel before time of travel reads them. [D] 0 (off): since the zero-delay test
+    /// pixel before time of travel reads them. \[D\] 0 (off): since the zero-delay test
     /// ([`EstimatorConfig::flicker_ratio`]) it only ever acts where that test finds the common
     /// mode's structure to be motion's — large features moving, e.g. after a light step at
     /// 800 °/s — and removes the signal there (`check`: with it at 5, `light-steps-800` valid
@@ -178,32 +178,32 @@ pub struct EstimatorConfig {
     /// recovery after a step: the common mode is subtracted (each pixel its own share, its
     /// regression on it) while it carries more than this many times the differences' energy
     /// on a 0.5 s average *and* it reaches every pixel with no delay
-    /// ([`EstimatorConfig::flicker_zero_delay`]). [D] 0.5 (0 disables the test).
+    /// ([`EstimatorConfig::flicker_zero_delay`]). \[D\] 0.5 (0 disables the test).
     pub flicker_ratio: f64,
     /// The zero-delay test: in motion a pixel's difference from its row's mean is its lead or
     /// lag times the mean's change (a moving feature reaches the pixels one after the other),
     /// under light that changes it is its gain's difference times the mean itself (the light
     /// reaches every pixel at once). The test holds while the differences' energy explained by
     /// the rows' means (0.5 s) exceeds this many times the energy explained by their change.
-    /// [D] 0.3 (`check --scenario all`: 0.15–0.3 read alike — 0.15 takes `shadow-sweep` to
+    /// \[D\] 0.3 (`check --scenario all`: 0.15–0.3 read alike — 0.15 takes `shadow-sweep` to
     /// 2.0 % wrong but costs `light-steps-200` 1.4 points of valid share; at 0.5 `flicker-pwm`
     /// falls from 95.5 to 93.0 % valid, at 1.0 to 33 % with 63 % wrong).
     pub flicker_zero_delay: f64,
     /// Takes a spectral line out of the band-passed pixels' common mode while one is locked
     /// ([`crate::line`]): flicker aliased into the band at one frequency (an LED's ≈ 1 kHz PWM
-    /// sampled at ≈ 1 kHz), too weak for the energy tests above to see. [D] true.
+    /// sampled at ≈ 1 kHz), too weak for the energy tests above to see. \[D\] true.
     pub line_cancel: bool,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
     /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 50.0 % to 5.23 % of a 168 MHz
     /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
-    /// cross-correlation's exact integer sums stay `f64`. [D] false (`f64`, the reference every
+    /// cross-correlation's exact integer sums stay `f64`. \[D\] false (`f64`, the reference every
     /// figure of the README is measured with).
     pub single_precision: bool,
-    /// Method(s) to run. [D] cross-correlation, the more precise one (Table 1).
+    /// Method(s) to run. \[D\] cross-correlation, the more precise one (Table 1).
     pub method: Method,
     /// The LMSs: the paper's 10 rows, or with the hexagonal lattice's 11 diagonal pairs
-    /// (`two-axis.md`, `--lms hex`). [D] rows.
+    /// (`two-axis.md`, `--lms hex`). \[D\] rows.
     pub lms: crate::retina::LmsSet,
     /// Thresholding parameters.
     pub threshold: ThresholdConfig,
@@ -211,28 +211,28 @@ pub struct EstimatorConfig {
     pub xcorr: XcorrConfig,
     /// The slow-motion method on the raw pixels (hover, 0…30 °/s; [`crate::slow`]).
     pub slow: crate::slow::SlowConfig,
-    /// Nominal sampling rate, Hz. `None` [D]: derived from the timestamps
+    /// Nominal sampling rate, Hz. `None` \[D\]: derived from the timestamps
     /// (locked on the first [`EstimatorConfig::lock_intervals`] intervals and
     /// refined while running). `Some` fixes it (and sizes buffers for it).
     pub fe_hz: Option<f64>,
-    /// Lowest sampling rate accepted, Hz. [P] the paper ran 100 Hz…1 kHz; [D] 100.
+    /// Lowest sampling rate accepted, Hz. \[P\] the paper ran 100 Hz…1 kHz; \[D\] 100.
     pub min_fe_hz: f64,
     /// Highest sampling rate accepted, Hz; buffers are sized for it when
-    /// `fe_hz` is `None`. [D] 2 kHz.
+    /// `fe_hz` is `None`. \[D\] 2 kHz.
     pub max_fe_hz: f64,
-    /// Sample intervals averaged to lock the rate. [D] 16.
+    /// Sample intervals averaged to lock the rate. \[D\] 16.
     pub lock_intervals: u32,
-    /// Timestamp jitter tolerated on each sample, µs. [D] ±100 µs. An interval
+    /// Timestamp jitter tolerated on each sample, µs. \[D\] ±100 µs. An interval
     /// is classified to the nearest whole number of periods; jitter must stay
     /// below half a period.
     pub jitter_us: i64,
     /// Gaps of up to this many missing samples are filled by linear
     /// interpolation of the raw pixel values (no measurement is emitted on a
-    /// filled sample); longer gaps reset the detectors. [D] 4.
+    /// filled sample); longer gaps reset the detectors. \[D\] 4.
     pub max_fill_samples: u32,
     /// Consecutive samples with a timestamp at or before the previous one
     /// after which the estimator accepts the new time base (a board reset)
-    /// and restarts. [D] 16.
+    /// and restarts. \[D\] 16.
     pub backwards_restart: u32,
 }
 

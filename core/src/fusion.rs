@@ -50,31 +50,31 @@ use crate::time::TimeUs;
 /// Fusion parameters.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct FusionConfig {
-    /// Measurements older than this (relative to `now`) are not used, s. [D] 0.04 s.
+    /// Measurements older than this (relative to `now`) are not used, s. \[D\] 0.04 s.
     pub window_s: f64,
-    /// Age after which a held estimate is invalid, s. [D] 0.25 s (ArduPilot
+    /// Age after which a held estimate is invalid, s. \[D\] 0.25 s (ArduPilot
     /// zeroes flow after 0.5 s without messages; we give up earlier).
     pub max_age_s: f64,
-    /// σ of one thresholding measurement, °/s. [P] Table 1: 43 °/s at 1 kHz in flight.
+    /// σ of one thresholding measurement, °/s. \[P\] Table 1: 43 °/s at 1 kHz in flight.
     pub threshold_sigma_dps: f64,
-    /// σ of one cross-correlation measurement, °/s. [P] Table 1: 16 °/s at 500 Hz.
+    /// σ of one cross-correlation measurement, °/s. \[P\] Table 1: 16 °/s at 500 Hz.
     pub xcorr_sigma_dps: f64,
-    /// Rejection threshold in robust σ. [D] 3.
+    /// Rejection threshold in robust σ. \[D\] 3.
     pub reject_k: f64,
-    /// Absolute floor of the robust scale, °/s. [D] 1 °/s.
+    /// Absolute floor of the robust scale, °/s. \[D\] 1 °/s.
     pub min_scale_dps: f64,
-    /// Relative floor of the robust scale. [D] 0.02.
+    /// Relative floor of the robust scale. \[D\] 0.02.
     pub rel_min_scale: f64,
-    /// Effective measurement count at which the count factor is ½. [D] 2.
+    /// Effective measurement count at which the count factor is ½. \[D\] 2.
     pub n_half: f64,
-    /// Relative spread at which the agreement factor is ½. [P] CV = 0.1 (§4.2).
+    /// Relative spread at which the agreement factor is ½. \[P\] CV = 0.1 (§4.2).
     pub cv_ref: f64,
-    /// Most measurements kept. [D] 8192 (0.8 s of 10 LMSs at 1 kHz).
+    /// Most measurements kept. \[D\] 8192 (0.8 s of 10 LMSs at 1 kHz).
     pub capacity: usize,
-    /// Distinct LMSs the inliers must come from for a new estimate. [D] 2.
+    /// Distinct LMSs the inliers must come from for a new estimate. \[D\] 2.
     pub min_lms: usize,
     /// Lowest quality of a new estimate; below it the estimate is invalid
-    /// and the held one is dropped. [D] 20 (≈ 8 %):
+    /// and the held one is dropped. \[D\] 20 (≈ 8 %):
     /// ArduPilot fuses any quality > 0 and PX4's `EKF2_OF_QMIN` defaults to
     /// 1, so an estimate the fusion itself rates as nearly worthless must not
     /// reach them as valid. 0 disables the gate.
@@ -83,7 +83,7 @@ pub struct FusionConfig {
     /// describe ([`Measurement::described`]) towards the present along the trend of the recent
     /// measurements, by [`FusionConfig::extrapolation_gain`] of the way, when the estimate's
     /// quality is at least [`FusionConfig::lag_min_quality`]; [`Estimate::lag_dps`] says how
-    /// much. [D] on. Measured by `check --scenario all` (off → on: half the lag over a 0.3 s
+    /// much. \[D\] on. Measured by `check --scenario all` (off → on: half the lag over a 0.3 s
     /// trend, quality ≥ 200; seed 1): `dash` (two retinas at 153 °/s) latency at |flow| ≥
     /// 100 °/s 55/51 → 31/28 ms (x/y; the target is 40 ms; seeds 2–4: 37/29, 33/32,
     /// 45/35 ms), `paper-flight` σ 12.0 → 10.8 °/s, `paper-steps` CV 0.001 → 0.009, `accel`
@@ -99,23 +99,23 @@ pub struct FusionConfig {
     pub lag_compensation: bool,
     /// Measurements (by arrival) the trend is fitted over, s, at most 256 of them (thinned
     /// evenly: `check`'s figures within 0.3 point of all of them, 4.8× fewer fusion
-    /// instructions on a Cortex-M7, `hil/firmware/README.md`). [D] 0.3 s (0.15 s: `dash`
+    /// instructions on a Cortex-M7, `hil/firmware/README.md`). \[D\] 0.3 s (0.15 s: `dash`
     /// 28/18 ms but `paper-flight` σ 12.8 °/s and `circle` valid 97.4 % at gain 0.5 without
     /// the quality floor; 0.4 s at 0.35: 38/31 ms, `circle` 93.6 %).
     pub trend_window_s: f64,
-    /// Longest extrapolation, s. [D] 0.3 s (the centre of a window at the 10 °/s grid end).
+    /// Longest extrapolation, s. \[D\] 0.3 s (the centre of a window at the 10 °/s grid end).
     pub max_extrapolation_s: f64,
-    /// Largest trend used, °/s². [D] 2000 °/s² (the paper's flights stay below 260 °/s²; a
+    /// Largest trend used, °/s². \[D\] 2000 °/s² (the paper's flights stay below 260 °/s²; a
     /// step's transition must not throw the estimate further than that; 500 changed
     /// `check`'s figures by ≤ 0.5 point at gain 0.5).
     pub max_slope_dps2: f64,
-    /// Fraction of the lag that is extrapolated. [D] 0.5 (measured over a 0.3 s trend with the
+    /// Fraction of the lag that is extrapolated. \[D\] 0.5 (measured over a 0.3 s trend with the
     /// quality floor: 0.35 left `dash` at 36/34 ms with `accel` σ 12.3 and `reverse` 4.0 °/s;
     /// 0.65 reached 26/24 ms but `accel` (CV 0.112 on `OPTICAL_FLOW_RAD`, limit 0.10) and
     /// `square` failed).
     pub extrapolation_gain: f64,
     /// Lowest quality of an estimate that is extrapolated ([`FusionConfig::lag_compensation`]);
-    /// one below it is sent as measured. [D] 200 (measured at gain 0.35 over 0.3 s, `check
+    /// one below it is sent as measured. \[D\] 200 (measured at gain 0.35 over 0.3 s, `check
     /// --scenario all`, 0 → 200: `dash` 31/31 → 37/33 ms, `circle` valid 95.6 → 99.4 %,
     /// `shadow-sweep` wrong 2.5 → 2.1 %, `reverse` CV 0.056 → 0.040, `paper-flight` σ 10.6 →
     /// 11.0 °/s; 100 and 150 lay between).
@@ -126,7 +126,7 @@ pub struct FusionConfig {
     /// once its measurements leave the window the output is invalid until fresh ones come —
     /// while one that agrees with its predecessor is held as before. A wrong match's value
     /// after a gap or a jump no longer lingers for `max_age_s` with a decaying quality.
-    /// [D] 0.3 (the `check` criterion of a wrong message; measured on `check --scenario all`:
+    /// \[D\] 0.3 (the `check` criterion of a wrong message; measured on `check --scenario all`:
     /// 0.15 cost `flicker-pwm-10` 0.9 points of valid share, the rest within 0.3; 0.5 gave
     /// back `light-step`'s wrong 0.1 → 0.4 % and CV 0.028 → 0.034). 0 disables it.
     pub jump_rel: f64,
@@ -137,7 +137,7 @@ pub struct FusionConfig {
     /// window: a burst of chance matches after a light step (measured with `flicker_ratio` 0.3:
     /// 910 °/s while the ground moved at 50 °/s, quality 51) otherwise reaches the autopilot. A
     /// true step in the flow waits for the next new measurements (one message with continuous
-    /// cross-correlation; thresholding refreshes at 30–40 Hz). [D] true.
+    /// cross-correlation; thresholding refreshes at 30–40 Hz). \[D\] true.
     pub jump_withhold: bool,
     /// How long a jump ([`FusionConfig::jump_rel`]) must be agreed with before it is confirmed,
     /// s: estimates on new measurements that agree with the jumped one stay unconfirmed (and

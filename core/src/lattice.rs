@@ -44,25 +44,25 @@ pub const MAX_LAG_FRAMES: usize = 128;
 /// Parameters of the lattice matching.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct LatticeConfig {
-    /// Run it. [D] off (`totflow --lattice`): the events are right and the flow they give is
+    /// Run it. \[D\] off (`totflow --lattice`): the events are right and the flow they give is
     /// measured better offline, but two ArduCopter SITL holds flown on it drifted more, not less
     /// (see [`crate::rig::RigConfig::use_lattice`]).
     pub enabled: bool,
-    /// Shortest lag, s. [D] 0.12 s (12 frames at 100 Hz: up to 36 °/s along the rows). Above
+    /// Shortest lag, s. \[D\] 0.12 s (12 frames at 100 Hz: up to 36 °/s along the rows). Above
     /// ≈ 30 °/s time of travel measures (paper §3) and the slow regime ends; at short lags a
     /// frame's 10 ms average and the low-pass blur the match (measured: with 0.04 s, events at
     /// 50–100 °/s in `check`'s 1-D scenarios overruled time of travel with wrong values).
     pub min_lag_s: f64,
-    /// Longest lag, s. [D] 1 s (down to 4.3 °/s; a hover's translation changes over ≈ 1 s).
+    /// Longest lag, s. \[D\] 1 s (down to 4.3 °/s; a hover's translation changes over ≈ 1 s).
     pub max_lag_s: f64,
-    /// Largest normalised mismatch of an event. [D] 0.1 (at 0.05: 40 % fewer events on the
+    /// Largest normalised mismatch of an event. \[D\] 0.1 (at 0.05: 40 % fewer events on the
     /// SITL hold, as many wrong).
     pub max_mismatch: f64,
-    /// Largest ratio of the event's mismatch to the unshifted frames' at the same lag. [D] 0.3.
+    /// Largest ratio of the event's mismatch to the unshifted frames' at the same lag. \[D\] 0.3.
     pub max_zero_ratio: f64,
-    /// Largest ratio of the event's mismatch to the best of any other vector. [D] 0.5.
+    /// Largest ratio of the event's mismatch to the best of any other vector. \[D\] 0.5.
     pub max_other_ratio: f64,
-    /// Search the four diagonal vectors too (else the rows' two). [D] on. On two rows the
+    /// Search the four diagonal vectors too (else the rows' two). \[D\] on. On two rows the
     /// diagonals join only 5–6 pairs, one row to the other, and an oriented texture matches
     /// them by chance — measured on the SITL hold, 14–32 % of diagonal events were ≥ 3° off
     /// against 2–3 % of the rows' — but without them a motion oblique to the rows is never
@@ -72,9 +72,9 @@ pub struct LatticeConfig {
     pub diagonals: bool,
     /// Largest ratio of a frame's noise variance (from the pixels' content above the slow
     /// method's low-pass, [`crate::slow`]) to its mean square: the image must stand above the
-    /// noise — in the dark the frames match by noise alone. [D] 0.2.
+    /// noise — in the dark the frames match by noise alone. \[D\] 0.2.
     pub max_noise_mismatch: f64,
-    /// Smallest RMS of a mean-removed frame, full scale (a featureless floor, darkness). [D]
+    /// Smallest RMS of a mean-removed frame, full scale (a featureless floor, darkness). \[D\]
     /// 0.003 (3 ADC codes; the SITL's floor at 3.5 m gives ≈ 0.02).
     pub min_rms_fs: f64,
 }

@@ -15,7 +15,7 @@
 //! Principal types:
 //! - [`EstimatorConfig`]: every parameter, with the paper's values as defaults;
 //! - [`Estimator`]: sample clock (rate lock, jitter, gaps), per-pixel
-//!   [`bandpass`] filters, the [`line`] canceller of aliased flicker, per-LMS [`threshold`]
+//!   [`bandpass`] filters, the [`line`](mod@line) canceller of aliased flicker, per-LMS [`threshold`]
 //!   and [`xcorr`] detectors;
 //! - [`xcorr::RunningXcorr`] (production, sliding exact sums, O(G) per sample)
 //!   and [`xcorr::DirectXcorr`] (the paper's O(G·N) computation, kept as the

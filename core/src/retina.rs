@@ -12,7 +12,7 @@ pub const N_LMS_HEX: usize = 21;
 /// Which LMSs an estimator runs (`two-axis.md`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub enum LmsSet {
-    /// The paper's 10 row LMSs. [D]
+    /// The paper's 10 row LMSs. \[D\]
     #[default]
     Rows,
     /// The rows and the 11 diagonal pairs: time of travel along three directions.

@@ -118,14 +118,14 @@ impl Mount {
 /// Parameters of the combination.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct RigConfig {
-    /// Relative precision at which quality is ½ (as the fusion's `cv_ref`). [P] CV 0.1.
+    /// Relative precision at which quality is ½ (as the fusion's `cv_ref`). \[P\] CV 0.1.
     pub cv_ref: f64,
-    /// Low end of the OF scale of that precision, °/s. [D] 10 °/s (as the fusion's).
+    /// Low end of the OF scale of that precision, °/s. \[D\] 10 °/s (as the fusion's).
     pub of_ref_min_dps: f64,
-    /// Smallest σ of one observation, °/s (a quality-255 estimate is not exact). [D] 0.2 °/s.
+    /// Smallest σ of one observation, °/s (a quality-255 estimate is not exact). \[D\] 0.2 °/s.
     pub min_sigma_dps: f64,
     /// A direction holding less than this fraction of the best-measured direction's information
-    /// (1/σ²) counts as unmeasured (parallel retinas, or one retina alone). [D] 1e-4 (σ 100×
+    /// (1/σ²) counts as unmeasured (parallel retinas, or one retina alone). \[D\] 1e-4 (σ 100×
     /// worse).
     pub min_info_ratio: f64,
     /// One retina's rows (a rig of one channel): when the slow method's reading gives the
@@ -142,9 +142,9 @@ pub struct RigConfig {
     /// normal rig is two retinas. Rigs of two or more channels keep both axes (their weak axis
     /// is still measured, and leaving it to the rates would tell the autopilot the vehicle
     /// cannot drift that way: at 20 `diagonal`'s valid share fell 97 → 44 % through the other
-    /// tests). [D] 20. 0: off.
+    /// tests). \[D\] 20. 0: off.
     pub min_axis_quality: u8,
-    /// Normalised residual beyond which an observation is dropped (≥ 3 observations). [D] 3.
+    /// Normalised residual beyond which an observation is dropped (≥ 3 observations). \[D\] 3.
     pub reject_sigma: f64,
     /// Among two or more time-of-travel observations, one whose direction is more than this far
     /// from the solved flow's, degrees, is dropped, farthest first, while the rest still give a
@@ -153,43 +153,43 @@ pub struct RigConfig {
     /// the axis, ≈ 0.86 at 30°, 0.54–0.70 at 60°) and what passes ρ > 0.99 there is locally
     /// one-dimensional structure, not the law — measured on `hex-diagonal` (one retina,
     /// `--lms hex`), readings within 30 % of the law: 78–92 % of them within 30° of the
-    /// motion, 1–24 % at 60–105°, 32–41 % of the rows' at 30–45°. [D] 45° (`check --scenario
+    /// motion, 1–24 % at 60–105°, 32–41 % of the rows' at 30–45°. \[D\] 45° (`check --scenario
     /// all`, against no gate: `square` per-axis error 4.7/5.5 → 3.9/4.3 %, passing; `circle`
     /// 25.5/19.8 → 24.3/19.8 %, 16.7 → 15.8°; `diagonal` 15.4/19.0 → 15.8/19.4 %;
     /// `hex-square` 9.0/11.4 → 7.5/11.3 %; 35° read the same within 1 point; without
     /// `off_axis_to_one` the gate hardly acts on two retinas: `square` 4.6/5.5 %). 0: off.
     pub off_axis_max_deg: f64,
-    /// Let [`RigConfig::off_axis_max_deg`] leave one direction measured. [D] on.
+    /// Let [`RigConfig::off_axis_max_deg`] leave one direction measured. \[D\] on.
     pub off_axis_to_one: bool,
     /// A retina's slow-method estimate is left out while its time of travel measures at least
-    /// this |OF|, °/s. [D] 40 °/s: the slow method is for 0…30 °/s; between 25 and 40 both are
+    /// this |OF|, °/s. \[D\] 40 °/s: the slow method is for 0…30 °/s; between 25 and 40 both are
     /// fused by σ (the hand-over), above it time of travel alone.
     pub slow_handover_dps: f64,
-    /// Gain of the slow method before it is calibrated (estimate ÷ truth). [D] 1.
+    /// Gain of the slow method before it is calibrated (estimate ÷ truth). \[D\] 1.
     pub slow_gain_prior: f64,
     /// Below this calibrated gain the slow method is not used (its texture aliases on the
-    /// lattice). [D] 0.3.
+    /// lattice). \[D\] 0.3.
     pub slow_gain_min: f64,
-    /// Memory of the calibration, s. [D] 10 s.
+    /// Memory of the calibration, s. \[D\] 10 s.
     pub slow_gain_memory_s: f64,
     /// Below this consistency ([`SlowGain::consistency`]) the slow method is not used: its gain
-    /// changes from one view of the floor to the next. [D] 0.7 (measured: the procedural floor at
+    /// changes from one view of the floor to the next. \[D\] 0.7 (measured: the procedural floor at
     /// 0.4 m ≈ 0.9, the photographed grass at 0.4 m ≈ 0.5).
     pub slow_min_consistency: f64,
     /// Time of travel calibrates the slow method's gain while its |OF| is within this band, °/s,
-    /// with quality ≥ 100. [D] 25…120 °/s: above it the slow method's linearisation fails.
+    /// with quality ≥ 100. \[D\] 25…120 °/s: above it the slow method's linearisation fails.
     pub slow_calibration_dps: (f64, f64),
     /// The gyro calibration ([`GyroGain`]) high-passes the slow method's reading and the
     /// gyro's rotational flow at this corner, Hz, so that the translation (drift, slow in hover)
-    /// drops out and the attitude wobble stays. [D] 0.3 Hz.
+    /// drops out and the attitude wobble stays. \[D\] 0.3 Hz.
     pub gyro_highpass_hz: f64,
-    /// Memory of the gyro calibration, s. [D] 30 s (a hover's wobble is a few °/s: it takes
+    /// Memory of the gyro calibration, s. \[D\] 30 s (a hover's wobble is a few °/s: it takes
     /// tens of seconds to pin the gain to ±10 %).
     pub gyro_memory_s: f64,
-    /// Largest relative standard error of a gyro-calibrated gain in use. [D] 0.1.
+    /// Largest relative standard error of a gyro-calibrated gain in use. \[D\] 0.1.
     pub gyro_max_rel_se: f64,
     /// Use the gyro calibration as the slow method's gain ([`Rig::slow_gain`]) when it is
-    /// pinned down. [D] off: it is computed and reported (the bridge's summary) but, measured,
+    /// pinned down. \[D\] off: it is computed and reported (the bridge's summary) but, measured,
     /// not yet trustworthy — `check`'s hover pins it only to ±15 % in 20 s (0.78 ± 0.16 and
     /// 1.01 ± 0.14 on the two retinas), the square's corners read 0.23 ± 0.09 on one retina
     /// (a manoeuvre's translation changes follow the tilt), and in the ArduCopter SITL's hold
@@ -197,11 +197,11 @@ pub struct RigConfig {
     /// is in phase with the rotation, `g/(h·ω²)` of it, and biases the ratio at low heights
     /// and wobble frequencies).
     pub use_gyro_gain: bool,
-    /// The gyro calibrates only while the slow method reads at most this speed, °/s. [D] 15 °/s
+    /// The gyro calibrates only while the slow method reads at most this speed, °/s. \[D\] 15 °/s
     /// (hover and slow flight, where the slow method is used alone).
     pub gyro_max_speed_dps: f64,
     /// Variance inflation of the calibration's standard error for correlated estimates (the
-    /// slow method's 50 Hz estimates overlap through its 0.15 s window). [D] 8.
+    /// slow method's 50 Hz estimates overlap through its 0.15 s window). \[D\] 8.
     pub gyro_se_inflation: f64,
     /// The slow method vetoes its retina's time of travel when that reads more than this many
     /// times the speed the slow method allows, `|v| + slow_veto_sigmas·σ` (its measured
@@ -209,12 +209,12 @@ pub struct RigConfig {
     /// image's brightness changes cannot account for. In hover and slow flight the band-passed
     /// signals are slow ramps that two pixels of a row follow at some delay by chance (ρ > 0.99
     /// at −430 °/s while the slow method reads 12 ± 17 °/s: measured in the ArduCopter SITL's
-    /// hold). [D] 3; measured on every `check` scenario (`hil`) and two SITL holds replayed
+    /// hold). \[D\] 3; measured on every `check` scenario (`hil`) and two SITL holds replayed
     /// offline, it drops no time-of-travel estimate within 30 % of the truth and 35–54 % of the
     /// wrong ones in the holds (at 2 it would drop 3.5 % of `shadow-still`'s good ones, where
     /// shadows standing on the floor hold the slow method's reading down). 0 disables it.
     pub slow_veto_ratio: f64,
-    /// σ multiplier of that speed bound. [D] 2.
+    /// σ multiplier of that speed bound. \[D\] 2.
     pub slow_veto_sigmas: f64,
     /// A retina's rows also answer to the slow method along them: up to
     /// [`RigConfig::slow_direction_max_dps`], a time-of-travel estimate of a retina's rows
@@ -228,7 +228,7 @@ pub struct RigConfig {
     /// rows by more than ≈ 20° their correlation falls below ρ 0.99 (`hex-lms.md`), so within
     /// the test's reach the law differs from the component by ≤ 13 %. The cost: a slow method
     /// that under-reads fast motion before time of travel has calibrated its gain
-    /// ([`RigConfig::slow_calibration_dps`]) vetoes correct readings up to 80 °/s. [D] 3
+    /// ([`RigConfig::slow_calibration_dps`]) vetoes correct readings up to 80 °/s. \[D\] 3
     /// (measured: that hold's axis values > 0.5 rad/s off 80 → 14 of 2994 with the mains
     /// notches, 23 before them; `check --scenario all` the same PASS/FAIL set, `circle`
     /// 22.4/17.1 → 21.8/17.1 %, `paper-flight` valid 96.0 → 95.8 %; with the reach at the
@@ -245,50 +245,50 @@ pub struct RigConfig {
     /// slow method a lone retina's reading of an oblique motion was sent 1.4–2× too large, the
     /// other axis as no translation. When those estimates put the motion off the measured
     /// direction ([`RigConfig::slow_direction_min_deg`]) they give both axes alone; when time
-    /// of travel measures nothing, too. [D] 80 °/s (the slow method's direction error at 15–60
+    /// of travel measures nothing, too. \[D\] 80 °/s (the slow method's direction error at 15–60
     /// °/s on the simulator's floor: median 8°, 90th percentile 30°; `check`: `diagonal` valid
     /// 56 → 97 %, 91 % with 60 °/s).
     pub slow_direction_max_dps: f64,
     /// Relative σ added to those estimates' covariance, of their speed (beyond the slow
-    /// method's own model term). [D] 0.3 (0.5 gave `check` the same figures within 1 point).
+    /// method's own model term). \[D\] 0.3 (0.5 gave `check` the same figures within 1 point).
     pub slow_direction_rel_sigma: f64,
     /// The slow method's direction counts as oblique when the flow solved from it and time of
     /// travel's one direction is more than this far off that direction, degrees (the reading,
     /// taken as the projection, pulls it towards the axis: ≈ 23° of true obliquity), and its
-    /// perpendicular component differs from the body rates' fill by more than its σ. [D] 20° (10° gave the same `check` figures; without the
+    /// perpendicular component differs from the body rates' fill by more than its σ. \[D\] 20° (10° gave the same `check` figures; without the
     /// σ test `square`, motion along the rows, lost 1–3 points of accuracy).
     pub slow_direction_min_deg: f64,
     /// Only estimates whose σ from the residuals alone ([`SlowEstimate::noise_sigma_dps`]) is
     /// at most this or the speed they read, °/s: the linearisation's residuals grow with the
     /// speed, the dark's noise does not (measured, `hover-dark`: 30–56 °/s at 2–15 °/s read;
-    /// `diagonal`: 14–30 °/s at 8–60 °/s). [D] 20 (the slow method's own σ bound).
+    /// `diagonal`: 14–30 °/s at 8–60 °/s). \[D\] 20 (the slow method's own σ bound).
     pub slow_direction_max_noise_dps: f64,
     /// Track the translation from the retinas' lattice time-of-travel events
-    /// ([`crate::lattice`], [`LatticeFlow`]) and fuse it. [D] on.
+    /// ([`crate::lattice`], [`LatticeFlow`]) and fuse it. \[D\] on.
     pub use_lattice: bool,
     /// White-noise change of the translational flow's rate between events, rad/s² per √s.
-    /// [D] 0.15: a hover's translation changes over about a second (0.1–0.5 measured on two SITL
+    /// \[D\] 0.15: a hover's translation changes over about a second (0.1–0.5 measured on two SITL
     /// holds replayed offline: 0.15 fitted both best).
     pub lattice_q: f64,
-    /// σ of an event's displacement, degrees. [D] 0.8° (measured on the SITL hold: median error
+    /// σ of an event's displacement, degrees. \[D\] 0.8° (measured on the SITL hold: median error
     /// 0.2–0.35° along the rows, 0.3–0.65° on the diagonals; σ 0.6–1° gave the same fit there).
     pub lattice_sigma_deg: f64,
-    /// An event whose innovation exceeds this many σ is dropped (a chance match). [D] 3
+    /// An event whose innovation exceeds this many σ is dropped (a chance match). \[D\] 3
     /// (measured on the SITL hold: 4 let enough chance matches through to pull the track away
     /// for seconds).
     pub lattice_gate_sigmas: f64,
     /// The track is offered to the fusion while its last accepted event is at most this old, s;
-    /// after 3× as long it starts again. [D] 1.5 s.
+    /// after 3× as long it starts again. \[D\] 1.5 s.
     pub lattice_max_age_s: f64,
     /// Events a new track must take before it is offered (one chance match must not start a
-    /// wrong one). [D] 3 (a guard, not tuned: 1 gave the same flow on the two SITL holds
+    /// wrong one). \[D\] 3 (a guard, not tuned: 1 gave the same flow on the two SITL holds
     /// replayed offline, where restarts are rare).
     pub lattice_confirm: u32,
     /// How far past its last event the track extrapolates with its rate, s (then it holds).
-    /// [D] 0.25 s (a guard: 0.1 and 0.5 gave the same flow on the two SITL holds, whose events
+    /// \[D\] 0.25 s (a guard: 0.1 and 0.5 gave the same flow on the two SITL holds, whose events
     /// come every few tens of ms).
     pub lattice_max_extrapolation_s: f64,
-    /// σ of a new track's rate of change, rad/s². [D] 0.5 (a 20° tilt accelerates 3.6 m/s²,
+    /// σ of a new track's rate of change, rad/s². \[D\] 0.5 (a 20° tilt accelerates 3.6 m/s²,
     /// 1 rad/s² of flow at 3.5 m; 0.2 fitted the two SITL holds worse).
     pub lattice_rate_sigma0: f64,
 }
@@ -419,7 +419,7 @@ impl SlowGain {
 /// ([`Rig::estimate_compensated`]).
 pub type RotDelta = (Option<Vector2<f64>>, Option<Vector2<f64>>);
 
-/// Where a retina's slow-method gain comes from ([`Rig::slow_gain_source`]).
+/// Where a retina's slow-method gain comes from ([`Rig::slow_gain`]).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum GainSource {
     /// Not calibrated: [`RigConfig::slow_gain_prior`].

@@ -33,24 +33,24 @@ use crate::time::TimeUs;
 /// Parameters of the slow method.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SlowConfig {
-    /// Run it. [D] on.
+    /// Run it. \[D\] on.
     pub enabled: bool,
     /// Rate of its internal steps, Hz (the raw pixels are low-passed, averaged over each step
-    /// and decimated to it). [D] 100 Hz: the 10 ms average nulls 100 Hz mains flicker, and at
+    /// and decimated to it). \[D\] 100 Hz: the 10 ms average nulls 100 Hz mains flicker, and at
     /// 30 °/s the image moves 0.3° per step, well within the 1.3° blur.
     pub step_hz: f64,
     /// Low-pass corner on the raw pixels, Hz (2nd-order Butterworth): noise and mains flicker
-    /// out. [D] 20 Hz (100 Hz flicker −28 dB).
+    /// out. \[D\] 20 Hz (100 Hz flicker −28 dB).
     pub lowpass_hz: f64,
-    /// Forgetting time constant of the normal equations, s. [D] 0.15 s.
+    /// Forgetting time constant of the normal equations, s. \[D\] 0.15 s.
     pub window_s: f64,
-    /// Output rate, Hz. [D] 50 Hz.
+    /// Output rate, Hz. \[D\] 50 Hz.
     pub output_hz: f64,
-    /// Smallest RMS image gradient for an estimate, full scale per degree. [D] 0.002 FS/°
+    /// Smallest RMS image gradient for an estimate, full scale per degree. \[D\] 0.002 FS/°
     /// (9 ADC codes between neighbours): natural floors give ≈ 0.01–0.03, the 1 % gain
     /// mismatch of the pixels ≈ 0.0008.
     pub min_gradient_fs_per_deg: f64,
-    /// Largest σ (either axis) of a valid estimate, °/s. [D] 20 °/s. At 12 °/s (the default
+    /// Largest σ (either axis) of a valid estimate, °/s. \[D\] 20 °/s. At 12 °/s (the default
     /// before) a hover drifting at 15–25 °/s — where σ grows with the model term and time of
     /// travel is still blind, worst along the diagonals — lost its flow: in one ArduCopter SITL
     /// hold the flow went invalid, EKF3 stopped aiding and the vehicle flew 50 m away (replayed
@@ -59,31 +59,31 @@ pub struct SlowConfig {
     /// 0 %, the 1-D scenarios unchanged; the SITL holds replayed offline valid 89–94 → 98 % with
     /// lower errors. A larger σ is a lower quality, not a wrong value.
     pub max_sigma_dps: f64,
-    /// Largest speed it answers for, °/s. [D] 30 °/s: beyond, the image moves more than the
+    /// Largest speed it answers for, °/s. \[D\] 30 °/s: beyond, the image moves more than the
     /// blur per step and the gradients' errors leak into the other axis (≈ 12 % measured).
     pub max_speed_dps: f64,
-    /// How the image gradient at the pixels is estimated. [D] [`Gradient::Kriging`].
+    /// How the image gradient at the pixels is estimated. \[D\] [`Gradient::Kriging`].
     pub gradient: Gradient,
-    /// Kriging's prior: σ of the optics' Gaussian blur, degrees. [P] Δρ = 3° FWHM → 1.274°.
+    /// Kriging's prior: σ of the optics' Gaussian blur, degrees. \[P\] Δρ = 3° FWHM → 1.274°.
     pub blur_sigma_deg: f64,
-    /// Kriging's prior: the image's power spectrum falls as `k^−α`. [D] 2 (natural images:
+    /// Kriging's prior: the image's power spectrum falls as `k^−α`. \[D\] 2 (natural images:
     /// amplitude 1/f). Measured (simulated rig floor, grass, the paper's scenes): α from 1 to 3
     /// moves the slow method's gain on every texture together by −15…+25 %, and leaves the
     /// spread between textures (the real problem, calibrated against time of travel) as it is.
     pub prior_power_exponent: f64,
-    /// Smallest texture smoothness ([`SlowEstimate::smoothness`]) of a valid estimate. [D] 0
+    /// Smallest texture smoothness ([`SlowEstimate::smoothness`]) of a valid estimate. \[D\] 0
     /// (off). Measured on the simulator, the slow method reads 0.55–0.65 of the true flow on the
     /// procedural 1/f floor at 0.4 m (smoothness 1.2–2.0) but 0.12 on the photographed grass at
     /// 0.4 m (1.0–1.5), whose detail is as fine as the lattice and aliases; the two overlap, so
     /// the gain is calibrated against time of travel instead ([`crate::rig`]).
     pub min_smoothness: f64,
     /// Variance inflation for correlated equations (neighbouring steps through the low-pass,
-    /// triangles sharing pixels). [D] 8.
+    /// triangles sharing pixels). \[D\] 8.
     pub correlation_inflation: f64,
-    /// Model error per unit of |v| (the lattice gradient's bias on fine textures), σ/|v|. [D] 0.3.
+    /// Model error per unit of |v| (the lattice gradient's bias on fine textures), σ/|v|. \[D\] 0.3.
     pub model_rel_sigma: f64,
     /// A pixel at or above `1 − saturation_margin` (or at or below it) within the window makes
-    /// the estimate invalid. [D] 0.01.
+    /// the estimate invalid. \[D\] 0.01.
     pub saturation_margin: f64,
     /// Lattice time of travel on the same frames ([`crate::lattice`]): displacement events that
     /// the rig turns into the hover's translation.

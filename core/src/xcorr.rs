@@ -254,7 +254,7 @@ impl Grid {
     }
 
     /// Whether grid point `g` is on an edge of the grid (±of_min, ±of_max),
-    /// where an argmax is rejected [D].
+    /// where an argmax is rejected \[D\].
     pub fn is_edge(&self, g: usize) -> bool {
         g == 0 || g + 1 == self.len() || g + 1 == self.per_sign || g == self.per_sign
     }

@@ -117,7 +117,7 @@ pub struct Tolerances {
 impl Tolerances {
     /// Largest relative deviation from the asked rate of the rate measured against the wall clock
     /// over `span_s` (real time): the rate contract plus the uncertainty of the span's two ends,
-    /// one scheduling granularity each ([`SCHED_GRANULARITY_S`]).
+    /// one scheduling granularity each (`SCHED_GRANULARITY_S`).
     pub fn max_wall_rate_dev(&self, span_s: f64) -> f64 {
         self.max_rate_dev + 2.0 * SCHED_GRANULARITY_S / span_s.max(1e-9)
     }
@@ -298,7 +298,7 @@ fn rate_and_gap_limits(ctx: &TolContext) -> (f64, f64) {
 /// Common to all (unless the entry says otherwise):
 /// - rate within 1 % of the 100 Hz asked: the contract says the rate is the rate asked for, steady
 ///   (`spec/cli.md`); in max mode nothing can even be late; in real time, plus the messages one
-///   allowed stall skips ([`rate_and_gap_limits`]). The rate and the gaps are taken from
+///   allowed stall skips (`rate_and_gap_limits`). The rate and the gaps are taken from
 ///   the messages' own `time_usec` (what is on the wire), in both modes; in real time the rate
 ///   against the wall clock is checked too, over ≥ 10 s ([`Tolerances::max_wall_rate_dev`]);
 /// - gaps: fast mode ≤ 10.5 ms (one period: in max mode the schedule follows sample time and missed

@@ -312,7 +312,7 @@ impl Gcs {
         )
     }
 
-    /// Switches to ArduCopter flight mode `custom_mode` (see [`mode`]).
+    /// Switches to ArduCopter flight mode `custom_mode` (see `mode`).
     pub fn set_mode(&mut self, custom_mode: u32) -> std::io::Result<()> {
         // MAV_MODE_FLAG_CUSTOM_MODE_ENABLED.
         self.command(

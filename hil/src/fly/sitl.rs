@@ -205,8 +205,8 @@ pub struct Sitl {
 
 impl Sitl {
     /// Starts `binary` with its defaults file beside it (`copter.parm`, when present) plus
-    /// `params`, wiping stored parameters; GCS on [`GCS_PORT`], the sensor's port on
-    /// [`FLOW_PORT`]. Its console output goes to `sitl.log` in its directory.
+    /// `params`, wiping stored parameters; GCS on `GCS_PORT`, the sensor's port on
+    /// `FLOW_PORT`. Its console output goes to `sitl.log` in its directory.
     pub fn start(binary: &Path, params: &[(&str, f64)]) -> Result<Sitl, PeerError> {
         let dir = TempDir::new("sitl")?;
         let extra = dir.path().join("extra.parm");
