@@ -248,6 +248,14 @@ pub struct RigConfig {
     /// of travel measures nothing, too. \[D\] 80 °/s (the slow method's direction error at 15–60
     /// °/s on the simulator's floor: median 8°, 90th percentile 30°; `check`: `diagonal` valid
     /// 56 → 97 %, 91 % with 60 °/s).
+    /// The same decision is made in the hand-over band, where the slow method's valid
+    /// estimates are fused beside time of travel's one direction and give the other axis:
+    /// when they read the same motion along it (same sign, within 2×) and put it within
+    /// [`RigConfig::slow_direction_min_deg`] of it, the reading stands and the body rates fill
+    /// the other axis (measured, `check --scenario square,circle` seeds 1–4: `square` per-axis
+    /// error 3.7/4.5, 3.9/3.2, 3.3/3.7, 4.5/3.0 → 3.5/3.6, 3.6/2.8, 3.3/3.3, 3.6/2.8 %;
+    /// `circle` 21.6/17.0, 14.7/15.4, 15.6/18.0, 17.0/17.9 → 20.5/16.6, 14.9/14.8, 16.8/18.4,
+    /// 17.3/16.8 %; the recorded SITL holds unchanged).
     pub slow_direction_max_dps: f64,
     /// Relative σ added to those estimates' covariance, of their speed (beyond the slow
     /// method's own model term). \[D\] 0.3 (0.5 gave `check` the same figures within 1 point).
@@ -1182,6 +1190,20 @@ impl Rig {
             n += 1;
         }
         let mut est = self.solve(&obs, rates);
+        if est.axes == 2
+            && self.mounts.len() >= 2
+            && self.cfg.slow_direction_max_dps > 0.0
+            && let Some((one, rest)) = self.time_of_travel_alone(&obs, rates)
+            && agrees_along(&one, &rest)
+            && !self.oblique(&one, &est)
+        {
+            // In the hand-over band the slow method is fused beside time of travel's one
+            // direction and gives the other axis alone: it decides along or oblique there as
+            // it does beyond the band (below) — along, the reading stands and the body rates
+            // fill the other axis. Only where the other observations read the same along it:
+            // a chance match in hover, which they contradict, must not stand alone.
+            est = one;
+        }
         if est.axes < 2 && self.mounts.len() >= 2 && self.cfg.slow_direction_max_dps > 0.0 {
             // Time of travel measures one direction (one retina's rows, or parallel retinas'),
             // or nothing: the slow estimates left out
@@ -1231,6 +1253,32 @@ impl Rig {
         }
         est.vetoed = vetoed.iter().filter(|&&v| v).count() as u8;
         est
+    }
+
+    /// The solutions of `obs`' time-of-travel observations alone and of the others (the slow
+    /// method's, the lattice's: two-axis) alone, when the first measure one direction and the
+    /// others both.
+    fn time_of_travel_alone(
+        &self,
+        obs: &[Option<Observation>; MAX_OBS],
+        rates: Option<(f64, f64)>,
+    ) -> Option<(RigEstimate, RigEstimate)> {
+        let (mut tt, mut full) = ([None; MAX_OBS], [None; MAX_OBS]);
+        let (mut k, mut j) = (0, 0);
+        for o in obs.iter().flatten() {
+            if matches!(o, Observation::Along { .. }) {
+                tt[k] = Some(*o);
+                k += 1;
+            } else {
+                full[j] = Some(*o);
+                j += 1;
+            }
+        }
+        if k == 0 || j == 0 {
+            return None;
+        }
+        let (one, rest) = (self.solve(&tt, rates), self.solve(&full, rates));
+        (one.axes == 1 && rest.axes == 2).then_some((one, rest))
     }
 
     /// One retina's rows ([`RigConfig::min_axis_quality`]): when `est` gives both axes but the
@@ -1507,6 +1555,18 @@ fn one_direction(one: &RigEstimate) -> Option<(Vector2<f64>, Vector2<f64>)> {
     (l1 > 0.0).then(|| (e1, Vector2::new(-e1.y, e1.x)))
 }
 
+/// Whether the two-axis `rest` reads along the one direction `one` measures the same motion,
+/// of the same sign and within a factor of 2 (the slow method's gain is divided out): it sees
+/// the motion the reading describes.
+fn agrees_along(one: &RigEstimate, rest: &RigEstimate) -> bool {
+    let Some((e1, _)) = one_direction(one) else {
+        return false;
+    };
+    let a = e1.dot(&Vector2::new(one.flow.x_rad_s, one.flow.y_rad_s));
+    let b = e1.dot(&Vector2::new(rest.flow.x_rad_s, rest.flow.y_rad_s));
+    a * b > 0.0 && libm::fabs(b) >= 0.5 * libm::fabs(a) && libm::fabs(b) <= 2.0 * libm::fabs(a)
+}
+
 /// Whether `f` lies more than `deg` degrees off the direction `e1` (`e2` across it).
 fn off_by(e1: Vector2<f64>, e2: Vector2<f64>, f: Vector2<f64>, deg: f64) -> bool {
     libm::fabs(e2.dot(&f)) > libm::fabs(e1.dot(&f)) * libm::tan(deg.to_radians())
@@ -1681,6 +1741,57 @@ mod tests {
             valid: true,
             ..Default::default()
         }
+    }
+
+    #[test]
+    fn in_the_hand_over_band_the_slow_method_decides_along_or_oblique_too() {
+        // 30 °/s along retina 0's rows (body flow (0, 30) °/s: u = (0, −1) reads −30), below
+        // the 40 °/s hand-over, so the slow estimates are fused beside it and give the other
+        // axis. They are valid (≤ 30 °/s) with the model's σ 0.3·|v| and 3 °/s of noise.
+        let valid_slow = |vx: f64, vy: f64| {
+            let s2 = (0.3 * libm::sqrt(vx * vx + vy * vy)).powi(2) + 9.0;
+            SlowEstimate {
+                v_dps: [vx, vy],
+                cov_dps2: [[s2, 0.0], [0.0, s2]],
+                noise_sigma_dps: 3.0,
+                measured: true,
+                valid: true,
+                ..Default::default()
+            }
+        };
+        let deg = |r: &RigEstimate| (r.flow.x_rad_s.to_degrees(), r.flow.y_rad_s.to_degrees());
+        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
+        let off = Rig::new(
+            RigConfig {
+                slow_direction_max_dps: 0.0,
+                ..RigConfig::default()
+            },
+            &[0.0, 90.0],
+        );
+        let along = [est(-30.0, 150), Estimate::default()];
+        let rates = Some((0.02, 0.1));
+        // Retina 0's slow estimate in its frame (vx along its rows = −f_y, vy across = f_x),
+        // retina 1's (vx = f_x, vy = f_y). Scattered within 20° of the rows: the reading
+        // stands, the body rates fill x — where the fused solution took the slow method's x.
+        for (fx, fy) in [(8.0, 29.0), (-6.0, 28.0)] {
+            let s = [Some(valid_slow(-fy, fx)), Some(valid_slow(fx, fy))];
+            let r = rig.estimate_with_slow(&along, &s, rates);
+            assert_eq!(r.axes, 1, "{r:?}");
+            assert!((r.flow.x_rad_s - 0.02).abs() < 1e-12, "{r:?}");
+            assert!((deg(&r).1 - 30.0).abs() < 1e-9, "{r:?}");
+            let r = off.estimate_with_slow(&along, &s, rates);
+            assert_eq!(r.axes, 2, "{r:?}");
+            assert!((deg(&r).0 - 0.02f64.to_degrees()).abs() > 1.0, "{r:?}");
+        }
+        // Put 40° off the rows by more than its σ: both axes, the slow method's x kept.
+        let (fx, fy) = (25.0, 30.0);
+        let s = [Some(valid_slow(-fy, fx)), Some(valid_slow(fx, fy))];
+        let r = rig.estimate_with_slow(&along, &s, rates);
+        assert_eq!(r.axes, 2, "{r:?}");
+        assert!(deg(&r).0 > 10.0, "{r:?}");
+        // Time of travel alone (no slow estimate): one axis as before.
+        let r = rig.estimate_with_slow(&along, &[None, None], rates);
+        assert_eq!(r.axes, 1, "{r:?}");
     }
 
     #[test]
