@@ -110,7 +110,8 @@ pub struct Args {
     #[arg(long = "jump-confirm", value_name = "S")]
     pub jump_confirm: Option<f64>,
     /// Hold a fused estimate whose measurements stopped only if it agrees (within 30 %) with
-    /// the estimate of S to 2·S before it, s (0…1; 0 = always hold) [default: 0.05]
+    /// the estimate of S to 2·S before it and, with the latency compensation, its trend would
+    /// not carry it beyond 30 % over the hold, s (0…1; 0 = always hold) [default: 0.05]
     #[arg(long = "hold-steady", value_name = "S")]
     pub hold_steady: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the

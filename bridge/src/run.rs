@@ -642,9 +642,10 @@ impl Pump {
                 let seen = |r: Option<(f64, f64)>| r.map(|(p, q)| now - Vector2::new(p, q));
                 for (i, (e, s)) in self.estimates.iter().zip(&self.slows).enumerate() {
                     // A fresh fused estimate is at the present rotation already (its
-                    // measurements were swapped in the fusion); a held one is not.
+                    // measurements were swapped in the fusion); a held one carries the
+                    // rotation of when it was fused.
                     let tot = (e.valid && e.n_used == 0)
-                        .then(|| seen(self.rate_hist.at(e.described)))
+                        .then(|| seen(self.rate_hist.at(e.rotation_at)))
                         .flatten();
                     let slow = s.and(self.retinas.get(i).and_then(|r| seen(r.slow_rot_seen)));
                     self.rot_delta.push((tot, slow));

@@ -146,7 +146,12 @@ pub struct FusionConfig {
     pub jump_confirm_s: f64,
     /// An estimate is held only if it agrees ([`FusionConfig::jump_rel`]) with the one of
     /// between this and twice this long before it, s: a flow that was sliding fast when its
-    /// measurements stopped is not held at its last value. 0: off.
+    /// measurements stopped is not held at its last value. With the latency compensation on,
+    /// also only while the translation's fitted trend (its slope, the rotation swapped for the
+    /// gyro's) would not carry the flow beyond `jump_rel` of its value over the hold
+    /// (`max_age_s`): a deceleration is not held either. Measured (`check`, seeds 1–4, before
+    /// → after that second test): `paper-flight` σ 11.2, 12.3, 12.4, 12.3 → 9.8, 10.0, 9.8,
+    /// 9.6 °/s, wrong messages 4.9–5.2 → 3.4–4.2 %, valid 95.2–95.9 → 93.7–94.6 %. 0: off.
     pub hold_steady_s: f64,
 }
 
@@ -278,6 +283,11 @@ pub struct Estimate {
     /// The latency compensation's extrapolation included in `of_dps`, °/s
     /// ([`FusionConfig::lag_compensation`]; 0 when none).
     pub lag_dps: f32,
+    /// The moment whose body rotation `of_dps` carries: when it was fused, its measurements'
+    /// rotations swapped for the rotation then ([`Fusion::estimate_with_rotation`]). A held
+    /// estimate keeps it, so the rotation since is what brings it to the present — not the
+    /// rotation since [`Estimate::described`], up to a window earlier.
+    pub rotation_at: TimeUs,
 }
 
 impl Estimate {
@@ -552,6 +562,7 @@ impl Fusion {
             valid: true,
             described: now + libm::round(swtau / sw * 1e6) as i64,
             lag_dps: lag as f32,
+            rotation_at: now,
         };
         // A fresh estimate is confirmed when it agrees with the one before it
         // ([`FusionConfig::jump_rel`]), on new measurements: the same ones fused again at the
@@ -693,7 +704,12 @@ impl Fusion {
         };
         let age = (now - newest) as f64 * 1e-6;
         // An unconfirmed estimate ([`FusionConfig::jump_rel`]) is not held.
-        let frac = if self.confirmed && self.steady {
+        // [`FusionConfig::hold_steady_s`]: nor one its trend would carry beyond `jump_rel`.
+        let sliding = self.cfg.hold_steady_s > 0.0
+            && self.cfg.jump_rel > 0.0
+            && libm::fabs(self.slope) * self.cfg.max_age_s
+                > self.cfg.jump_rel * libm::fmax(libm::fabs(f64::from(last.of_dps)), 10.0);
+        let frac = if self.confirmed && self.steady && !sliding {
             1.0 - age / self.cfg.max_age_s
         } else {
             0.0
@@ -1052,6 +1068,63 @@ mod tests {
             ..cfg
         };
         assert_eq!(held_for(no_jumps, &slide), 249_000);
+    }
+
+    #[test]
+    fn with_the_latency_compensation_a_decelerating_flow_is_not_held() {
+        let xc = MethodKind::Xcorr;
+        let cfg = FusionConfig::default();
+        assert!(cfg.lag_compensation && cfg.hold_steady_s > 0.0);
+        // As above, with the trend fitted: estimates every 10 ms on `ramp(t)` until 300 ms,
+        // then none; how long the last one is held, and the rotation moment it carries.
+        let held = |cfg: FusionConfig, ramp: &dyn Fn(i64) -> f64| -> (i64, Estimate, TimeUs) {
+            let mut f = Fusion::new(cfg).unwrap();
+            for t in (10_000..=300_000).step_by(10_000) {
+                for k in 0..5 {
+                    f.push(&meas(t - k * 1000, ramp(t - k * 1000), xc));
+                }
+                let e = f.estimate(TimeUs(t));
+                assert!(e.valid && e.rotation_at == TimeUs(t), "{t}: {e:?}");
+            }
+            // The first held estimate (no measurement in the window any more), if any, and
+            // when the last one was fused.
+            let (mut first, mut fused) = (Estimate::default(), TimeUs(300_000));
+            let mut t = 300_000;
+            loop {
+                let e = f.estimate(TimeUs(t + 1000));
+                if !e.valid {
+                    break;
+                }
+                if e.n_used > 0 {
+                    fused = e.t;
+                } else if !first.valid {
+                    first = e;
+                }
+                t += 1000;
+            }
+            (t - 300_000, first, fused)
+        };
+        // Steady, or changing by 60 °/s² (100 → 118 °/s over 0.3 s: 15 °/s over the 0.25 s
+        // hold, within 30 % of it): held for `max_age_s`, carrying the rotation of its last
+        // fusion.
+        let (steady, e, fused) = held(cfg, &|_| 100.0);
+        assert_eq!(steady, 249_000);
+        // The rotation of its last fusion, not of the moment its measurements describe.
+        assert!(e.valid && e.n_used == 0 && fused > TimeUs(300_000), "{e:?}");
+        assert_eq!(e.rotation_at, fused, "{e:?}");
+        assert!(e.described < TimeUs(300_000), "{e:?}");
+        assert_eq!(held(cfg, &|t| 100.0 + t as f64 * 6e-5).0, 249_000);
+        // Slowing from 150 by 300 °/s² (in steps of 2 %: no jump; 75 °/s over the hold, where
+        // 30 % of its ≈ 65 °/s is 20): not held once its measurements leave the window.
+        let slowing = |t: i64| 150.0 - 300.0 * t as f64 * 1e-6;
+        let (n, _, _) = held(cfg, &slowing);
+        assert!(n < 150_000, "{n}");
+        // Without the steady-hold rule it is held as a steady one.
+        let off = FusionConfig {
+            hold_steady_s: 0.0,
+            ..cfg
+        };
+        assert_eq!(held(off, &slowing).0, 249_000);
     }
 
     #[test]
