@@ -1743,31 +1743,43 @@ mod tests {
         }
     }
 
+    /// A slow estimate that saw the texture, reading `(vx, vy)` °/s with the model's σ
+    /// `0.3·|v|` and noise σ `noise` °/s, `valid` or not (beyond its speed or σ).
+    fn model_slow(vx: f64, vy: f64, noise: f64, valid: bool) -> SlowEstimate {
+        let s2 = (0.3 * libm::sqrt(vx * vx + vy * vy)).powi(2) + noise * noise;
+        SlowEstimate {
+            v_dps: [vx, vy],
+            cov_dps2: [[s2, 0.0], [0.0, s2]],
+            noise_sigma_dps: noise,
+            measured: true,
+            valid,
+            ..Default::default()
+        }
+    }
+
+    /// The default rig at 0°/90°, and the same without the slow method's direction.
+    fn rig_and_no_slow_direction() -> (Rig, Rig) {
+        let off = RigConfig {
+            slow_direction_max_dps: 0.0,
+            ..RigConfig::default()
+        };
+        (
+            Rig::new(RigConfig::default(), &[0.0, 90.0]),
+            Rig::new(off, &[0.0, 90.0]),
+        )
+    }
+
+    fn deg(r: &RigEstimate) -> (f64, f64) {
+        (r.flow.x_rad_s.to_degrees(), r.flow.y_rad_s.to_degrees())
+    }
+
     #[test]
     fn in_the_hand_over_band_the_slow_method_decides_along_or_oblique_too() {
         // 30 °/s along retina 0's rows (body flow (0, 30) °/s: u = (0, −1) reads −30), below
         // the 40 °/s hand-over, so the slow estimates are fused beside it and give the other
         // axis. They are valid (≤ 30 °/s) with the model's σ 0.3·|v| and 3 °/s of noise.
-        let valid_slow = |vx: f64, vy: f64| {
-            let s2 = (0.3 * libm::sqrt(vx * vx + vy * vy)).powi(2) + 9.0;
-            SlowEstimate {
-                v_dps: [vx, vy],
-                cov_dps2: [[s2, 0.0], [0.0, s2]],
-                noise_sigma_dps: 3.0,
-                measured: true,
-                valid: true,
-                ..Default::default()
-            }
-        };
-        let deg = |r: &RigEstimate| (r.flow.x_rad_s.to_degrees(), r.flow.y_rad_s.to_degrees());
-        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
-        let off = Rig::new(
-            RigConfig {
-                slow_direction_max_dps: 0.0,
-                ..RigConfig::default()
-            },
-            &[0.0, 90.0],
-        );
+        let valid_slow = |vx: f64, vy: f64| model_slow(vx, vy, 3.0, true);
+        let (rig, off) = rig_and_no_slow_direction();
         let along = [est(-30.0, 150), Estimate::default()];
         let rates = Some((0.02, 0.1));
         // Retina 0's slow estimate in its frame (vx along its rows = −f_y, vy across = f_x),
@@ -1798,26 +1810,8 @@ mod tests {
     fn a_lone_retinas_reading_of_an_oblique_motion_gives_way_to_the_slow_method() {
         // Slow estimates beyond the speed the slow method is valid at (45 °/s > 30): they saw
         // the texture, their σ is the model's 0.3·|v| and their noise σ 15 °/s.
-        let fast_slow = |vx: f64, vy: f64, noise: f64| {
-            let s = 0.3 * libm::sqrt(vx * vx + vy * vy);
-            SlowEstimate {
-                v_dps: [vx, vy],
-                cov_dps2: [[s * s + noise * noise, 0.0], [0.0, s * s + noise * noise]],
-                noise_sigma_dps: noise,
-                measured: true,
-                valid: false,
-                ..Default::default()
-            }
-        };
-        let deg = |r: &RigEstimate| (r.flow.x_rad_s.to_degrees(), r.flow.y_rad_s.to_degrees());
-        let rig = Rig::new(RigConfig::default(), &[0.0, 90.0]);
-        let off = Rig::new(
-            RigConfig {
-                slow_direction_max_dps: 0.0,
-                ..RigConfig::default()
-            },
-            &[0.0, 90.0],
-        );
+        let fast_slow = |vx: f64, vy: f64, noise: f64| model_slow(vx, vy, noise, false);
+        let (rig, off) = rig_and_no_slow_direction();
         let law = Rig::new(law_only(), &[0.0, 90.0]);
         // Body flow (32, 32) °/s, at 45° to both retinas. Retina 0 (u = (0, −1)) sees
         // v = (−32, 32) and its rows read |f|²/(u·f) = −64; retina 1's rows nothing. The slow
