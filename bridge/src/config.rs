@@ -493,16 +493,16 @@ impl RunConfig {
         let min_quality = args.min_quality.or(file.min_quality).unwrap_or(20);
         let min_quality = u8::try_from(min_quality)
             .map_err(|_| invalid(format!("--min-quality {min_quality}: expected 0…255")))?;
+        let fusion_defaults = FusionConfig::default();
         let lag = args
             .lag_compensation
             .or(file.lag_compensation)
-            .unwrap_or(FusionConfig::default().extrapolation_gain);
+            .unwrap_or(fusion_defaults.extrapolation_gain);
         if !(0.0..=1.0).contains(&lag) {
             return Err(invalid(format!(
                 "--lag-compensation {lag}: expected a fraction 0…1 (0 = off)"
             )));
         }
-        let fusion_defaults = FusionConfig::default();
         let lag_window = seconds_in(
             "--lag-window",
             args.lag_window.or(file.lag_window),

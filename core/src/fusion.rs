@@ -573,7 +573,7 @@ impl Fusion {
             let recent = |t: TimeUs| now - t < max_age;
             let before = self.last.filter(|&(_, t)| recent(t));
             let jr = self.cfg.jump_rel;
-            let agrees = |p: f64| libm::fabs(of - p) <= jr * libm::fmax(libm::fabs(p), 10.0);
+            let agrees = |p: f64| libm::fabs(of - p) <= jump_bound(jr, p);
             let back_to_sent = || {
                 self.sent
                     .is_some_and(|(v, t)| recent(t) && agrees(f64::from(v)))
@@ -708,7 +708,7 @@ impl Fusion {
         let sliding = self.cfg.hold_steady_s > 0.0
             && self.cfg.jump_rel > 0.0
             && libm::fabs(self.slope) * self.cfg.max_age_s
-                > self.cfg.jump_rel * libm::fmax(libm::fabs(f64::from(last.of_dps)), 10.0);
+                > jump_bound(self.cfg.jump_rel, f64::from(last.of_dps));
         let frac = if self.confirmed && self.steady && !sliding {
             1.0 - age / self.cfg.max_age_s
         } else {
@@ -732,6 +732,12 @@ impl Fusion {
             ..last
         }
     }
+}
+
+/// How far a flow may move from `v` and still agree with it ([`FusionConfig::jump_rel`]):
+/// `jump_rel` of it, of 10 °/s at least.
+fn jump_bound(jump_rel: f64, v: f64) -> f64 {
+    jump_rel * libm::fmax(libm::fabs(v), 10.0)
 }
 
 #[cfg(test)]

@@ -67,7 +67,7 @@ def main():
     # 1. The rig's output.
     fused = {}
     for r in rows(f"{d}/fused.csv"):
-        fused[r["t_s"]] = r  # one row per output tick (the last retina's row carries the rig's)
+        fused[r["t_s"]] = r  # one row per output tick: retina 0's fused estimate and the rig's flow
     fr = [fused[k] for k in sorted(fused, key=float)]
     ts = column(fr, "t_s")
     out = np.degrees(np.stack([column(fr, "flow_rate_x"), column(fr, "flow_rate_y")], 1))
