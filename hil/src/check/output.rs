@@ -10,7 +10,7 @@ use std::path::Path;
 
 use super::rig_stats::{AxisStats, FAST_DPS, RigStats};
 use super::stats::StreamStats;
-use super::tolerances::{MIN_REL_DPS, RigTolerances, Tolerances};
+use super::tolerances::{LIGHT_RECOVERY_TARGET_S, MIN_REL_DPS, RigTolerances, Tolerances};
 use super::{CheckError, Mode, RigResult, ScenarioResult, io_err};
 
 fn opt(v: Option<f64>, prec: usize) -> String {
@@ -325,6 +325,21 @@ pub(super) fn write_details(out: &mut dyn Write, results: &[ScenarioResult]) -> 
             rad.rate_hz,
             opt(rad.latency_ms, 0)
         )?;
+        let back = &r.flow.light_recovery_s;
+        if !back.is_empty() {
+            let worst = back.iter().copied().fold(0.0, f64::max);
+            let each: Vec<String> = back.iter().map(|b| format!("{b:.2}")).collect();
+            writeln!(
+                out,
+                "  after a light step (informational, target ≤ {LIGHT_RECOVERY_TARGET_S} s): OPTICAL_FLOW valid again after {worst:.2} s at most ({} s; 0 = never lost){}",
+                each.join(", "),
+                if worst <= LIGHT_RECOVERY_TARGET_S {
+                    ""
+                } else {
+                    ": target missed"
+                }
+            )?;
+        }
         write_remarks(out, &r.notes, &r.failures)?;
     }
     Ok(())

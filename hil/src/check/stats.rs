@@ -50,6 +50,39 @@ pub struct StreamStats {
     pub p95_abs_x: f64,
     /// Share of the messages that are valid and read more than 2 °/s on either axis.
     pub valid_moving: f64,
+    /// Per light step of the run, how long after it the flow was valid again, s
+    /// (`light_recovery_s`); empty without light steps.
+    pub light_recovery_s: Vec<f64>,
+}
+
+/// How far after a light step its loss of flow is looked for, s: within it a step's gap opens
+/// (the fusion holds a steady estimate 0.25 s first), and the next step of the `light-step*`
+/// scenarios comes 3 s later.
+const LIGHT_GAP_SEARCH_S: f64 = 1.0;
+
+/// For each light step at `steps` (s), how long after it the flow is valid again (s): the first
+/// valid message after the first invalid one within [`LIGHT_GAP_SEARCH_S`] of the step, 0 when
+/// no message there is invalid (the flow was never lost), the time to the last message when none
+/// is valid again. `msgs`: (time s, valid), in time order.
+pub(super) fn light_recovery_s(msgs: &[(f64, bool)], steps: &[f64]) -> Vec<f64> {
+    steps
+        .iter()
+        .map(|&ts| {
+            let from = msgs.partition_point(|m| m.0 < ts);
+            let Some(lost) = msgs[from..]
+                .iter()
+                .take_while(|m| m.0 <= ts + LIGHT_GAP_SEARCH_S)
+                .position(|m| !m.1)
+            else {
+                return 0.0;
+            };
+            let rest = &msgs[from + lost..];
+            rest.iter()
+                .find(|m| m.1)
+                .or(rest.last())
+                .map_or(0.0, |m| m.0 - ts)
+        })
+        .collect()
 }
 
 /// Largest 95th percentile of |flow| on the axis the one-axis scenarios do not move, rad/s: 5 °/s,
@@ -191,6 +224,8 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
     if !denom.is_empty() {
         s.valid = denom.iter().filter(|(o, _)| o.quality > 0).count() as f64 / denom.len() as f64;
     }
+    let timeline: Vec<(f64, bool)> = cmp.iter().map(|(o, _)| (o.t, o.quality > 0)).collect();
+    s.light_recovery_s = light_recovery_s(&timeline, &truth.light_step_times);
     // Longest invalid run while the truth moves.
     s.invalid_run_ms = longest_invalid_run_ms(
         cmp.iter()
@@ -448,6 +483,32 @@ mod tests {
         t.informational = true;
         r.tol = t;
         assert!(r.ok() && r.verdict() == "INFO");
+    }
+
+    #[test]
+    fn the_flow_is_valid_again_when_the_gap_a_light_step_opens_closes() {
+        // 100 Hz messages over 0–10 s; steps at 2, 5 and 8 s. After 2 s the flow is held until
+        // 2.25 s and invalid until 2.6 s; after 5 s it is never lost; after 8 s it is lost at
+        // 8.3 s for good.
+        let msgs: Vec<(f64, bool)> = (0..1000)
+            .map(|i| {
+                let t = f64::from(i) * 0.01;
+                (t, !((2.25..2.6).contains(&t) || t >= 8.3))
+            })
+            .collect();
+        let r = light_recovery_s(&msgs, &[2.0, 5.0, 8.0]);
+        assert!((r[0] - 0.6).abs() < 0.006, "{r:?}");
+        assert_eq!(r[1], 0.0);
+        assert!((r[2] - 1.99).abs() < 0.006, "{r:?}");
+        // A gap that opens later than the search window is not the step's.
+        let late: Vec<(f64, bool)> = (0..400)
+            .map(|i| {
+                let t = f64::from(i) * 0.01;
+                (t, !(2.5..2.7).contains(&t))
+            })
+            .collect();
+        assert_eq!(light_recovery_s(&late, &[1.0]), vec![0.0]);
+        assert!(light_recovery_s(&late, &[]).is_empty());
     }
 
     fn obs(t: f64, of: f64) -> Obs {

@@ -17,6 +17,10 @@ pub(super) const RATE_HZ: f64 = 100.0;
 pub(super) const MIN_REL_DPS: f64 = 25.0;
 /// An error above this share of |truth| is an outlier (issue 5).
 pub(super) const OUTLIER_REL: f64 = 0.3;
+/// The light issue's target for the flow to be valid again after a light step of up to ±3
+/// decades, s (the pixels' adaptation τ). Reported, not enforced: not met yet (README, known
+/// limits).
+pub(super) const LIGHT_RECOVERY_TARGET_S: f64 = 0.5;
 /// A change of the truth larger than this between two samples is a step, °/s.
 pub(super) const JUMP_DPS: f64 = 10.0;
 /// Shortest stream over which the wall-clock rate is measured, s: over a shorter one the

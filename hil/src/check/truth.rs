@@ -35,6 +35,9 @@ pub(super) struct TruthSeries {
     /// Steps of the truth: (time, settling window W).
     pub jumps: Vec<(f64, f64)>,
     pub light_steps: usize,
+    /// When each light step happened (sample time, s; a step is a change of more than 3× from
+    /// one sample to the next).
+    pub light_step_times: Vec<f64>,
     /// Sample period, s.
     pub dt: f64,
     /// Adaptation time constant of the simulated pixels, s.
@@ -50,6 +53,7 @@ impl TruthSeries {
             phase: Vec::new(),
             jumps: Vec::new(),
             light_steps: 0,
+            light_step_times: Vec::new(),
             dt,
             pixel_tau_s,
             chain,
@@ -67,6 +71,7 @@ impl TruthSeries {
             let r = t.irradiance_w_cm2 / prev.max(1e-30);
             if !(1.0 / 3.0..=3.0).contains(&r) {
                 self.light_steps += 1;
+                self.light_step_times.push(t.t_s);
             }
         }
         *last_irr = Some(t.irradiance_w_cm2);
