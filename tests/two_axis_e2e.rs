@@ -384,7 +384,7 @@ fn the_slow_log_holds_each_retinas_hover_estimates_in_its_frame() {
     let mut lines = text.lines();
     assert_eq!(
         lines.next().unwrap(),
-        "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps"
+        "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps,unexplained_dps"
     );
     let span = truth.last().unwrap().0 - truth[0].0;
     let t0 = truth[0].0 + 2.0;
@@ -396,7 +396,7 @@ fn the_slow_log_holds_each_retinas_hover_estimates_in_its_frame() {
     let mut ff = [[[0.0f64; 2]; 2]; 2];
     for l in lines {
         let f: Vec<&str> = l.split(',').collect();
-        assert_eq!(f.len(), 11, "{l}");
+        assert_eq!(f.len(), 12, "{l}");
         let num = |k: usize| f[k].parse::<f64>().unwrap();
         let (t, i, described) = (num(0), f[1].parse::<usize>().unwrap(), num(2));
         assert!((0.15..0.2).contains(&(t - described)), "{l}");

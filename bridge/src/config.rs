@@ -66,7 +66,7 @@ pub struct Args {
     #[arg(long, value_name = "PATH")]
     pub fused: Option<PathBuf>,
     /// Write every slow-method estimate (hover and slow motion) to this CSV
-    /// (t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps)
+    /// (t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps,unexplained_dps)
     #[arg(long, value_name = "PATH")]
     pub slow: Option<PathBuf>,
     /// Stop at the first malformed replay row instead of counting and skipping it

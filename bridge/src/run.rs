@@ -493,7 +493,7 @@ impl Pump {
         });
         writeln!(
             w,
-            "{:.6},{retina},{:.6},{:.4},{:.4},{:.4},{:.4},{},{},{p},{q}",
+            "{:.6},{retina},{:.6},{:.4},{:.4},{:.4},{:.4},{},{},{p},{q},{:.4}",
             e.t.as_secs_f64(),
             e.described.as_secs_f64(),
             e.v_dps[0],
@@ -502,6 +502,7 @@ impl Pump {
             e.cov_dps2[1][1].max(0.0).sqrt(),
             u8::from(e.measured),
             u8::from(e.valid),
+            e.unexplained_dps,
         )?;
         Ok(())
     }
@@ -1069,7 +1070,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
             .map(|p| {
                 create_log(
                     p,
-                    "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps",
+                    "t_s,retina,described_s,vx_dps,vy_dps,sx_dps,sy_dps,measured,valid,p_seen_dps,q_seen_dps,unexplained_dps",
                 )
             })
             .transpose()?,

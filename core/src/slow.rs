@@ -62,6 +62,15 @@ pub struct SlowConfig {
     /// Largest speed it answers for, °/s. \[D\] 30 °/s: beyond, the image moves more than the
     /// blur per step and the gradients' errors leak into the other axis (≈ 12 % measured).
     pub max_speed_dps: f64,
+    /// Largest brightness change the fit may leave unexplained ([`SlowEstimate::unexplained_dps`])
+    /// at rest, °/s; it grows by [`SlowConfig::unexplained_per_speed`] per °/s of the estimate
+    /// (the linearisation's own error). Beyond it the image is not one slow motion and the
+    /// estimate is invalid: an edge standing still in the image (a shadow's) over a texture in
+    /// fast motion holds the fit near 0 while most of the change stays unexplained. \[D\] 15 °/s.
+    /// 0 disables the test.
+    pub max_unexplained_dps: f64,
+    /// Growth of that bound per °/s of the estimate. \[D\] 2.5.
+    pub unexplained_per_speed: f64,
     /// How the image gradient at the pixels is estimated. \[D\] [`Gradient::Kriging`].
     pub gradient: Gradient,
     /// Kriging's prior: σ of the optics' Gaussian blur, degrees. \[P\] Δρ = 3° FWHM → 1.274°.
@@ -111,6 +120,8 @@ impl SlowConfig {
         blur_sigma_deg: 3.0 / 2.354_820_045,
         prior_power_exponent: 2.0,
         max_speed_dps: 30.0,
+        max_unexplained_dps: 15.0,
+        unexplained_per_speed: 2.5,
         correlation_inflation: 8.0,
         model_rel_sigma: 0.3,
         saturation_margin: 0.01,
@@ -144,6 +155,14 @@ impl SlowConfig {
         ] {
             if !pos(v) {
                 return bad(f, v, "> 0");
+            }
+        }
+        for (f, v) in [
+            ("slow.max_unexplained_dps", self.max_unexplained_dps),
+            ("slow.unexplained_per_speed", self.unexplained_per_speed),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(f, v, "≥ 0");
             }
         }
         if !(self.model_rel_sigma.is_finite() && self.model_rel_sigma >= 0.0) {
@@ -204,6 +223,9 @@ pub struct SlowEstimate {
     pub noise_sigma_dps: f64,
     /// RMS image gradient, full scale per degree (texture strength).
     pub gradient_fs_per_deg: f64,
+    /// The brightness change the fit leaves unexplained, as a speed, °/s: the residuals' RMS
+    /// over the RMS gradient.
+    pub unexplained_dps: f64,
     /// Texture scale: mean squared pixel difference over 2Δφ ÷ over Δφ (4: smooth at the
     /// lattice's scale; ≈ 1–2: as fine as the lattice, where gradients alias).
     pub smoothness: f64,
@@ -712,6 +734,9 @@ impl SlowLk {
         let rss = (self.yy - theta.dot(&self.b)).max(0.0);
         let dof = (self.n - 3.0).max(1.0);
         let s2 = rss / dof * c.correlation_inflation;
+        if g_rms > 0.0 {
+            e.unexplained_dps = libm::sqrt(rss / self.n) / g_rms;
+        }
         let v = Vector2::new(theta[0], theta[1]);
         let model = c.model_rel_sigma * v.norm();
         let cov = Matrix2::new(ai[(0, 0)], ai[(0, 1)], ai[(1, 0)], ai[(1, 1)]) * s2
@@ -724,7 +749,9 @@ impl SlowLk {
         e.valid = e.measured
             && e.smoothness >= c.min_smoothness
             && v.norm() <= c.max_speed_dps
-            && s_max <= c.max_sigma_dps;
+            && s_max <= c.max_sigma_dps
+            && (c.max_unexplained_dps == 0.0
+                || e.unexplained_dps <= c.max_unexplained_dps + c.unexplained_per_speed * v.norm());
         e
     }
 }

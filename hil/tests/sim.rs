@@ -700,3 +700,58 @@ fn shadows_cross_the_retina_at_their_own_speed_in_the_image() {
     // (The lit half reads brighter, not darker: the pixels' shared adaptation follows the mean.)
     assert!(fall(5) > 0.1 && fall(0) < 0.02, "{} {}", fall(0), fall(5));
 }
+
+/// The slow method's unexplained-change test (`SlowConfig::max_unexplained_dps`): in
+/// `shadow-still` (seed 2), while the vehicle's own shadow stands still over half the retina and
+/// the floor moves at 100 °/s, the slow method reads a near-hover (< 30 °/s) that it calls valid —
+/// the shadow's edge holds its fit near 0 — less often with the test than without it (measured:
+/// 156 against 187 estimates of the 250 in the shadow: it takes the worst, not all). Before the
+/// shadow the slow method reads no such near-hover with or without it.
+#[test]
+fn a_shadow_standing_still_in_the_image_is_not_read_as_hover() {
+    use totflow_core::{Estimator, EstimatorConfig, SlowConfig};
+    let scenario = Scenario::by_name("shadow-still").unwrap();
+    let world = scenario.world().unwrap();
+    let opts = SimOptions {
+        seed: 2,
+        ..SimOptions::default()
+    };
+    let cfg = scenario.config(&world, &opts);
+    let samples: Vec<SimSample> = run(world, cfg);
+    // Valid slow estimates reading < 30 °/s (the truth is 100 °/s throughout), in the shadow
+    // (12–17 s) and before it (2–12 s).
+    let count = |slow: SlowConfig| {
+        let mut est = Estimator::new(EstimatorConfig {
+            slow,
+            ..EstimatorConfig::default()
+        })
+        .unwrap();
+        let (mut shadow, mut before) = (0usize, 0usize);
+        for s in &samples {
+            est.handle_sample(&s.sample);
+            while est.poll_measurement().is_some() {}
+            if let Some(e) = est.poll_slow()
+                && e.valid
+                && e.v().norm() < 30.0
+            {
+                let t = e.t.0 as f64 * 1e-6;
+                if (12.0..17.0).contains(&t) {
+                    shadow += 1;
+                } else if (2.0..12.0).contains(&t) {
+                    before += 1;
+                }
+            }
+        }
+        (shadow, before)
+    };
+    let with = count(SlowConfig::default());
+    let without = count(SlowConfig {
+        max_unexplained_dps: 0.0,
+        ..SlowConfig::default()
+    });
+    eprintln!(
+        "valid slow estimates < 30 °/s, in the shadow / before it: with the test {with:?}, without {without:?}"
+    );
+    assert!(with.0 * 10 < without.0 * 9, "{with:?} against {without:?}");
+    assert_eq!((with.1, without.1), (0, 0));
+}
