@@ -327,11 +327,14 @@ pub(super) fn write_details(out: &mut dyn Write, results: &[ScenarioResult]) -> 
         )?;
         let back = &r.flow.light_recovery_s;
         if !back.is_empty() {
-            let worst = back.iter().copied().fold(0.0, f64::max);
-            let each: Vec<String> = back.iter().map(|b| format!("{b:.2}")).collect();
+            let worst = back.iter().flatten().copied().fold(0.0, f64::max);
+            let each: Vec<String> = back
+                .iter()
+                .map(|b| b.map_or("-".into(), |b| format!("{b:.2}")))
+                .collect();
             writeln!(
                 out,
-                "  after a light step (informational, target ≤ {LIGHT_RECOVERY_TARGET_S} s): OPTICAL_FLOW valid again after {worst:.2} s at most ({} s; 0 = never lost){}",
+                "  after a light step (informational, target ≤ {LIGHT_RECOVERY_TARGET_S} s): OPTICAL_FLOW valid again after {worst:.2} s at most ({} s; 0 = never lost, - = not valid before it){}",
                 each.join(", "),
                 if worst <= LIGHT_RECOVERY_TARGET_S {
                     ""

@@ -50,9 +50,9 @@ pub struct StreamStats {
     pub p95_abs_x: f64,
     /// Share of the messages that are valid and read more than 2 °/s on either axis.
     pub valid_moving: f64,
-    /// Per light step of the run, how long after it the flow was valid again, s
-    /// (`light_recovery_s`); empty without light steps.
-    pub light_recovery_s: Vec<f64>,
+    /// Per light step of the run, how long after it the flow was valid again, s, over the
+    /// messages while |truth| ≥ 25 °/s (`light_recovery_s`); empty without light steps.
+    pub light_recovery_s: Vec<Option<f64>>,
 }
 
 /// How far after a light step its loss of flow is looked for, s: within it a step's gap opens
@@ -63,24 +63,26 @@ const LIGHT_GAP_SEARCH_S: f64 = 1.0;
 /// For each light step at `steps` (s), how long after it the flow is valid again (s): the first
 /// valid message after the first invalid one within [`LIGHT_GAP_SEARCH_S`] of the step, 0 when
 /// no message there is invalid (the flow was never lost), the time to the last message when none
-/// is valid again. `msgs`: (time s, valid), in time order.
-pub(super) fn light_recovery_s(msgs: &[(f64, bool)], steps: &[f64]) -> Vec<f64> {
+/// is valid again; None when the flow was not valid just before the step (the last message
+/// before it, e.g. out of light below the sensor's floor: no flow for the step to lose).
+/// `msgs`: (time s, valid), in time order.
+pub(super) fn light_recovery_s(msgs: &[(f64, bool)], steps: &[f64]) -> Vec<Option<f64>> {
     steps
         .iter()
         .map(|&ts| {
             let from = msgs.partition_point(|m| m.0 < ts);
+            if !msgs[..from].last().is_some_and(|m| m.1) {
+                return None;
+            }
             let Some(lost) = msgs[from..]
                 .iter()
                 .take_while(|m| m.0 <= ts + LIGHT_GAP_SEARCH_S)
                 .position(|m| !m.1)
             else {
-                return 0.0;
+                return Some(0.0);
             };
             let rest = &msgs[from + lost..];
-            rest.iter()
-                .find(|m| m.1)
-                .or(rest.last())
-                .map_or(0.0, |m| m.0 - ts)
+            rest.iter().find(|m| m.1).or(rest.last()).map(|m| m.0 - ts)
         })
         .collect()
 }
@@ -224,7 +226,12 @@ pub(super) fn evaluate(obs: &[Obs], truth: &TruthSeries, spec: &Spec, cv_min: f6
     if !denom.is_empty() {
         s.valid = denom.iter().filter(|(o, _)| o.quality > 0).count() as f64 / denom.len() as f64;
     }
-    let timeline: Vec<(f64, bool)> = cmp.iter().map(|(o, _)| (o.t, o.quality > 0)).collect();
+    // While the truth moves (as the valid share): below it an invalid message is no loss.
+    let timeline: Vec<(f64, bool)> = cmp
+        .iter()
+        .filter(|(_, of)| of.abs() >= MIN_REL_DPS)
+        .map(|(o, _)| (o.t, o.quality > 0))
+        .collect();
     s.light_recovery_s = light_recovery_s(&timeline, &truth.light_step_times);
     // Longest invalid run while the truth moves.
     s.invalid_run_ms = longest_invalid_run_ms(
@@ -496,10 +503,15 @@ mod tests {
                 (t, !((2.25..2.6).contains(&t) || t >= 8.3))
             })
             .collect();
-        let r = light_recovery_s(&msgs, &[2.0, 5.0, 8.0]);
+        let r: Vec<f64> = light_recovery_s(&msgs, &[2.0, 5.0, 8.0])
+            .into_iter()
+            .map(Option::unwrap)
+            .collect();
         assert!((r[0] - 0.6).abs() < 0.006, "{r:?}");
         assert_eq!(r[1], 0.0);
         assert!((r[2] - 1.99).abs() < 0.006, "{r:?}");
+        // A step while the flow is already lost has nothing to lose.
+        assert_eq!(light_recovery_s(&msgs, &[2.4, 9.0]), vec![None, None]);
         // A gap that opens later than the search window is not the step's.
         let late: Vec<(f64, bool)> = (0..400)
             .map(|i| {
@@ -507,7 +519,7 @@ mod tests {
                 (t, !(2.5..2.7).contains(&t))
             })
             .collect();
-        assert_eq!(light_recovery_s(&late, &[1.0]), vec![0.0]);
+        assert_eq!(light_recovery_s(&late, &[1.0]), vec![Some(0.0)]);
         assert!(light_recovery_s(&late, &[]).is_empty());
     }
 
