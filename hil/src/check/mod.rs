@@ -392,7 +392,7 @@ pub fn check_scenario(
             fe_hz: fe,
             duration_s: duration,
             mode: o.mode,
-            light_steps: run.truth.light_steps,
+            light_steps: run.truth.light_step_times.len(),
             pixel_tau_s: run.truth.pixel_tau_s,
             stalls: run.stalls,
         },

@@ -34,7 +34,6 @@ pub(super) struct TruthSeries {
     phase: Vec<&'static str>,
     /// Steps of the truth: (time, settling window W).
     pub jumps: Vec<(f64, f64)>,
-    pub light_steps: usize,
     /// When each light step happened (sample time, s; a step is a change of more than 3× from
     /// one sample to the next).
     pub light_step_times: Vec<f64>,
@@ -52,7 +51,6 @@ impl TruthSeries {
             of: Vec::new(),
             phase: Vec::new(),
             jumps: Vec::new(),
-            light_steps: 0,
             light_step_times: Vec::new(),
             dt,
             pixel_tau_s,
@@ -70,7 +68,6 @@ impl TruthSeries {
         if let Some(prev) = *last_irr {
             let r = t.irradiance_w_cm2 / prev.max(1e-30);
             if !(1.0 / 3.0..=3.0).contains(&r) {
-                self.light_steps += 1;
                 self.light_step_times.push(t.t_s);
             }
         }
