@@ -114,6 +114,11 @@ pub struct Args {
     /// not carry it beyond 30 % over the hold, s (0…1; 0 = always hold) [default: 0.05]
     #[arg(long = "hold-steady", value_name = "S")]
     pub hold_steady: Option<f64>,
+    /// For S after a light change, a fused estimate from one LMS alone, or one after a gap, is
+    /// sent valid when it agrees (within 30 %) with the flow sent before: light does not move
+    /// the vehicle, s (0…5; 0 = off) [default: 1]
+    #[arg(long = "light-recall", value_name = "S")]
+    pub light_recall: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
     /// band) out of the band-passed pixels [default: taken out while one is locked]
     #[arg(long = "no-flicker-line")]
@@ -179,6 +184,7 @@ pub struct FileConfig {
     flicker_line: Option<bool>,
     jump_confirm: Option<f64>,
     hold_steady: Option<f64>,
+    light_recall: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -530,6 +536,12 @@ impl RunConfig {
             fusion_defaults.hold_steady_s,
             0.0..=1.0,
         )?;
+        let light_recall = seconds_in(
+            "--light-recall",
+            args.light_recall.or(file.light_recall),
+            fusion_defaults.light_recall_s,
+            0.0..=5.0,
+        )?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -574,6 +586,7 @@ impl RunConfig {
                 lag_min_quality,
                 jump_confirm_s: jump_confirm,
                 hold_steady_s: hold_steady,
+                light_recall_s: light_recall,
                 ..fusion_defaults
             },
             peripheral: PeripheralConfig {
@@ -659,6 +672,9 @@ mod tests {
             (jumps.fusion.jump_confirm_s, jumps.fusion.hold_steady_s),
             (0.08, 0.0)
         );
+        assert_eq!(c.fusion.light_recall_s, f.light_recall_s);
+        let recall = parse(&["--light-recall", "0"]).unwrap();
+        assert_eq!(recall.fusion.light_recall_s, 0.0);
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
         assert!(c.estimator.line_cancel);
@@ -691,6 +707,8 @@ mod tests {
             (&["--jump-confirm", "1.5"], "--jump-confirm"),
             (&["--jump-confirm", "nan"], "--jump-confirm"),
             (&["--hold-steady", "2"], "--hold-steady"),
+            (&["--light-recall", "6"], "--light-recall"),
+            (&["--light-recall", "nan"], "--light-recall"),
             (&["--lag-window", "5"], "--lag-window"),
             (&["--lag-min-quality", "256"], "--lag-min-quality"),
             (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
@@ -740,7 +758,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -752,6 +770,7 @@ mod tests {
             (c.fusion.jump_confirm_s, c.fusion.hold_steady_s),
             (0.05, 0.1)
         );
+        assert_eq!(c.fusion.light_recall_s, 0.5);
         assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);

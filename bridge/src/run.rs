@@ -529,6 +529,14 @@ impl Pump {
         let host = self.live_clock.zip(t_in).map(|(m, w)| m.sample_time(w));
         self.sum.samples += 1;
         self.retinas[i].est.handle_sample(s);
+        if let Some(t) = self.retinas[i].est.light_changed_at() {
+            // In host time, as the measurements are.
+            let t = host.map_or(t, |h| h + -(s.t - t));
+            self.retinas[i]
+                .fusions
+                .iter_mut()
+                .for_each(|f| f.light_changed(t));
+        }
         while let Some(m) = self.retinas[i].est.poll_measurement() {
             match m.method {
                 MethodKind::Threshold => self.sum.threshold_measurements += 1,

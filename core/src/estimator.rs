@@ -393,6 +393,8 @@ pub struct Estimator {
     fresh: bool,
     /// Index (`idx`) of the newest sample the light-change gate flagged.
     light_idx: Option<f64>,
+    /// And its time.
+    light_t: Option<TimeUs>,
     stats: EstimatorStats,
 }
 
@@ -481,6 +483,7 @@ impl Estimator {
             slow_queue: None,
             fresh: false,
             light_idx: None,
+            light_t: None,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -489,6 +492,13 @@ impl Estimator {
     /// The configuration.
     pub fn config(&self) -> &EstimatorConfig {
         &self.cfg
+    }
+
+    /// Time of the newest sample the light-change gate flagged
+    /// ([`EstimatorConfig::light_gate_ratio`]), if any since the segment began: for
+    /// [`crate::Fusion::light_changed`].
+    pub fn light_changed_at(&self) -> Option<TimeUs> {
+        self.light_t
     }
 
     /// Counters.
@@ -594,6 +604,7 @@ impl Estimator {
         self.dec_phase = 0;
         self.fresh = true;
         self.light_idx = None;
+        self.light_t = None;
         if let Some(c) = &self.coeffs {
             if self.cfg.single_precision {
                 self.f32f.restart(c, fe);
@@ -663,6 +674,7 @@ impl Estimator {
         };
         if out.light_change {
             self.light_idx = Some(self.idx);
+            self.light_t = Some(t);
             self.stats.light_change_samples += 1;
         }
         if out.zero_delay {

@@ -153,6 +153,19 @@ pub struct FusionConfig {
     /// → after that second test): `paper-flight` σ 11.2, 12.3, 12.4, 12.3 → 9.8, 10.0, 9.8,
     /// 9.6 °/s, wrong messages 4.9–5.2 → 3.4–4.2 %, valid 95.2–95.9 → 93.7–94.6 %. 0: off.
     pub hold_steady_s: f64,
+    /// For this long after a light change ([`Fusion::light_changed`]: the estimator's
+    /// light-change gate), s, an estimate on the inliers of one LMS alone (fewer than
+    /// `min_lms`; its quality as for one measurement: ≤ 85) is taken, and a cross-correlation
+    /// one after a gap is no jump, when it agrees (`jump_rel`) with the last estimate sent
+    /// valid within that time. A light step does not move the vehicle: the flow sent just before it
+    /// confirms the first measurement after it, as a second LMS would. Only a light change
+    /// opens this: after a gap in flight the flow has moved on (measured on `paper-flight`
+    /// with no such condition, 6 of its 7 extra valid messages were > 30 % off). Measured
+    /// (`check --scenario all`, seeds 1 and 2, 0 → 1 s): the worst recovery after a light step
+    /// `light-step` 0.54 → 0.50 s, `light-steps-50` 0.63 → 0.55 s, `light-steps-200` 0.46 →
+    /// 0.43 s (seed 1), valid share +0.2…+1.0 points on those four, every other scenario
+    /// unchanged. \[D\] 1 s. 0: off.
+    pub light_recall_s: f64,
 }
 
 impl Default for FusionConfig {
@@ -180,6 +193,7 @@ impl Default for FusionConfig {
             jump_withhold: true,
             jump_confirm_s: 0.0,
             hold_steady_s: 0.05,
+            light_recall_s: 1.0,
         }
     }
 }
@@ -253,6 +267,9 @@ impl FusionConfig {
         }
         if !(self.hold_steady_s.is_finite() && (0.0..=1.0).contains(&self.hold_steady_s)) {
             return bad("fusion.hold_steady_s", self.hold_steady_s, "0 … 1 s");
+        }
+        if !(self.light_recall_s.is_finite() && (0.0..=5.0).contains(&self.light_recall_s)) {
+            return bad("fusion.light_recall_s", self.light_recall_s, "0 … 5 s");
         }
         Ok(())
     }
@@ -353,6 +370,8 @@ pub struct Fusion {
     anchor: Option<(TimeUs, f64)>,
     anchor_next: Option<(TimeUs, f64)>,
     steady: bool,
+    /// When the light last changed ([`Fusion::light_changed`]).
+    light_at: Option<TimeUs>,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
@@ -400,6 +419,7 @@ impl Fusion {
             anchor: None,
             anchor_next: None,
             steady: true,
+            light_at: None,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -411,6 +431,13 @@ impl Fusion {
     /// the next estimate on.
     pub fn set_min_quality(&mut self, q: u8) {
         self.cfg.min_quality = q;
+    }
+
+    /// Tells the fusion that the light changed at `t` (the estimator's light-change gate,
+    /// [`crate::Estimator::light_changed_at`]; [`FusionConfig::light_recall_s`]). Calling it
+    /// again with the same time changes nothing.
+    pub fn light_changed(&mut self, t: TimeUs) {
+        self.light_at = Some(self.light_at.map_or(t, |l| l.max(t)));
     }
 
     /// Measurements dropped because the buffer was full.
@@ -523,13 +550,31 @@ impl Fusion {
                 all_xcorr &= e.xcorr;
             }
         }
+        // [`FusionConfig::light_recall_s`]: shortly after a light change, the flow sent before
+        // it confirms an estimate (the light moved nothing).
+        let recall_us = libm::round(self.cfg.light_recall_s * 1e6) as i64;
+        let recall = (recall_us > 0 && self.light_at.is_some_and(|t| now - t < recall_us))
+            .then_some(self.sent)
+            .flatten()
+            .filter(|&(_, t)| now - t < recall_us);
+        let jr = self.cfg.jump_rel;
+        let recalled = move |x: f64| {
+            recall
+                .is_some_and(|(v, _)| libm::fabs(x - f64::from(v)) <= jump_bound(jr, f64::from(v)))
+        };
         // One LMS alone is no consensus: a spurious match of one pixel pair
-        // must not become the estimate (the held one ages instead).
-        if n_used == 0 || (lms_seen.count_ones() as usize) < self.cfg.min_lms {
+        // must not become the estimate (the held one ages instead) — unless it is recalled,
+        // and then it counts as one measurement, however many it made.
+        let lone = (lms_seen.count_ones() as usize) < self.cfg.min_lms;
+        if n_used == 0 || (lone && !recalled(swx / sw)) {
             return self.aged(now);
         }
         let mut of = swx / sw;
-        let n_eff = sw / self.w_ref;
+        let n_eff = if lone {
+            (sw / self.w_ref).min(1.0)
+        } else {
+            sw / self.w_ref
+        };
         let c = n_eff / (n_eff + self.cfg.n_half);
         let cv = s / libm::fmax(libm::fabs(m), 10.0);
         let r = cv / self.cfg.cv_ref;
@@ -544,6 +589,10 @@ impl Fusion {
             }
         }
         of += lag;
+        if lone && q < self.cfg.min_quality {
+            // A recalled lone LMS that rates this low is no evidence against anything.
+            return self.aged(now);
+        }
         if q < self.cfg.min_quality {
             // Measurements that disagree this much are evidence against the
             // held estimate too: drop it rather than let it age on.
@@ -572,7 +621,6 @@ impl Fusion {
             let max_age = libm::round(self.cfg.max_age_s * 1e6) as i64;
             let recent = |t: TimeUs| now - t < max_age;
             let before = self.last.filter(|&(_, t)| recent(t));
-            let jr = self.cfg.jump_rel;
             let agrees = |p: f64| libm::fabs(of - p) <= jump_bound(jr, p);
             let back_to_sent = || {
                 self.sent
@@ -581,11 +629,12 @@ impl Fusion {
             // Agreeing with the one before, or (after a withheld one) with the last one sent.
             // Cross-correlation measures continuously while the image moves: one estimate
             // after a gap is more often a chance match. Thresholding's come one per contrast,
-            // sparse by nature.
+            // sparse by nature. After a light change, agreeing with the flow sent before it is
+            // no jump either (`recalled`).
             let jumped = jr > 0.0
                 && match before {
                     Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent(),
-                    None => all_xcorr,
+                    None => all_xcorr && !recalled(of),
                 };
             let confirm = libm::round(self.cfg.jump_confirm_s * 1e6) as i64;
             self.jump_at = if jumped {
@@ -1224,6 +1273,99 @@ mod tests {
             t.quality < many.quality,
             "thresholding is less precise: {t:?}"
         );
+    }
+
+    #[test]
+    fn after_a_light_change_one_lms_that_agrees_with_the_flow_before_it_is_taken() {
+        // 100 °/s from every LMS for 0.2 s, then a light step at 0.2 s silences them all; at
+        // 0.6 s (the held estimate long expired) one LMS measures again.
+        let run = |cfg: FusionConfig, light: bool, after: f64| {
+            let mut f = Fusion::new(cfg).unwrap();
+            for ms in 0..200i64 {
+                let t = ms * 1000;
+                f.push(&meas(t, 100.0, MethodKind::Xcorr));
+                if ms % 10 == 9 {
+                    assert!(f.estimate(TimeUs(t)).valid);
+                }
+            }
+            if light {
+                f.light_changed(TimeUs(200_000));
+                // Told again (every sample of the step): nothing changes.
+                f.light_changed(TimeUs(190_000));
+            }
+            assert!(!f.estimate(TimeUs(500_000)).valid, "the hold expires");
+            let lone = |t: i64| Measurement {
+                lms: 3,
+                ..meas(t, after, MethodKind::Xcorr)
+            };
+            let mut out = Vec::new();
+            for ms in 600..620i64 {
+                f.push(&lone(ms * 1000));
+                if ms % 10 == 9 {
+                    out.push(f.estimate(TimeUs(ms * 1000)));
+                }
+            }
+            out
+        };
+        let d = FusionConfig::default();
+        assert_eq!(d.light_recall_s, 1.0);
+        // Recalled: valid from its first estimate, with a lone LMS's low quality.
+        let r = run(d, true, 104.0);
+        assert!(r.iter().all(|e| e.valid && e.quality < 128), "{r:?}");
+        assert!((r[0].of_dps - 104.0).abs() < 0.5, "{r:?}");
+        // Not without the light change, nor with the rule off, nor for a value the flow before
+        // does not confirm (> 30 % off), nor once the flow sent is older than the recall.
+        let off = FusionConfig {
+            light_recall_s: 0.0,
+            ..d
+        };
+        let short = FusionConfig {
+            light_recall_s: 0.3,
+            ..d
+        };
+        for (cfg, light, v) in [
+            (d, false, 104.0),
+            (off, true, 104.0),
+            (d, true, 140.0),
+            (short, true, 104.0),
+        ] {
+            let r = run(cfg, light, v);
+            assert!(r.iter().all(|e| !e.valid), "{cfg:?} {light} {v}: {r:?}");
+        }
+        // Two LMSs after the step need no recall, but a cross-correlation estimate after a gap
+        // is unconfirmed, not held once its measurements stop — unless the flow before the
+        // step confirms it.
+        let pair = |light: bool| {
+            let mut f = Fusion::new(d).unwrap();
+            for ms in 0..200i64 {
+                f.push(&meas(ms * 1000, 100.0, MethodKind::Xcorr));
+            }
+            assert!(f.estimate(TimeUs(199_000)).valid);
+            if light {
+                f.light_changed(TimeUs(200_000));
+            }
+            assert!(!f.estimate(TimeUs(500_000)).valid);
+            for (t, l) in [(600_000, 1u8), (601_000, 2)] {
+                f.push(&Measurement {
+                    lms: l,
+                    ..meas(t, 98.0, MethodKind::Xcorr)
+                });
+            }
+            assert!(f.estimate(TimeUs(601_000)).valid);
+            f.estimate(TimeUs(700_000))
+        };
+        let (p1, p0) = (pair(true), pair(false));
+        assert!(p1.valid && !p0.valid, "{p1:?} {p0:?}");
+        // Out of range: a configuration error.
+        for bad in [-1.0, 6.0, f64::NAN] {
+            assert!(
+                Fusion::new(FusionConfig {
+                    light_recall_s: bad,
+                    ..d
+                })
+                .is_err()
+            );
+        }
     }
 
     #[test]

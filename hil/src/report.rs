@@ -118,6 +118,9 @@ pub fn run(scenario: &str, fe_hz: f64, method: Method) -> Result<Run, ReportErro
         let t0 = Instant::now();
         est.handle_sample(&sample);
         busy += t0.elapsed();
+        if let Some(t) = est.light_changed_at() {
+            fusion.light_changed(t);
+        }
         while let Some(m) = est.poll_measurement() {
             r.meas.push((m.t.as_secs_f64(), m.of_dps as f64, m.method));
             fusion.push(&m);

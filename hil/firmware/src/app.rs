@@ -395,6 +395,9 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
             }
             let slow = est.poll_slow();
             let t1 = board.ticks();
+            if let Some(t) = est.light_changed_at() {
+                fusion.light_changed(t);
+            }
             for m in &done {
                 fusion.push(m);
             }
