@@ -169,6 +169,9 @@ pub struct Summary {
     pub xcorr_measurements: u64,
     /// Time-of-travel measurements dropped by the light-change gate (all retinas).
     pub light_gated: u64,
+    /// Cross-correlation measurements dropped by the energy-transient test (all retinas;
+    /// `EstimatorConfig::max_energy_ratio`: a shadow's edge).
+    pub energy_transient: u64,
     /// Samples whose common mode was subtracted (all retinas).
     pub common_mode_rejected: u64,
     /// Of those, samples the zero-delay test caught (light reaching every pixel at once).
@@ -276,6 +279,13 @@ impl std::fmt::Display for Summary {
         }
         if self.light_gated > 0 {
             writeln!(f, "  light-change gated  {} measurements", self.light_gated)?;
+        }
+        if self.energy_transient > 0 {
+            writeln!(
+                f,
+                "  energy transients   {} measurements (an edge far stronger than the texture)",
+                self.energy_transient
+            )?;
         }
         let c = &self.peripheral;
         writeln!(
@@ -1172,6 +1182,7 @@ pub fn run(cfg: &RunConfig, stop: Arc<AtomicBool>) -> anyhow::Result<Summary> {
         let s = r.est.stats();
         sum.bad_input += s.bad_values + s.clock.rejected;
         sum.light_gated += s.light_gated;
+        sum.energy_transient += s.energy_transient;
         sum.common_mode_rejected += s.common_mode_rejected;
         sum.common_mode_zero_delay += s.common_mode_zero_delay;
         sum.line_cancelled += s.line_cancelled;

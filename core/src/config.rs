@@ -151,6 +151,19 @@ pub struct EstimatorConfig {
     /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
     /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it.
     pub light_gate_ratio: f64,
+    /// Energy-transient test: a cross-correlation measurement is dropped when its two pixels'
+    /// band-passed energy over the last correlation window (`xcorr.window_s`, leaky) is more
+    /// than this many times their energy over the last [`crate::estimator::ENERGY_MEMORY_S`]:
+    /// an edge far stronger than the texture — a shadow's — has entered the pair, and its own
+    /// motion (the shadow's, not the ground's) would set the match. Not for thresholding,
+    /// whose crossings come where the energy peaks (`check --method threshold`: with it,
+    /// `paper-flight` valid 61.5 → 54.3 %). \[D\] 3.5. Measured (`check --scenario all --seed
+    /// N`, N = 1…4, off → on): `shadow-sweep` wrong 1.3/3.8/1.4/1.8 → 0.6/0.5/0.0/1.5 %, CV
+    /// 0.143/0.243/0.100/0.152 → 0.116/0.105/0.016/0.132; `paper-flight` valid −1.1 points at
+    /// seeds 1–3 (σ within 0.1 °/s); at 3, `flicker-pwm` fails at seed 1 (94.3 % valid,
+    /// limit 94.4); at 4 `shadow-sweep` seed 2 keeps 3.0 % wrong. The README's known limits
+    /// have the rest. 0 disables it.
+    pub max_energy_ratio: f64,
     /// Quality factor of the notches at the mains flicker frequencies, 100 and 120 Hz, after
     /// the band-pass ([`crate::bandpass::NotchCoeffs`]); each only where it is below 0.45·Fe.
     /// \[D\] 5 (−3 dB over 90–110 Hz and 108–132 Hz; the 3–30 Hz band within 1 %; both pixels of
@@ -244,6 +257,7 @@ impl Default for EstimatorConfig {
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
+            max_energy_ratio: 3.5,
             mains_notch_q: 5.0,
             common_mode_ratio: 0.0,
             flicker_ratio: 0.5,
@@ -310,6 +324,12 @@ impl EstimatorConfig {
             "light_gate_ratio",
             self.light_gate_ratio,
             "0 (off) or a ratio ≤ 1e6",
+        )?;
+        check(
+            self.max_energy_ratio == 0.0 || (1.0..=1e6).contains(&self.max_energy_ratio),
+            "max_energy_ratio",
+            self.max_energy_ratio,
+            "0 (off) or a ratio of 1…1e6",
         )?;
         for (ok, name, v) in [
             (

@@ -128,6 +128,9 @@ pub struct EstimatorStats {
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
     pub light_gated: u64,
+    /// Measurements (either method) dropped by the energy-transient test
+    /// ([`EstimatorConfig::max_energy_ratio`]).
+    pub energy_transient: u64,
     /// Measurements dropped because nobody polled the queue.
     pub dropped: u64,
 }
@@ -179,6 +182,15 @@ struct Front<S: Signal> {
     light_gate_ratio: S,
     common_mode_ratio: S,
     min_std: S,
+    /// The energy-transient test ([`EstimatorConfig::max_energy_ratio`]): each pixel's leaky
+    /// means of its filtered value squared over a correlation window (`e_short`) and over
+    /// [`ENERGY_MEMORY_S`] (`e_long`), their decay factors, and those factors to the power of
+    /// the samples seen (to unbias both while they fill).
+    energy_on: bool,
+    e_short: [S; N_PIXELS],
+    e_long: [S; N_PIXELS],
+    e_alpha: [S; 2],
+    e_fill: [S; 2],
 }
 
 /// Memory of the front end's common-mode statistics (their leaky means), s: the energy tests and
@@ -189,6 +201,11 @@ pub const COMMON_MODE_MEMORY_S: f64 = 0.5;
 /// chance correlation with the common mode averages out (0.5 s left flicker-pwm at 92 % valid,
 /// 2 s 95.5 %, 5 s 95.2 % with light-steps-50's CV 0.018 → 0.37: the gains change at a step).
 const FLICKER_GAIN_MEMORY_S: f64 = 2.0;
+
+/// Memory of the energy-transient test's reference (s): each pixel's band-passed energy over
+/// this long is what a correlation window's is compared with
+/// ([`EstimatorConfig::max_energy_ratio`]).
+pub const ENERGY_MEMORY_S: f64 = 2.0;
 
 /// What the front end found in one sample besides the filtered values.
 struct FrontOut {
@@ -213,11 +230,12 @@ impl<S: Signal> Front<S> {
             flicker_ratio: S::from_f64(cfg.flicker_ratio),
             flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
             min_std: S::from_f64(cfg.xcorr.min_std),
+            energy_on: cfg.max_energy_ratio > 0.0,
             ..Front::default()
         }
     }
 
-    fn restart(&mut self, coeffs: &BandpassCoeffs, fe: f64) {
+    fn restart(&mut self, coeffs: &BandpassCoeffs, fe: f64, window_s: f64) {
         self.taps = coeffs.taps();
         self.bp.iter_mut().for_each(Bandpass::reset);
         self.notch_taps = NotchCoeffs::mains(self.notch_q, fe).taps();
@@ -235,6 +253,25 @@ impl<S: Signal> Front<S> {
         self.cm_c2_long = S::ZERO;
         self.cm_alpha_long = S::from_f64(libm::exp(-1.0 / (FLICKER_GAIN_MEMORY_S * fe)));
         self.cm_alpha = S::from_f64(libm::exp(-1.0 / (COMMON_MODE_MEMORY_S * fe)));
+        self.e_short = [S::ZERO; N_PIXELS];
+        self.e_long = [S::ZERO; N_PIXELS];
+        self.e_alpha = [
+            S::from_f64(libm::exp(-1.0 / (window_s * fe))),
+            S::from_f64(libm::exp(-1.0 / (ENERGY_MEMORY_S * fe))),
+        ];
+        self.e_fill = [S::ONE; 2];
+    }
+
+    /// Pixels `a` and `b`'s band-passed energy over the last correlation window over their
+    /// energy over [`ENERGY_MEMORY_S`] (1 before any energy).
+    fn energy_ratio(&self, a: usize, b: usize) -> f64 {
+        let short = (self.e_short[a] + self.e_short[b]).to_f64() / (1.0 - self.e_fill[0].to_f64());
+        let long = (self.e_long[a] + self.e_long[b]).to_f64() / (1.0 - self.e_fill[1].to_f64());
+        if long > 0.0 && short.is_finite() {
+            short / long
+        } else {
+            1.0
+        }
     }
 
     /// Band-pass, light-change gate and common-mode rejection of one sample into `y`.
@@ -339,6 +376,15 @@ impl<S: Signal> Front<S> {
                     out.zero_delay = zero_delay;
                 }
             }
+        }
+        if self.energy_on {
+            let [a_s, a_l] = self.e_alpha;
+            let (b_s, b_l) = (S::ONE - a_s, S::ONE - a_l);
+            for (k, &v) in y.iter().enumerate() {
+                self.e_short[k] = a_s * self.e_short[k] + b_s * v * v;
+                self.e_long[k] = a_l * self.e_long[k] + b_l * v * v;
+            }
+            self.e_fill = [self.e_fill[0] * a_s, self.e_fill[1] * a_l];
         }
         out
     }
@@ -494,6 +540,18 @@ impl Estimator {
         &self.cfg
     }
 
+    /// Whether pixels `a` and `b` carry an energy transient
+    /// ([`EstimatorConfig::max_energy_ratio`]).
+    fn energy_transient(&self, a: usize, b: usize) -> bool {
+        let max = self.cfg.max_energy_ratio;
+        max > 0.0
+            && if self.cfg.single_precision {
+                self.f32f.energy_ratio(a, b) > max
+            } else {
+                self.f64f.energy_ratio(a, b) > max
+            }
+    }
+
     /// Time of the newest sample the light-change gate flagged
     /// ([`EstimatorConfig::light_gate_ratio`]), if any since the segment began: for
     /// [`crate::Fusion::light_changed`].
@@ -607,9 +665,9 @@ impl Estimator {
         self.light_t = None;
         if let Some(c) = &self.coeffs {
             if self.cfg.single_precision {
-                self.f32f.restart(c, fe);
+                self.f32f.restart(c, fe, self.cfg.xcorr.window_s);
             } else {
-                self.f64f.restart(c, fe);
+                self.f64f.restart(c, fe, self.cfg.xcorr.window_s);
             }
         }
         if let Some(sl) = &mut self.slow {
@@ -768,6 +826,9 @@ impl Estimator {
                             * self.decimation as f64 =>
                 {
                     self.stats.light_gated += 1;
+                }
+                Ok(_) if self.energy_transient(a, b) => {
+                    self.stats.energy_transient += 1;
                 }
                 Ok(hit) if hit.ambiguous && self.cfg.xcorr.reject_ambiguous => {
                     self.stats.xcorr_ambiguous += 1;

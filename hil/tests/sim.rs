@@ -618,6 +618,61 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
     }
 }
 
+/// A shadow's edge sweeping over the ground carries 5–10× the texture's band-passed energy while
+/// it crosses a pair, and the pair's correlation then reads the edge's own motion, not the
+/// ground's (`shadow-sweep`: shadows crossing the retina at −60, +30, +160 and +250 °/s while
+/// the ground moves at +100). The energy-transient test drops those measurements; on the ground
+/// alone (`constant`) it drops almost none.
+#[test]
+fn a_shadow_edge_sweeping_over_the_ground_is_not_read_as_its_own_motion() {
+    use totflow_core::{Estimator, EstimatorConfig};
+    let measure = |name: &str, max_energy_ratio: f64| {
+        let scenario = Scenario::by_name(name).unwrap();
+        let world = scenario.world().unwrap();
+        let opts = SimOptions {
+            seed: 2,
+            ..SimOptions::default()
+        };
+        let cfg = scenario.config(&world, &opts);
+        let mut est = Estimator::new(EstimatorConfig {
+            max_energy_ratio,
+            ..EstimatorConfig::default()
+        })
+        .unwrap();
+        let (mut n, mut wrong) = (0usize, 0usize);
+        for s in Simulator::new(world, cfg).unwrap() {
+            est.handle_sample(&s.sample);
+            while let Some(m) = est.poll_measurement() {
+                n += 1;
+                if (f64::from(m.of_dps) / s.truth.of_dps - 1.0).abs() > 0.3 {
+                    wrong += 1;
+                }
+            }
+        }
+        (n, wrong, est.stats().energy_transient)
+    };
+    let on = EstimatorConfig::default().max_energy_ratio;
+    assert_eq!(on, 3.5);
+    let (n_off, wrong_off, none) = measure("shadow-sweep", 0.0);
+    let (n_on, wrong_on, dropped) = measure("shadow-sweep", on);
+    eprintln!(
+        "shadow-sweep wrong/n: off {wrong_off}/{n_off}, on {wrong_on}/{n_on}, dropped {dropped}"
+    );
+    assert_eq!(none, 0);
+    // Measured: 1 171 of 177 246 with the test (1 415 dropped), 2 582 of 178 657 without.
+    assert!(
+        wrong_on * 2 < wrong_off && n_on * 100 > n_off * 90,
+        "wrong: {wrong_on} of {n_on} with the test, {wrong_off} of {n_off} without"
+    );
+    let (n_c, _, dropped_c) = measure("constant", on);
+    eprintln!(
+        "constant: dropped {dropped_c} of {}",
+        n_c as u64 + dropped_c
+    );
+    // Measured: none of 563 182.
+    assert!(dropped_c * 1000 < n_c as u64, "{dropped_c} of {n_c}");
+}
+
 /// The shadow scenarios' physics: a shadow moving over the floor crosses the retina at its own
 /// speed in the image (not the texture's), one standing still on the floor at the texture's,
 /// and the vehicle's own shadow (standing still in the image) darkens only the half of the
