@@ -230,7 +230,8 @@ impl<S: Signal> Front<S> {
             flicker_ratio: S::from_f64(cfg.flicker_ratio),
             flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
             min_std: S::from_f64(cfg.xcorr.min_std),
-            energy_on: cfg.max_energy_ratio > 0.0,
+            // Only cross-correlation reads it ([`EstimatorConfig::max_energy_ratio`]).
+            energy_on: cfg.max_energy_ratio > 0.0 && cfg.method != Method::Threshold,
             ..Front::default()
         }
     }
