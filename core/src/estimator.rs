@@ -128,7 +128,7 @@ pub struct EstimatorStats {
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
     pub light_gated: u64,
-    /// Measurements (either method) dropped by the energy-transient test
+    /// Cross-correlation measurements dropped by the energy-transient test
     /// ([`EstimatorConfig::max_energy_ratio`]).
     pub energy_transient: u64,
     /// Measurements dropped because nobody polled the queue.

@@ -37,8 +37,10 @@
 //! after a gap no longer lingers); one that jumps from a recent estimate is not even sent
 //! (quality 0) until then (`jump_withhold`), or until it has lasted `jump_confirm_s` (off by
 //! default); and one more than 30 % off the estimate 0.05–0.1 s before it (a flow sliding fast
-//! when its measurements stopped) is not held either (`hold_steady_s`). Time is passed in;
-//! nothing here reads a clock.
+//! when its measurements stopped) is not held either (`hold_steady_s`). For a second after a
+//! light change ([`Fusion::light_changed`]) the flow sent before it stands in for the second
+//! LMS and for the confirmation (`light_recall_s`): light does not move the vehicle. Time is
+//! passed in; nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -161,10 +163,11 @@ pub struct FusionConfig {
     /// confirms the first measurement after it, as a second LMS would. Only a light change
     /// opens this: after a gap in flight the flow has moved on (measured on `paper-flight`
     /// with no such condition, 6 of its 7 extra valid messages were > 30 % off). Measured
-    /// (`check --scenario all`, seeds 1 and 2, 0 → 1 s): the worst recovery after a light step
-    /// `light-step` 0.54 → 0.50 s, `light-steps-50` 0.63 → 0.55 s, `light-steps-200` 0.46 →
-    /// 0.43 s (seed 1), valid share +0.2…+1.0 points on those four, every other scenario
-    /// unchanged. \[D\] 1 s. 0: off.
+    /// (`check --scenario all --seed N`, N = 1…4, 0 → 1 s): the worst recovery after a light
+    /// step `light-step` 0.54/0.48/0.55/0.60 → 0.50/0.47/0.55/0.57 s, `light-steps-50`
+    /// 0.63/0.55/0.55/0.75 → 0.55/0.54/0.55/0.74 s, `light-steps-200` 0.46/0.47/0.67/0.56 →
+    /// 0.43/0.47/0.48/0.53 s; the light-step scenarios' valid share +0.0…+0.9 points; the other
+    /// scenarios' rows the same but `flicker-100`'s σ at seeds 3–4 (±0.1 °/s). \[D\] 1 s. 0: off.
     pub light_recall_s: f64,
 }
 
@@ -498,6 +501,7 @@ impl Fusion {
         self.anchor = None;
         self.anchor_next = None;
         self.steady = true;
+        self.light_at = None;
         self.slope = 0.0;
     }
 
