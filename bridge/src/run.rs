@@ -539,7 +539,7 @@ impl Pump {
         let host = self.live_clock.zip(t_in).map(|(m, w)| m.sample_time(w));
         self.sum.samples += 1;
         self.retinas[i].est.handle_sample(s);
-        if let Some(t) = self.retinas[i].est.light_changed_at() {
+        if let Some(t) = self.retinas[i].est.poll_light_change() {
             // In host time, as the measurements are.
             let t = host.map_or(t, |h| h + -(s.t - t));
             self.retinas[i]

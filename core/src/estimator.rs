@@ -440,7 +440,7 @@ pub struct Estimator {
     fresh: bool,
     /// Index (`idx`) of the newest sample the light-change gate flagged.
     light_idx: Option<f64>,
-    /// And its time.
+    /// The time of the newest flagged sample not yet polled ([`Estimator::poll_light_change`]).
     light_t: Option<TimeUs>,
     stats: EstimatorStats,
 }
@@ -554,10 +554,10 @@ impl Estimator {
     }
 
     /// Time of the newest sample the light-change gate flagged
-    /// ([`EstimatorConfig::light_gate_ratio`]), if any since the segment began: for
+    /// ([`EstimatorConfig::light_gate_ratio`]) since the last poll, if any: for
     /// [`crate::Fusion::light_changed`].
-    pub fn light_changed_at(&self) -> Option<TimeUs> {
-        self.light_t
+    pub fn poll_light_change(&mut self) -> Option<TimeUs> {
+        self.light_t.take()
     }
 
     /// Counters.

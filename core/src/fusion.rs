@@ -437,7 +437,7 @@ impl Fusion {
     }
 
     /// Tells the fusion that the light changed at `t` (the estimator's light-change gate,
-    /// [`crate::Estimator::light_changed_at`]; [`FusionConfig::light_recall_s`]). Calling it
+    /// [`crate::Estimator::poll_light_change`]; [`FusionConfig::light_recall_s`]). Calling it
     /// again with the same time changes nothing.
     pub fn light_changed(&mut self, t: TimeUs) {
         self.light_at = Some(self.light_at.map_or(t, |l| l.max(t)));

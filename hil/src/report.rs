@@ -118,7 +118,7 @@ pub fn run(scenario: &str, fe_hz: f64, method: Method) -> Result<Run, ReportErro
         let t0 = Instant::now();
         est.handle_sample(&sample);
         busy += t0.elapsed();
-        if let Some(t) = est.light_changed_at() {
+        if let Some(t) = est.poll_light_change() {
             fusion.light_changed(t);
         }
         while let Some(m) = est.poll_measurement() {

@@ -395,7 +395,7 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
             }
             let slow = est.poll_slow();
             let t1 = board.ticks();
-            if let Some(t) = est.light_changed_at() {
+            if let Some(t) = est.poll_light_change() {
                 fusion.light_changed(t);
             }
             for m in &done {
