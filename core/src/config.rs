@@ -88,11 +88,30 @@ pub struct XcorrConfig {
     /// to, Hz. \[P\] §6 suggests 250 Hz.
     pub hybrid_min_rate_hz: f64,
     /// Noise gate: no output when the band-passed standard deviation of
-    /// either pixel over the window is below this fraction of full scale. \[D\]
-    /// 0.004 ≈ 3 × the band-passed noise of a 10-bit pixel with ≈ 9 effective
-    /// bits (≈ 1.5e-3 FS): without it, two windows of pure noise have only a
-    /// handful of independent samples after the 3–30 Hz band-pass, and among
-    /// 478 delays some reach ρ > 0.99 — invented flow when nothing moves.
+    /// either pixel over the window is below this fraction of full scale: two
+    /// windows of pure noise have only a handful of independent samples after
+    /// the 3–30 Hz band-pass, and among 478 delays some reach ρ > 0.99 —
+    /// invented flow when nothing moves. \[D\] 0.002. The simulated pixels'
+    /// band-passed noise with nothing moving (shot noise and the ADC's; a
+    /// scratch measurement, 12 pixels, 4 s) is 2.3e-3 FS at 1e-5 W·cm⁻², 8.3e-4
+    /// at 1e-4, 3.1e-4 at 1e-3 and 1.8e-4 at 1e-2; the texture at 50 °/s gives
+    /// 2.5e-2. So the gate is 2.4–11 × the noise from 1e-4 W·cm⁻² up and no
+    /// guard below ≈ 2e-5, where ρ > 0.99 itself is. Until 2026-12 it was 0.004:
+    /// after a −3-decade step the pixels' gain comes back with the adaptation
+    /// (τ = 0.5 s) and the texture stays under 0.004 for ≈ 0.5 s
+    /// (`light-steps-50`'s windows at seed 1 were all "flat" until 0.4 s after
+    /// its −3-decade step). Measured (`check --scenario all --seed N`, N = 1…4,
+    /// 0.004 → 0.002, with [`EstimatorConfig::light_step_decades`], whose instant-step
+    /// test it needs: alone it let `light-steps-50` seed 3 through a step the
+    /// ratio test missed, CV 0.285): the worst recovery after a light step
+    /// `light-step` 0.50/0.47/0.55/0.57 → 0.48/0.40/0.44/0.42 s, `light-steps-50`
+    /// 0.55/0.54/0.55/0.74 → 0.43/0.44/0.44/0.74 s (seed 4: a 20 ms dropout 0.72 s after
+    /// a +1-decade step the flow stayed valid through), `light-steps-200`
+    /// 0.43/0.47/0.48/0.53 → 0.43/0.37/0.48/0.45 s; `paper-sine` σ +0.8/+0.4/
+    /// +0.8/+0.1 °/s (its 6e-7 and 7e-6 W·cm⁻² levels); `paper-flight` σ
+    /// 9.5/9.9/9.6/9.4 → 9.0/9.5/10.0/9.1 °/s. At 0.003 `paper-sine` kept its σ
+    /// (±0.1 °/s but +0.5 at seed 3) and the recovery reached 0.50–0.53 s at
+    /// seeds 3–4.
     pub min_std: f64,
     /// Holds the running sums in `i64` instead of integer-valued `f64` ([`crate::xcorr::Acc`]):
     /// as exact and drift-free, for microcontrollers without a double-precision FPU
@@ -120,7 +139,7 @@ impl Default for XcorrConfig {
             rho_min: 0.99,
             decimation: None,
             hybrid_min_rate_hz: 250.0,
-            min_std: 0.004,
+            min_std: 0.002,
             integer_sums: false,
             reject_ambiguous: true,
             min_peak_contrast: 3.0,
@@ -149,8 +168,23 @@ pub struct EstimatorConfig {
     /// measured on the simulator (band-passed signals), a 2–3-decade step gives `c²/d²` of
     /// 130–800 for ≈ 0.2 s; texture in motion stays below 1 at the 90th percentile, but the
     /// paper's printed pattern, whose features are as large as the array, reaches 47 (99.9th
-    /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it.
+    /// percentile; 8 samples above 60 in `paper-steps`, none above 100). 0 disables it (and
+    /// [`EstimatorConfig::light_step_decades`], the gate's other test, is separate).
     pub light_gate_ratio: f64,
+    /// Instant-step test of the light-change gate: when, over 5 ms
+    /// ([`crate::estimator::LIGHT_STEP_SPAN_S`]), every pixel's raw value moved the same way and
+    /// their logits ln(V/(1 − V)) by this many decades of light on average, the light stepped,
+    /// and the gate holds for [`crate::estimator::LIGHT_STEP_HOLD_S`]. A Michaelis–Menten
+    /// pixel's logit moves by exactly the light's Δln E at a step (the adaptation σ has not
+    /// moved yet), whatever the texture under it; texture moves a pixel's logit by at most ≈ 0.8
+    /// per ms, the 12 never together, and a 30 % flicker by 0.36. The ratio test above misses
+    /// a step under a high-contrast texture: each pixel's response to it is as large as its own
+    /// level, so their differences carry the texture's contrast (`light-steps-50` seed 3's
+    /// −3-decade step never reached a ratio of 100, and the pairs then matched the ringing at
+    /// 430–825 °/s with ρ = 1.00). \[D\] 1.5 decades: a smaller step's ringing is the ratio
+    /// test's and the zero-delay common mode's (`light-steps-*`' ±1-decade steps lost no flow
+    /// with them alone). 0 disables it.
+    pub light_step_decades: f64,
     /// Energy-transient test: a cross-correlation measurement is dropped when its two pixels'
     /// band-passed energy over the last correlation window (`xcorr.window_s`, leaky) is more
     /// than this many times their energy over the last [`crate::estimator::ENERGY_MEMORY_S`]:
@@ -257,6 +291,7 @@ impl Default for EstimatorConfig {
             lowpass_hz: 30.0,
             filter_delay_s: 0.01,
             light_gate_ratio: 100.0,
+            light_step_decades: 1.5,
             max_energy_ratio: 3.5,
             mains_notch_q: 5.0,
             common_mode_ratio: 0.0,
@@ -318,6 +353,12 @@ impl EstimatorConfig {
             "mains_notch_q",
             self.mains_notch_q,
             "0 (off) or 0.5…50",
+        )?;
+        check(
+            (0.0..=10.0).contains(&self.light_step_decades),
+            "light_step_decades",
+            self.light_step_decades,
+            "0 (off) … 10 decades",
         )?;
         check(
             self.light_gate_ratio >= 0.0 && self.light_gate_ratio <= 1e6,

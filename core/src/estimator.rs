@@ -124,7 +124,8 @@ pub struct EstimatorStats {
     /// Samples from which a line of the common mode — aliased flicker — was taken out
     /// ([`EstimatorConfig::line_cancel`]).
     pub line_cancelled: u64,
-    /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`]).
+    /// Samples the light-change gate flagged ([`EstimatorConfig::light_gate_ratio`],
+    /// [`EstimatorConfig::light_step_decades`]).
     pub light_change_samples: u64,
     /// Measurements (either method) dropped because their window spanned a light change.
     pub light_gated: u64,
@@ -191,6 +192,16 @@ struct Front<S: Signal> {
     e_long: [S; N_PIXELS],
     e_alpha: [S; 2],
     e_fill: [S; 2],
+    /// The instant-step test ([`EstimatorConfig::light_step_decades`]): its size in ln E (0 =
+    /// off), the raw pixels of the last [`LIGHT_STEP_SPAN_S`] (a ring, `raw_len` of them filled,
+    /// the oldest at `raw_pos`), the samples the gate still holds and how many a step holds it.
+    light_step_ln: f64,
+    raw_ring: [[S; N_PIXELS]; STEP_RING],
+    raw_span: usize,
+    raw_pos: usize,
+    raw_len: usize,
+    step_left: u32,
+    step_hold: u32,
 }
 
 /// Memory of the front end's common-mode statistics (their leaky means), s: the energy tests and
@@ -206,6 +217,33 @@ const FLICKER_GAIN_MEMORY_S: f64 = 2.0;
 /// this long is what a correlation window's is compared with
 /// ([`EstimatorConfig::max_energy_ratio`]).
 pub const ENERGY_MEMORY_S: f64 = 2.0;
+
+/// How long the light-change gate holds after an instant step of the light
+/// ([`EstimatorConfig::light_step_decades`]), s: the band-pass rings after it (its 3 Hz
+/// high-pass, τ = 53 ms, and the adaptation's recovery behind it), and a pair then correlates
+/// on the ringing's per-pixel shares. `light-steps-50` seed 3's −3-decade step, which the ratio
+/// test never flagged, gave matches at 430–825 °/s with ρ = 1.00 from 0.158 s after the step.
+/// 0.15 s and 0.2 s both remove them (`check --scenario light-step,light-steps-50,
+/// light-steps-200,light-steps-800 --seed N`, N = 1…4); 0.15 s keeps 0.2–0.6 points more of
+/// those scenarios' valid share.
+pub const LIGHT_STEP_HOLD_S: f64 = 0.15;
+
+/// Span over which the instant-step test compares the raw pixels, s: a lamp switched on or off
+/// takes a few milliseconds; texture moves a pixel's logit by at most ≈ 0.8 per ms (a
+/// full-contrast edge crossing its ≈ 4° acceptance in 5 ms at 800 °/s) and never all 12 the
+/// same way.
+pub const LIGHT_STEP_SPAN_S: f64 = 0.005;
+
+/// Capacity of the instant-step test's ring of raw samples: [`LIGHT_STEP_SPAN_S`] up to 3.2 kHz
+/// (above, the span shortens to 16 samples).
+const STEP_RING: usize = 16;
+
+/// Smallest raw change, fraction of full scale, that counts as a pixel moving with a step (4
+/// codes of 10 bits: above the ADC's noise).
+const LIGHT_STEP_MIN_FS: f64 = 4.0 / 1023.0;
+
+/// Where a pixel's logit is clamped: half a 10-bit code from either end.
+const LOGIT_CLAMP: f64 = 0.5 / 1023.0;
 
 /// What the front end found in one sample besides the filtered values.
 struct FrontOut {
@@ -230,6 +268,7 @@ impl<S: Signal> Front<S> {
             flicker_ratio: S::from_f64(cfg.flicker_ratio),
             flicker_zero_delay: S::from_f64(cfg.flicker_zero_delay),
             min_std: S::from_f64(cfg.xcorr.min_std),
+            light_step_ln: cfg.light_step_decades * core::f64::consts::LN_10,
             // Only cross-correlation reads it ([`EstimatorConfig::max_energy_ratio`]).
             energy_on: cfg.max_energy_ratio > 0.0 && cfg.method != Method::Threshold,
             ..Front::default()
@@ -261,6 +300,53 @@ impl<S: Signal> Front<S> {
             S::from_f64(libm::exp(-1.0 / (ENERGY_MEMORY_S * fe))),
         ];
         self.e_fill = [S::ONE; 2];
+        self.raw_span = if self.light_step_ln > 0.0 {
+            (libm::round(LIGHT_STEP_SPAN_S * fe) as usize).clamp(1, STEP_RING)
+        } else {
+            0
+        };
+        self.raw_pos = 0;
+        self.raw_len = 0;
+        self.step_left = 0;
+        self.step_hold = libm::round(LIGHT_STEP_HOLD_S * fe) as u32;
+    }
+
+    /// The instant-step test ([`EstimatorConfig::light_step_decades`]) on one raw sample: when
+    /// every pixel moved the same way over [`LIGHT_STEP_SPAN_S`], by more than
+    /// [`LIGHT_STEP_MIN_FS`], and their logits ln(V/(1 − V)) by `light_step_ln` on average (a
+    /// Michaelis–Menten pixel's logit moves by exactly the light's Δln E while σ has not moved
+    /// yet), the gate holds for [`LIGHT_STEP_HOLD_S`]. The logarithms are only taken when the
+    /// cheap test passes.
+    fn instant_step(&mut self, px: &[f32; N_PIXELS]) {
+        let now: [S; N_PIXELS] = core::array::from_fn(|k| S::from_f32(px[k]));
+        let span = self.raw_span;
+        if self.raw_len == span {
+            let old = self.raw_ring[self.raw_pos];
+            let floor = S::from_f64(LIGHT_STEP_MIN_FS);
+            let (mut up, mut down) = (true, true);
+            for k in 0..N_PIXELS {
+                let d = now[k] - old[k];
+                up &= d > floor;
+                down &= d < -floor;
+            }
+            if up || down {
+                let logit = |v: S| {
+                    let v = v.to_f64().clamp(LOGIT_CLAMP, 1.0 - LOGIT_CLAMP);
+                    libm::log(v / (1.0 - v))
+                };
+                let dlog = (0..N_PIXELS)
+                    .map(|k| logit(now[k]) - logit(old[k]))
+                    .sum::<f64>()
+                    / N_PIXELS as f64;
+                if libm::fabs(dlog) >= self.light_step_ln {
+                    self.step_left = self.step_hold;
+                }
+            }
+        } else {
+            self.raw_len += 1;
+        }
+        self.raw_ring[self.raw_pos] = now;
+        self.raw_pos = (self.raw_pos + 1) % span;
     }
 
     /// Pixels `a` and `b`'s band-passed energy over the last correlation window over their
@@ -288,6 +374,13 @@ impl<S: Signal> Front<S> {
             common_mode_rejected: false,
             zero_delay: false,
         };
+        if self.raw_span > 0 {
+            self.instant_step(px);
+            if self.step_left > 0 {
+                self.step_left -= 1;
+                out.light_change = true;
+            }
+        }
         let (gate, cm) = (
             self.light_gate_ratio > S::ZERO,
             self.common_mode_ratio > S::ZERO || self.flicker_ratio > S::ZERO,

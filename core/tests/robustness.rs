@@ -516,3 +516,72 @@ fn weak_aliased_flicker_is_taken_out_as_a_line() {
         "without the canceller {good_off} of {n_off}"
     );
 }
+
+/// The light-change gate's instant-step test (`light_step_decades`): a −3-decade step of the light
+/// under a texture in motion holds the gate for `LIGHT_STEP_HOLD_S` from the step (nothing is
+/// measured on a window that reaches into it), a −1-decade step does not hold it (the ratio
+/// test and the zero-delay common mode take those), and honest motion — both textures, slow and
+/// fast, both ways — never trips it.
+#[test]
+fn an_instant_step_of_the_light_holds_the_gate_and_motion_never_trips_it() {
+    use totflow_core::estimator::LIGHT_STEP_HOLD_S;
+    let cfg = |on: bool| EstimatorConfig {
+        light_step_decades: if on {
+            EstimatorConfig::default().light_step_decades
+        } else {
+            0.0
+        },
+        ..Default::default()
+    };
+    let hold = (LIGHT_STEP_HOLD_S * 1e3).round() as u64;
+    let step_at = 3000;
+    // A high-contrast texture: each pixel's fall at the step is as large as its own level, so
+    // the pixels' differences carry the texture's contrast and the ratio test misses the step.
+    let retina = || {
+        let mut r = Retina::new(Kind::Natural, 5);
+        r.contrast = 1.0;
+        r
+    };
+    let stepped = |on: bool, light: f64| {
+        at_1khz(cfg(on), retina(), 100.0, 4000, |i, r| {
+            if i == step_at {
+                r.light = light;
+            }
+        })
+    };
+    let (out, mut est) = stepped(true, 1e-3);
+    let (_, off) = stepped(false, 1e-3);
+    let (on_n, off_n) = (
+        est.stats().light_change_samples,
+        off.stats().light_change_samples,
+    );
+    eprintln!("−3 decades: {on_n} samples flagged, {off_n} by the ratio test alone");
+    assert!(on_n >= off_n + hold / 2 && on_n >= hold, "{on_n} {off_n}");
+    let last = est.poll_light_change().expect("a light change").0;
+    let expect = (step_at as u64 + hold - 1) * 1000;
+    assert!(last >= expect as i64, "last gated sample at {last} µs");
+    // The window (0.14 s) and the pair's delay after the hold.
+    let quiet = (step_at * 1000)..(expect as i64 + 140_000);
+    assert!(
+        !out.iter().any(|m| quiet.contains(&m.t.0)),
+        "{:?}",
+        out.iter().find(|m| quiet.contains(&m.t.0))
+    );
+    let (_, small_on) = stepped(true, 0.1);
+    let (_, small_off) = stepped(false, 0.1);
+    assert_eq!(
+        small_on.stats().light_change_samples,
+        small_off.stats().light_change_samples
+    );
+    for kind in [Kind::Natural, Kind::Bars] {
+        for of in [25.0, 200.0, 800.0, -300.0] {
+            let (_, est) = at_1khz(cfg(true), Retina::new(kind, 3), of, 4000, |_, _| {});
+            let (_, est_off) = at_1khz(cfg(false), Retina::new(kind, 3), of, 4000, |_, _| {});
+            assert_eq!(
+                est.stats().light_change_samples,
+                est_off.stats().light_change_samples,
+                "{kind:?} at {of} °/s"
+            );
+        }
+    }
+}

@@ -496,7 +496,7 @@ fn textures_scenes_all_give_usable_contrast() {
 /// The light-change gate (`EstimatorConfig::light_gate_ratio`): through the estimator, the
 /// `light-step` scenario's ±2–3-decade steps at a constant 100 °/s give wrong time-of-travel
 /// measurements (> 30 % off) without it and hardly any with it, and measurements come back
-/// within 0.5 s of every step with the gate alone (0.55 s with every default).
+/// within 0.5 s of every step, with the gate alone and with every default.
 #[test]
 fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
     use totflow_core::{Estimator, EstimatorConfig};
@@ -518,6 +518,12 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         let d = EstimatorConfig::default();
         let mut est = Estimator::new(EstimatorConfig {
             light_gate_ratio: ratio,
+            // The gate's instant-step test goes with it.
+            light_step_decades: if ratio > 0.0 {
+                d.light_step_decades
+            } else {
+                0.0
+            },
             common_mode_ratio: if common_mode {
                 d.common_mode_ratio
             } else {
@@ -586,20 +592,20 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         stats.light_change_samples > 0 && stats.light_gated > 0,
         "{stats:?}"
     );
-    // Measured: 222 of 139 806 (0.16 %) gated, 4 037 of 145 689 (2.8 %) without the gate.
+    // Measured: 163 of 141 255 (0.12 %) gated, 3 789 of 147 147 (2.6 %) without the gate.
     assert!(
         wrong_on * 200 <= n_on && wrong_on * 10 < wrong_off,
         "wrong: {wrong_on} of {n_on} gated, {wrong_off} of {n_off} without the gate"
     );
     // The peak tests alone catch most of them too: the adaptation's recovery after a step is
     // common to all pixels, a slow transient that two pixels follow at any small delay.
-    // Measured: 276 of 140 405 (0.2 %).
+    // Measured: 326 of 142 166 (0.2 %).
     assert!(
         wrong_peaks * 200 <= n_peaks && wrong_peaks * 5 < wrong_off && n_peaks * 10 > n_off * 9,
         "wrong: {wrong_peaks} of {n_peaks} with the peak tests, {wrong_off} of {n_off} without"
     );
     // With the common-mode rejection and its zero-delay test too (the defaults): measured 90 of
-    // 97 518 (0.09 %; 55 of 124 020 before the zero-delay test, which takes each pixel's share of
+    // 98 669 (0.09 %; 55 of 124 020 before the zero-delay test, which takes each pixel's share of
     // the adaptation's recovery out for ≈ 0.5 s after a step and costs those windows' pairs —
     // the messages' valid share is the same, 93.3 against 93.4 %, `check --scenario light-step`).
     assert!(
@@ -607,13 +613,13 @@ fn light_steps_give_no_wrong_time_of_travel_with_the_light_gate() {
         "wrong: {wrong_def} of {n_def} with the defaults"
     );
     // Measured (the end of the gap each step opens): gate alone 0.22–0.37 s, peak tests alone
-    // 0.18–0.31 s, the defaults 0.23–0.51 s — all of them together hold the flow back longest
-    // after the +2-decade step at 6 s (0.51 s; 0.51 s too before the zero-delay test). The
-    // light issue asks for 0.5 s: not met by 10 ms there.
+    // 0.18–0.32 s, the defaults 0.23–0.39 s (0.23–0.51 s with the noise gate `xcorr.min_std` at
+    // 0.004 and without the gate's instant-step test: the texture's signal stayed under the
+    // noise gate while the pixels' gain came back). The light issue asks for 0.5 s.
     for (ts, (d, dd)) in steps.iter().zip(first_after.iter().zip(&first_def)) {
         assert!(
-            *d < 0.5 && *dd < 0.55,
-            "no measurement within 0.5 s (gate alone) / 0.55 s (defaults) of the step at {ts} s ({d} s, {dd} s)"
+            *d < 0.5 && *dd < 0.5,
+            "no measurement within 0.5 s (gate alone / defaults) of the step at {ts} s ({d} s, {dd} s)"
         );
     }
 }
