@@ -238,9 +238,13 @@ pub const LIGHT_STEP_SPAN_S: f64 = 0.005;
 /// (above, the span shortens to 16 samples).
 const STEP_RING: usize = 16;
 
-/// Smallest raw change, fraction of full scale, that counts as a pixel moving with a step (4
-/// codes of 10 bits: above the ADC's noise).
-const LIGHT_STEP_MIN_FS: f64 = 4.0 / 1023.0;
+/// The instant-step test's cheap first test: each pixel's change over [`LIGHT_STEP_SPAN_S`] must
+/// exceed this many times its first-order logit scale V(1 − V) (see `Front::instant_step`)…
+const LIGHT_STEP_PRE: f64 = 0.5;
+
+/// … plus this, fraction of full scale (2 codes of 10 bits: a pixel near 0 or 1, whose scale is
+/// ≈ 0, does not pass on its noise).
+const LIGHT_STEP_MIN_FS: f64 = 2.0 / 1023.0;
 
 /// Where a pixel's logit is clamped: half a 10-bit code from either end.
 const LOGIT_CLAMP: f64 = 0.5 / 1023.0;
@@ -312,30 +316,45 @@ impl<S: Signal> Front<S> {
     }
 
     /// The instant-step test ([`EstimatorConfig::light_step_decades`]) on one raw sample: when
-    /// every pixel moved the same way over [`LIGHT_STEP_SPAN_S`], by more than
-    /// [`LIGHT_STEP_MIN_FS`], and their logits ln(V/(1 − V)) by `light_step_ln` on average (a
-    /// Michaelis–Menten pixel's logit moves by exactly the light's Δln E while σ has not moved
-    /// yet), the gate holds for [`LIGHT_STEP_HOLD_S`]. The logarithms are only taken when the
-    /// cheap test passes.
+    /// every pixel moved the same way over [`LIGHT_STEP_SPAN_S`] and their logits
+    /// ln(V/(1 − V)) by `light_step_ln` on average (a Michaelis–Menten pixel's logit moves by
+    /// exactly the light's Δln E while σ has not moved yet), the gate holds for
+    /// [`LIGHT_STEP_HOLD_S`]. A cheap test comes first, and stops at the first pixel that fails
+    /// it (most samples: pixel 0): each pixel's change against its first-order logit scale,
+    /// `|ΔV| > LIGHT_STEP_PRE·V(1 − V) + LIGHT_STEP_MIN_FS`, one sign for all. Every step of
+    /// ≥ 1.5 decades passes it (its first-order change is ≥ 1 for any V a texture gives),
+    /// flicker of ≤ 30 % does not (≤ 0.36), texture never moves the 12 together; the logarithms
+    /// are only taken when it passes.
     fn instant_step(&mut self, px: &[f32; N_PIXELS]) {
-        let now: [S; N_PIXELS] = core::array::from_fn(|k| S::from_f32(px[k]));
-        let span = self.raw_span;
+        let (span, pos) = (self.raw_span, self.raw_pos);
         if self.raw_len == span {
-            let old = self.raw_ring[self.raw_pos];
-            let floor = S::from_f64(LIGHT_STEP_MIN_FS);
-            let (mut up, mut down) = (true, true);
+            let old = &self.raw_ring[pos];
+            let (pre, floor) = (S::from_f64(LIGHT_STEP_PRE), S::from_f64(LIGHT_STEP_MIN_FS));
+            let mut sign = 0i8;
+            let mut all = true;
             for k in 0..N_PIXELS {
-                let d = now[k] - old[k];
-                up &= d > floor;
-                down &= d < -floor;
+                let (v, o) = (S::from_f32(px[k]), old[k]);
+                let (d, margin) = (v - o, pre * o * (S::ONE - o) + floor);
+                let s = if d > margin {
+                    1
+                } else if d < -margin {
+                    -1
+                } else {
+                    0
+                };
+                if s == 0 || (sign != 0 && s != sign) {
+                    all = false;
+                    break;
+                }
+                sign = s;
             }
-            if up || down {
-                let logit = |v: S| {
-                    let v = v.to_f64().clamp(LOGIT_CLAMP, 1.0 - LOGIT_CLAMP);
+            if all {
+                let logit = |v: f64| {
+                    let v = v.clamp(LOGIT_CLAMP, 1.0 - LOGIT_CLAMP);
                     libm::log(v / (1.0 - v))
                 };
                 let dlog = (0..N_PIXELS)
-                    .map(|k| logit(now[k]) - logit(old[k]))
+                    .map(|k| logit(f64::from(px[k])) - logit(old[k].to_f64()))
                     .sum::<f64>()
                     / N_PIXELS as f64;
                 if libm::fabs(dlog) >= self.light_step_ln {
@@ -345,8 +364,8 @@ impl<S: Signal> Front<S> {
         } else {
             self.raw_len += 1;
         }
-        self.raw_ring[self.raw_pos] = now;
-        self.raw_pos = (self.raw_pos + 1) % span;
+        self.raw_ring[pos] = core::array::from_fn(|k| S::from_f32(px[k]));
+        self.raw_pos = (pos + 1) % span;
     }
 
     /// Pixels `a` and `b`'s band-passed energy over the last correlation window over their
