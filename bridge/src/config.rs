@@ -119,6 +119,12 @@ pub struct Args {
     /// the vehicle, s (0…5; 0 = off) [default: 1]
     #[arg(long = "light-recall", value_name = "S")]
     pub light_recall: Option<f64>,
+    /// For the light recall's time after a light change, a fused estimate that jumps (by more
+    /// than 30 %) from the flow before is sent valid only once the jump has lasted S: a jump
+    /// right after a light step is more often a chance match on the adaptation, s (0…1; 0 =
+    /// off) [default: 0.1]
+    #[arg(long = "light-jump-confirm", value_name = "S")]
+    pub light_jump_confirm: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
     /// band) out of the band-passed pixels [default: taken out while one is locked]
     #[arg(long = "no-flicker-line")]
@@ -185,6 +191,7 @@ pub struct FileConfig {
     jump_confirm: Option<f64>,
     hold_steady: Option<f64>,
     light_recall: Option<f64>,
+    light_jump_confirm: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -542,6 +549,12 @@ impl RunConfig {
             fusion_defaults.light_recall_s,
             0.0..=5.0,
         )?;
+        let light_jump_confirm = seconds_in(
+            "--light-jump-confirm",
+            args.light_jump_confirm.or(file.light_jump_confirm),
+            fusion_defaults.light_jump_confirm_s,
+            0.0..=1.0,
+        )?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -587,6 +600,7 @@ impl RunConfig {
                 jump_confirm_s: jump_confirm,
                 hold_steady_s: hold_steady,
                 light_recall_s: light_recall,
+                light_jump_confirm_s: light_jump_confirm,
                 ..fusion_defaults
             },
             peripheral: PeripheralConfig {
@@ -675,6 +689,9 @@ mod tests {
         assert_eq!(c.fusion.light_recall_s, f.light_recall_s);
         let recall = parse(&["--light-recall", "0"]).unwrap();
         assert_eq!(recall.fusion.light_recall_s, 0.0);
+        assert_eq!(c.fusion.light_jump_confirm_s, f.light_jump_confirm_s);
+        let confirm = parse(&["--light-jump-confirm", "0"]).unwrap();
+        assert_eq!(confirm.fusion.light_jump_confirm_s, 0.0);
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
         assert!(c.estimator.line_cancel);
@@ -709,6 +726,8 @@ mod tests {
             (&["--hold-steady", "2"], "--hold-steady"),
             (&["--light-recall", "6"], "--light-recall"),
             (&["--light-recall", "nan"], "--light-recall"),
+            (&["--light-jump-confirm", "2"], "--light-jump-confirm"),
+            (&["--light-jump-confirm", "nan"], "--light-jump-confirm"),
             (&["--lag-window", "5"], "--lag-window"),
             (&["--lag-min-quality", "256"], "--lag-min-quality"),
             (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
@@ -758,7 +777,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\nlight_jump_confirm = 0.2\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -771,6 +790,7 @@ mod tests {
             (0.05, 0.1)
         );
         assert_eq!(c.fusion.light_recall_s, 0.5);
+        assert_eq!(c.fusion.light_jump_confirm_s, 0.2);
         assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);

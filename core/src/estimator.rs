@@ -246,12 +246,22 @@ const LIGHT_STEP_PRE: f64 = 0.5;
 /// ≈ 0, does not pass on its noise).
 const LIGHT_STEP_MIN_FS: f64 = 2.0 / 1023.0;
 
+/// Smallest instant step the fusion is told of ([`Estimator::poll_light_change`]) without the
+/// gate holding, in ln E: half a decade. `light-steps-50` seed 4's −1-decade step, which neither
+/// the ratio test nor the hold saw, gave two LMSs a chance match at −25 °/s 0.15 s after it, and
+/// the fusion sent it (−50 °/s with its trend, quality 207) on the next estimate that agreed
+/// ([`crate::FusionConfig::light_jump_confirm_s`]).
+pub const LIGHT_STEP_TELL_LN: f64 = 0.5 * core::f64::consts::LN_10;
+
 /// Where a pixel's logit is clamped: half a 10-bit code from either end.
 const LOGIT_CLAMP: f64 = 0.5 / 1023.0;
 
 /// What the front end found in one sample besides the filtered values.
 struct FrontOut {
     light_change: bool,
+    /// An instant step of the light too small to hold the gate for, but one the fusion should
+    /// know of ([`LIGHT_STEP_TELL_LN`]).
+    light_step: bool,
     /// A line of the common mode was taken out ([`crate::line`]).
     line_cancelled: bool,
     common_mode_rejected: bool,
@@ -325,7 +335,9 @@ impl<S: Signal> Front<S> {
     /// ≥ 1.5 decades passes it (its first-order change is ≥ 1 for any V a texture gives),
     /// flicker of ≤ 30 % does not (≤ 0.36), texture never moves the 12 together; the logarithms
     /// are only taken when it passes.
-    fn instant_step(&mut self, px: &[f32; N_PIXELS]) {
+    /// Returns whether the light stepped by [`LIGHT_STEP_TELL_LN`] or more (held or not).
+    fn instant_step(&mut self, px: &[f32; N_PIXELS]) -> bool {
+        let mut stepped = false;
         let (span, pos) = (self.raw_span, self.raw_pos);
         if self.raw_len == span {
             let old = &self.raw_ring[pos];
@@ -360,12 +372,14 @@ impl<S: Signal> Front<S> {
                 if libm::fabs(dlog) >= self.light_step_ln {
                     self.step_left = self.step_hold;
                 }
+                stepped = libm::fabs(dlog) >= LIGHT_STEP_TELL_LN;
             }
         } else {
             self.raw_len += 1;
         }
         self.raw_ring[pos] = core::array::from_fn(|k| S::from_f32(px[k]));
         self.raw_pos = (pos + 1) % span;
+        stepped
     }
 
     /// Pixels `a` and `b`'s band-passed energy over the last correlation window over their
@@ -389,12 +403,13 @@ impl<S: Signal> Front<S> {
         }
         let mut out = FrontOut {
             light_change: false,
+            light_step: false,
             line_cancelled: false,
             common_mode_rejected: false,
             zero_delay: false,
         };
         if self.raw_span > 0 {
-            self.instant_step(px);
+            out.light_step = self.instant_step(px);
             if self.step_left > 0 {
                 self.step_left -= 1;
                 out.light_change = true;
@@ -666,8 +681,9 @@ impl Estimator {
     }
 
     /// Time of the newest sample the light-change gate flagged
-    /// ([`EstimatorConfig::light_gate_ratio`]) since the last poll, if any: for
-    /// [`crate::Fusion::light_changed`].
+    /// ([`EstimatorConfig::light_gate_ratio`], [`EstimatorConfig::light_step_decades`]), or of
+    /// an instant step of the light too small for the gate to hold ([`LIGHT_STEP_TELL_LN`]),
+    /// since the last poll, if any: for [`crate::Fusion::light_changed`].
     pub fn poll_light_change(&mut self) -> Option<TimeUs> {
         self.light_t.take()
     }
@@ -843,6 +859,9 @@ impl Estimator {
         } else {
             self.f64f.filter(px, &mut y)
         };
+        if out.light_step && !out.light_change {
+            self.light_t = Some(t);
+        }
         if out.light_change {
             self.light_idx = Some(self.idx);
             self.light_t = Some(t);

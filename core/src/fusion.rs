@@ -169,6 +169,17 @@ pub struct FusionConfig {
     /// 0.43/0.47/0.48/0.53 s; the light-step scenarios' valid share +0.0…+0.9 points; the other
     /// scenarios' rows the same but `flicker-100`'s σ at seeds 3–4 (±0.1 °/s). \[D\] 1 s. 0: off.
     pub light_recall_s: f64,
+    /// For [`FusionConfig::light_recall_s`] after a light change, a jump
+    /// ([`FusionConfig::jump_rel`]) must last at least this long before it is sent valid, s
+    /// (as [`FusionConfig::jump_confirm_s`], which applies when it is longer): the light moved
+    /// nothing, and a flow that jumps right after it is more often a chance match on the
+    /// adaptation's transient. The estimator tells of an instant step too small for its gate
+    /// to hold ([`crate::estimator::LIGHT_STEP_TELL_LN`]). Measured (`check --scenario all
+    /// --seed N`, N = 1…4, 0 → 0.1 s): `light-steps-50` seed 4 CV 0.081 → 0.024 (a −1-decade
+    /// step's chance match at −25 °/s on two LMSs had been sent at −43…−50 °/s, quality 207),
+    /// `light-step` seed 1 wrong 0.3 → 0.0 %; `paper-flight` valid 92.8 → 92.3 % at seed 2;
+    /// every other row the same but `paper-sine`'s σ (−0.4…+0.1 °/s). \[D\] 0.1. 0: off.
+    pub light_jump_confirm_s: f64,
 }
 
 impl Default for FusionConfig {
@@ -197,6 +208,7 @@ impl Default for FusionConfig {
             jump_confirm_s: 0.0,
             hold_steady_s: 0.05,
             light_recall_s: 1.0,
+            light_jump_confirm_s: 0.1,
         }
     }
 }
@@ -273,6 +285,15 @@ impl FusionConfig {
         }
         if !(self.light_recall_s.is_finite() && (0.0..=5.0).contains(&self.light_recall_s)) {
             return bad("fusion.light_recall_s", self.light_recall_s, "0 … 5 s");
+        }
+        if !(self.light_jump_confirm_s.is_finite()
+            && (0.0..=1.0).contains(&self.light_jump_confirm_s))
+        {
+            return bad(
+                "fusion.light_jump_confirm_s",
+                self.light_jump_confirm_s,
+                "0 … 1 s",
+            );
         }
         Ok(())
     }
@@ -557,7 +578,8 @@ impl Fusion {
         // [`FusionConfig::light_recall_s`]: shortly after a light change, the flow sent before
         // it confirms an estimate (the light moved nothing).
         let recall_us = libm::round(self.cfg.light_recall_s * 1e6) as i64;
-        let recall = (recall_us > 0 && self.light_at.is_some_and(|t| now - t < recall_us))
+        let light_recent = recall_us > 0 && self.light_at.is_some_and(|t| now - t < recall_us);
+        let recall = light_recent
             .then_some(self.sent)
             .flatten()
             .filter(|&(_, t)| now - t < recall_us);
@@ -640,7 +662,12 @@ impl Fusion {
                     Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent(),
                     None => all_xcorr && !recalled(of),
                 };
-            let confirm = libm::round(self.cfg.jump_confirm_s * 1e6) as i64;
+            let confirm_s = if light_recent {
+                libm::fmax(self.cfg.jump_confirm_s, self.cfg.light_jump_confirm_s)
+            } else {
+                self.cfg.jump_confirm_s
+            };
+            let confirm = libm::round(confirm_s * 1e6) as i64;
             self.jump_at = if jumped {
                 Some(now)
             } else if back_to_sent() || before.is_none() {
@@ -1365,6 +1392,61 @@ mod tests {
             assert!(
                 Fusion::new(FusionConfig {
                     light_recall_s: bad,
+                    ..d
+                })
+                .is_err()
+            );
+        }
+    }
+
+    #[test]
+    fn after_a_light_change_a_jump_must_last_before_it_is_sent() {
+        // 100 °/s from every LMS for 0.2 s, a light step at 0.2 s silences them all; from
+        // 0.35 s two LMSs read −25 °/s (a chance match on the adaptation) until `until` ms.
+        let run = |cfg: FusionConfig, light: bool, v: f64, until: i64| {
+            let mut f = Fusion::new(cfg).unwrap();
+            for ms in 0..200i64 {
+                f.push(&meas(ms * 1000, 100.0, MethodKind::Xcorr));
+            }
+            assert!(f.estimate(TimeUs(199_000)).valid);
+            if light {
+                f.light_changed(TimeUs(200_000));
+            }
+            let mut valid_from = None;
+            for ms in 350..until {
+                for l in [7u8, 8] {
+                    f.push(&Measurement {
+                        lms: l,
+                        ..meas(ms * 1000, v, MethodKind::Xcorr)
+                    });
+                }
+                let e = f.estimate(TimeUs(ms * 1000));
+                if e.valid && valid_from.is_none() {
+                    valid_from = Some(ms);
+                }
+            }
+            valid_from
+        };
+        let d = FusionConfig::default();
+        assert_eq!(d.light_jump_confirm_s, 0.1);
+        // 23 ms of it: never sent after the light change; sent from its second estimate
+        // without one, or with the rule off.
+        assert_eq!(run(d, true, -25.0, 373), None);
+        assert_eq!(run(d, false, -25.0, 373), Some(351));
+        let off = FusionConfig {
+            light_jump_confirm_s: 0.0,
+            ..d
+        };
+        assert_eq!(run(off, true, -25.0, 373), Some(351));
+        // A jump that lasts is sent once it has lasted 0.1 s.
+        assert_eq!(run(d, true, -25.0, 520), Some(450));
+        // The flow of before the step is no jump: at once.
+        assert_eq!(run(d, true, 98.0, 373), Some(350));
+        // Out of range: a configuration error.
+        for bad in [-0.1, 1.5, f64::NAN] {
+            assert!(
+                Fusion::new(FusionConfig {
+                    light_jump_confirm_s: bad,
                     ..d
                 })
                 .is_err()

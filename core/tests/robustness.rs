@@ -520,7 +520,7 @@ fn weak_aliased_flicker_is_taken_out_as_a_line() {
 /// The light-change gate's instant-step test (`light_step_decades`): a −3-decade step of the light
 /// under a texture in motion holds the gate for `LIGHT_STEP_HOLD_S` from the step (nothing is
 /// measured on a window that reaches into it), a −1-decade step does not hold it (the ratio
-/// test and the zero-delay common mode take those), and honest motion — both textures, slow and
+/// test and the zero-delay common mode take those) but is told to the fusion, and honest motion — both textures, slow and
 /// fast, both ways — never trips it.
 #[test]
 fn an_instant_step_of_the_light_holds_the_gate_and_motion_never_trips_it() {
@@ -567,11 +567,22 @@ fn an_instant_step_of_the_light_holds_the_gate_and_motion_never_trips_it() {
         "{:?}",
         out.iter().find(|m| quiet.contains(&m.t.0))
     );
-    let (_, small_on) = stepped(true, 0.1);
-    let (_, small_off) = stepped(false, 0.1);
+    // A −1-decade step: not held, but the fusion is told of it (`LIGHT_STEP_TELL_LN`).
+    let (_, mut small_on) = stepped(true, 0.1);
+    let (_, mut small_off) = stepped(false, 0.1);
     assert_eq!(
         small_on.stats().light_change_samples,
         small_off.stats().light_change_samples
+    );
+    let told = small_on.poll_light_change().map(|t| t.0);
+    assert!(
+        told.is_some_and(|t| (step_at * 1000..step_at * 1000 + 10_000).contains(&t)),
+        "{told:?}"
+    );
+    assert!(
+        small_off
+            .poll_light_change()
+            .is_none_or(|t| t.0 < step_at * 1000)
     );
     for kind in [Kind::Natural, Kind::Bars] {
         for of in [25.0, 200.0, 800.0, -300.0] {
