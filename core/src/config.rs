@@ -242,7 +242,7 @@ pub struct EstimatorConfig {
     pub line_cancel: bool,
     /// Runs the per-sample front end — band-pass, light gate, common mode, hysteresis — in
     /// `f32` instead of `f64` ([`crate::signal`]): for a microcontroller with a single-precision
-    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 49.6 % to 4.55 % of a 168 MHz
+    /// FPU (Cortex-M4F), where it takes thresholding at 1 kHz from 49.6 % to 4.56 % of a 168 MHz
     /// core (`cargo run --release -p totflow-firmware -- bench`). Crossing times, Δt, OF and the
     /// cross-correlation's exact integer sums stay `f64`. \[D\] false (`f64`, the reference every
     /// figure of the README is measured with).

@@ -165,6 +165,18 @@ pub struct RigConfig {
     /// this |OF|, °/s. \[D\] 40 °/s: the slow method is for 0…30 °/s; between 25 and 40 both are
     /// fused by σ (the hand-over), above it time of travel alone.
     pub slow_handover_dps: f64,
+    /// After time of travel measured twice [`RigConfig::slow_handover_dps`] (80 °/s) on any
+    /// retina, no slow-method estimate is used for this long, s: the flow cannot fall into the
+    /// slow method's range that fast (≥ 133 °/s² for 0.3 s), and what it reads then is its
+    /// failure beyond its range — `shadow-still` seed 2 at 100 °/s, while the vehicle's own
+    /// shadow stood on half the retina and time of travel fell silent for 0.4 s, got the slow
+    /// method's 0–4 °/s at quality 7–10 (CV 0.118). Measured (`check --scenario all --seed N`,
+    /// N = 1…4, 0 → 0.3 s): `shadow-still` seed 2 CV 0.118 → 0.011 (valid 94.7 → 93.2 %),
+    /// `paper-flight` valid −0.3/−0.5 points at seeds 3/4, the rig rows' per-axis errors
+    /// −0.4…+0.2 points, every other row the same. Once twice the hand-over, not the hand-over
+    /// itself: at 40 °/s (`reverse`'s ramp through 0 at 150 °/s²) valid −0.6/−0.8 points at
+    /// seeds 1/4. \[D\] 0.3 s. 0: off.
+    pub slow_after_fast_s: f64,
     /// Gain of the slow method before it is calibrated (estimate ÷ truth). \[D\] 1.
     pub slow_gain_prior: f64,
     /// Below this calibrated gain the slow method is not used (its texture aliases on the
@@ -313,6 +325,7 @@ impl Default for RigConfig {
             off_axis_max_deg: 45.0,
             off_axis_to_one: true,
             slow_handover_dps: 40.0,
+            slow_after_fast_s: 0.3,
             slow_gain_prior: 1.0,
             slow_gain_min: 0.3,
             slow_gain_memory_s: 10.0,
@@ -708,6 +721,8 @@ pub struct Rig {
     now: Option<TimeUs>,
     /// The last moment time of travel measured fast flow (≥ `slow_handover_dps`).
     last_fast: Option<TimeUs>,
+    /// The last moment it measured twice that ([`RigConfig::slow_after_fast_s`]).
+    last_far: Option<TimeUs>,
 }
 
 /// Observations one estimate combines: up to 8 retinas × (3 time-of-travel directions + the slow
@@ -779,6 +794,7 @@ impl Rig {
             lattice: LatticeFlow::default(),
             now: None,
             last_fast: None,
+            last_far: None,
         }
     }
 
@@ -876,7 +892,8 @@ impl Rig {
     /// offered as it stands then), with the retinas' fused time-of-travel and slow estimates
     /// then: a time-of-travel estimate measuring fast flow
     /// (≥ [`RigConfig::slow_handover_dps`]) and not vetoed keeps the lattice track out for a
-    /// while ([`Rig::lattice_event`]).
+    /// while ([`Rig::lattice_event`]), one at twice that the slow method
+    /// ([`RigConfig::slow_after_fast_s`]).
     pub fn advance(&mut self, now: TimeUs, estimates: &[Estimate], slow: &[Option<SlowEstimate>]) {
         self.now = Some(now);
         let fast = estimates.iter().enumerate().any(|(i, t)| {
@@ -886,6 +903,14 @@ impl Rig {
         });
         if fast {
             self.last_fast = Some(now);
+        }
+        let far = estimates.iter().enumerate().any(|(i, t)| {
+            t.valid
+                && libm::fabs(f64::from(t.measured_dps())) >= 2.0 * self.cfg.slow_handover_dps
+                && !self.vetoes(i, t, slow.get(self.parent_of(i)).copied().flatten())
+        });
+        if far {
+            self.last_far = Some(now);
         }
     }
 
@@ -1160,15 +1185,22 @@ impl Rig {
         }
         for (i, e) in slow.iter().enumerate() {
             // Time of travel fast on any of this retina's channels (its rows, or with
-            // `--lms hex` a diagonal) and not vetoed.
+            // `--lms hex` a diagonal) and not vetoed; or far beyond the slow method's range on
+            // any retina just before ([`RigConfig::slow_after_fast_s`]).
             let fast = estimates.iter().enumerate().any(|(c, t)| {
                 self.parent_of(c) == i
                     && !vetoed.get(c).copied().unwrap_or(false)
                     && t.valid
                     && libm::fabs(f64::from(t.measured_dps())) >= self.cfg.slow_handover_dps
             });
+            let fast_lately = self.cfg.slow_after_fast_s > 0.0
+                && self.now.is_some_and(|now| {
+                    self.last_far
+                        .is_some_and(|f| (now - f) as f64 * 1e-6 <= self.cfg.slow_after_fast_s)
+                });
             if n < MAX_OBS
                 && !fast
+                && !fast_lately
                 && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
             {
                 if let (Some(d), Observation::Full { value, .. }) = (delta(i).1, &mut o) {
@@ -2399,6 +2431,36 @@ mod tests {
         let r = two.estimate_with_slow(&[tot, Estimate::default()], &[Some(s), Some(s)], None);
         assert_eq!(r.axes, 2, "{r:?}");
         assert!(r.flow.quality < 20, "{r:?}");
+    }
+
+    #[test]
+    fn just_after_fast_time_of_travel_the_slow_method_is_not_used() {
+        // One retina at 100 °/s by time of travel until 1 s, then silent; the slow method reads
+        // 3 °/s (beyond its range it reads little). Left out for `slow_after_fast_s` after the
+        // last fast estimate, used after it; not at all with the rule off — nor after a flow of
+        // 60 °/s (< 2 × the hand-over).
+        let slow = Some(model_slow(3.0, 0.0, 1.0, true));
+        let run = |cfg: RigConfig, of: f32| {
+            let mut rig = Rig::new(cfg, &[0.0]);
+            let fast = [est(of, 200)];
+            // (No slow estimate then: a slow reading of 3 °/s would veto it.)
+            rig.advance(TimeUs(1_000_000), &fast, &[None]);
+            let none = [Estimate::default()];
+            [1_200_000, 1_290_000, 1_310_000, 1_500_000].map(|t| {
+                rig.advance(TimeUs(t), &none, &[slow]);
+                rig.estimate_with_slow(&none, &[slow], None).flow.valid
+            })
+        };
+        let d = RigConfig::default();
+        assert_eq!(d.slow_after_fast_s, 0.3);
+        assert_eq!(run(d, 100.0), [false, false, true, true]);
+        assert_eq!(run(d, -100.0), [false, false, true, true]);
+        assert_eq!(run(d, 60.0), [true; 4]);
+        let off = RigConfig {
+            slow_after_fast_s: 0.0,
+            ..d
+        };
+        assert_eq!(run(off, 100.0), [true; 4]);
     }
 
     #[test]
