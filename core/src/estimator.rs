@@ -332,9 +332,10 @@ impl<S: Signal> Front<S> {
     /// [`LIGHT_STEP_HOLD_S`]. A cheap test comes first, and stops at the first pixel that fails
     /// it (most samples: pixel 0): each pixel's change against its first-order logit scale,
     /// `|ΔV| > LIGHT_STEP_PRE·V(1 − V) + LIGHT_STEP_MIN_FS`, one sign for all. Every step of
-    /// ≥ 1.5 decades passes it (its first-order change is ≥ 1 for any V a texture gives),
-    /// flicker of ≤ 30 % does not (≤ 0.36), texture never moves the 12 together; the logarithms
-    /// are only taken when it passes.
+    /// ≥ 0.5 decade passes it (its first-order change ΔV / V(1 − V) is ≥ 0.7 for V in
+    /// 0.04…0.96, both ways), flicker of ≤ 30 % does not (≤ 0.36), texture never moves the 12
+    /// together; the logarithms are only taken when it passes.
+    ///
     /// Returns whether the light stepped by [`LIGHT_STEP_TELL_LN`] or more (held or not).
     fn instant_step(&mut self, px: &[f32; N_PIXELS]) -> bool {
         let mut stepped = false;

@@ -39,8 +39,9 @@
 //! default); and one more than 30 % off the estimate 0.05–0.1 s before it (a flow sliding fast
 //! when its measurements stopped) is not held either (`hold_steady_s`). For a second after a
 //! light change ([`Fusion::light_changed`]) the flow sent before it stands in for the second
-//! LMS and for the confirmation (`light_recall_s`): light does not move the vehicle. Time is
-//! passed in; nothing here reads a clock.
+//! LMS and for the confirmation (`light_recall_s`): light does not move the vehicle; and a
+//! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). Time is passed in;
+//! nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -178,7 +179,8 @@ pub struct FusionConfig {
     /// --seed N`, N = 1…4, 0 → 0.1 s): `light-steps-50` seed 4 CV 0.081 → 0.024 (a −1-decade
     /// step's chance match at −25 °/s on two LMSs had been sent at −43…−50 °/s, quality 207),
     /// `light-step` seed 1 wrong 0.3 → 0.0 %; `paper-flight` valid 92.8 → 92.3 % at seed 2;
-    /// every other row the same but `paper-sine`'s σ (−0.4…+0.1 °/s). \[D\] 0.1. 0: off.
+    /// every other row the same but `paper-sine`'s σ (−0.4…+0.1 °/s). \[D\] 0.1. 0: off (and
+    /// off with `light_recall_s` 0).
     pub light_jump_confirm_s: f64,
 }
 

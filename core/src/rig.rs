@@ -1183,24 +1183,25 @@ impl Rig {
                 n += 1;
             }
         }
+        // Far beyond the slow method's range on any retina just before
+        // ([`RigConfig::slow_after_fast_s`]).
+        let far_lately = self.cfg.slow_after_fast_s > 0.0
+            && self.now.is_some_and(|now| {
+                self.last_far
+                    .is_some_and(|f| (now - f) as f64 * 1e-6 <= self.cfg.slow_after_fast_s)
+            });
         for (i, e) in slow.iter().enumerate() {
             // Time of travel fast on any of this retina's channels (its rows, or with
-            // `--lms hex` a diagonal) and not vetoed; or far beyond the slow method's range on
-            // any retina just before ([`RigConfig::slow_after_fast_s`]).
+            // `--lms hex` a diagonal) and not vetoed, or `far_lately`.
             let fast = estimates.iter().enumerate().any(|(c, t)| {
                 self.parent_of(c) == i
                     && !vetoed.get(c).copied().unwrap_or(false)
                     && t.valid
                     && libm::fabs(f64::from(t.measured_dps())) >= self.cfg.slow_handover_dps
             });
-            let fast_lately = self.cfg.slow_after_fast_s > 0.0
-                && self.now.is_some_and(|now| {
-                    self.last_far
-                        .is_some_and(|f| (now - f) as f64 * 1e-6 <= self.cfg.slow_after_fast_s)
-                });
             if n < MAX_OBS
                 && !fast
-                && !fast_lately
+                && !far_lately
                 && let Some(mut o) = e.as_ref().and_then(|e| self.observe_slow(i, e))
             {
                 if let (Some(d), Observation::Full { value, .. }) = (delta(i).1, &mut o) {
@@ -2437,8 +2438,8 @@ mod tests {
     fn just_after_fast_time_of_travel_the_slow_method_is_not_used() {
         // One retina at 100 °/s by time of travel until 1 s, then silent; the slow method reads
         // 3 °/s (beyond its range it reads little). Left out for `slow_after_fast_s` after the
-        // last fast estimate, used after it; not at all with the rule off — nor after a flow of
-        // 60 °/s (< 2 × the hand-over).
+        // last fast estimate, used after it; used at once with the rule off, and after a flow
+        // of 60 °/s (< 2 × the hand-over).
         let slow = Some(model_slow(3.0, 0.0, 1.0, true));
         let run = |cfg: RigConfig, of: f32| {
             let mut rig = Rig::new(cfg, &[0.0]);
