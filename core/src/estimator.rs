@@ -513,7 +513,12 @@ impl<S: Signal> Front<S> {
                 self.e_short[k] = a_s * self.e_short[k] + b_s * v * v;
                 self.e_long[k] = a_l * self.e_long[k] + b_l * v * v;
             }
-            self.e_fill = [self.e_fill[0] * a_s, self.e_fill[1] * a_l];
+            // The fill factors only unbias the means while they fill: past 1e-12 they are 0
+            // (no more products, no subnormals on the hot path).
+            let tiny = S::from_f64(1e-12);
+            for (f, a) in self.e_fill.iter_mut().zip([a_s, a_l]) {
+                *f = if *f > tiny { *f * a } else { S::ZERO };
+            }
         }
         out
     }

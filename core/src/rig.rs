@@ -896,20 +896,22 @@ impl Rig {
     /// ([`RigConfig::slow_after_fast_s`]).
     pub fn advance(&mut self, now: TimeUs, estimates: &[Estimate], slow: &[Option<SlowEstimate>]) {
         self.now = Some(now);
-        let fast = estimates.iter().enumerate().any(|(i, t)| {
-            t.valid
-                && libm::fabs(f64::from(t.measured_dps())) >= self.cfg.slow_handover_dps
-                && !self.vetoes(i, t, slow.get(self.parent_of(i)).copied().flatten())
-        });
-        if fast {
+        // The fastest valid, not vetoed time-of-travel reading at or above the hand-over.
+        let handover = self.cfg.slow_handover_dps;
+        let fastest = estimates
+            .iter()
+            .enumerate()
+            .filter(|(i, t)| {
+                t.valid
+                    && libm::fabs(f64::from(t.measured_dps())) >= handover
+                    && !self.vetoes(*i, t, slow.get(self.parent_of(*i)).copied().flatten())
+            })
+            .map(|(_, t)| libm::fabs(f64::from(t.measured_dps())))
+            .fold(f64::NEG_INFINITY, f64::max);
+        if fastest >= handover {
             self.last_fast = Some(now);
         }
-        let far = estimates.iter().enumerate().any(|(i, t)| {
-            t.valid
-                && libm::fabs(f64::from(t.measured_dps())) >= 2.0 * self.cfg.slow_handover_dps
-                && !self.vetoes(i, t, slow.get(self.parent_of(i)).copied().flatten())
-        });
-        if far {
+        if fastest >= 2.0 * handover {
             self.last_far = Some(now);
         }
     }
