@@ -125,6 +125,12 @@ pub struct Args {
     /// off) [default: 0.1]
     #[arg(long = "light-jump-confirm", value_name = "S")]
     pub light_jump_confirm: Option<f64>,
+    /// A fused estimate that jumps (by more than 30 %) to a rival — measurements the estimate
+    /// had been rejecting, within 0.25 s, while the flow sent stood for 0.5 s — is sent valid
+    /// only once the jump has lasted S or 4 LMSs agree with it: a shadow edge crossing the
+    /// retina is seen by a few LMSs at a time, s (0…1; 0 = off) [default: 0.2]
+    #[arg(long = "rival-confirm", value_name = "S")]
+    pub rival_confirm: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
     /// band) out of the band-passed pixels [default: taken out while one is locked]
     #[arg(long = "no-flicker-line")]
@@ -192,6 +198,7 @@ pub struct FileConfig {
     hold_steady: Option<f64>,
     light_recall: Option<f64>,
     light_jump_confirm: Option<f64>,
+    rival_confirm: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -555,6 +562,12 @@ impl RunConfig {
             fusion_defaults.light_jump_confirm_s,
             0.0..=1.0,
         )?;
+        let rival_confirm = seconds_in(
+            "--rival-confirm",
+            args.rival_confirm.or(file.rival_confirm),
+            fusion_defaults.rival_confirm_s,
+            0.0..=1.0,
+        )?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -601,6 +614,7 @@ impl RunConfig {
                 hold_steady_s: hold_steady,
                 light_recall_s: light_recall,
                 light_jump_confirm_s: light_jump_confirm,
+                rival_confirm_s: rival_confirm,
                 ..fusion_defaults
             },
             peripheral: PeripheralConfig {
@@ -692,6 +706,9 @@ mod tests {
         assert_eq!(c.fusion.light_jump_confirm_s, f.light_jump_confirm_s);
         let confirm = parse(&["--light-jump-confirm", "0"]).unwrap();
         assert_eq!(confirm.fusion.light_jump_confirm_s, 0.0);
+        assert_eq!(c.fusion.rival_confirm_s, f.rival_confirm_s);
+        let rival = parse(&["--rival-confirm", "0"]).unwrap();
+        assert_eq!(rival.fusion.rival_confirm_s, 0.0);
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
         assert!(c.estimator.line_cancel);
@@ -728,6 +745,8 @@ mod tests {
             (&["--light-recall", "nan"], "--light-recall"),
             (&["--light-jump-confirm", "2"], "--light-jump-confirm"),
             (&["--light-jump-confirm", "nan"], "--light-jump-confirm"),
+            (&["--rival-confirm", "1.5"], "--rival-confirm"),
+            (&["--rival-confirm", "nan"], "--rival-confirm"),
             (&["--lag-window", "5"], "--lag-window"),
             (&["--lag-min-quality", "256"], "--lag-min-quality"),
             (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
@@ -777,7 +796,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\nlight_jump_confirm = 0.2\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\nlight_jump_confirm = 0.2\nrival_confirm = 0.3\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -791,6 +810,7 @@ mod tests {
         );
         assert_eq!(c.fusion.light_recall_s, 0.5);
         assert_eq!(c.fusion.light_jump_confirm_s, 0.2);
+        assert_eq!(c.fusion.rival_confirm_s, 0.3);
         assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);

@@ -40,8 +40,11 @@
 //! when its measurements stopped) is not held either (`hold_steady_s`). For a second after a
 //! light change ([`Fusion::light_changed`]) the flow sent before it stands in for the second
 //! LMS and for the confirmation (`light_recall_s`): light does not move the vehicle; and a
-//! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). Time is passed in;
-//! nothing here reads a clock.
+//! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). A jump to what the
+//! estimate had been rejecting while a flow stood (a rival: a shadow's edge crossing a few LMSs
+//! at a time) must last 0.2 s unless 4 LMSs agree with it (`rival_confirm_s`), and the latency
+//! compensation's trend is not applied while its window reaches back to a jump. Time is passed
+//! in; nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -182,6 +185,19 @@ pub struct FusionConfig {
     /// every other row the same but `paper-sine`'s σ (−0.4…+0.1 °/s). \[D\] 0.1. 0: off (and
     /// off with `light_recall_s` 0).
     pub light_jump_confirm_s: f64,
+    /// A jump ([`FusionConfig::jump_rel`]) to a rival must last at least this long before it
+    /// is sent valid, s (as [`FusionConfig::jump_confirm_s`], which applies when it is
+    /// longer). A rival is a cluster of measurements, at least [`RIVAL_SHARE`] of a window's
+    /// weight, that the estimate rejected while it agreed with a flow sent for
+    /// [`RIVAL_ESTABLISHED_S`] without a jump or a gap, within `max_age_s` before the jump.
+    /// Inliers from [`RIVAL_BROAD_LMS`] LMSs confirm it at once: a whole image that changes its
+    /// motion is measured by most LMSs together, a shadow's edge crossing the retina by one to
+    /// three at a time. Measured (`check --scenario all --seed N`, N = 1…4, with the trend
+    /// rule of [`Fusion::estimate_with_rotation`]; README "Fusion and quality"): `shadow-sweep`
+    /// CV 0.116/0.105/0.016/0.132 → 0.010/0.019/0.016/0.107, wrong 0.6/0.5/0.0/1.5 →
+    /// 0.0/0.1/0.0/0.7 %, valid −0.5…0 points; `reverse` σ 5.2/5.2/5.4/3.7 →
+    /// 2.6/5.1/3.4/3.7 °/s. \[D\] 0.2. 0: off.
+    pub rival_confirm_s: f64,
 }
 
 impl Default for FusionConfig {
@@ -211,6 +227,7 @@ impl Default for FusionConfig {
             hold_steady_s: 0.05,
             light_recall_s: 1.0,
             light_jump_confirm_s: 0.1,
+            rival_confirm_s: RIVAL_CONFIRM_DEFAULT,
         }
     }
 }
@@ -287,6 +304,9 @@ impl FusionConfig {
         }
         if !(self.light_recall_s.is_finite() && (0.0..=5.0).contains(&self.light_recall_s)) {
             return bad("fusion.light_recall_s", self.light_recall_s, "0 … 5 s");
+        }
+        if !(self.rival_confirm_s.is_finite() && (0.0..=1.0).contains(&self.rival_confirm_s)) {
+            return bad("fusion.rival_confirm_s", self.rival_confirm_s, "0 … 1 s");
         }
         if !(self.light_jump_confirm_s.is_finite()
             && (0.0..=1.0).contains(&self.light_jump_confirm_s))
@@ -390,6 +410,16 @@ pub struct Fusion {
     /// When the unconfirmed jump the last estimate belongs to began
     /// ([`FusionConfig::jump_confirm_s`]).
     jump_at: Option<TimeUs>,
+    /// Whether that jump went to a rival ([`FusionConfig::rival_confirm_s`]).
+    jump_rival: bool,
+    /// The last rival seen (its weighted median value, when).
+    rival: Option<(f64, TimeUs)>,
+    /// When the last jump ([`FusionConfig::jump_rel`]) that stood began: the latency
+    /// compensation's trend is not applied while its window reaches back to it (a line fitted
+    /// across a jump is no trend).
+    trend_from: Option<TimeUs>,
+    /// Since when the flow sent has been sent without a jump or a gap of `max_age_s`.
+    sent_since: Option<TimeUs>,
     /// Estimates of between [`FusionConfig::hold_steady_s`] and twice that ago (`anchor`) and
     /// of less than that (`anchor_next`, which becomes `anchor` once it is old enough), and
     /// whether the last estimate agreed with `anchor`.
@@ -403,6 +433,19 @@ pub struct Fusion {
     w_ref: f64,
     dropped: u64,
 }
+
+/// Smallest share of a window's measurement weight the estimate rejects that is a rival
+/// ([`FusionConfig::rival_confirm_s`]).
+pub const RIVAL_SHARE: f64 = 0.2;
+
+const RIVAL_CONFIRM_DEFAULT: f64 = 0.2;
+
+/// Inliers from at least this many LMSs confirm a jump to a rival at once.
+pub const RIVAL_BROAD_LMS: usize = 4;
+
+/// How long the flow must have been sent without a jump or a gap for what an estimate rejects
+/// to be a rival, s.
+pub const RIVAL_ESTABLISHED_S: f64 = 0.5;
 
 /// Most measurements the latency compensation's trend is fitted over
 /// ([`FusionConfig::trend_window_s`]); a fuller window is thinned evenly.
@@ -442,6 +485,10 @@ impl Fusion {
             sent: None,
             gated_at: None,
             jump_at: None,
+            jump_rival: false,
+            rival: None,
+            sent_since: None,
+            trend_from: None,
             anchor: None,
             anchor_next: None,
             steady: true,
@@ -521,6 +568,10 @@ impl Fusion {
         self.sent = None;
         self.gated_at = None;
         self.jump_at = None;
+        self.jump_rival = false;
+        self.rival = None;
+        self.sent_since = None;
+        self.trend_from = None;
         self.anchor = None;
         self.anchor_next = None;
         self.steady = true;
@@ -577,6 +628,29 @@ impl Fusion {
                 all_xcorr &= e.xcorr;
             }
         }
+        // A rival ([`FusionConfig::rival_confirm_s`]): what this estimate rejects, while it
+        // agrees with the flow being sent.
+        let max_age = libm::round(self.cfg.max_age_s * 1e6) as i64;
+        let rival_us = libm::round(self.cfg.rival_confirm_s * 1e6) as i64;
+        if rival_us > 0
+            && w_all - sw >= RIVAL_SHARE * w_all
+            && self
+                .sent_since
+                .is_some_and(|t0| (now - t0) as f64 * 1e-6 >= RIVAL_ESTABLISHED_S)
+            && self.sent.is_some_and(|(v, t)| {
+                now - t < max_age
+                    && libm::fabs(m - f64::from(v)) <= jump_bound(self.cfg.jump_rel, f64::from(v))
+            })
+        {
+            self.dev.clear();
+            self.dev.extend(
+                self.scratch
+                    .iter()
+                    .copied()
+                    .filter(|&(x, _)| libm::fabs(x - m) > k),
+            );
+            self.rival = Some((weighted_median(&mut self.dev), now));
+        }
         // [`FusionConfig::light_recall_s`]: shortly after a light change, the flow sent before
         // it confirms an estimate (the light moved nothing).
         let recall_us = libm::round(self.cfg.light_recall_s * 1e6) as i64;
@@ -612,7 +686,10 @@ impl Fusion {
         if self.cfg.lag_compensation {
             // The trend is fitted either way (its slope is the next fit's reference).
             let t = self.trend(now, of, swtau / sw, s, rn);
-            if q >= self.cfg.lag_min_quality {
+            // A trend fitted across a jump is no trend: none until the window holds none.
+            let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
+            let across = self.jump_at.is_some() || self.trend_from.is_some_and(|f| now - f < tw);
+            if q >= self.cfg.lag_min_quality && !across {
                 lag = t;
             }
         }
@@ -646,7 +723,6 @@ impl Fusion {
         // next call confirm nothing.
         let new_data = self.last.is_none_or(|(_, t)| newest > t);
         if new_data {
-            let max_age = libm::round(self.cfg.max_age_s * 1e6) as i64;
             let recent = |t: TimeUs| now - t < max_age;
             let before = self.last.filter(|&(_, t)| recent(t));
             let agrees = |p: f64| libm::fabs(of - p) <= jump_bound(jr, p);
@@ -664,12 +740,20 @@ impl Fusion {
                     Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent(),
                     None => all_xcorr && !recalled(of),
                 };
-            let confirm_s = if light_recent {
+            if jumped {
+                self.jump_rival = self.rival.is_some_and(|(r, t)| recent(t) && agrees(r));
+            }
+            let mut confirm_s = if light_recent {
                 libm::fmax(self.cfg.jump_confirm_s, self.cfg.light_jump_confirm_s)
             } else {
                 self.cfg.jump_confirm_s
             };
+            let broad = lms_seen.count_ones() as usize >= RIVAL_BROAD_LMS;
+            if self.jump_rival && !broad {
+                confirm_s = libm::fmax(confirm_s, self.cfg.rival_confirm_s);
+            }
             let confirm = libm::round(confirm_s * 1e6) as i64;
+            let pending = self.jump_at;
             self.jump_at = if jumped {
                 Some(now)
             } else if back_to_sent() || before.is_none() {
@@ -679,6 +763,10 @@ impl Fusion {
                 self.jump_at.filter(|&t0| now - t0 < confirm)
             };
             self.confirmed = self.jump_at.is_none();
+            if let (Some(t0), None, false) = (pending, self.jump_at, back_to_sent()) {
+                // The flow did jump ([`Fusion::trend`] waits until its window is past it).
+                self.trend_from = Some(t0);
+            }
             let steady_us = libm::round(self.cfg.hold_steady_s * 1e6) as i64;
             if steady_us > 0 {
                 match self.anchor_next {
@@ -703,6 +791,12 @@ impl Fusion {
         self.last = Some((est, newest));
         if self.withheld {
             return Estimate::invalid(now, n_total, s);
+        }
+        let continued = self.sent.is_some_and(|(v, t)| {
+            now - t < max_age && libm::fabs(of - f64::from(v)) <= jump_bound(jr, f64::from(v))
+        });
+        if !continued {
+            self.sent_since = Some(now);
         }
         self.sent = Some((est.of_dps, newest));
         est
@@ -1454,6 +1548,102 @@ mod tests {
                 .is_err()
             );
         }
+    }
+
+    #[test]
+    fn a_jump_to_a_rival_must_last_unless_broad() {
+        // 100 °/s from every LMS for `steady_ms`; then for 60 ms three LMSs of 0–5 still read
+        // 100 while LMS 7 reads −55 (a shadow edge entering: a rival, a quarter of the weight);
+        // then only the LMSs of `after` read −55 until `until` ms. Estimates every 10 ms; the
+        // first valid one at −55, ms.
+        let run = |cfg: FusionConfig, steady_ms: i64, after: &[u8], until: i64| {
+            let mut f = Fusion::new(cfg).unwrap();
+            let mut valid_from = None;
+            let push = |f: &mut Fusion, ms: i64, l: u8, v: f64| {
+                f.push(&Measurement {
+                    lms: l,
+                    ..meas(ms * 1000, v, MethodKind::Xcorr)
+                });
+            };
+            for ms in 0..until {
+                if ms < steady_ms {
+                    push(&mut f, ms, (ms % 10) as u8, 100.0);
+                } else if ms < steady_ms + 60 {
+                    for l in 0..3u8 {
+                        push(&mut f, ms, (ms % 2) as u8 * 3 + l, 100.0);
+                    }
+                    push(&mut f, ms, 7, -55.0);
+                } else {
+                    for &l in after {
+                        push(&mut f, ms, l, -55.0);
+                    }
+                }
+                if ms % 10 == 9 {
+                    let e = f.estimate(TimeUs(ms * 1000));
+                    if e.valid && e.of_dps < 0.0 && valid_from.is_none() {
+                        valid_from = Some(ms - steady_ms - 60);
+                    }
+                    if e.valid && ms < steady_ms + 60 {
+                        assert!((e.of_dps - 100.0).abs() < 1.0, "{ms}: {e:?}");
+                    }
+                }
+            }
+            valid_from
+        };
+        let d = FusionConfig::default();
+        assert_eq!(d.rival_confirm_s, 0.2);
+        let narrow: &[u8] = &[7, 8, 9];
+        // The rival taken over by three LMSs: not sent for 0.2 s from the jump (the first
+        // estimate whose window it holds, 20–30 ms after the others stopped)…
+        assert_eq!(run(d, 1000, narrow, 1270), None);
+        let late = run(d, 1000, narrow, 1500).unwrap();
+        assert!((210..=240).contains(&late), "{late}");
+        // … sent at its second estimate with the rule off,
+        let off = FusionConfig {
+            rival_confirm_s: 0.0,
+            ..d
+        };
+        assert!(run(off, 1000, narrow, 1280).unwrap() <= 40);
+        // when four LMSs or more agree with it (the whole image changed its motion),
+        assert!(run(d, 1000, &[4, 5, 6, 7, 8, 9], 1280).unwrap() <= 40);
+        // and when the flow it rivalled had not stood for RIVAL_ESTABLISHED_S.
+        assert!(run(d, 300, narrow, 580).unwrap() <= 40);
+        for bad in [-0.1, 1.5, f64::NAN] {
+            assert!(
+                Fusion::new(FusionConfig {
+                    rival_confirm_s: bad,
+                    ..d
+                })
+                .is_err()
+            );
+        }
+    }
+
+    #[test]
+    fn the_latency_compensation_does_not_extrapolate_across_a_jump() {
+        // +150 °/s from every LMS, then −150 from 1 s on (a bench drum reversing at once).
+        let mut f = Fusion::new(FusionConfig::default()).unwrap();
+        let mut after = Vec::new();
+        for ms in 0..1600i64 {
+            let v = if ms < 1000 { 150.0 } else { -150.0 };
+            f.push(&meas(ms * 1000, v, MethodKind::Xcorr));
+            if ms % 10 == 9 {
+                let e = f.estimate(TimeUs(ms * 1000));
+                // (Until 1.03 s the window still holds a majority at +150.)
+                if ms >= 1030 && e.valid {
+                    after.push((ms, e));
+                }
+            }
+        }
+        // Sent from the second estimate after the flip, −150 with no trend (a line fitted
+        // across the jump carried its first one to −156.8 °/s), and the trend comes back once
+        // its window holds no jump (lag 0 again: the flow is constant).
+        assert!(after[0].0 <= 1070, "{:?}", after[0]);
+        for (ms, e) in &after {
+            assert!((e.of_dps + 150.0).abs() < 3.0, "{ms}: {e:?}");
+            assert!(e.lag_dps.abs() < 1.0, "{ms}: {e:?}");
+        }
+        assert!(after.last().unwrap().0 >= 1590);
     }
 
     #[test]
