@@ -254,7 +254,7 @@ fn fast_latency(stdout: &str) -> (f64, f64) {
 #[test]
 fn fast_flight_is_sent_within_40_ms_with_the_latency_compensation() {
     // Two retinas at 4 m/s and 1.5 m (153 °/s): the latency target, ≤ 40 ms at |flow|
-    // ≥ 100 °/s, on both axes with the bridge's defaults (31/28 ms with seed 1), and well above
+    // ≥ 100 °/s, on both axes with the bridge's defaults (32/28 ms with seed 1), and well above
     // it with the compensation off (55/51 ms): the translation's lag is the correlation window's.
     let (out, stdout, _) = check(&["--scenario", "dash", "--speed", "max"]);
     assert_eq!(out.status.code(), Some(0), "{stdout}");

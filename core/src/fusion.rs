@@ -43,8 +43,8 @@
 //! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). A jump to what the
 //! estimate had been rejecting while a flow stood (a rival: a shadow's edge crossing a few LMSs
 //! at a time) must last 0.2 s unless 4 LMSs agree with it (`rival_confirm_s`), and the latency
-//! compensation's trend is not applied while its window reaches back to a jump. Time is passed
-//! in; nothing here reads a clock.
+//! compensation's trend is applied only when the estimates of its window follow it (not across
+//! a jump). Time is passed in; nothing here reads a clock.
 
 use alloc::collections::VecDeque;
 use alloc::vec::Vec;
@@ -192,8 +192,8 @@ pub struct FusionConfig {
     /// [`RIVAL_ESTABLISHED_S`] without a jump or a gap, within `max_age_s` before the jump.
     /// Inliers from [`RIVAL_BROAD_LMS`] LMSs confirm it at once: a whole image that changes its
     /// motion is measured by most LMSs together, a shadow's edge crossing the retina by one to
-    /// three at a time. Measured (`check --scenario all --seed N`, N = 1…4, with the trend
-    /// rule of [`Fusion::estimate_with_rotation`]; README "Fusion and quality"): `shadow-sweep`
+    /// three at a time. Measured (`check --scenario all --seed N`, N = 1…4, with the trend's
+    /// consistency test, `Fusion::trend_followed`; README "Fusion and quality"): `shadow-sweep`
     /// CV 0.116/0.105/0.016/0.132 → 0.010/0.019/0.016/0.107, wrong 0.6/0.5/0.0/1.5 →
     /// 0.0/0.1/0.0/0.7 %, valid −0.5…0 points; `reverse` σ 5.2/5.2/5.4/3.7 →
     /// 2.6/5.1/3.4/3.7 °/s. \[D\] 0.2. 0: off.
@@ -227,7 +227,7 @@ impl Default for FusionConfig {
             hold_steady_s: 0.05,
             light_recall_s: 1.0,
             light_jump_confirm_s: 0.1,
-            rival_confirm_s: RIVAL_CONFIRM_DEFAULT,
+            rival_confirm_s: 0.2,
         }
     }
 }
@@ -414,10 +414,10 @@ pub struct Fusion {
     jump_rival: bool,
     /// The last rival seen (its weighted median value, when).
     rival: Option<(f64, TimeUs)>,
-    /// When the last jump ([`FusionConfig::jump_rel`]) that stood began: the latency
-    /// compensation's trend is not applied while its window reaches back to it (a line fitted
-    /// across a jump is no trend).
-    trend_from: Option<TimeUs>,
+    /// The estimates of the last `trend_window_s` (the moment each describes, its translation:
+    /// its value less the rotation of when it was made, °/s): the latency compensation's trend
+    /// is applied only when they follow it ([`TREND_EST_CAP`] at most).
+    recent_est: VecDeque<(TimeUs, f64)>,
     /// Since when the flow sent has been sent without a jump or a gap of `max_age_s`.
     sent_since: Option<TimeUs>,
     /// Estimates of between [`FusionConfig::hold_steady_s`] and twice that ago (`anchor`) and
@@ -438,10 +438,12 @@ pub struct Fusion {
 /// ([`FusionConfig::rival_confirm_s`]).
 pub const RIVAL_SHARE: f64 = 0.2;
 
-const RIVAL_CONFIRM_DEFAULT: f64 = 0.2;
-
 /// Inliers from at least this many LMSs confirm a jump to a rival at once.
 pub const RIVAL_BROAD_LMS: usize = 4;
+
+/// Most estimates kept for the trend's consistency test ([`Fusion::trend_followed`]): 0.3 s of
+/// them at 200 Hz.
+const TREND_EST_CAP: usize = 64;
 
 /// How long the flow must have been sent without a jump or a gap for what an estimate rejects
 /// to be a rival, s.
@@ -488,7 +490,7 @@ impl Fusion {
             jump_rival: false,
             rival: None,
             sent_since: None,
-            trend_from: None,
+            recent_est: VecDeque::with_capacity(TREND_EST_CAP),
             anchor: None,
             anchor_next: None,
             steady: true,
@@ -571,7 +573,7 @@ impl Fusion {
         self.jump_rival = false;
         self.rival = None;
         self.sent_since = None;
-        self.trend_from = None;
+        self.recent_est.clear();
         self.anchor = None;
         self.anchor_next = None;
         self.steady = true;
@@ -631,8 +633,7 @@ impl Fusion {
         // A rival ([`FusionConfig::rival_confirm_s`]): what this estimate rejects, while it
         // agrees with the flow being sent.
         let max_age = libm::round(self.cfg.max_age_s * 1e6) as i64;
-        let rival_us = libm::round(self.cfg.rival_confirm_s * 1e6) as i64;
-        if rival_us > 0
+        if self.cfg.rival_confirm_s > 0.0
             && w_all - sw >= RIVAL_SHARE * w_all
             && self
                 .sent_since
@@ -686,12 +687,19 @@ impl Fusion {
         if self.cfg.lag_compensation {
             // The trend is fitted either way (its slope is the next fit's reference).
             let t = self.trend(now, of, swtau / sw, s, rn);
-            // A trend fitted across a jump is no trend: none until the window holds none.
-            let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
-            let across = self.jump_at.is_some() || self.trend_from.is_some_and(|f| now - f < tw);
-            if q >= self.cfg.lag_min_quality && !across {
+            let followed = self.trend_followed(now, of, swtau / sw, rn);
+            if q >= self.cfg.lag_min_quality && followed {
                 lag = t;
             }
+            let tw = libm::round(self.cfg.trend_window_s * 1e6) as i64;
+            while self.recent_est.front().is_some_and(|&(d, _)| now - d >= tw)
+                || self.recent_est.len() == TREND_EST_CAP
+            {
+                self.recent_est.pop_front();
+            }
+            let described = now + libm::round(swtau / sw * 1e6) as i64;
+            self.recent_est
+                .push_back((described, of - rn.unwrap_or(0.0)));
         }
         of += lag;
         if lone && q < self.cfg.min_quality {
@@ -753,7 +761,6 @@ impl Fusion {
                 confirm_s = libm::fmax(confirm_s, self.cfg.rival_confirm_s);
             }
             let confirm = libm::round(confirm_s * 1e6) as i64;
-            let pending = self.jump_at;
             self.jump_at = if jumped {
                 Some(now)
             } else if back_to_sent() || before.is_none() {
@@ -763,10 +770,6 @@ impl Fusion {
                 self.jump_at.filter(|&t0| now - t0 < confirm)
             };
             self.confirmed = self.jump_at.is_none();
-            if let (Some(t0), None, false) = (pending, self.jump_at, back_to_sent()) {
-                // The flow did jump ([`Fusion::trend`] waits until its window is past it).
-                self.trend_from = Some(t0);
-            }
             let steady_us = libm::round(self.cfg.hold_steady_s * 1e6) as i64;
             if steady_us > 0 {
                 match self.anchor_next {
@@ -856,6 +859,23 @@ impl Fusion {
         let b = (stx / (stt + lambda)).clamp(-self.cfg.max_slope_dps2, self.cfg.max_slope_dps2);
         self.slope = b;
         b * self.cfg.extrapolation_gain * (-tau_s).clamp(0.0, self.cfg.max_extrapolation_s)
+    }
+
+    /// Whether the estimates of the trend's window ([`Fusion::recent_est`]) follow the trend just
+    /// fitted (`self.slope`) through the estimate `of` describing `tau_s` (s, relative to
+    /// `now`), each within `jump_rel` of the line: a line fitted across a jump (a shadow's edge
+    /// read at its own speed, then the ground again; a bench drum's flip) is no trend, and
+    /// extrapolating it carries the flow past both. Translations are compared (each estimate's
+    /// rotation then out, the present one `rn` out of `of`).
+    fn trend_followed(&self, now: TimeUs, of: f64, tau_s: f64, rn: Option<f64>) -> bool {
+        let tr = of - rn.unwrap_or(0.0);
+        let b = self.slope;
+        let bound = jump_bound(self.cfg.jump_rel, of);
+        self.cfg.jump_rel <= 0.0
+            || self.recent_est.iter().all(|&(d, v)| {
+                let tau = (d - now) as f64 * 1e-6;
+                libm::fabs(v - (tr + b * (tau - tau_s))) <= bound
+            })
     }
 
     /// Weighted median and robust scale of `scratch`.
