@@ -638,10 +638,7 @@ impl Fusion {
             && self
                 .sent_since
                 .is_some_and(|t0| (now - t0) as f64 * 1e-6 >= RIVAL_ESTABLISHED_S)
-            && self.sent.is_some_and(|(v, t)| {
-                now - t < max_age
-                    && libm::fabs(m - f64::from(v)) <= jump_bound(self.cfg.jump_rel, f64::from(v))
-            })
+            && self.near_sent(now, m, max_age)
         {
             self.dev.clear();
             self.dev.extend(
@@ -730,14 +727,12 @@ impl Fusion {
         // ([`FusionConfig::jump_rel`]), on new measurements: the same ones fused again at the
         // next call confirm nothing.
         let new_data = self.last.is_none_or(|(_, t)| newest > t);
+        // Agreeing with the last estimate sent valid, of at most `max_age_s` ago.
+        let back_to_sent = self.near_sent(now, of, max_age);
         if new_data {
             let recent = |t: TimeUs| now - t < max_age;
             let before = self.last.filter(|&(_, t)| recent(t));
             let agrees = |p: f64| libm::fabs(of - p) <= jump_bound(jr, p);
-            let back_to_sent = || {
-                self.sent
-                    .is_some_and(|(v, t)| recent(t) && agrees(f64::from(v)))
-            };
             // Agreeing with the one before, or (after a withheld one) with the last one sent.
             // Cross-correlation measures continuously while the image moves: one estimate
             // after a gap is more often a chance match. Thresholding's come one per contrast,
@@ -745,7 +740,7 @@ impl Fusion {
             // no jump either (`recalled`).
             let jumped = jr > 0.0
                 && match before {
-                    Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent(),
+                    Some((p, _)) => !agrees(f64::from(p.of_dps)) && !back_to_sent,
                     None => all_xcorr && !recalled(of),
                 };
             if jumped {
@@ -763,7 +758,7 @@ impl Fusion {
             let confirm = libm::round(confirm_s * 1e6) as i64;
             self.jump_at = if jumped {
                 Some(now)
-            } else if back_to_sent() || before.is_none() {
+            } else if back_to_sent || before.is_none() {
                 None
             } else {
                 // Agreeing with a jump: it stands once it has lasted `jump_confirm_s`.
@@ -795,10 +790,7 @@ impl Fusion {
         if self.withheld {
             return Estimate::invalid(now, n_total, s);
         }
-        let continued = self.sent.is_some_and(|(v, t)| {
-            now - t < max_age && libm::fabs(of - f64::from(v)) <= jump_bound(jr, f64::from(v))
-        });
-        if !continued {
+        if !back_to_sent {
             self.sent_since = Some(now);
         }
         self.sent = Some((est.of_dps, newest));
@@ -859,6 +851,15 @@ impl Fusion {
         let b = (stx / (stt + lambda)).clamp(-self.cfg.max_slope_dps2, self.cfg.max_slope_dps2);
         self.slope = b;
         b * self.cfg.extrapolation_gain * (-tau_s).clamp(0.0, self.cfg.max_extrapolation_s)
+    }
+
+    /// Whether `x` agrees ([`FusionConfig::jump_rel`]) with the last estimate sent valid, if that
+    /// is of less than `max_age_us` before `now`.
+    fn near_sent(&self, now: TimeUs, x: f64, max_age_us: i64) -> bool {
+        self.sent.is_some_and(|(v, t)| {
+            now - t < max_age_us
+                && libm::fabs(x - f64::from(v)) <= jump_bound(self.cfg.jump_rel, f64::from(v))
+        })
     }
 
     /// Whether the estimates of the trend's window ([`Fusion::recent_est`]) follow the trend just

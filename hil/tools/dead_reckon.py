@@ -93,4 +93,9 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    main(sys.argv)
+    try:
+        main(sys.argv)
+    except (ValueError, KeyError) as e:
+        sys.exit(f"a row that does not parse ({e}): expected `totflow --fused` and `--truth-columns` files")
+    except OSError as e:
+        sys.exit(str(e))
