@@ -42,7 +42,8 @@
 //! LMS and for the confirmation (`light_recall_s`): light does not move the vehicle; and a
 //! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). A jump to what the
 //! estimate had been rejecting while a flow stood (a rival: a shadow's edge crossing a few LMSs
-//! at a time) must last 0.2 s unless 4 LMSs agree with it (`rival_confirm_s`), and the latency
+//! at a time) must last 0.2 s unless 4 LMSs agree with it (`rival_confirm_s`; meanwhile the flow
+//! sent before it is held, as an empty window holds it), and the latency
 //! compensation's trend is applied only when the estimates of its window follow it (not across
 //! a jump). Time is passed in; nothing here reads a clock.
 
@@ -196,7 +197,10 @@ pub struct FusionConfig {
     /// consistency test, `Fusion::trend_followed`; README "Fusion and quality"): `shadow-sweep`
     /// CV 0.116/0.105/0.016/0.132 → 0.010/0.019/0.016/0.107, wrong 0.6/0.5/0.0/1.5 →
     /// 0.0/0.1/0.0/0.7 %, valid −0.5…0 points; `reverse` σ 5.2/5.2/5.4/3.7 →
-    /// 2.6/5.1/3.4/3.7 °/s. \[D\] 0.2. 0: off.
+    /// 2.6/5.1/3.4/3.7 °/s. While such a jump is withheld, the last estimate sent is held
+    /// (`Fusion::held_sent`: quality falling to 0 at `max_age_s` after its newest
+    /// measurement) instead of nothing: `shadow-sweep` valid 95.3/93.5/95.1/94.5 →
+    /// 96.5/93.9/95.1/95.3 %, wrong and CV unchanged. \[D\] 0.2. 0: off.
     pub rival_confirm_s: f64,
 }
 
@@ -404,6 +408,9 @@ pub struct Fusion {
     /// The last estimate sent valid (its value and newest measurement): a return to it after a
     /// withheld burst is no jump.
     sent: Option<(f32, TimeUs)>,
+    /// That estimate itself: held while a jump to a rival is withheld
+    /// ([`FusionConfig::rival_confirm_s`]).
+    sent_est: Option<Estimate>,
     /// When the `min_quality` gate last dropped the held estimate: a cross-correlation estimate
     /// right after it counts as a jump too.
     gated_at: Option<TimeUs>,
@@ -485,6 +492,7 @@ impl Fusion {
             confirmed: false,
             withheld: false,
             sent: None,
+            sent_est: None,
             gated_at: None,
             jump_at: None,
             jump_rival: false,
@@ -568,6 +576,7 @@ impl Fusion {
         self.confirmed = false;
         self.withheld = false;
         self.sent = None;
+        self.sent_est = None;
         self.gated_at = None;
         self.jump_at = None;
         self.jump_rival = false;
@@ -788,13 +797,42 @@ impl Fusion {
         }
         self.last = Some((est, newest));
         if self.withheld {
+            if self.jump_rival
+                && let Some(h) = self.held_sent(now, n_total)
+            {
+                // What is sent is the flow a later estimate must be steady against.
+                if let Some((t, v)) = &mut self.anchor_next
+                    && *t == now
+                {
+                    *v = f64::from(h.of_dps);
+                }
+                return h;
+            }
             return Estimate::invalid(now, n_total, s);
         }
         if !back_to_sent {
             self.sent_since = Some(now);
         }
         self.sent = Some((est.of_dps, newest));
+        self.sent_est = Some(est);
         est
+    }
+
+    /// The last estimate sent, held as [`Fusion::aged`] holds: its quality falling to 0 at
+    /// `max_age_s` after its newest measurement.
+    fn held_sent(&self, now: TimeUs, n_total: u32) -> Option<Estimate> {
+        let (e, (_, newest)) = (self.sent_est?, self.sent?);
+        let age = (now - newest) as f64 * 1e-6;
+        let frac = 1.0 - age / self.cfg.max_age_s;
+        (frac > 0.0).then(|| Estimate {
+            t: now,
+            quality: (libm::round(e.quality as f64 * frac)).max(1.0) as u8,
+            valid: true,
+            n_used: 0,
+            n_total,
+            age_s: age as f32,
+            ..e
+        })
     }
 
     /// The correction from the inliers' mean described time `tau_s` (s, relative to `now`) to
@@ -893,6 +931,13 @@ impl Fusion {
     }
 
     fn aged(&mut self, now: TimeUs) -> Estimate {
+        // An unconfirmed jump to a rival: the flow sent before it is what is held.
+        if self.jump_rival
+            && !self.confirmed
+            && let Some(h) = self.held_sent(now, 0)
+        {
+            return h;
+        }
         let Some((last, newest)) = self.last else {
             return Estimate {
                 t: now,
@@ -1638,6 +1683,68 @@ mod tests {
                 .is_err()
             );
         }
+    }
+
+    #[test]
+    fn the_flow_sent_is_held_while_a_jump_to_a_rival_is_withheld() {
+        // As above: 100 °/s from every LMS for 1 s, 60 ms of 100 beside LMS 7's −55 (newest
+        // 100 at 1059 ms), then LMSs 7–9 alone at −55: a rival, withheld for 0.2 s. The
+        // estimates every 10 ms from 1060 ms: (ms, valid, value, quality, n_used).
+        let run = |cfg: FusionConfig| {
+            let mut f = Fusion::new(cfg).unwrap();
+            let mut out = Vec::new();
+            for ms in 0..1400i64 {
+                let mut push = |l: u8, v: f64| {
+                    f.push(&Measurement {
+                        lms: l,
+                        ..meas(ms * 1000, v, MethodKind::Xcorr)
+                    })
+                };
+                if ms < 1000 {
+                    push((ms % 10) as u8, 100.0);
+                } else if ms < 1060 {
+                    for l in 0..3u8 {
+                        push((ms % 2) as u8 * 3 + l, 100.0);
+                    }
+                    push(7, -55.0);
+                } else {
+                    for l in [7, 8, 9] {
+                        push(l, -55.0);
+                    }
+                }
+                if ms % 10 == 9 {
+                    let e = f.estimate(TimeUs(ms * 1000));
+                    if ms >= 1060 {
+                        out.push((ms, e.valid, e.of_dps, e.quality, e.n_used));
+                    }
+                }
+            }
+            out
+        };
+        let on = run(FusionConfig::default());
+        // Held: the 100 sent before, from no measurement, its quality falling to 0 by
+        // `max_age_s` (0.25 s) after its newest measurement…
+        let held: Vec<_> = on.iter().filter(|e| e.1 && e.4 == 0).collect();
+        assert!(held.len() >= 15, "{on:?}");
+        for w in held.windows(2) {
+            assert!(w[1].3 < w[0].3, "{on:?}");
+        }
+        for &&(ms, _, v, _, _) in &held {
+            assert!((v - 100.0).abs() < 1.0 && ms < 1059 + 250, "{on:?}");
+        }
+        // … until the rival has lasted 0.2 s and is sent; nothing wrong in between.
+        let first_rival = on.iter().find(|e| e.1 && e.2 < 0.0).unwrap().0;
+        assert!((1270..=1300).contains(&first_rival), "{on:?}");
+        assert!(on.iter().all(|e| !e.1 || e.2 > 99.0 || e.0 >= first_rival));
+        // With the rule off the rival is sent at its second estimate and nothing is held.
+        let off = run(FusionConfig {
+            rival_confirm_s: 0.0,
+            ..FusionConfig::default()
+        });
+        assert!(
+            off.iter().filter(|e| e.1 && e.4 == 0).count() <= 2,
+            "{off:?}"
+        );
     }
 
     #[test]
