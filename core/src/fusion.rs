@@ -405,12 +405,10 @@ pub struct Fusion {
     /// The last estimate jumped from a recent one and is withheld until confirmed
     /// ([`FusionConfig::jump_withhold`]).
     withheld: bool,
-    /// The last estimate sent valid (its value and newest measurement): a return to it after a
-    /// withheld burst is no jump.
-    sent: Option<(f32, TimeUs)>,
-    /// That estimate itself: held while a jump to a rival is withheld
+    /// The last estimate sent valid and its newest measurement: a return to it after a
+    /// withheld burst is no jump, and it is held while a jump to a rival is withheld
     /// ([`FusionConfig::rival_confirm_s`]).
-    sent_est: Option<Estimate>,
+    sent: Option<(Estimate, TimeUs)>,
     /// When the `min_quality` gate last dropped the held estimate: a cross-correlation estimate
     /// right after it counts as a jump too.
     gated_at: Option<TimeUs>,
@@ -492,7 +490,6 @@ impl Fusion {
             confirmed: false,
             withheld: false,
             sent: None,
-            sent_est: None,
             gated_at: None,
             jump_at: None,
             jump_rival: false,
@@ -576,7 +573,6 @@ impl Fusion {
         self.confirmed = false;
         self.withheld = false;
         self.sent = None;
-        self.sent_est = None;
         self.gated_at = None;
         self.jump_at = None;
         self.jump_rival = false;
@@ -665,7 +661,8 @@ impl Fusion {
         let recall = light_recent
             .then_some(self.sent)
             .flatten()
-            .filter(|&(_, t)| now - t < recall_us);
+            .filter(|&(_, t)| now - t < recall_us)
+            .map(|(e, t)| (e.of_dps, t));
         let jr = self.cfg.jump_rel;
         let recalled = move |x: f64| {
             recall
@@ -813,15 +810,14 @@ impl Fusion {
         if !back_to_sent {
             self.sent_since = Some(now);
         }
-        self.sent = Some((est.of_dps, newest));
-        self.sent_est = Some(est);
+        self.sent = Some((est, newest));
         est
     }
 
     /// The last estimate sent, held as [`Fusion::aged`] holds: its quality falling to 0 at
     /// `max_age_s` after its newest measurement.
     fn held_sent(&self, now: TimeUs, n_total: u32) -> Option<Estimate> {
-        let (e, (_, newest)) = (self.sent_est?, self.sent?);
+        let (e, newest) = self.sent?;
         let age = (now - newest) as f64 * 1e-6;
         let frac = 1.0 - age / self.cfg.max_age_s;
         (frac > 0.0).then(|| Estimate {
@@ -894,9 +890,9 @@ impl Fusion {
     /// Whether `x` agrees ([`FusionConfig::jump_rel`]) with the last estimate sent valid, if that
     /// is of less than `max_age_us` before `now`.
     fn near_sent(&self, now: TimeUs, x: f64, max_age_us: i64) -> bool {
-        self.sent.is_some_and(|(v, t)| {
-            now - t < max_age_us
-                && libm::fabs(x - f64::from(v)) <= jump_bound(self.cfg.jump_rel, f64::from(v))
+        self.sent.is_some_and(|(e, t)| {
+            let v = f64::from(e.of_dps);
+            now - t < max_age_us && libm::fabs(x - v) <= jump_bound(self.cfg.jump_rel, v)
         })
     }
 
