@@ -131,6 +131,12 @@ pub struct Args {
     /// retina is seen by a few LMSs at a time, s (0…1; 0 = off) [default: 0.2]
     #[arg(long = "rival-confirm", value_name = "S")]
     pub rival_confirm: Option<f64>,
+    /// For 1 s after the estimator dropped a measurement as an energy transient (an edge of
+    /// light far stronger than the texture: a shadow's, crossing the retina), a fused estimate
+    /// that jumps (by more than 30 %) is sent valid only once the jump has lasted S, s (0…1;
+    /// 0 = off) [default: 0.05]
+    #[arg(long = "transient-jump-confirm", value_name = "S")]
+    pub transient_jump_confirm: Option<f64>,
     /// Do not take a line (one frequency common to all pixels: an LED's PWM aliased into the
     /// band) out of the band-passed pixels [default: taken out while one is locked]
     #[arg(long = "no-flicker-line")]
@@ -199,6 +205,7 @@ pub struct FileConfig {
     light_recall: Option<f64>,
     light_jump_confirm: Option<f64>,
     rival_confirm: Option<f64>,
+    transient_jump_confirm: Option<f64>,
     params: Option<PathBuf>,
     signing_key: Option<PathBuf>,
 }
@@ -568,6 +575,12 @@ impl RunConfig {
             fusion_defaults.rival_confirm_s,
             0.0..=1.0,
         )?;
+        let transient_jump_confirm = seconds_in(
+            "--transient-jump-confirm",
+            args.transient_jump_confirm.or(file.transient_jump_confirm),
+            fusion_defaults.transient_jump_confirm_s,
+            0.0..=1.0,
+        )?;
         let lms = match args.lms.clone().or(file.lms) {
             None => totflow_core::retina::LmsSet::Rows,
             Some(v) => totflow_core::retina::LmsSet::parse(v.trim())
@@ -615,6 +628,7 @@ impl RunConfig {
                 light_recall_s: light_recall,
                 light_jump_confirm_s: light_jump_confirm,
                 rival_confirm_s: rival_confirm,
+                transient_jump_confirm_s: transient_jump_confirm,
                 ..fusion_defaults
             },
             peripheral: PeripheralConfig {
@@ -709,6 +723,12 @@ mod tests {
         assert_eq!(c.fusion.rival_confirm_s, f.rival_confirm_s);
         let rival = parse(&["--rival-confirm", "0"]).unwrap();
         assert_eq!(rival.fusion.rival_confirm_s, 0.0);
+        assert_eq!(
+            c.fusion.transient_jump_confirm_s,
+            f.transient_jump_confirm_s
+        );
+        let transient = parse(&["--transient-jump-confirm", "0"]).unwrap();
+        assert_eq!(transient.fusion.transient_jump_confirm_s, 0.0);
         assert_eq!(tuned.fusion.lag_min_quality, 0);
         assert_eq!(tuned.estimator.mains_notch_q, 0.0);
         assert!(c.estimator.line_cancel);
@@ -747,6 +767,14 @@ mod tests {
             (&["--light-jump-confirm", "nan"], "--light-jump-confirm"),
             (&["--rival-confirm", "1.5"], "--rival-confirm"),
             (&["--rival-confirm", "nan"], "--rival-confirm"),
+            (
+                &["--transient-jump-confirm", "1.5"],
+                "--transient-jump-confirm",
+            ),
+            (
+                &["--transient-jump-confirm", "nan"],
+                "--transient-jump-confirm",
+            ),
             (&["--lag-window", "5"], "--lag-window"),
             (&["--lag-min-quality", "256"], "--lag-min-quality"),
             (&["--mains-notch-q", "0.1"], "--mains-notch-q"),
@@ -796,7 +824,7 @@ mod tests {
         let p = dir.join("c.toml");
         std::fs::write(
             &p,
-            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\nlight_jump_confirm = 0.2\nrival_confirm = 0.3\n",
+            "source = \"sim:reverse\"\nout = [\"file:/tmp/x.bin\", \"pty\"]\nrate = 50\nmount_yaw = 90\nspeed = \"max\"\nlag_compensation = 0.5\nlag_window = 0.2\nlag_min_quality = 150\nmains_notch_q = 8\nflicker_line = false\njump_confirm = 0.05\nhold_steady = 0.1\nlight_recall = 0.5\nlight_jump_confirm = 0.2\nrival_confirm = 0.3\ntransient_jump_confirm = 0.1\n",
         )
         .unwrap();
         let c = parse(&["--config", p.to_str().unwrap(), "--rate", "200"]).unwrap();
@@ -811,6 +839,7 @@ mod tests {
         assert_eq!(c.fusion.light_recall_s, 0.5);
         assert_eq!(c.fusion.light_jump_confirm_s, 0.2);
         assert_eq!(c.fusion.rival_confirm_s, 0.3);
+        assert_eq!(c.fusion.transient_jump_confirm_s, 0.1);
         assert!(!c.estimator.line_cancel);
         assert_eq!(c.sources[0].to_string(), "sim:reverse");
         assert_eq!(c.outputs.len(), 2);

@@ -547,6 +547,14 @@ impl Pump {
                 .iter_mut()
                 .for_each(|f| f.light_changed(t));
         }
+        if let Some(t) = self.retinas[i].est.poll_energy_transient() {
+            // In host time, as the measurements are.
+            let t = host.map_or(t, |h| h + -(s.t - t));
+            self.retinas[i]
+                .fusions
+                .iter_mut()
+                .for_each(|f| f.energy_transient(t));
+        }
         while let Some(m) = self.retinas[i].est.poll_measurement() {
             match m.method {
                 MethodKind::Threshold => self.sum.threshold_measurements += 1,

@@ -575,6 +575,9 @@ pub struct Estimator {
     light_idx: Option<f64>,
     /// The time of the newest flagged sample not yet polled ([`Estimator::poll_light_change`]).
     light_t: Option<TimeUs>,
+    /// The time of the newest energy transient not yet polled
+    /// ([`Estimator::poll_energy_transient`]).
+    transient_t: Option<TimeUs>,
     stats: EstimatorStats,
 }
 
@@ -664,6 +667,7 @@ impl Estimator {
             fresh: false,
             light_idx: None,
             light_t: None,
+            transient_t: None,
             stats: EstimatorStats::default(),
             cfg,
         })
@@ -692,6 +696,14 @@ impl Estimator {
     /// since the last poll, if any: for [`crate::Fusion::light_changed`].
     pub fn poll_light_change(&mut self) -> Option<TimeUs> {
         self.light_t.take()
+    }
+
+    /// The time of the newest sample at which the energy-transient test
+    /// ([`EstimatorConfig::max_energy_ratio`]) dropped a cross-correlation measurement, once
+    /// (`None` until the next): an edge of light far stronger than the texture is crossing
+    /// the retina. The fusion makes a jump then wait ([`crate::Fusion::energy_transient`]).
+    pub fn poll_energy_transient(&mut self) -> Option<TimeUs> {
+        self.transient_t.take()
     }
 
     /// Counters.
@@ -798,6 +810,7 @@ impl Estimator {
         self.fresh = true;
         self.light_idx = None;
         self.light_t = None;
+        self.transient_t = None;
         if let Some(c) = &self.coeffs {
             if self.cfg.single_precision {
                 self.f32f.restart(c, fe, self.cfg.xcorr.window_s);
@@ -967,6 +980,7 @@ impl Estimator {
                 }
                 Ok(_) if self.energy_transient(a, b) => {
                     self.stats.energy_transient += 1;
+                    self.transient_t = Some(t);
                 }
                 Ok(hit) if hit.ambiguous && self.cfg.xcorr.reject_ambiguous => {
                     self.stats.xcorr_ambiguous += 1;

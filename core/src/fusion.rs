@@ -43,7 +43,9 @@
 //! jump then must last 0.1 s before it is sent (`light_jump_confirm_s`). A jump to what the
 //! estimate had been rejecting while a flow stood (a rival: a shadow's edge crossing a few LMSs
 //! at a time) must last 0.2 s unless 4 LMSs agree with it (`rival_confirm_s`; meanwhile the flow
-//! sent before it is held, as an empty window holds it), and the latency
+//! sent before it is held, as an empty window holds it); for a second after the estimator's
+//! energy-transient test fired (a shadow's edge, [`Fusion::energy_transient`]) any jump must
+//! last 0.05 s (`transient_jump_confirm_s`); and the latency
 //! compensation's trend is applied only when the estimates of its window follow it (not across
 //! a jump). Time is passed in; nothing here reads a clock.
 
@@ -202,6 +204,18 @@ pub struct FusionConfig {
     /// measurement) instead of nothing: `shadow-sweep` valid 95.3/93.5/95.1/94.5 →
     /// 96.5/93.9/95.1/95.3 %, wrong and CV unchanged. \[D\] 0.2. 0: off.
     pub rival_confirm_s: f64,
+    /// For [`TRANSIENT_RECENT_S`] after the estimator's energy-transient test fired
+    /// ([`Fusion::energy_transient`]: an edge of light far stronger than the texture, a
+    /// shadow's, crossing the retina), a jump ([`FusionConfig::jump_rel`]) must last at least
+    /// this long before it is sent valid, s (as [`FusionConfig::jump_confirm_s`], which
+    /// applies when it is longer). A jump then is more often the edge's speed than the
+    /// ground's, and after a gap of more than `max_age_s` no flow stands to be rivalled
+    /// ([`FusionConfig::rival_confirm_s`]). Measured (`check --scenario all --seed N`, N =
+    /// 1…4, 0 → 0.05 s; README "Fusion and quality"): `shadow-sweep` CV
+    /// 0.010/0.019/0.016/0.107 → 0.010/0.009/0.012/0.070, valid −0.0…−0.5 points;
+    /// `paper-flight` σ 8.9/9.1/9.1/9.1 → 8.9/8.6/8.8/8.7 °/s, valid −0.3…−0.4 points.
+    /// \[D\] 0.05. 0: off.
+    pub transient_jump_confirm_s: f64,
 }
 
 impl Default for FusionConfig {
@@ -232,6 +246,7 @@ impl Default for FusionConfig {
             light_recall_s: 1.0,
             light_jump_confirm_s: 0.1,
             rival_confirm_s: 0.2,
+            transient_jump_confirm_s: 0.05,
         }
     }
 }
@@ -311,6 +326,15 @@ impl FusionConfig {
         }
         if !(self.rival_confirm_s.is_finite() && (0.0..=1.0).contains(&self.rival_confirm_s)) {
             return bad("fusion.rival_confirm_s", self.rival_confirm_s, "0 … 1 s");
+        }
+        if !(self.transient_jump_confirm_s.is_finite()
+            && (0.0..=1.0).contains(&self.transient_jump_confirm_s))
+        {
+            return bad(
+                "fusion.transient_jump_confirm_s",
+                self.transient_jump_confirm_s,
+                "0 … 1 s",
+            );
         }
         if !(self.light_jump_confirm_s.is_finite()
             && (0.0..=1.0).contains(&self.light_jump_confirm_s))
@@ -433,11 +457,18 @@ pub struct Fusion {
     steady: bool,
     /// When the light last changed ([`Fusion::light_changed`]).
     light_at: Option<TimeUs>,
+    /// When the estimator last saw an energy transient ([`Fusion::energy_transient`]).
+    transient_at: Option<TimeUs>,
     /// The trend of the last estimate, °/s² (the centre of the next trend fit's inlier band).
     slope: f64,
     w_ref: f64,
     dropped: u64,
 }
+
+/// How long after an energy transient a jump must last
+/// [`FusionConfig::transient_jump_confirm_s`], s (as long as the light recall after a light
+/// change, [`FusionConfig::light_recall_s`]'s default).
+pub const TRANSIENT_RECENT_S: f64 = 1.0;
 
 /// Smallest share of a window's measurement weight the estimate rejects that is a rival
 /// ([`FusionConfig::rival_confirm_s`]).
@@ -500,6 +531,7 @@ impl Fusion {
             anchor_next: None,
             steady: true,
             light_at: None,
+            transient_at: None,
             slope: 0.0,
             w_ref,
             dropped: 0,
@@ -518,6 +550,13 @@ impl Fusion {
     /// again with the same time changes nothing.
     pub fn light_changed(&mut self, t: TimeUs) {
         self.light_at = Some(self.light_at.map_or(t, |l| l.max(t)));
+    }
+
+    /// Tells the fusion that the estimator's energy-transient test fired at `t`
+    /// ([`crate::Estimator::poll_energy_transient`]; [`FusionConfig::transient_jump_confirm_s`]).
+    /// Calling it again with the same time changes nothing.
+    pub fn energy_transient(&mut self, t: TimeUs) {
+        self.transient_at = Some(self.transient_at.map_or(t, |l| l.max(t)));
     }
 
     /// Measurements dropped because the buffer was full.
@@ -583,6 +622,7 @@ impl Fusion {
         self.anchor_next = None;
         self.steady = true;
         self.light_at = None;
+        self.transient_at = None;
         self.slope = 0.0;
     }
 
@@ -757,6 +797,10 @@ impl Fusion {
             } else {
                 self.cfg.jump_confirm_s
             };
+            let transient_us = libm::round(TRANSIENT_RECENT_S * 1e6) as i64;
+            if self.transient_at.is_some_and(|t| now - t < transient_us) {
+                confirm_s = libm::fmax(confirm_s, self.cfg.transient_jump_confirm_s);
+            }
             let broad = lms_seen.count_ones() as usize >= RIVAL_BROAD_LMS;
             if self.jump_rival && !broad {
                 confirm_s = libm::fmax(confirm_s, self.cfg.rival_confirm_s);
@@ -1741,6 +1785,60 @@ mod tests {
             off.iter().filter(|e| e.1 && e.4 == 0).count() <= 2,
             "{off:?}"
         );
+    }
+
+    #[test]
+    fn a_jump_just_after_an_energy_transient_must_last() {
+        // 100 °/s from every LMS, then −60 from every LMS from `jump_ms` on; the estimator's
+        // energy-transient test fired at `transient_ms` (if any). Estimates every 10 ms; the
+        // first valid one at −60, ms after the jump.
+        let run = |cfg: FusionConfig, jump_ms: i64, transient_ms: Option<i64>| {
+            let mut f = Fusion::new(cfg).unwrap();
+            for ms in 0..jump_ms + 300 {
+                if transient_ms == Some(ms) {
+                    f.energy_transient(TimeUs(ms * 1000));
+                }
+                let v = if ms < jump_ms { 100.0 } else { -60.0 };
+                f.push(&Measurement {
+                    lms: (ms % 10) as u8,
+                    ..meas(ms * 1000, v, MethodKind::Xcorr)
+                });
+                if ms % 10 == 9 {
+                    let e = f.estimate(TimeUs(ms * 1000));
+                    if e.valid && e.of_dps < 0.0 {
+                        return ms - jump_ms;
+                    }
+                }
+            }
+            i64::MAX
+        };
+        let d = FusionConfig::default();
+        assert_eq!(d.transient_jump_confirm_s, 0.05);
+        // Without a transient the jump is sent at the second estimate that agrees with it…
+        let plain = run(d, 1000, None);
+        assert!(plain <= 40, "{plain}");
+        // … 0.2 s after one, only once it has lasted 50 ms,
+        let after = run(d, 1000, Some(800));
+        assert!(
+            (50..=70).contains(&after) && after > plain,
+            "{after} (without: {plain})"
+        );
+        // but not 1 s after it, nor with the rule off.
+        assert_eq!(run(d, 1000, Some(0)), plain);
+        let off = FusionConfig {
+            transient_jump_confirm_s: 0.0,
+            ..d
+        };
+        assert_eq!(run(off, 1000, Some(800)), plain);
+        for bad in [-0.1, 1.5, f64::NAN] {
+            assert!(
+                Fusion::new(FusionConfig {
+                    transient_jump_confirm_s: bad,
+                    ..d
+                })
+                .is_err()
+            );
+        }
     }
 
     #[test]

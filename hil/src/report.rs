@@ -121,6 +121,9 @@ pub fn run(scenario: &str, fe_hz: f64, method: Method) -> Result<Run, ReportErro
         if let Some(t) = est.poll_light_change() {
             fusion.light_changed(t);
         }
+        if let Some(t) = est.poll_energy_transient() {
+            fusion.energy_transient(t);
+        }
         while let Some(m) = est.poll_measurement() {
             r.meas.push((m.t.as_secs_f64(), m.of_dps as f64, m.method));
             fusion.push(&m);

@@ -645,9 +645,11 @@ fn a_shadow_edge_sweeping_over_the_ground_is_not_read_as_its_own_motion() {
             ..EstimatorConfig::default()
         })
         .unwrap();
-        let (mut n, mut wrong) = (0usize, 0usize);
+        let (mut n, mut wrong, mut told) = (0usize, 0usize, 0usize);
         for s in Simulator::new(world, cfg).unwrap() {
             est.handle_sample(&s.sample);
+            // The fusion is told of the transients (`Fusion::energy_transient`).
+            told += usize::from(est.poll_energy_transient().is_some());
             while let Some(m) = est.poll_measurement() {
                 n += 1;
                 if (f64::from(m.of_dps) / s.truth.of_dps - 1.0).abs() > 0.3 {
@@ -655,22 +657,27 @@ fn a_shadow_edge_sweeping_over_the_ground_is_not_read_as_its_own_motion() {
                 }
             }
         }
-        (n, wrong, est.stats().energy_transient)
+        (n, wrong, est.stats().energy_transient, told)
     };
     let on = EstimatorConfig::default().max_energy_ratio;
     assert_eq!(on, 3.5);
-    let (n_off, wrong_off, none) = measure("shadow-sweep", 0.0);
-    let (n_on, wrong_on, dropped) = measure("shadow-sweep", on);
+    let (n_off, wrong_off, none, told_none) = measure("shadow-sweep", 0.0);
+    let (n_on, wrong_on, dropped, told) = measure("shadow-sweep", on);
     eprintln!(
         "shadow-sweep wrong/n: off {wrong_off}/{n_off}, on {wrong_on}/{n_on}, dropped {dropped}"
     );
-    assert_eq!(none, 0);
+    assert_eq!((none, told_none), (0, 0));
+    // Told at least once per shadow edge (eight cross the retina), at most once per drop.
+    assert!(
+        (8..=dropped as usize).contains(&told),
+        "told {told} of {dropped}"
+    );
     // Measured: 1 171 of 177 246 with the test (1 415 dropped), 2 582 of 178 657 without.
     assert!(
         wrong_on * 2 < wrong_off && n_on * 100 > n_off * 90,
         "wrong: {wrong_on} of {n_on} with the test, {wrong_off} of {n_off} without"
     );
-    let (n_c, _, dropped_c) = measure("constant", on);
+    let (n_c, _, dropped_c, _) = measure("constant", on);
     eprintln!(
         "constant: dropped {dropped_c} of {}",
         n_c as u64 + dropped_c

@@ -398,6 +398,9 @@ pub fn run<B: Board>(board: &mut B) -> Result<Summary, InputError> {
             if let Some(t) = est.poll_light_change() {
                 fusion.light_changed(t);
             }
+            if let Some(t) = est.poll_energy_transient() {
+                fusion.energy_transient(t);
+            }
             for m in &done {
                 fusion.push(m);
             }
