@@ -539,21 +539,15 @@ impl Pump {
         let host = self.live_clock.zip(t_in).map(|(m, w)| m.sample_time(w));
         self.sum.samples += 1;
         self.retinas[i].est.handle_sample(s);
-        if let Some(t) = self.retinas[i].est.poll_light_change() {
-            // In host time, as the measurements are.
-            let t = host.map_or(t, |h| h + -(s.t - t));
-            self.retinas[i]
-                .fusions
-                .iter_mut()
-                .for_each(|f| f.light_changed(t));
+        // The estimator's light changes and energy transients, in host time as the
+        // measurements are.
+        let to_host = |t: TimeUs| host.map_or(t, |h| h + -(s.t - t));
+        let r = &mut self.retinas[i];
+        if let Some(t) = r.est.poll_light_change().map(to_host) {
+            r.fusions.iter_mut().for_each(|f| f.light_changed(t));
         }
-        if let Some(t) = self.retinas[i].est.poll_energy_transient() {
-            // In host time, as the measurements are.
-            let t = host.map_or(t, |h| h + -(s.t - t));
-            self.retinas[i]
-                .fusions
-                .iter_mut()
-                .for_each(|f| f.energy_transient(t));
+        if let Some(t) = r.est.poll_energy_transient().map(to_host) {
+            r.fusions.iter_mut().for_each(|f| f.energy_transient(t));
         }
         while let Some(m) = self.retinas[i].est.poll_measurement() {
             match m.method {
