@@ -862,17 +862,8 @@ impl Fusion {
     /// `max_age_s` after its newest measurement.
     fn held_sent(&self, now: TimeUs, n_total: u32) -> Option<Estimate> {
         let (e, newest) = self.sent?;
-        let age = (now - newest) as f64 * 1e-6;
-        let frac = 1.0 - age / self.cfg.max_age_s;
-        (frac > 0.0).then(|| Estimate {
-            t: now,
-            quality: (libm::round(e.quality as f64 * frac)).max(1.0) as u8,
-            valid: true,
-            n_used: 0,
-            n_total,
-            age_s: age as f32,
-            ..e
-        })
+        let h = held(e, newest, now, n_total, self.cfg.max_age_s, true);
+        h.valid.then_some(h)
     }
 
     /// The correction from the inliers' mean described time `tau_s` (s, relative to `now`) to
@@ -984,35 +975,42 @@ impl Fusion {
                 ..Default::default()
             };
         };
-        let age = (now - newest) as f64 * 1e-6;
         // An unconfirmed estimate ([`FusionConfig::jump_rel`]) is not held.
         // [`FusionConfig::hold_steady_s`]: nor one its trend would carry beyond `jump_rel`.
         let sliding = self.cfg.hold_steady_s > 0.0
             && self.cfg.jump_rel > 0.0
             && libm::fabs(self.slope) * self.cfg.max_age_s
                 > jump_bound(self.cfg.jump_rel, f64::from(last.of_dps));
-        let frac = if self.confirmed && self.steady && !sliding {
-            1.0 - age / self.cfg.max_age_s
-        } else {
-            0.0
-        };
-        let (quality, valid) = if frac > 0.0 {
-            (
-                (libm::round(last.quality as f64 * frac)).max(1.0) as u8,
-                true,
-            )
-        } else {
-            (0, false)
-        };
-        Estimate {
-            t: now,
-            quality,
-            valid,
-            n_used: 0,
-            n_total: 0,
-            age_s: age as f32,
-            ..last
-        }
+        let keep = self.confirmed && self.steady && !sliding;
+        held(last, newest, now, 0, self.cfg.max_age_s, keep)
+    }
+}
+
+/// Estimate `e` (whose newest measurement is `newest`) held at `now` from no measurement: valid
+/// with its quality falling linearly to 0 at `max_age_s`, if `keep`; else invalid (quality 0).
+fn held(
+    e: Estimate,
+    newest: TimeUs,
+    now: TimeUs,
+    n_total: u32,
+    max_age_s: f64,
+    keep: bool,
+) -> Estimate {
+    let age = (now - newest) as f64 * 1e-6;
+    let frac = if keep { 1.0 - age / max_age_s } else { 0.0 };
+    let (quality, valid) = if frac > 0.0 {
+        ((libm::round(e.quality as f64 * frac)).max(1.0) as u8, true)
+    } else {
+        (0, false)
+    };
+    Estimate {
+        t: now,
+        quality,
+        valid,
+        n_used: 0,
+        n_total,
+        age_s: age as f32,
+        ..e
     }
 }
 
